@@ -1,0 +1,1 @@
+"""Thin process adapters (CLI, zenoh, rerun) over skelcomp_core and protocol."""

@@ -1,0 +1,1 @@
+"""skelcomp core algorithms: pure numpy/scipy, no transport, no clock, no printing."""
