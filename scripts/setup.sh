@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Install everything skelcomp needs on a fresh Debian/Ubuntu machine: system packages, then a
+# virtual environment at .venv with the project and its dev/synth extras. Safe to re-run.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# System packages: CMU motion capture clips (BVH) used to synthesize captures.
+need_apt=()
+[ -d /usr/share/assimp/models/BVH ] || need_apt+=(assimp-testmodels)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  if [ "$(id -u)" -eq 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; else
+    echo "setup: need root (or sudo) to apt-get install ${need_apt[*]}" >&2; exit 1; fi
+  echo "setup: apt-get install ${need_apt[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
+fi
+
+PYTHON=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv"
+  "$PYTHON" -m venv .venv
+fi
+echo "setup: pip install -e '.[dev]'"
+.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev]'

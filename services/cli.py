@@ -1,0 +1,189 @@
+"""The `skelcomp` command line: one entry point, one subcommand per job."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from skelcomp_core.capture import Capture, CaptureError, summarize
+
+DEFAULT_CAPTURE_DIR = Path("data/captures")
+DEFAULT_MOTION = "/usr/share/assimp/models/BVH/01_01.bvh"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {v}")
+    return v
+
+
+def _add_synth(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="synthesize a TI capture from a motion clip",
+        description=(
+            "Render a real motion-capture clip through a skinned human body and a ring of RGB-D camera "
+            "clusters, with a stereo-like noise model, into a capture directory."
+        ),
+    )
+    p.add_argument("--motion", required=True, help="BVH file, DeepMimic clip file, or deepmimic:NAME")
+    p.add_argument("--out", required=True, type=Path, help="capture directory to create")
+    p.add_argument("--frames", type=_positive_int, default=150, help="frames to render (default 150)")
+    p.add_argument(
+        "--start", type=int, default=None, help="clip frame to start at (default: skip a leading T-pose)"
+    )
+    p.add_argument("--clusters", type=_positive_int, default=10, help="camera clusters on the ring (10)")
+    p.add_argument("--width", type=_positive_int, default=640, help="image width in pixels (640)")
+    p.add_argument("--height", type=_positive_int, default=480, help="image height in pixels (480)")
+    p.add_argument("--fps", type=_positive_float, default=15.0, help="capture frame rate (15)")
+    p.add_argument("--noise", choices=["none", "low", "ti", "high"], default="ti", help="noise model (ti)")
+    p.add_argument("--garment", choices=["none", "skirt"], default="none", help="loose non-rigid garment")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (0)")
+    p.add_argument("--jobs", type=int, default=0, help="render processes (default: one per core)")
+    p.add_argument("--preview", action="store_true", help="also write DIR/preview.png (all clusters)")
+    p.add_argument("--force", action="store_true", help="replace an existing capture at --out")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_synth)
+
+
+def _cmd_synth(a: argparse.Namespace) -> int:
+    from services.synth import SynthConfig, format_summary, synthesize
+
+    cfg = SynthConfig(
+        motion=a.motion,
+        out=a.out,
+        frames=a.frames,
+        start=a.start,
+        clusters=a.clusters,
+        width=a.width,
+        height=a.height,
+        fps=a.fps,
+        noise=a.noise,
+        garment=a.garment,
+        seed=a.seed,
+        preview=a.preview,
+        force=a.force,
+        jobs=a.jobs,
+    )
+    cap = synthesize(cfg, progress=not a.json and sys.stderr.isatty())
+    s = summarize(cap)
+    print(json.dumps(s) if a.json else format_summary(s))
+    if a.preview and not a.json:
+        print(f"preview     {cfg.out / 'preview.png'}")
+    return 0
+
+
+def _add_inspect(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser("inspect", help="summarize an existing capture", description="Summarize a capture.")
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--preview", type=Path, default=None, help="write a PNG montage of frame --frame here")
+    p.add_argument("--frame", type=int, default=0, help="frame for --preview (0)")
+    p.set_defaults(func=_cmd_inspect)
+
+
+def _cmd_inspect(a: argparse.Namespace) -> int:
+    from services.synth import UserError, format_summary, write_preview
+
+    cap = Capture(a.capture)
+    if a.preview is not None:
+        if not 0 <= a.frame < cap.frame_count:
+            raise UserError(f"--frame must be within 0..{cap.frame_count - 1}")
+        write_preview(cap, a.frame, a.preview)
+    s = summarize(cap)
+    print(json.dumps(s) if a.json else format_summary(s))
+    return 0
+
+
+def _add_demo(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the main job on the built-in default capture",
+        description="Synthesize (once, then reuse) the default capture and print its summary.",
+    )
+    p.add_argument("--data", type=Path, default=DEFAULT_CAPTURE_DIR, help="where default captures live")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_demo)
+
+
+def default_capture(data: Path, name: str = "default-a", progress: bool = True) -> Capture:
+    """The built-in default capture (CMU 01_01, 150 frames, 10 clusters, ti noise), made once and cached."""
+    from services.synth import SynthConfig, synthesize
+
+    path = data / name
+    try:
+        return Capture(path)
+    except CaptureError:
+        pass
+    motions = {"default-a": DEFAULT_MOTION, "default-b": "/usr/share/assimp/models/BVH/01_03.bvh"}
+    cfg = SynthConfig(motion=motions[name], out=path, frames=150, preview=True, force=True)
+    return synthesize(cfg, progress=progress)
+
+
+def _cmd_demo(a: argparse.Namespace) -> int:
+    from services.synth import format_summary
+
+    cap = default_capture(a.data, progress=not a.json and sys.stderr.isatty())
+    s = summarize(cap)
+    print(json.dumps(s) if a.json else format_summary(s))
+    return 0
+
+
+COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (_add_synth, _add_inspect, _add_demo)
+
+
+def build_parser() -> _Parser:
+    parser = _Parser(
+        prog="skelcomp",
+        description=(
+            "skelcomp: skeleton-based compression of 3-D tele-immersion data. Synthesize captures, "
+            "track skeletons, compress, and stream between TI sites."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from services.synth import UserError
+
+    args = build_parser().parse_args(argv)
+    try:
+        rc: int = args.func(args)
+        return rc
+    except (UserError, CaptureError) as e:
+        print(f"skelcomp {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"skelcomp {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

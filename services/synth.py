@@ -1,0 +1,224 @@
+"""`skelcomp synth`: turn a real motion clip into a synthetic multi-cluster RGB-D capture."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from services.assets import load_body
+
+from skelcomp_core.body import TRACKED_POINT_NAMES, initial_skeleton, link_poses, retarget, tracked_points
+from skelcomp_core.capture import Capture, CaptureWriter, summarize
+from skelcomp_core.garment import add_skirt
+from skelcomp_core.motion import Motion, MotionFormatError, parse_bvh, parse_deepmimic
+from skelcomp_core.noise import NOISE_LEVELS
+from skelcomp_core.rig import RigConfig, make_ring_rig
+from skelcomp_core.synth import Scene, render_frame
+
+
+class UserError(Exception):
+    """A problem the user can fix (bad path, bad argument); printed as one line, no traceback."""
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    motion: str
+    out: Path
+    frames: int = 150
+    start: int | None = None  # source-clip frame to start at; None skips a leading T-pose
+    clusters: int = 10
+    width: int = 640
+    height: int = 480
+    fps: float = 15.0
+    noise: str = "ti"
+    garment: str = "none"
+    seed: int = 0
+    preview: bool = False
+    force: bool = False
+    jobs: int = 0  # 0: one per core
+
+    def validate(self) -> None:
+        if self.frames < 1:
+            raise UserError(f"--frames must be at least 1, got {self.frames}")
+        if self.start is not None and self.start < 0:
+            raise UserError(f"--start must be >= 0, got {self.start}")
+        if not 1 <= self.clusters <= 64:
+            raise UserError(f"--clusters must be within 1..64, got {self.clusters}")
+        if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
+            raise UserError(f"--width/--height must be within 16..4096, got {self.width}x{self.height}")
+        if not 0 < self.fps <= 240:
+            raise UserError(f"--fps must be within (0, 240], got {self.fps}")
+        if self.noise not in NOISE_LEVELS:
+            raise UserError(f"--noise must be one of {', '.join(NOISE_LEVELS)}, got {self.noise!r}")
+        if self.garment not in ("none", "skirt"):
+            raise UserError(f"--garment must be none or skirt, got {self.garment!r}")
+
+
+def _package_dir(name: str, extra: str) -> Path:
+    spec = importlib.util.find_spec(name)
+    if spec is None or not spec.submodule_search_locations:
+        raise UserError(f"the {name} package is not installed; install it with: pip install 'skelcomp[{extra}]'")
+    return Path(next(iter(spec.submodule_search_locations)))
+
+
+def deepmimic_dir() -> Path:
+    return _package_dir("pybullet_data", "deepmimic")
+
+
+def load_motion(spec: str) -> Motion:
+    """A motion clip from a BVH file, a DeepMimic JSON clip, or `deepmimic:NAME` (e.g. deepmimic:dance_a)."""
+    if spec.startswith("deepmimic:"):
+        path = deepmimic_dir() / "data" / "motions" / f"humanoid3d_{spec.split(':', 1)[1]}.txt"
+    else:
+        path = Path(spec)
+    if not path.is_file():
+        raise UserError(f"motion file not found: {path}")
+    try:
+        text = path.read_text(errors="strict")
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"cannot read motion file {path}: {e}") from None
+    try:
+        if text.lstrip().startswith("HIERARCHY"):
+            return parse_bvh(text)
+        if text.lstrip().startswith("{"):
+            urdf = deepmimic_dir() / "humanoid" / "humanoid.urdf"
+            return parse_deepmimic(text, urdf.read_text())
+    except MotionFormatError as e:
+        raise UserError(f"{path}: {e}") from None
+    raise UserError(f"{path}: not a BVH file or a DeepMimic clip")
+
+
+def build_scene(cfg: SynthConfig) -> tuple[Scene, dict[str, Any]]:
+    """Load, retarget and resample the clip; build the rig. Returns the scene and its provenance."""
+    motion = load_motion(cfg.motion)
+    start = cfg.start
+    if start is None:
+        start = 1 if motion.frame_count > 1 and motion.is_rest_pose_frame(0, tol_deg=20.0) else 0
+    if start >= motion.frame_count:
+        raise UserError(f"--start {start} is past the clip's {motion.frame_count} frames")
+    available_s = (motion.frame_count - 1 - start) * motion.frame_time_s
+    need_s = (cfg.frames - 1) / cfg.fps
+    if need_s > available_s + 1e-9:
+        most = int(available_s * cfg.fps) + 1
+        raise UserError(
+            f"the clip has {available_s:.1f} s after frame {start}: at most {most} frames at {cfg.fps:g} fps"
+        )
+    clip = motion.resample(cfg.fps, start_s=start * motion.frame_time_s, count=cfg.frames)
+    body = load_body()
+    skirt = None
+    if cfg.garment == "skirt":
+        body, skirt = add_skirt(body)
+    bm = retarget(clip, body)
+    cams = make_ring_rig(RigConfig(clusters=cfg.clusters, width=cfg.width, height=cfg.height))
+    scene = Scene(body, bm, tuple(cams), NOISE_LEVELS[cfg.noise], cfg.fps, cfg.seed, skirt)
+    source = {
+        "motion": cfg.motion,
+        "motion_frames": motion.frame_count,
+        "motion_fps": motion.fps,
+        "start_frame": start,
+        "body": "MakeHuman base mesh, CMU rig (linear blend skinning)",
+        "garment": cfg.garment,
+        "noise": cfg.noise,
+        "seed": cfg.seed,
+    }
+    return scene, source
+
+
+_WORKER_SCENE: Scene | None = None
+
+
+def _init_worker(scene: Scene) -> None:
+    global _WORKER_SCENE
+    _WORKER_SCENE = scene
+
+
+def _render(i: int) -> tuple[int, list[Any], list[Any]]:
+    assert _WORKER_SCENE is not None
+    d, c = render_frame(_WORKER_SCENE, i)
+    return i, d, c
+
+
+def synthesize(cfg: SynthConfig, progress: bool = True) -> Capture:
+    """Render the whole capture to cfg.out and return it opened."""
+    cfg.validate()
+    scene, source = build_scene(cfg)
+    F = cfg.frames
+    writer = CaptureWriter(
+        cfg.out, scene.calibrated_cameras(), cfg.fps, F, extra={"source": source}, overwrite=cfg.force
+    )
+    skel = initial_skeleton(scene.body, scene.motion, 0)
+    joints = np.stack(
+        [np.stack([tracked_points(scene.body, scene.motion, f)[n] for n in TRACKED_POINT_NAMES]) for f in range(F)]
+    )
+    writer.write_truth(skel, list(TRACKED_POINT_NAMES), joints.astype(np.float32), link_poses(scene.body, scene.motion, skel).astype(np.float32))
+    jobs = cfg.jobs or min(os.cpu_count() or 1, 4)
+    bar = tqdm(total=F, desc="rendering", unit="frame", disable=not progress, leave=False)
+    if jobs <= 1 or F <= 2:
+        for i in range(F):
+            writer.write_frame(i, *render_frame(scene, i))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(jobs, initializer=_init_worker, initargs=(scene,)) as pool:
+            futures = [pool.submit(_render, i) for i in range(F)]
+            for fut in as_completed(futures):
+                i, d, c = fut.result()
+                writer.write_frame(i, d, c)
+                bar.update()
+    bar.close()
+    writer.close()
+    cap = Capture(cfg.out)
+    if cfg.preview:
+        write_preview(cap, 0, cfg.out / "preview.png")
+    return cap
+
+
+def depth_to_color(depth_mm: np.ndarray, near_mm: int = 1500, far_mm: int = 4500) -> np.ndarray:
+    """A turbo-colormapped RGB view of a depth image; empty pixels black."""
+    d = np.clip((depth_mm.astype(np.float32) - near_mm) / (far_mm - near_mm), 0, 1)
+    rgb = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+    rgb[depth_mm == 0] = 0
+    return rgb
+
+
+def write_preview(cap: Capture, frame: int, path: Path, tile_w: int = 320) -> Path:
+    """A PNG montage: for every cluster, its colour image above its depth image."""
+    f = cap.frame(frame)
+    tiles = []
+    for k, cam in enumerate(cap.cameras):
+        h = int(round(tile_w * cam.intrinsics.height / cam.intrinsics.width))
+        col = cv2.resize(np.asarray(f.color_rgb[k]), (tile_w, h), interpolation=cv2.INTER_AREA)
+        dep = cv2.resize(depth_to_color(np.asarray(f.depth_mm[k])), (tile_w, h), interpolation=cv2.INTER_NEAREST)
+        col = col.copy()
+        cv2.putText(col, cam.name, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(np.concatenate([col, dep], axis=0))
+    cols = min(5, len(tiles))
+    rows = -(-len(tiles) // cols)
+    blank = np.zeros_like(tiles[0])
+    tiles += [blank] * (rows * cols - len(tiles))
+    grid = np.concatenate([np.concatenate(tiles[r * cols : (r + 1) * cols], axis=1) for r in range(rows)], axis=0)
+    if not cv2.imwrite(str(path), grid[..., ::-1]):
+        raise UserError(f"cannot write preview image {path}")
+    return path
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    mb = s["raw_bytes_per_frame"] / 1e6
+    return "\n".join(
+        [
+            f"capture     {s['path']}",
+            f"clusters    {s['clusters']} x {s['width']}x{s['height']}",
+            f"frames      {s['frames']} at {s['fps']:g} fps ({s['duration_s']:.1f} s)",
+            f"points      {s['valid_points_median']} valid per frame (median), {s['valid_points_min']} min",
+            f"raw size    {mb:.2f} MB per frame, {s['raw_bytes_per_second'] / 1e6:.1f} MB/s",
+            f"source      {json.dumps(s.get('source', {}))}",
+        ]
+    )

@@ -1,0 +1,36 @@
+"""Shared fixtures: small synthetic captures, made once per test session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+BVH_DIR = Path("/usr/share/assimp/models/BVH")
+CMU_01_01 = BVH_DIR / "01_01.bvh"
+
+os.environ.setdefault("CI", "true")  # rerun: no analytics banner
+
+
+def require_cmu() -> Path:
+    if not CMU_01_01.exists():
+        pytest.skip("CMU BVH clips not installed (apt-get install assimp-testmodels; make test does it)")
+    return CMU_01_01
+
+
+@pytest.fixture(scope="session")
+def body():  # type: ignore[no-untyped-def]
+    from services.assets import load_body
+
+    return load_body()
+
+
+@pytest.fixture(scope="session")
+def capture_30(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """The acceptance capture: CMU 01_01, 30 frames, default 10-cluster 640x480 rig, ti noise."""
+    from services.synth import SynthConfig, synthesize
+
+    out = tmp_path_factory.mktemp("cap") / "c30"
+    cfg = SynthConfig(motion=str(require_cmu()), out=out, frames=30, preview=True)
+    return cfg, synthesize(cfg, progress=False)

@@ -1,0 +1,91 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelcomp_core.camera import Camera, Fuser, Intrinsics, PixelRays, invert_transform, look_at, project
+from skelcomp_core.rig import RigConfig, make_ring_rig
+
+INTR = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+
+
+def test_project_backproject_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    depth = np.zeros((480, 640), np.uint16)
+    ys, xs = rng.integers(0, 480, 500), rng.integers(0, 640, 500)
+    depth[ys, xs] = rng.integers(500, 6000, 500)
+    pts, flat = PixelRays(INTR).backproject(depth)
+    assert len(pts) == np.count_nonzero(depth)
+    uv, z = project(pts.astype(np.float64), INTR)
+    # Back-projected points land exactly on their pixel centres at their measured depth.
+    np.testing.assert_allclose(uv[:, 0], flat % 640, atol=1e-3)
+    np.testing.assert_allclose(uv[:, 1], flat // 640, atol=1e-3)
+    np.testing.assert_allclose(z, depth.reshape(-1)[flat] * 1e-3, rtol=1e-6)
+
+
+def test_backproject_stride_keeps_subgrid_only() -> None:
+    depth = np.full((480, 640), 2000, np.uint16)
+    pts, flat = PixelRays(INTR).backproject(depth, stride=4)
+    assert len(pts) == 120 * 160
+    assert np.all((flat % 640) % 4 == 0) and np.all((flat // 640) % 4 == 0)
+
+
+def test_look_at_points_optical_axis_at_target() -> None:
+    eye, target = np.array([3.0, 1.0, 2.0]), np.array([0.0, 0.0, 1.0])
+    T = look_at(eye, target)
+    p_cam = invert_transform(T) @ np.append(target, 1.0)
+    assert p_cam[0] == pytest.approx(0, abs=1e-12) and p_cam[1] == pytest.approx(0, abs=1e-12)
+    assert p_cam[2] == pytest.approx(np.linalg.norm(eye - target))
+    # Image "up" (-y in the camera) points to world +z.
+    assert (T[:3, :3] @ np.array([0.0, -1.0, 0.0]))[2] > 0
+
+
+def test_fuse_world_points_through_calibration() -> None:
+    cams = make_ring_rig(RigConfig(clusters=3, width=64, height=48))
+    # A world point seen by every camera lands at the same world position after fusion.
+    target = np.array([0.05, -0.02, 0.9])
+    depths, colors = [], []
+    for cam in cams:
+        p = invert_transform(cam.T_world_camera) @ np.append(target, 1.0)
+        uv, z = project(p[None, :3], cam.intrinsics)
+        u, v = np.rint(uv[0]).astype(int)
+        d = np.zeros((48, 64), np.uint16)
+        # Put the depth that makes the pixel centre's ray hit the target plane z.
+        d[v, u] = round(z[0] * 1000)
+        depths.append(d)
+        colors.append(np.full((48, 64, 3), 7, np.uint8))
+    cloud = Fuser(cams).fuse(depths, colors)
+    assert len(cloud) == 3 and set(cloud.cluster.tolist()) == {0, 1, 2}
+    # Off by at most half a pixel at ~3 m with f = 52.5 px: 3 m * 0.5 / 52.5 ~ 3 cm.
+    assert np.max(np.linalg.norm(cloud.points_world - target, axis=1)) < 0.04
+    assert np.all(cloud.colors == 7)
+
+
+def test_fuse_skips_missing_cluster_and_rejects_wrong_count() -> None:
+    cams = make_ring_rig(RigConfig(clusters=2, width=32, height=24))
+    d = np.full((24, 32), 3000, np.uint16)
+    c = np.zeros((24, 32, 3), np.uint8)
+    cloud = Fuser(cams).fuse([d, None], [c, None])
+    assert len(cloud) == 32 * 24 and np.all(cloud.cluster == 0)
+    with pytest.raises(ValueError, match="expected 2 clusters"):
+        Fuser(cams).fuse([d], [c])
+
+
+def test_camera_rejects_bad_pose() -> None:
+    with pytest.raises(ValueError, match="rotation"):
+        Camera("x", INTR, np.diag([1.0, 1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="positive"):
+        Intrinsics(0.0, 1.0, 0, 0, 10, 10)
+
+
+def test_default_rig_is_a_ring_looking_at_the_subject() -> None:
+    cams = make_ring_rig(RigConfig())
+    assert len(cams) == 10
+    pos = np.array([c.T_world_camera[:3, 3] for c in cams])
+    r = np.hypot(pos[:, 0], pos[:, 1])
+    assert np.all((r >= 2.5) & (r <= 3.5))
+    assert pos[:, 2].max() - pos[:, 2].min() > 1.0  # varied heights
+    for c in cams:
+        p = invert_transform(c.T_world_camera) @ np.array([0.0, 0.0, 0.95, 1.0])
+        uv, _ = project(p[None, :3], c.intrinsics)
+        assert np.allclose(uv[0], [319.5, 239.5], atol=1e-6)
