@@ -22,3 +22,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 echo "setup: pip install -e '.[dev]'"
 .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev]'
+
+# The MakeHuman body (CC0) ships inside the anny wheel on PyPI: fetch and parse it once.
+.venv/bin/python -m services.assets

@@ -43,7 +43,19 @@ def makehuman_wheel(fetch: bool = True) -> Path:
     if not fetch:
         raise AssetError(f"{whl} is missing; run `make setup` or `python -m services.assets`")
     d.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary", ":all:", "-q", "-d", str(d), ANNY_REQ]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pip",
+        "download",
+        "--no-deps",
+        "--only-binary",
+        ":all:",
+        "-q",
+        "-d",
+        str(d),
+        ANNY_REQ,
+    ]
     print(f"fetching the MakeHuman body ({ANNY_REQ}, ~48 MB) into {d} ...", file=sys.stderr)
     r = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if r.returncode != 0 or not whl.exists():

@@ -152,7 +152,11 @@ def _cmd_demo(a: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (_add_synth, _add_inspect, _add_demo)
+COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
+    _add_synth,
+    _add_inspect,
+    _add_demo,
+)
 
 
 def build_parser() -> _Parser:

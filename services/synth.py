@@ -15,9 +15,8 @@ import numpy as np
 from tqdm import tqdm
 
 from services.assets import load_body
-
 from skelcomp_core.body import TRACKED_POINT_NAMES, initial_skeleton, link_poses, retarget, tracked_points
-from skelcomp_core.capture import Capture, CaptureWriter, summarize
+from skelcomp_core.capture import Capture, CaptureWriter
 from skelcomp_core.garment import add_skirt
 from skelcomp_core.motion import Motion, MotionFormatError, parse_bvh, parse_deepmimic
 from skelcomp_core.noise import NOISE_LEVELS
@@ -66,7 +65,9 @@ class SynthConfig:
 def _package_dir(name: str, extra: str) -> Path:
     spec = importlib.util.find_spec(name)
     if spec is None or not spec.submodule_search_locations:
-        raise UserError(f"the {name} package is not installed; install it with: pip install 'skelcomp[{extra}]'")
+        raise UserError(
+            f"the {name} package is not installed; install it with: pip install 'skelcomp[{extra}]'"
+        )
     return Path(next(iter(spec.submodule_search_locations)))
 
 
@@ -127,6 +128,7 @@ def build_scene(cfg: SynthConfig) -> tuple[Scene, dict[str, Any]]:
         "start_frame": start,
         "body": "MakeHuman base mesh, CMU rig (linear blend skinning)",
         "garment": cfg.garment,
+        "stage_radius_m": 0.8,
         "noise": cfg.noise,
         "seed": cfg.seed,
     }
@@ -157,9 +159,17 @@ def synthesize(cfg: SynthConfig, progress: bool = True) -> Capture:
     )
     skel = initial_skeleton(scene.body, scene.motion, 0)
     joints = np.stack(
-        [np.stack([tracked_points(scene.body, scene.motion, f)[n] for n in TRACKED_POINT_NAMES]) for f in range(F)]
+        [
+            np.stack([tracked_points(scene.body, scene.motion, f)[n] for n in TRACKED_POINT_NAMES])
+            for f in range(F)
+        ]
     )
-    writer.write_truth(skel, list(TRACKED_POINT_NAMES), joints.astype(np.float32), link_poses(scene.body, scene.motion, skel).astype(np.float32))
+    writer.write_truth(
+        skel,
+        list(TRACKED_POINT_NAMES),
+        joints.astype(np.float32),
+        link_poses(scene.body, scene.motion, skel).astype(np.float32),
+    )
     jobs = cfg.jobs or min(os.cpu_count() or 1, 4)
     bar = tqdm(total=F, desc="rendering", unit="frame", disable=not progress, leave=False)
     if jobs <= 1 or F <= 2:
@@ -194,9 +204,11 @@ def write_preview(cap: Capture, frame: int, path: Path, tile_w: int = 320) -> Pa
     f = cap.frame(frame)
     tiles = []
     for k, cam in enumerate(cap.cameras):
-        h = int(round(tile_w * cam.intrinsics.height / cam.intrinsics.width))
+        h = round(tile_w * cam.intrinsics.height / cam.intrinsics.width)
         col = cv2.resize(np.asarray(f.color_rgb[k]), (tile_w, h), interpolation=cv2.INTER_AREA)
-        dep = cv2.resize(depth_to_color(np.asarray(f.depth_mm[k])), (tile_w, h), interpolation=cv2.INTER_NEAREST)
+        dep = cv2.resize(
+            depth_to_color(np.asarray(f.depth_mm[k])), (tile_w, h), interpolation=cv2.INTER_NEAREST
+        )
         col = col.copy()
         cv2.putText(col, cam.name, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(np.concatenate([col, dep], axis=0))
@@ -204,7 +216,9 @@ def write_preview(cap: Capture, frame: int, path: Path, tile_w: int = 320) -> Pa
     rows = -(-len(tiles) // cols)
     blank = np.zeros_like(tiles[0])
     tiles += [blank] * (rows * cols - len(tiles))
-    grid = np.concatenate([np.concatenate(tiles[r * cols : (r + 1) * cols], axis=1) for r in range(rows)], axis=0)
+    grid = np.concatenate(
+        [np.concatenate(tiles[r * cols : (r + 1) * cols], axis=1) for r in range(rows)], axis=0
+    )
     if not cv2.imwrite(str(path), grid[..., ::-1]):
         raise UserError(f"cannot write preview image {path}")
     return path

@@ -42,11 +42,21 @@ class Region(IntEnum):
 # Bones whose rest directions are aligned between clip and body (joint, child). This absorbs
 # rest-pose differences (the body's A-pose, CMU's splayed legs, DeepMimic's arms-down rest) so each
 # body bone points where the clip's bone points.
-ALIGN_BONES: tuple[tuple[str, str], ...] = tuple(
-    (f"{side}{j}", f"{side}{c}")
-    for side in ("Left", "Right")
-    for j, c in (("UpLeg", "Leg"), ("Leg", "Foot"), ("Foot", "ToeBase"), ("Arm", "ForeArm"), ("ForeArm", "Hand"))
-) + (("LowerBack", "Spine"), ("Spine", "Spine1"))
+ALIGN_BONES: tuple[tuple[str, str], ...] = (
+    *(
+        (f"{side}{j}", f"{side}{c}")
+        for side in ("Left", "Right")
+        for j, c in (
+            ("UpLeg", "Leg"),
+            ("Leg", "Foot"),
+            ("Foot", "ToeBase"),
+            ("Arm", "ForeArm"),
+            ("ForeArm", "Hand"),
+        )
+    ),
+    ("LowerBack", "Spine"),
+    ("Spine", "Spine1"),
+)
 
 # The tracked skeleton: 15 cylinder links. (name, parent, proximal joint, distal end)
 LINK_TABLE: tuple[tuple[str, str, str, str], ...] = (
@@ -278,10 +288,13 @@ def _min_rotation(a: F64, b: F64) -> F64:
         axis /= np.linalg.norm(axis)
         return 2.0 * np.outer(axis, axis) - np.eye(3)
     vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+    out: F64 = np.eye(3) + vx + vx @ vx / (1.0 + c)
+    return out
 
 
-def retarget(motion: Motion, body: BodyMesh, center: bool = True) -> BodyMotion:
+def retarget(
+    motion: Motion, body: BodyMesh, center: bool = True, stage_radius_m: float | None = 0.8
+) -> BodyMotion:
     """Pose the body with a clip's world bone rotations.
 
     Each body joint takes the world rotation of the clip joint of the same (CMU) name, times a fixed
@@ -289,7 +302,9 @@ def retarget(motion: Motion, body: BodyMesh, center: bool = True) -> BodyMotion:
     joints the clip lacks move rigidly with their parent. Joint positions follow by forward kinematics
     over the body's own bone lengths; the root moves with the clip's root, scaled by the ratio of leg
     lengths. With `center`, the clip's mean floor position is moved to the origin and the lowest foot
-    contact over the clip is put on the floor.
+    contact over the clip is put on the floor. With `stage_radius_m`, the root's floor position is
+    softly limited to that radius (r -> R tanh(r / R)), so a clip that walks across a playground stays
+    on the TI stage in view of the cameras; well inside the stage the motion is unchanged.
     """
     M = Y_UP_TO_Z_UP
     src = {n: i for i, n in enumerate(motion.joint_names)}
@@ -326,6 +341,11 @@ def retarget(motion: Motion, body: BodyMesh, center: bool = True) -> BodyMotion:
         feet = [body.joint(n) for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")]
         lift = pos[:, feet, 2] - body.rest_joints[feet, 2]
         pos[..., 2] -= lift.min()
+    if stage_radius_m is not None:
+        xy = pos[:, 0, :2]
+        r = np.linalg.norm(xy, axis=1, keepdims=True)
+        limited = stage_radius_m * np.tanh(r / stage_radius_m)
+        pos[..., :2] += (xy * (limited / np.maximum(r, 1e-12)) - xy)[:, None, :]
     return BodyMotion(rotations=rot, joints=pos)
 
 
@@ -352,7 +372,8 @@ def skin(body: BodyMesh, rotations: F64, joints: F64) -> F64:
     R, t = skinning_transforms(body, rotations, joints)
     Rv = np.einsum("vk,vkab->vab", body.skin_weights, R[body.skin_joints])
     tv = np.einsum("vk,vka->va", body.skin_weights, t[body.skin_joints])
-    return np.einsum("vab,vb->va", Rv, body.rest_vertices) + tv
+    out: F64 = np.einsum("vab,vb->va", Rv, body.rest_vertices) + tv
+    return out
 
 
 def vertex_normals(vertices: F64, faces: npt.NDArray[np.int32]) -> F64:
@@ -364,7 +385,8 @@ def vertex_normals(vertices: F64, faces: npt.NDArray[np.int32]) -> F64:
         for d in range(3):
             n[:, d] += np.bincount(faces[:, k], weights=fn[:, d], minlength=len(vertices))
     norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    out: F64 = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    return out
 
 
 def tracked_points(body: BodyMesh, motion: BodyMotion, frame: int) -> dict[str, F64]:

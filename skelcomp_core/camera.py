@@ -128,7 +128,9 @@ class PixelRays:
         self.x_over_z: F32 = np.ascontiguousarray(np.broadcast_to(u[None, :], (intr.height, intr.width)))
         self.y_over_z: F32 = np.ascontiguousarray(np.broadcast_to(v[:, None], (intr.height, intr.width)))
 
-    def backproject(self, depth_mm: npt.NDArray[np.uint16], stride: int = 1) -> tuple[F32, npt.NDArray[np.intp]]:
+    def backproject(
+        self, depth_mm: npt.NDArray[np.uint16], stride: int = 1
+    ) -> tuple[F32, npt.NDArray[np.intp]]:
         """Back-project valid pixels of a (H, W) uint16 depth image.
 
         Returns (N, 3) float32 camera-frame points in metres and the (N,) flat pixel indices they came
@@ -199,9 +201,7 @@ class Fuser:
             col_all.append(c.reshape(-1, 3)[flat])
             cid_all.append(np.full(flat.size, i, dtype=np.uint8))
         if not pts_all:
-            return FusedCloud(
-                np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8)
-            )
+            return FusedCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8))
         return FusedCloud(
             np.concatenate(pts_all).astype(np.float32, copy=False),
             np.concatenate(col_all),

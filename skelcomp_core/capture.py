@@ -87,7 +87,8 @@ def _load_npy(path: Path, dtype: type, ndim: int) -> npt.NDArray[Any]:
         raise CaptureError(f"{path}: not a valid .npy array ({e})") from None
     if a.dtype != dtype or a.ndim != ndim:
         raise CaptureError(f"{path}: expected {ndim}-D {np.dtype(dtype)}, found {a.ndim}-D {a.dtype}")
-    return a
+    out: npt.NDArray[Any] = a
+    return out
 
 
 class Capture:
@@ -104,7 +105,9 @@ class Capture:
         if meta.get("format") != FORMAT_NAME:
             raise CaptureError(f"{meta_path}: not a {FORMAT_NAME} file")
         if meta.get("version") != FORMAT_VERSION:
-            raise CaptureError(f"{meta_path}: format version {meta.get('version')}, expected {FORMAT_VERSION}")
+            raise CaptureError(
+                f"{meta_path}: format version {meta.get('version')}, expected {FORMAT_VERSION}"
+            )
         try:
             self.fps = float(meta["fps"])
             self.frame_count = int(meta["frame_count"])
@@ -251,8 +254,10 @@ class CaptureWriter:
         if not self._written.all():
             missing = np.flatnonzero(~self._written)
             raise CaptureError(f"{len(missing)} frames were never written (first: {missing[0]})")
-        for a in (*self._depth, *self._color):
-            a.flush()
+        for d in self._depth:
+            d.flush()
+        for c in self._color:
+            c.flush()
         self._depth.clear()
         self._color.clear()
         meta = {

@@ -67,13 +67,15 @@ def _smooth_field(shape: tuple[int, int], sigma_px: float, rng: np.random.Genera
     white = rng.standard_normal(shape).astype(np.float32)
     if sigma_px <= 0:
         return white
-    f = cv2.GaussianBlur(white, (0, 0), sigma_px)
+    f = np.asarray(cv2.GaussianBlur(white, (0, 0), sigma_px), dtype=np.float32)
     std = float(f.std())
     out: F32 = f / std if std > 0 else f
     return out
 
 
-def _blobs(shape: tuple[int, int], p: float, sigma_px: float, rng: np.random.Generator) -> npt.NDArray[np.bool_]:
+def _blobs(
+    shape: tuple[int, int], p: float, sigma_px: float, rng: np.random.Generator
+) -> npt.NDArray[np.bool_]:
     """A boolean mask covering about a fraction p of the image in blobs ~sigma_px across."""
     if p <= 0:
         return np.zeros(shape, bool)

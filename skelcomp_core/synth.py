@@ -67,9 +67,7 @@ def posed_vertices(scene: Scene, frame: int) -> F64:
     return v
 
 
-def render_clean(
-    body: BodyMesh, vertices_world: F64, normals_world: F64, cam: Camera
-) -> tuple[F32, U8]:
+def render_clean(body: BodyMesh, vertices_world: F64, normals_world: F64, cam: Camera) -> tuple[F32, U8]:
     """Noise-free (H, W) float32 depth in metres (0 = empty) and (H, W, 3) uint8 RGB of one view."""
     intr = cam.intrinsics
     v_cam = transform_points(cam.T_camera_world, vertices_world)
@@ -97,7 +95,7 @@ def render_frame(scene: Scene, frame: int) -> tuple[list[U16], list[U8]]:
     for i, cam in enumerate(scene.cameras):
         depth_m, color = render_clean(scene.body, v, n, cam)
         rng = scene.rng(frame, i)
-        gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY)
+        gray = np.asarray(cv2.cvtColor(color, cv2.COLOR_RGB2GRAY), dtype=np.uint8)
         d = apply_depth_noise(depth_m, gray, scene.noise, rng)
         c = apply_color_noise(color, depth_m > 0, scene.white_balance(i), scene.noise, rng)
         depths.append(d)

@@ -49,7 +49,7 @@ def albedo(region: npt.NDArray[np.uint8], rest_pos: F64) -> F64:
     coarse = value_noise(rest_pos, 0.05, seed=2)
 
     def paint(r: Region, base: tuple[float, float, float], amp: float) -> npt.NDArray[np.bool_]:
-        m = region == r
+        m: npt.NDArray[np.bool_] = region == r
         rgb[m] = np.asarray(base) * (1.0 + amp * fine[m, None] + 0.5 * amp * coarse[m, None])
         return m
 

@@ -46,7 +46,9 @@ def test_rest_body_is_human_sized_on_the_floor(body: BodyMesh) -> None:
     assert 1.6 < v[:, 2].max() < 1.85
     assert np.allclose(body.skin_weights.sum(1), 1.0)
     # Every clothing region of a dressed person is present.
-    assert {Region.SKIN, Region.SHIRT, Region.TROUSERS, Region.HAIR, Region.SHOES} <= set(body.region.tolist())
+    assert {Region.SKIN, Region.SHIRT, Region.TROUSERS, Region.HAIR, Region.SHOES} <= set(
+        body.region.tolist()
+    )
 
 
 def test_skinning_is_continuous_across_the_elbow(body: BodyMesh) -> None:

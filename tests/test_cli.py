@@ -13,7 +13,11 @@ from tests.conftest import require_cmu
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=120, check=False
+        [sys.executable, "-m", "services.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
     )
 
 
@@ -34,7 +38,9 @@ def test_help_lists_subcommands() -> None:
 
 
 def test_missing_motion_file(tmp_path: Path) -> None:
-    _assert_clean_error(_run("synth", "--motion", str(tmp_path / "x.bvh"), "--out", str(tmp_path / "c")), "not found")
+    _assert_clean_error(
+        _run("synth", "--motion", str(tmp_path / "x.bvh"), "--out", str(tmp_path / "c")), "not found"
+    )
 
 
 def test_not_a_motion_file(tmp_path: Path) -> None:

@@ -99,7 +99,7 @@ def test_capture_reader_rejects_incomplete_and_wrong_files(tmp_path: Path, captu
     with pytest.raises(CaptureError, match="not a capture directory"):
         Capture(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(CaptureError, match="no capture.json"):
+    with pytest.raises(CaptureError, match=r"no capture\.json"):
         Capture(tmp_path / "empty")
     bad = tmp_path / "bad"
     bad.mkdir()
