@@ -131,11 +131,13 @@ def _add_demo(sub: argparse._SubParsersAction[_Parser]) -> None:
 
 def default_capture(data: Path, name: str = "default-a", progress: bool = True) -> Capture:
     """The built-in default capture (CMU 01_01, 150 frames, 10 clusters, ti noise), made once and cached."""
-    from services.synth import SynthConfig, synthesize
+    from services.synth import SYNTH_VERSION, SynthConfig, synthesize
 
     path = data / name
     try:
-        return Capture(path)
+        cap = Capture(path)
+        if cap.meta.get("source", {}).get("synth_version") == SYNTH_VERSION:
+            return cap
     except CaptureError:
         pass
     motions = {"default-a": DEFAULT_MOTION, "default-b": "/usr/share/assimp/models/BVH/01_03.bvh"}

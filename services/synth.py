@@ -24,6 +24,10 @@ from skelcomp_core.rig import RigConfig, make_ring_rig
 from skelcomp_core.synth import Scene, render_frame
 
 
+# Bump when the rendering of a capture changes, so cached default captures are remade.
+SYNTH_VERSION = 2
+
+
 class UserError(Exception):
     """A problem the user can fix (bad path, bad argument); printed as one line, no traceback."""
 
@@ -122,6 +126,7 @@ def build_scene(cfg: SynthConfig) -> tuple[Scene, dict[str, Any]]:
     cams = make_ring_rig(RigConfig(clusters=cfg.clusters, width=cfg.width, height=cfg.height))
     scene = Scene(body, bm, tuple(cams), NOISE_LEVELS[cfg.noise], cfg.fps, cfg.seed, skirt)
     source = {
+        "synth_version": SYNTH_VERSION,
         "motion": cfg.motion,
         "motion_frames": motion.frame_count,
         "motion_fps": motion.fps,

@@ -54,6 +54,8 @@ ALIGN_BONES: tuple[tuple[str, str], ...] = (
             ("ForeArm", "Hand"),
         )
     ),
+    ("LeftShoulder", "LeftArm"),
+    ("RightShoulder", "RightArm"),
     ("LowerBack", "Spine"),
     ("Spine", "Spine1"),
 )
@@ -312,6 +314,9 @@ def retarget(
     Rs = np.einsum("ij,fkjl,ml->fkim", M, G[:, :, :3, :3], M)  # world (Z-up) rotations
     src_rest = motion.rest_positions() @ M.T
     align = dict(ALIGN_BONES)
+    # Bones without a direction to align (pelvis, head, hands) still need the clip's facing: clips
+    # differ in which way the rest pose looks (CMU: -y here, DeepMimic: +x).
+    face = _facing_alignment(body, src_rest, src)
     F = motion.frame_count
     J = len(body.joint_names)
     rot = np.zeros((F, J, 3, 3))
@@ -320,7 +325,7 @@ def retarget(
             p = int(body.parents[j])
             rot[:, j] = rot[:, p] if p >= 0 else np.eye(3)
             continue
-        A = np.eye(3)
+        A = face
         child = align.get(name)
         if child is not None and child in src:
             d_src = src_rest[src[child]] - src_rest[src[name]]
@@ -347,6 +352,18 @@ def retarget(
         limited = stage_radius_m * np.tanh(r / stage_radius_m)
         pos[..., :2] += (xy * (limited / np.maximum(r, 1e-12)) - xy)[:, None, :]
     return BodyMotion(rotations=rot, joints=pos)
+
+
+def _facing_alignment(body: BodyMesh, src_rest: F64, src: dict[str, int]) -> F64:
+    """Rotation about the vertical taking the body's rest hip axis onto the clip's."""
+    if "LeftUpLeg" not in src or "RightUpLeg" not in src:
+        return np.eye(3)
+    a = body.rest_joints[body.joint("LeftUpLeg")] - body.rest_joints[body.joint("RightUpLeg")]
+    b = src_rest[src["LeftUpLeg"]] - src_rest[src["RightUpLeg"]]
+    a[2] = b[2] = 0.0
+    if np.linalg.norm(a) < 1e-9 or np.linalg.norm(b) < 1e-9:
+        return np.eye(3)
+    return _min_rotation(a, b)
 
 
 def _leg_length(rest: F64, index: Any) -> float:

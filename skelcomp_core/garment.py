@@ -34,7 +34,8 @@ def add_skirt(body: BodyMesh, rings: int = 14, around: int = 64) -> tuple[BodyMe
     top_z = pelvis[2] + 0.06
     hem_z = knee_z - 0.08
     v = body.rest_vertices
-    near_top = np.abs(v[:, 2] - top_z) < 0.02
+    # Measure the waist on the trousers only: in the rest A-pose the hands hang at hip height.
+    near_top = (np.abs(v[:, 2] - top_z) < 0.02) & (body.region == Region.TROUSERS)
     centre = np.array([pelvis[0], np.median(v[near_top, 1]), 0.0])
     r_top = float(np.percentile(np.hypot(v[near_top, 0] - centre[0], v[near_top, 1] - centre[1]), 95)) + 0.012
     r_hem = r_top + 0.16

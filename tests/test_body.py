@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -113,3 +115,29 @@ def test_skirt_follows_no_single_bone(body: BodyMesh) -> None:
     # At the hem, weights are split between the pelvis and the thighs.
     w = dressed.skin_weights[s][hem]
     assert np.all(np.sort(w, axis=1)[:, -2] > 0.1)
+
+
+def test_skirt_motion_is_not_rigid(body: BodyMesh) -> None:
+    """Between two frames of a walk, no rigid transform explains the hem; one does the shin."""
+    from services.synth import SynthConfig, build_scene
+    from skelcomp_core.synth import posed_vertices
+    from tests.conftest import require_cmu
+
+    cfg = SynthConfig(motion=str(require_cmu()), out=Path("unused"), frames=20, garment="skirt")
+    scene, _ = build_scene(cfg)
+    assert scene.skirt is not None
+    v0, v1 = posed_vertices(scene, 0), posed_vertices(scene, 19)
+
+    def rigid_residual(idx: np.ndarray) -> float:
+        p, q = v0[idx], v1[idx]
+        pc, qc = p - p.mean(0), q - q.mean(0)
+        U, _, Vt = np.linalg.svd(pc.T @ qc)
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        return float(np.sqrt(np.mean(np.sum((pc @ R.T - qc) ** 2, axis=1))))
+
+    hem = np.flatnonzero(scene.skirt.hem_weight > 0.8) + scene.skirt.first_vertex
+    shin = np.flatnonzero(scene.body.dominant_joint == scene.body.joint("LeftLeg"))
+    shin = shin[scene.body.skin_weights[shin].max(1) > 0.999]
+    assert rigid_residual(shin) < 1e-6
+    assert rigid_residual(hem) > 0.01

@@ -116,3 +116,31 @@ def test_capture_reader_rejects_incomplete_and_wrong_files(tmp_path: Path, captu
     (bad / "clusters").symlink_to(cfg.out / "clusters")
     with pytest.raises(CaptureError, match="expected"):
         Capture(bad)
+
+
+def test_deepmimic_dance_with_skirt(tmp_path: Path) -> None:
+    """The second motion format and the loose garment, end to end on a small rig."""
+    import importlib.util
+
+    from services.synth import SynthConfig, synthesize
+
+    if importlib.util.find_spec("pybullet_data") is None:
+        pytest.skip("pybullet_data not installed (the 'deepmimic' extra; make test installs it)")
+    cfg = SynthConfig(
+        motion="deepmimic:dance_a",
+        out=tmp_path / "d",
+        frames=3,
+        clusters=4,
+        width=160,
+        height=120,
+        garment="skirt",
+        jobs=1,
+    )
+    cap = synthesize(cfg, progress=False)
+    assert cap.frame_count == 3 and len(cap.cameras) == 4
+    assert cap.meta["source"]["garment"] == "skirt"
+    gt = load_ground_truth(cfg.out)
+    pts = cap.fuse(1).points_world
+    # Feet on the floor, head at a standing person's height, joints inside the cloud.
+    assert pts[:, 2].min() < 0.1 and 1.2 < pts[:, 2].max() < 2.0
+    assert np.all(gt.joints_m[1] >= pts.min(0) - 0.02) and np.all(gt.joints_m[1] <= pts.max(0) + 0.02)
