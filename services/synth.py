@@ -23,7 +23,6 @@ from skelcomp_core.noise import NOISE_LEVELS
 from skelcomp_core.rig import RigConfig, make_ring_rig
 from skelcomp_core.synth import Scene, render_frame
 
-
 # Bump when the rendering of a capture changes, so cached default captures are remade.
 SYNTH_VERSION = 2
 

@@ -153,6 +153,56 @@ class PixelRays:
         pts[:, 2] = z
         return pts, flat
 
+    def normals(
+        self,
+        depth_mm: npt.NDArray[np.uint16],
+        flat: npt.NDArray[np.intp],
+        step: int = 2,
+        max_jump_m: float = 0.05,
+    ) -> F32:
+        """(N, 3) unit camera-frame normals at pixels `flat`, from the depth image's neighbours.
+
+        Central differences `step` pixels apart, falling back to one side where a neighbour is empty
+        or across a depth jump; where neither side works the normal faces the camera. Normals point
+        towards the camera. This is O(N) in the sampled points and needs no neighbour search.
+        """
+        h, w = depth_mm.shape
+        v, u = np.divmod(flat, w)
+        dflat = depth_mm.reshape(-1)
+        z = dflat[flat].astype(np.float32) * np.float32(1e-3)
+        X = self.x_over_z.reshape(-1)
+        Y = self.y_over_z.reshape(-1)
+        centre = np.stack([X[flat] * z, Y[flat] * z, z], axis=1)
+
+        def neighbour(dv: int, du: int) -> tuple[F32, npt.NDArray[np.bool_]]:
+            f = np.clip(v + dv, 0, h - 1) * w + np.clip(u + du, 0, w - 1)
+            zn = dflat[f].astype(np.float32) * np.float32(1e-3)
+            ok = (zn > 0) & (np.abs(zn - z) < max_jump_m) & (f != flat)
+            return np.stack([X[f] * zn, Y[f] * zn, zn], axis=1), ok
+
+        def tangent(a: tuple[F32, npt.NDArray[np.bool_]], b: tuple[F32, npt.NDArray[np.bool_]]) -> F32:
+            (pa, oka), (pb, okb) = a, b
+            t = np.zeros_like(centre)
+            both = oka & okb
+            t[both] = pa[both] - pb[both]
+            only_a = oka & ~okb
+            t[only_a] = pa[only_a] - centre[only_a]
+            only_b = okb & ~oka
+            t[only_b] = centre[only_b] - pb[only_b]
+            return t
+
+        tu = tangent(neighbour(0, step), neighbour(0, -step))
+        tv = tangent(neighbour(step, 0), neighbour(-step, 0))
+        n = np.cross(tu, tv)
+        norm = np.linalg.norm(n, axis=1)
+        bad = norm < 1e-12
+        n[bad] = -centre[bad]
+        norm[bad] = np.linalg.norm(n[bad], axis=1)
+        n /= np.maximum(norm, 1e-12)[:, None]
+        n[np.sum(n * centre, axis=1) > 0] *= -1
+        out: F32 = n.astype(np.float32, copy=False)
+        return out
+
 
 @dataclass(frozen=True)
 class FusedCloud:
@@ -161,6 +211,7 @@ class FusedCloud:
     points_world: F32  # (N, 3) float32, metres
     colors: npt.NDArray[np.uint8]  # (N, 3) uint8 RGB
     cluster: npt.NDArray[np.uint8]  # (N,) index of the cluster each point came from
+    normals_world: F32 | None = None  # (N, 3) unit normals facing their camera, when asked for
 
     def __len__(self) -> int:
         return int(self.points_world.shape[0])
@@ -186,13 +237,19 @@ class Fuser:
         depths_mm: list[npt.NDArray[np.uint16] | None],
         colors_rgb: list[npt.NDArray[np.uint8] | None],
         stride: int = 1,
+        normals: bool = False,
     ) -> FusedCloud:
-        """Fuse per-cluster images; a cluster given as None (missing this time step) is skipped."""
+        """Fuse per-cluster images; a cluster given as None (missing this time step) is skipped.
+
+        `stride` keeps every stride-th pixel row and column; `normals` also estimates per-point
+        normals from each depth image (see PixelRays.normals).
+        """
         if len(depths_mm) != len(self.cameras) or len(colors_rgb) != len(self.cameras):
             raise ValueError(f"expected {len(self.cameras)} clusters, got {len(depths_mm)} depth images")
         pts_all: list[F32] = []
         col_all: list[npt.NDArray[np.uint8]] = []
         cid_all: list[npt.NDArray[np.uint8]] = []
+        nrm_all: list[F32] = []
         for i, (d, c) in enumerate(zip(depths_mm, colors_rgb, strict=True)):
             if d is None or c is None:
                 continue
@@ -200,10 +257,16 @@ class Fuser:
             pts_all.append(pts @ self._R[i].T + self._t[i])
             col_all.append(c.reshape(-1, 3)[flat])
             cid_all.append(np.full(flat.size, i, dtype=np.uint8))
+            if normals:
+                nrm_all.append(self._rays[i].normals(d, flat, step=max(1, stride // 2 + 1)) @ self._R[i].T)
         if not pts_all:
-            return FusedCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8))
+            empty = np.zeros((0, 3), np.float32)
+            return FusedCloud(
+                empty, np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8), empty if normals else None
+            )
         return FusedCloud(
             np.concatenate(pts_all).astype(np.float32, copy=False),
             np.concatenate(col_all),
             np.concatenate(cid_all),
+            np.concatenate(nrm_all).astype(np.float32, copy=False) if normals else None,
         )

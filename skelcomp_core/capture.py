@@ -157,12 +157,12 @@ class Capture:
             self._fuser = Fuser(self.cameras)
         return self._fuser
 
-    def fuse(self, frame: Frame | int, stride: int = 1) -> FusedCloud:
+    def fuse(self, frame: Frame | int, stride: int = 1, normals: bool = False) -> FusedCloud:
         """One world-space coloured cloud from all clusters of a frame (back-projected calibration)."""
         f = self.frame(frame) if isinstance(frame, int) else frame
         depths: list[U16 | None] = list(f.depth_mm)
         colors: list[U8 | None] = list(f.color_rgb)
-        return self.fuser.fuse(depths, colors, stride)
+        return self.fuser.fuse(depths, colors, stride, normals)
 
     def raw_bytes_per_frame(self) -> int:
         """Bytes of all clusters' depth and colour maps of one frame (the paper's 'raw' size)."""

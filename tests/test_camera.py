@@ -89,3 +89,21 @@ def test_default_rig_is_a_ring_looking_at_the_subject() -> None:
         p = invert_transform(c.T_world_camera) @ np.array([0.0, 0.0, 0.95, 1.0])
         uv, _ = project(p[None, :3], c.intrinsics)
         assert np.allclose(uv[0], [319.5, 239.5], atol=1e-6)
+
+
+def test_normals_from_depth_of_a_tilted_plane() -> None:
+    """Normals estimated from a depth image of a plane equal the plane normal, facing the camera."""
+    rays = PixelRays(INTR)
+    n_true = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
+    # Plane n.x = d through (0, 0, 3): z along each pixel ray where it meets the plane.
+    d = n_true @ np.array([0.0, 0.0, 3.0])
+    denom = n_true[0] * rays.x_over_z + n_true[1] * rays.y_over_z + n_true[2]
+    depth = np.rint(1000.0 * d / denom).astype(np.uint16)
+    depth[:, :100] = 0  # a hole: normals next to it fall back to one side
+    pts, flat = rays.backproject(depth, stride=4)
+    n = rays.normals(depth, flat, step=3)
+    assert np.all(np.abs(np.linalg.norm(n, axis=1) - 1) < 1e-5)
+    # 1 mm depth quantization over a 3-pixel baseline (~1.7 cm at 3 m) allows a few degrees.
+    assert np.all(n @ n_true > np.cos(np.deg2rad(5.0)))
+    assert np.median(n @ n_true) > np.cos(np.deg2rad(1.0))
+    assert np.all(np.sum(n * pts, axis=1) < 0)  # towards the camera

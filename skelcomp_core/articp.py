@@ -1,0 +1,455 @@
+"""ARTICP: articulated ICP with global fitting (Lien & Bajcsy, Sec. 3).
+
+One `Tracker` per stream. It builds the model P from the first frame (segmented onto the initial
+skeleton, every point stored in its link's frame), then `track(cloud)` fits the skeleton to each new
+cloud Q:
+
+1. predict every link pose from the previous two frames (constant velocity);
+2. cluster Q by normal and colour into an (n, c)-clustered k-d tree;
+3. hierarchical ICP, root first then breadth-first: each link's update is applied to its whole
+   subtree before its children are fitted, and a child rotates about its joint (articulation);
+4. global fitting: segment Q with the fitted skeleton, compare each link's second moments of P_l and
+   Q_l (Eq. 4) and refit the links that fail (S-) against the points they should explain (Q-),
+   until every link passes or nothing improves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from functools import partial
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from skelcomp_core.camera import FusedCloud, transform_points
+from skelcomp_core.icp import ICPConfig, icp, limit_twist
+from skelcomp_core.nckdtree import ClusterConfig, NCKDTree, PlainKDTree, cell_coordinates
+from skelcomp_core.segment import LinkShapes, second_moments, segment
+from skelcomp_core.skeleton import Skeleton
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+U8 = npt.NDArray[np.uint8]
+Clock = Callable[[], float]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """ARTICP settings. Distances in metres."""
+
+    model_fraction: float = 0.15  # share of the first (dense) cloud's points kept in the model P
+    min_link_points: int = 60  # but never fewer than this per link (thin limbs need points to fit)
+    icp: ICPConfig = field(
+        default_factory=lambda: ICPConfig(
+            max_iterations=20, max_corr_dist_m=0.08, trim_fraction=0.1, min_pairs=12, convergence_m=1e-4
+        )
+    )
+    clusters: ClusterConfig = field(default_factory=ClusterConfig)
+    clustered_kdtree: bool = True  # ablation: False uses one plain k-d tree
+    articulation: bool = True  # ablation: False fits every link as a free rigid body
+    global_fitting: bool = True  # ablation: False skips Sec. 3.4
+    global_threshold: float = 0.35  # relative second-moment error above which a link is in S-
+    global_rounds: int = 2
+    min_cover: float = 0.3  # a link explaining fewer of Q's points than this share of its model fails
+    segment_max_dist_m: float = 0.12
+    twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
+    claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
+    claim_m: float = 0.015  # shell half-width around a fitted link's cylinder
+    prediction: str = "centroid"  # "hold" | "centroid" | "velocity" (see Tracker.predict)
+    coarse_corr_dist_m: float = 0.2  # the root's first ICP pass matches this far, then refines
+    min_points: int = 300  # fewer input points: hold the pose and flag the frame degraded
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.model_fraction <= 1.0:
+            raise ValueError(f"model_fraction must be in (0, 1], got {self.model_fraction}")
+        if self.global_threshold <= 0 or self.global_rounds < 0:
+            raise ValueError("global_threshold must be > 0 and global_rounds >= 0")
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """The fitted skeleton of one frame and how it was found."""
+
+    T_world_link: F64  # (L, 4, 4)
+    points_m: F64  # (P, 3) world positions of `Tracker.point_names`
+    degraded: bool  # pose held (too few points), not fitted
+    reason: str
+    iterations: I64  # (L,) ICP updates per link, all passes
+    link_error_m: F64  # (L,) final RMS correspondence distance per link (nan if not fitted)
+    global_error: F64  # (L,) relative second-moment error after fitting (Eq. 4)
+    refitted: tuple[str, ...]  # links refitted by global fitting
+    input_points: int
+    timings_ms: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Model:
+    """The segmented model P: points, normals and colours in their link's frame."""
+
+    link: I64  # (M,)
+    points_link: F64  # (M, 3)
+    normals_link: F64  # (M, 3)
+    colors: U8  # (M, 3)
+    moments: F64  # (L, 3, 3) second moments of P_l about the joint, link frame
+    counts: I64  # (L,) |P_l|
+    share: F64  # (L,) share of the first cloud's points each link explained
+
+
+def _invert(T: F64) -> F64:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+class Tracker:
+    """Tracks one skeleton through a stream of fused clouds."""
+
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        first_cloud: FusedCloud,
+        cfg: TrackerConfig | None = None,
+        clock: Clock | None = None,
+    ) -> None:
+        """`first_cloud` must carry normals (fuse with normals=True). `clock` (seconds) is only used to
+        report per-stage timings; the core never reads a clock of its own."""
+        self.cfg = cfg if cfg is not None else TrackerConfig()
+        self.skeleton = skeleton
+        self._clock = clock
+        L = len(skeleton)
+        self.shapes = LinkShapes(
+            np.array([lk.length_m for lk in skeleton.links]), np.array([lk.radius_m for lk in skeleton.links])
+        )
+        self.parents = skeleton.parents
+        self.depth = skeleton.depth()
+        self.order = np.argsort(self.depth, kind="stable")  # breadth-first: parents before children
+        self.subtree = [self._subtree(i) for i in range(L)]
+        self.children_of = [skeleton.children(i) for i in range(L)]
+        T0 = np.stack([lk.frame() for lk in skeleton.links])
+        # Each child's joint, fixed in its parent's frame: where the articulation pins it.
+        self.joint_in_parent = np.zeros((L, 3))
+        for i, lk in enumerate(skeleton.links):
+            if lk.parent >= 0:
+                Tp = _invert(T0[lk.parent])
+                self.joint_in_parent[i] = Tp[:3, :3] @ lk.joint_m + Tp[:3, 3]
+        self.point_names, self._point_src = self._named_points()
+        # Each link's rotation relative to its parent at the start (global fitting re-seeds from it).
+        self.rel_rest = np.stack(
+            [
+                T0[lk.parent, :3, :3].T @ T0[i, :3, :3] if lk.parent >= 0 else np.eye(3)
+                for i, lk in enumerate(skeleton.links)
+            ]
+        )
+        # A link's spin about its own axis is observable only where children hang off the axis
+        # (hips, shoulders); limbs and the head are near-cylinders whose spin is noise.
+        self.twist_gain = np.zeros(L)
+        for i, lk in enumerate(skeleton.links):
+            for c in self.children_of[i]:
+                off_axis = float(np.hypot(*self.joint_in_parent[c][:2]))
+                if off_axis > 0.5 * lk.radius_m:
+                    self.twist_gain[i] = self.cfg.twist_gain
+            if lk.parent < 0:
+                self.twist_gain[i] = 1.0
+        self.model = self._build_model(first_cloud, T0)
+        self._poses = [T0, T0]  # the last two fitted poses, newest last
+        self._centroid: F64 | None = None
+        self.frames = 0
+
+    # -- set-up ---------------------------------------------------------------------------------
+    def _subtree(self, i: int) -> I64:
+        out = [i]
+        for j in range(i + 1, len(self.skeleton)):
+            if self.parents[j] in out:
+                out.append(j)
+        return np.array(out, dtype=np.int64)
+
+    def _named_points(self) -> tuple[tuple[str, ...], list[tuple[int, float]]]:
+        """Joint names (proximal joints, then leaf ends) and where to read them: (link, axial offset)."""
+        names: list[str] = []
+        src: list[tuple[int, float]] = []
+        for i, lk in enumerate(self.skeleton.links):
+            if lk.joint_name and lk.joint_name not in names:
+                names.append(lk.joint_name)
+                src.append((i, 0.0))
+        for i, lk in enumerate(self.skeleton.links):
+            if lk.end_name and lk.end_name not in names:
+                names.append(lk.end_name)
+                src.append((i, lk.length_m))
+        return tuple(names), src
+
+    def _build_model(self, cloud: FusedCloud, T0: F64) -> Model:
+        if cloud.normals_world is None:
+            raise ValueError("the first cloud needs normals (fuse it with normals=True)")
+        if len(cloud) < self.cfg.min_points:
+            raise ValueError(f"the first cloud has {len(cloud)} points; a model needs {self.cfg.min_points}")
+        rng = np.random.default_rng(self.cfg.seed)
+        pts_all = cloud.points_world.astype(np.float64)
+        nrm_all = cloud.normals_world.astype(np.float64)
+        labels, _ = segment(pts_all, T0, self.shapes, nrm_all, self.cfg.segment_max_dist_m)
+        # Keep the same share of every link, but at least min_link_points: a uniform draw would
+        # leave a hand with a dozen points.
+        keep_parts = []
+        for i in range(len(self.skeleton)):
+            members = np.flatnonzero(labels == i)
+            want = max(round(self.cfg.model_fraction * len(members)), self.cfg.min_link_points)
+            keep_parts.append(rng.choice(members, min(want, len(members)), replace=False))
+        keep = np.sort(np.concatenate(keep_parts))
+        pts, nrm, lab, col = pts_all[keep], nrm_all[keep], labels[keep], cloud.colors[keep]
+        R = T0[lab, :3, :3]
+        t = T0[lab, :3, 3]
+        p_link = np.einsum("nji,nj->ni", R, pts - t)
+        n_link = np.einsum("nji,nj->ni", R, nrm)
+        L = len(self.skeleton)
+        moments = np.stack([second_moments(p_link[lab == i]) for i in range(L)])
+        counts = np.bincount(lab, minlength=L).astype(np.int64)
+        share = np.bincount(labels[labels >= 0], minlength=L) / max(1, len(labels))
+        return Model(lab.astype(np.int64), p_link, n_link, col, moments, counts, share.astype(np.float64))
+
+    # -- per frame ------------------------------------------------------------------------------
+    def _now(self) -> float:
+        return self._clock() if self._clock is not None else 0.0
+
+    @property
+    def poses(self) -> F64:
+        """(L, 4, 4) the newest fitted T_world_link."""
+        return self._poses[-1].copy()
+
+    def predict(self, centroid: F64 | None = None) -> F64:
+        """The starting poses for this frame, from the previous frame(s).
+
+        `prediction`: "hold" keeps the last poses; "centroid" (default) moves the whole skeleton by
+        the shift of the cloud's centroid since the last frame, which follows jumps and steps without
+        amplifying per-link noise; "velocity" extrapolates every link at constant velocity.
+        """
+        prev2, prev = self._poses
+        mode = self.cfg.prediction
+        if mode == "velocity":
+            out: F64 = (prev @ np.linalg.inv(prev2)) @ prev
+            return out
+        T = prev.copy()
+        if mode == "centroid" and centroid is not None and self._centroid is not None:
+            T[:, :3, 3] += centroid - self._centroid
+        return T
+
+    def points_of(self, T: F64) -> F64:
+        """(P, 3) world positions of the named joints for link poses T."""
+        out = np.zeros((len(self._point_src), 3))
+        for k, (i, a) in enumerate(self._point_src):
+            out[k] = T[i, :3, 2] * a + T[i, :3, 3]
+        return out
+
+    def _fit_links(
+        self,
+        T: F64,
+        links: list[int],
+        q: F64,
+        qn: F64 | None,
+        colors: U8,
+        available: npt.NDArray[np.bool_],
+        iterations: I64,
+        errors: F64,
+    ) -> None:
+        """Hierarchical ICP over `links` in breadth-first order, updating T (and `available`) in place.
+
+        A link matches only points of Q still available near it; once fitted, it claims the points on
+        its surface, so a child fitted after its parent is not pulled onto the parent (a forearm
+        folded against the upper arm, a hand resting on the chest).
+        """
+        m = self.model
+        max_d = self.cfg.icp.max_corr_dist_m
+        for i in self.order:
+            if i not in links:
+                continue
+            sel = m.link == i
+            if not sel.any():
+                continue
+            reach = self.shapes.lengths_m[i] + self.shapes.radii_m[i] + max_d + 0.1
+            near = available & (np.sum((q - T[i, :3, 3]) ** 2, axis=1) < reach * reach)
+            idx = np.flatnonzero(near)
+            if idx.size < self.cfg.icp.min_pairs:
+                continue
+            tree = self._searcher(q, qn, colors, idx)
+            src = m.points_link[sel] @ T[i, :3, :3].T + T[i, :3, 3]
+            # Bind the normals and colours at the start pose: each point searches the same cells in
+            # every iteration, which keeps ICP monotone (Theorem 3.1).
+            nrm = m.normals_link[sel] @ T[i, :3, :3].T
+            col = m.colors[sel]
+
+            cells = cell_coordinates(nrm, col, self.cfg.clusters)
+
+            def find(
+                x: F64,
+                nrm: F64 = nrm,
+                col: U8 = col,
+                tree: Searcher = tree,
+                cells: I64 = cells,
+                d: float = max_d,
+            ) -> tuple[F64, I64]:
+                return tree.query(x, nrm, col, d, cells)
+
+            pivot = T[i, :3, 3].copy() if (self.cfg.articulation and self.parents[i] >= 0) else None
+            if self.parents[i] < 0 and self.cfg.coarse_corr_dist_m > max_d:
+                # The root first matches far (whole-body jumps), then refines at the normal distance.
+                coarse = replace(self.cfg.icp, max_corr_dist_m=self.cfg.coarse_corr_dist_m, max_iterations=5)
+                find_far = partial(find, d=self.cfg.coarse_corr_dist_m)
+                r0 = icp(src, q, find_far, coarse)
+                if r0.pairs >= self.cfg.icp.min_pairs:
+                    T[self.subtree[i]] = r0.T @ T[self.subtree[i]]
+                    src = transform_points(r0.T, src)
+            res = icp(src, q, find, self.cfg.icp, pivot=pivot)
+            iterations[i] += res.iterations
+            errors[i] = res.error_m
+            if res.pairs < self.cfg.icp.min_pairs or not np.all(np.isfinite(res.T)):
+                continue
+            dT = res.T
+            if self.twist_gain[i] < 1.0:
+                R = limit_twist(dT[:3, :3], T[i, :3, 2], self.twist_gain[i])
+                c = T[i, :3, 3] if pivot is None else pivot
+                dT = np.eye(4)
+                dT[:3, :3] = R
+                dT[:3, 3] = c - R @ c + (res.T[:3, :3] @ c + res.T[:3, 3] - c)
+            # Apply the link's update to its whole subtree before the children are fitted.
+            T[self.subtree[i]] = dT @ T[self.subtree[i]]
+            if self.cfg.claim:
+                available[idx[self._on_surface(q[idx], T, i)]] = False
+
+    def _reseed(self, T: F64, links: list[int]) -> None:
+        """Put each non-root link back at its start rotation relative to its parent (joint kept)."""
+        for i in self.order:
+            p = self.parents[i]
+            if i not in links or p < 0:
+                continue
+            R = T[p, :3, :3] @ self.rel_rest[i] @ T[i, :3, :3].T
+            c = T[i, :3, 3].copy()
+            for k in self.subtree[i]:
+                T[k, :3, :3] = R @ T[k, :3, :3]
+                T[k, :3, 3] = c + R @ (T[k, :3, 3] - c)
+
+    def _on_surface(self, pts: F64, T: F64, i: int) -> npt.NDArray[np.bool_]:
+        """Which points link i explains: on its cylinder shell, away from the joint ends it shares."""
+        pl = (pts - T[i, :3, 3]) @ T[i, :3, :3]
+        L, r = self.shapes.lengths_m[i], self.shapes.radii_m[i]
+        lo = 0.15 * L if self.parents[i] >= 0 else -np.inf
+        hi = 0.85 * L if self.children_of[i] else L
+        out: npt.NDArray[np.bool_] = (
+            (np.abs(np.hypot(pl[:, 0], pl[:, 1]) - r) < self.cfg.claim_m) & (pl[:, 2] > lo) & (pl[:, 2] < hi)
+        )
+        return out
+
+    def _searcher(self, q: F64, qn: F64 | None, colors: U8, idx: I64) -> Searcher:
+        if self.cfg.clustered_kdtree and qn is not None:
+            return _Subset(NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters), idx)
+        return _Subset(PlainKDTree(q[idx]), idx)
+
+    def _global_errors(self, T: F64, q: F64, labels: I64) -> F64:
+        """(L,) relative second-moment difference |mu(P_l) - mu(Q_l)| / |mu(P_l)| (Eq. 4)."""
+        L = len(self.skeleton)
+        err = np.zeros(L)
+        for i in range(L):
+            qi = q[labels == i]
+            expected = self.model.counts[i]
+            if expected == 0:
+                continue
+            if len(qi) < self.cfg.min_cover * self.model.share[i] * len(q):
+                err[i] = np.inf  # the link lost its points: someone else explains them, or nobody
+                continue
+            Ti = _invert(T[i])
+            ql = qi @ Ti[:3, :3].T + Ti[:3, 3]
+            mp = self.model.moments[i]
+            err[i] = float(np.linalg.norm(second_moments(ql) - mp)) / max(float(np.linalg.norm(mp)), 1e-12)
+        return err
+
+    def track(self, cloud: FusedCloud) -> TrackResult:
+        """Fit the skeleton to one fused cloud (with normals for the clustered tree)."""
+        t0 = self._now()
+        timings: dict[str, float] = {}
+        L = len(self.skeleton)
+        centroid = cloud.points_world.mean(axis=0).astype(np.float64) if len(cloud) else None
+        T = self.predict(centroid)
+        iterations = np.zeros(L, np.int64)
+        errors = np.full(L, np.nan)
+        if len(cloud) < self.cfg.min_points:
+            T = self._poses[-1].copy()
+            self._poses = [T, T]  # hold still: no velocity carried across a gap
+            self.frames += 1
+            return TrackResult(
+                T, self.points_of(T), True, f"{len(cloud)} input points (< {self.cfg.min_points})",
+                iterations, errors, np.full(L, np.nan), (), len(cloud), timings,
+            )  # fmt: skip
+        q = cloud.points_world.astype(np.float64)
+        qn = None if cloud.normals_world is None else cloud.normals_world.astype(np.float64)
+        t1 = self._now()
+        timings["prepare_ms"] = 1e3 * (t1 - t0)
+        self._fit_links(T, list(range(L)), q, qn, cloud.colors, np.ones(len(q), bool), iterations, errors)
+        t2 = self._now()
+        timings["icp_ms"] = 1e3 * (t2 - t1)
+        refitted: list[str] = []
+        labels, _ = segment(q, T, self.shapes, qn, self.cfg.segment_max_dist_m)
+        gerr = self._global_errors(T, q, labels)
+        if self.cfg.global_fitting:
+            for _ in range(self.cfg.global_rounds):
+                bad = [int(i) for i in np.flatnonzero(gerr > self.cfg.global_threshold)]
+                if not bad:
+                    break
+                # Q-: the points that the passing links do not explain.
+                qmask = ~np.isin(labels, [i for i in range(L) if i not in bad])
+                if qmask.sum() < self.cfg.icp.min_pairs:
+                    break
+                # Two restarts for S-: from where ICP left it, and re-seeded at its start pose
+                # relative to its parent (a limb that flipped onto a wrong local minimum).
+                best = None
+                for reseed in (False, True):
+                    T_try = T.copy()
+                    if reseed:
+                        self._reseed(T_try, bad)
+                    it2 = np.zeros(L, np.int64)
+                    err2 = errors.copy()
+                    self._fit_links(T_try, bad, q, qn, cloud.colors, qmask.copy(), it2, err2)
+                    labels2, _ = segment(q, T_try, self.shapes, qn, self.cfg.segment_max_dist_m)
+                    gerr2 = self._global_errors(T_try, q, labels2)
+                    score = float(np.sum(np.minimum(gerr2, 10.0)))
+                    if best is None or score < best[0]:
+                        best = (score, T_try, labels2, gerr2, err2, it2)
+                assert best is not None
+                if best[0] >= float(np.sum(np.minimum(gerr, 10.0))):
+                    break  # no improvement: keep the first fit
+                _, T, labels, gerr, errors, it2 = best
+                iterations += it2
+                refitted.extend(self.skeleton.links[i].name for i in bad)
+        t3 = self._now()
+        timings["global_ms"] = 1e3 * (t3 - t2)
+        timings["total_ms"] = 1e3 * (t3 - t0)
+        self._poses = [self._poses[-1], T]
+        self._centroid = centroid
+        self.frames += 1
+        return TrackResult(
+            T, self.points_of(T), False, "", iterations, errors, gerr,
+            tuple(dict.fromkeys(refitted)), len(cloud), timings,
+        )  # fmt: skip
+
+
+class Searcher(Protocol):
+    def query(
+        self, points: F64, normals: F64, colors: U8, max_dist_m: float, cells: I64 | None = None
+    ) -> tuple[F64, I64]: ...
+
+
+class _Subset:
+    """A tree over a subset of Q whose answers index the whole of Q."""
+
+    def __init__(self, tree: NCKDTree | PlainKDTree, idx: I64) -> None:
+        self.tree, self.idx = tree, idx
+
+    def query(
+        self, points: F64, normals: F64, colors: U8, max_dist_m: float, cells: I64 | None = None
+    ) -> tuple[F64, I64]:
+        if isinstance(self.tree, NCKDTree):
+            d, j = self.tree.query(points, normals, colors, max_dist_m, exact=False, query_cells=cells)
+        else:
+            d, j = self.tree.query(points, normals, colors, max_dist_m)
+        out = np.where(j >= 0, self.idx[np.maximum(j, 0)], -1)
+        return d, out

@@ -1,0 +1,234 @@
+"""Point-to-point ICP with Kabsch updates, optionally constrained to rotate about a joint.
+
+Building block of ARTICP (Lien & Bajcsy Sec. 3.2): each link is registered to the current cloud by ICP;
+the articulation constraint replaces both centroids of the Kabsch problem (Eq. 2) by the joint
+position, so the link rotates about its joint and stays attached.
+
+Correspondences come from a caller-supplied function (an NCKDTree or a PlainKDTree query bound to the
+link's fixed normals/colours), so ICP itself knows nothing about clustering. Binding the source's
+*original* normals/colours keeps each point's search cells fixed across iterations, which is what
+Theorem 3.1 needs for monotone convergence.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from skelcomp_core.camera import transform_points
+from skelcomp_core.nckdtree import PlainKDTree
+
+F64 = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+CorrespondenceFn = Callable[[F64], tuple[F64, IntArray]]
+
+
+def _weighted_inputs(p: F64, q: F64, weights: F64 | None) -> tuple[F64, F64, F64]:
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape != q.shape:
+        raise ValueError(f"p and q must both be (N, 3), got {p.shape} and {q.shape}")
+    if p.shape[0] == 0:
+        raise ValueError("kabsch needs at least one point pair")
+    w = np.ones(p.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (p.shape[0],) or np.any(w < 0) or not np.all(np.isfinite(w)) or w.sum() <= 0:
+        raise ValueError("weights must be (N,), finite, non-negative and not all zero")
+    return p, q, w
+
+
+def _rotation_from_covariance(H: F64) -> F64:
+    """Proper rotation R maximising trace(R H) for H = sum w (p - c_p)(q - c_q)^T."""
+    U, _, Vt = np.linalg.svd(H)
+    # Flip the least-significant axis if needed so the result is a rotation, not a reflection.
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    D = np.diag([1.0, 1.0, d if d != 0 else 1.0])
+    R: F64 = Vt.T @ D @ U.T
+    return R
+
+
+def kabsch(p: F64, q: F64, weights: F64 | None = None) -> tuple[F64, F64]:
+    """Rigid (R, t) minimising sum_i w_i |R p_i + t - q_i|^2.
+
+    p, q: (N, 3) float64 corresponding points, metres (p in the source frame, q in the target frame);
+    weights: (N,) non-negative. Returns R (3, 3) proper rotation (det +1) and t (3,) metres.
+    """
+    p, q, w = _weighted_inputs(p, q, weights)
+    wn = w / w.sum()
+    cp = wn @ p
+    cq = wn @ q
+    R = _rotation_from_covariance((p - cp).T @ ((q - cq) * wn[:, None]))
+    t: F64 = cq - R @ cp
+    return R, t
+
+
+def kabsch_about(p: F64, q: F64, pivot: F64, weights: F64 | None = None) -> F64:
+    """Rotation R about `pivot` minimising sum_i w_i |R (p_i - pivot) + pivot - q_i|^2.
+
+    The articulation-constrained Kabsch of Sec. 3.2: both centroids of Eq. 2 are replaced by the joint
+    position, so the motion keeps the joint fixed; the matching translation is t = pivot - R pivot.
+    p, q: (N, 3) float64 metres, pivot: (3,) metres, same frame as p and q. Returns R (3, 3), det +1.
+    """
+    p, q, w = _weighted_inputs(p, q, weights)
+    c = np.asarray(pivot, dtype=np.float64)
+    if c.shape != (3,):
+        raise ValueError(f"pivot must be (3,), got {c.shape}")
+    return _rotation_from_covariance((p - c).T @ ((q - c) * w[:, None]))
+
+
+def rigid_transform(R: F64, t: F64) -> F64:
+    """(4, 4) homogeneous transform from a (3, 3) rotation and (3,) translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+@dataclass(frozen=True)
+class ICPConfig:
+    max_iterations: int = 20
+    max_corr_dist_m: float = 0.1  # pairs farther apart are outliers (metres)
+    trim_fraction: float = 0.1  # drop this worst fraction of the remaining pairs each iteration
+    min_pairs: int = 10  # fewer inlier pairs than this: give up
+    convergence_m: float = 1e-4  # stop when an update moves the paired points by less than this (RMS, m)
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
+        if not self.max_corr_dist_m > 0:
+            raise ValueError(f"max_corr_dist_m must be > 0, got {self.max_corr_dist_m}")
+        if not 0.0 <= self.trim_fraction < 1.0:
+            raise ValueError(f"trim_fraction must be in [0, 1), got {self.trim_fraction}")
+        if self.min_pairs < 3:
+            raise ValueError(f"min_pairs must be >= 3 to fix a rotation, got {self.min_pairs}")
+        if self.convergence_m < 0:
+            raise ValueError(f"convergence_m must be >= 0, got {self.convergence_m}")
+
+
+@dataclass(frozen=True)
+class ICPResult:
+    T: F64 = field(repr=False)  # (4, 4) source -> target transform (includes T_init)
+    error_m: float  # RMS distance over the inlier pairs at T, metres (inf if never evaluated)
+    errors: tuple[float, ...]  # RMS error at each evaluated transform, the last one at T
+    iterations: int  # number of updates applied
+    pairs: int  # inlier pairs at T
+    converged: bool
+
+
+def _inliers(dist: F64, idx: IntArray, cfg: ICPConfig) -> IntArray:
+    """Indices of source points kept as pairs: matched, within max_corr_dist_m, best (1 - trim) part."""
+    ok = np.flatnonzero((idx >= 0) & (dist <= cfg.max_corr_dist_m))
+    keep = int(np.ceil((1.0 - cfg.trim_fraction) * ok.size))
+    if keep < ok.size:
+        part = np.argpartition(dist[ok], keep - 1)[:keep] if keep > 0 else np.zeros(0, np.int64)
+        ok = ok[part]
+    out: IntArray = ok.astype(np.int64)
+    return out
+
+
+def icp(
+    source: F64,
+    target: F64,
+    find_correspondences: CorrespondenceFn | None = None,
+    cfg: ICPConfig | None = None,
+    pivot: F64 | None = None,
+    T_init: F64 | None = None,
+) -> ICPResult:
+    """Register `source` to `target` by point-to-point ICP.
+
+    source: (N, 3) float64 points, source frame, metres. target: (K, 3) float64, target frame, metres.
+    find_correspondences(transformed_source (N, 3)) -> (dist (N,), idx (N,) into target, -1 = none);
+    defaults to a plain k-d tree on `target`. pivot: (3,) joint position in the target frame, i.e.
+    where the joint is after T_init; if given every update is a rotation about it (kabsch_about), so
+    the result maps T_init^-1 pivot to pivot. T_init: (4, 4) initial source -> target guess.
+
+    Each step evaluates correspondences at the current T and records their RMS, then applies a Kabsch
+    update; it has converged once an update moves the paired points by less than convergence_m (RMS),
+    and the correspondences are evaluated once more at the final T. With no trimming and
+    an unbounded correspondence distance the recorded errors never increase (Besl & McKay). If fewer
+    than min_pairs pairs are found at the start, returns T_init (identity by default) with
+    converged=False; if that happens later, returns the last transform that had enough pairs.
+    """
+    cfg = cfg if cfg is not None else ICPConfig()
+    src = np.asarray(source, dtype=np.float64)
+    tgt = np.asarray(target, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or tgt.ndim != 2 or tgt.shape[1] != 3:
+        raise ValueError(f"source and target must be (N, 3), got {src.shape} and {tgt.shape}")
+    T = np.eye(4) if T_init is None else np.array(T_init, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_init must be (4, 4), got {T.shape}")
+    c = None if pivot is None else np.asarray(pivot, dtype=np.float64)
+    if c is not None and c.shape != (3,):
+        raise ValueError(f"pivot must be (3,), got {c.shape}")
+    find = find_correspondences if find_correspondences is not None else PlainKDTree(tgt).query
+
+    errors: list[float] = []
+    pairs = 0
+    updates = 0
+    converged = False
+    T_prev = T
+    while True:
+        moved = transform_points(T, src)
+        dist, idx = find(moved)
+        sel = _inliers(np.asarray(dist, dtype=np.float64), np.asarray(idx, dtype=np.int64), cfg)
+        if sel.size < cfg.min_pairs:
+            if updates > 0:
+                # The previous update lost the pairs; fall back to the transform that still had them.
+                T = T_prev
+                updates -= 1
+            converged = False
+            break
+        p, q = moved[sel], tgt[idx[sel]]
+        err = float(np.sqrt(np.mean(np.sum((p - q) ** 2, axis=1))))
+        errors.append(err)
+        pairs = int(sel.size)
+        if converged or updates >= cfg.max_iterations:
+            break
+        if c is None:
+            R, t = kabsch(p, q)
+        else:
+            R = kabsch_about(p, q, c)
+            t = c - R @ c
+        T_prev = T
+        T = rigid_transform(R, t) @ T
+        updates += 1
+        # Judge convergence by how far the update moves the paired points, not by the error change:
+        # near-symmetric shapes (limbs) slide towards the optimum with tiny per-step error gains.
+        step = float(np.sqrt(np.mean(np.sum((p @ R.T + t - p) ** 2, axis=1))))
+        converged = step < cfg.convergence_m
+        # Loop once more either way so errors/pairs describe the returned T.
+
+    return ICPResult(
+        T=T,
+        error_m=errors[-1] if errors else float("inf"),
+        errors=tuple(errors),
+        iterations=updates,
+        pairs=pairs,
+        converged=converged,
+    )
+
+
+def limit_twist(R: F64, axis: F64, gain: float) -> F64:
+    """Scale the twist of rotation R about the unit `axis` by `gain`, keeping its swing.
+
+    Swing-twist decomposition R = R_swing R_twist (R_twist about `axis`). A cylinder's points do not
+    observe its spin, so an ICP update's twist of a limb is noise; gain 0 drops it, 1 keeps it.
+    """
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
+    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    v = q[:3]
+    proj = float(v @ a)
+    qt = np.array([*(proj * a), q[3]])
+    nt = float(np.linalg.norm(qt))
+    if nt < 1e-12:
+        return R  # a half-turn swing: the twist is undefined, leave R alone
+    qt /= nt
+    twist = Rotation.from_quat(qt)
+    swing = Rotation.from_quat(q) * twist.inv()
+    angle = 2.0 * np.arctan2(float(qt[:3] @ a), qt[3])
+    out: F64 = (swing * Rotation.from_rotvec(a * angle * gain)).as_matrix()
+    return out

@@ -1,0 +1,398 @@
+"""The (n, c)-clustered k-d tree of Lien & Bajcsy (Sec. 3.3) and the helpers it needs.
+
+Target points are binned into cells by the direction of their normal (geographic latitude/longitude of
+the unit normal) and by their colour (hue, saturation); one k-d tree over 3-D positions is built per
+non-empty cell. A query point only searches its own cell and the cells within `neighbour_rings` bins
+in every attribute. Because the cell of a query point depends only on its own (fixed) normal and
+colour, each point always searches the same subset of the target across ICP iterations, which is what
+keeps ICP's monotone convergence (Theorem 3.1).
+
+Cell coordinates, per point, are (lat, lon, hue, sat) bin indices:
+- lat in [0, normal_lat_bins): latitude asin(n_z) in [-pi/2, pi/2], uniform in angle, clamped at the
+  poles (no wrap);
+- lon in [0, normal_lon_bins): longitude atan2(n_y, n_x), uniform in angle, wraps around;
+- sat in [0, sat_bins): bin 0 is "grey" (saturation < min_saturation), bins 1..sat_bins-1 split
+  [min_saturation, 1] uniformly, so the default sat_bins=2 means grey / coloured;
+- hue in [0, hue_bins): uniform on the hue circle, wraps around; grey points have no meaningful hue
+  and always get hue bin 0.
+Two cells are neighbours when |dlat| <= r, circular |dlon| <= r, |dsat| <= r and, unless one of them
+is grey, circular |dhue| <= r (r = neighbour_rings). A grey cell therefore neighbours every hue of the
+saturation bins within r, which lets faded colours still match their greyish counterparts.
+
+Known limitation: near the poles longitude bins are geometrically narrow, so two similar normals close
+to +-z may fall in non-neighbouring longitude bins; use neighbour_rings >= normal_lon_bins / 2 or fewer
+longitude bins if that matters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+F64 = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+U8 = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class ClusterConfig:
+    """Binning of normals and colours for the (n, c)-clustered k-d tree."""
+
+    normal_lat_bins: int = 4  # latitude bins of the unit normal (geographic coordinates)
+    normal_lon_bins: int = 8  # longitude bins
+    hue_bins: int = 6
+    sat_bins: int = 2  # bin 0 = grey (hue-less), bins 1.. split [min_saturation, 1]
+    neighbour_rings: int = 1  # search own cell plus cells within this many bins in each attribute
+    min_saturation: float = 0.15  # below it, hue is meaningless: one "grey" hue bin
+
+    def __post_init__(self) -> None:
+        for name in ("normal_lat_bins", "normal_lon_bins", "hue_bins"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.sat_bins < 2:
+            raise ValueError(f"sat_bins must be >= 2 (grey + at least one coloured bin), got {self.sat_bins}")
+        if self.neighbour_rings < 0:
+            raise ValueError(f"neighbour_rings must be >= 0, got {self.neighbour_rings}")
+        if not 0.0 <= self.min_saturation < 1.0:
+            raise ValueError(f"min_saturation must be in [0, 1), got {self.min_saturation}")
+
+    @property
+    def n_cells(self) -> int:
+        return self.normal_lat_bins * self.normal_lon_bins * self.hue_bins * self.sat_bins
+
+
+def _as_points(points: npt.ArrayLike, name: str) -> F64:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3), got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be finite")
+    return p
+
+
+def _as_colors(colors: npt.ArrayLike, n: int) -> U8:
+    c = np.asarray(colors)
+    if c.shape != (n, 3):
+        raise ValueError(f"colors must be ({n}, 3), got shape {c.shape}")
+    if c.dtype != np.uint8:
+        if not np.issubdtype(c.dtype, np.integer) or (c.size and (c.min() < 0 or c.max() > 255)):
+            raise ValueError("colors must be uint8 RGB (or integers in [0, 255])")
+        c = c.astype(np.uint8)
+    return c
+
+
+def estimate_normals(points: F64, k: int = 12, viewpoints: F64 | None = None) -> F64:
+    """Unit normals by PCA of each point's k nearest neighbours (itself included).
+
+    points: (N, 3) float64, any frame, metres. viewpoints: (N, 3) position of the camera that saw each
+    point, same frame; the normal is flipped to face it (the sensor only sees surfaces facing it).
+    Without viewpoints normals are flipped to point away from the cloud centroid, right for roughly
+    convex shapes such as limbs. Returns (N, 3) float64 unit normals, same frame.
+    """
+    p = _as_points(points, "points")
+    n = p.shape[0]
+    if k < 3:
+        raise ValueError(f"k must be >= 3 for a plane fit, got {k}")
+    if n == 0:
+        return np.zeros((0, 3))
+    if n < 3:
+        raise ValueError(f"need at least 3 points to estimate normals, got {n}")
+    kk = min(k, n)
+    _, nbr = cKDTree(p).query(p, k=kk)
+    local = p[nbr]  # (N, k, 3)
+    centred = local - local.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred)
+    # eigh sorts eigenvalues ascending: column 0 is the direction of least spread, the plane normal.
+    _, vecs = np.linalg.eigh(cov)
+    normals: F64 = vecs[:, :, 0]
+    if viewpoints is not None:
+        vp = _as_points(viewpoints, "viewpoints")
+        if vp.shape != p.shape:
+            raise ValueError(f"viewpoints must be {p.shape}, got {vp.shape}")
+        towards = vp - p
+    else:
+        towards = p - p.mean(axis=0)
+    flip = np.einsum("ij,ij->i", normals, towards) < 0
+    normals[flip] *= -1.0
+    out: F64 = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    return out
+
+
+def rgb_to_hs(colors: U8) -> tuple[F64, F64]:
+    """HSV hue and saturation of (N, 3) uint8 RGB colours.
+
+    Returns hue (N,) in [0, 1) (0 = red, 1/3 = green, 2/3 = blue) and saturation (N,) in [0, 1]
+    (max - min) / max, both float64. Greys (max == min) get hue 0 and saturation 0.
+    """
+    c = np.asarray(colors)
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise ValueError(f"colors must be (N, 3), got shape {c.shape}")
+    rgb = c.astype(np.float64) / 255.0
+    r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    cmax = rgb.max(axis=1)
+    cmin = rgb.min(axis=1)
+    delta = cmax - cmin
+    chroma = delta > 0
+    safe = np.where(chroma, delta, 1.0)  # avoid 0/0 for greys; their hue is overwritten below
+    h = np.where(
+        cmax == r,
+        ((g - b) / safe) % 6.0,
+        np.where(cmax == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0),
+    )
+    hue = np.where(chroma, h / 6.0, 0.0)
+    hue = np.where(hue >= 1.0, 0.0, hue)  # float rounding of (x % 6) / 6 can give exactly 1
+    sat = np.where(cmax > 0, delta / np.where(cmax > 0, cmax, 1.0), 0.0)
+    return hue.astype(np.float64), sat.astype(np.float64)
+
+
+def cell_coordinates(normals: F64, colors: U8, cfg: ClusterConfig) -> IntArray:
+    """(N, 4) int64 (lat, lon, hue, sat) bin indices of points with (N, 3) normals and uint8 RGB colours.
+
+    Normals need not be unit length (they are normalised) but must be non-zero.
+    """
+    nrm = np.asarray(normals, dtype=np.float64)
+    if nrm.ndim != 2 or nrm.shape[1] != 3:
+        raise ValueError(f"normals must be (N, 3), got shape {nrm.shape}")
+    length = np.linalg.norm(nrm, axis=1)
+    if not np.all(np.isfinite(length)) or np.any(length <= 0):
+        raise ValueError("normals must be finite and non-zero")
+    u = nrm / length[:, None]
+    col = _as_colors(colors, nrm.shape[0])
+
+    lat = np.arcsin(np.clip(u[:, 2], -1.0, 1.0))  # [-pi/2, pi/2]
+    lat_bin = np.minimum(np.floor((lat + np.pi / 2) / np.pi * cfg.normal_lat_bins), cfg.normal_lat_bins - 1)
+    lon = np.arctan2(u[:, 1], u[:, 0])  # (-pi, pi]
+    lon_bin = np.floor((lon + np.pi) / (2 * np.pi) * cfg.normal_lon_bins) % cfg.normal_lon_bins
+
+    hue, sat = rgb_to_hs(col)
+    grey = sat < cfg.min_saturation
+    n_col = cfg.sat_bins - 1
+    sat_col = np.minimum(np.floor((sat - cfg.min_saturation) / (1.0 - cfg.min_saturation) * n_col), n_col - 1)
+    sat_bin = np.where(grey, 0, 1 + np.maximum(sat_col, 0))
+    hue_bin = np.where(grey, 0, np.floor(hue * cfg.hue_bins) % cfg.hue_bins)
+    return np.stack([lat_bin, lon_bin, hue_bin, sat_bin], axis=1).astype(np.int64)
+
+
+def _flat_cell_id(coords: IntArray, cfg: ClusterConfig) -> IntArray:
+    lat, lon, hue, sat = coords[:, 0], coords[:, 1], coords[:, 2], coords[:, 3]
+    out: IntArray = ((lat * cfg.normal_lon_bins + lon) * cfg.hue_bins + hue) * cfg.sat_bins + sat
+    return out
+
+
+def _circular_distance(a: IntArray, b: IntArray, n: int) -> IntArray:
+    d = np.abs(a - b) % n
+    out: IntArray = np.minimum(d, n - d)
+    return out
+
+
+def neighbour_mask(query_cells: IntArray, cells: IntArray, cfg: ClusterConfig) -> npt.NDArray[np.bool_]:
+    """(G, C) bool: which of the (C, 4) `cells` a point in each of the (G, 4) `query_cells` may match."""
+    return compatible(query_cells[:, None, :], cells[None, :, :], cfg)
+
+
+def compatible(q: IntArray, c: IntArray, cfg: ClusterConfig) -> npt.NDArray[np.bool_]:
+    """Elementwise over broadcastable (..., 4) cell coordinates: may a point in cell q match cell c?"""
+    r = cfg.neighbour_rings
+    ok_lat = np.abs(q[..., 0] - c[..., 0]) <= r
+    ok_lon = _circular_distance(q[..., 1], c[..., 1], cfg.normal_lon_bins) <= r
+    ok_hue = _circular_distance(q[..., 2], c[..., 2], cfg.hue_bins) <= r
+    ok_hue |= (q[..., 3] == 0) | (c[..., 3] == 0)  # grey has no hue: it matches any hue
+    ok_sat = np.abs(q[..., 3] - c[..., 3]) <= r
+    out: npt.NDArray[np.bool_] = ok_lat & ok_lon & ok_hue & ok_sat
+    return out
+
+
+def _empty_result(m: int) -> tuple[F64, IntArray]:
+    return np.full(m, np.inf), np.full(m, -1, dtype=np.int64)
+
+
+def _upper_bound(max_dist_m: float) -> float:
+    if np.isnan(max_dist_m) or max_dist_m < 0:
+        raise ValueError(f"max_dist_m must be >= 0, got {max_dist_m}")
+    # scipy's bound is exclusive; nudge it so a neighbour at exactly max_dist_m is found, then
+    # enforce the inclusive bound ourselves.
+    return float(np.nextafter(max_dist_m, np.inf))
+
+
+class PlainKDTree:
+    """One k-d tree over all target positions; the ablation baseline with NCKDTree's query signature."""
+
+    def __init__(self, points: F64) -> None:
+        """points: (N, 3) float64 target positions, any frame, metres."""
+        self.points = _as_points(points, "points")
+        self._tree: Any = cKDTree(self.points) if len(self.points) else None
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def query(
+        self,
+        points: F64,
+        normals: F64 | None = None,
+        colors: U8 | None = None,
+        max_dist_m: float = np.inf,
+    ) -> tuple[F64, IntArray]:
+        """Nearest target point of each (M, 3) query point (same frame); normals/colors are ignored.
+
+        Returns dist (M,) float64 metres and index (M,) int64 into the target points; inf / -1 where
+        nothing lies within max_dist_m (inclusive).
+        """
+        q = _as_points(points, "points")
+        ub = _upper_bound(max_dist_m)
+        if len(q) == 0 or self._tree is None:
+            return _empty_result(len(q))
+        d, j = self._tree.query(q, k=1, distance_upper_bound=ub)
+        dist = np.asarray(d, dtype=np.float64)
+        idx = np.asarray(j, dtype=np.int64)
+        miss = ~(dist <= max_dist_m)
+        dist[miss] = np.inf
+        idx[miss] = -1
+        return dist, idx
+
+
+class NCKDTree:
+    """(n, c)-clustered k-d tree over target points (Lien & Bajcsy Sec. 3.3, Fig. 3)."""
+
+    def __init__(self, points: F64, normals: F64, colors: U8, cfg: ClusterConfig | None = None) -> None:
+        """points, normals: (N, 3) float64, same frame (metres / unit vectors); colors: (N, 3) uint8 RGB."""
+        self.cfg = cfg if cfg is not None else ClusterConfig()
+        self.points = _as_points(points, "points")
+        n = self.points.shape[0]
+        if np.asarray(normals).shape != (n, 3):
+            raise ValueError(f"normals must be ({n}, 3), got shape {np.asarray(normals).shape}")
+        self.cells: IntArray = cell_coordinates(normals, _as_colors(colors, n), self.cfg)
+        flat = _flat_cell_id(self.cells, self.cfg)
+        uniq, first, inv = np.unique(flat, return_index=True, return_inverse=True)
+        # Original indices grouped by cell: a stable sort keeps each group in ascending index order.
+        order = np.argsort(inv, kind="stable")
+        bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
+        self._cell_ids: IntArray = uniq.astype(np.int64)
+        self._cell_coords: IntArray = self.cells[first]  # (C, 4), one row per non-empty cell
+        self._members: list[IntArray] = [
+            order[bounds[c] : bounds[c + 1]].astype(np.int64) for c in range(len(uniq))
+        ]
+        self._trees_cache: list[Any] | None = None  # per-cell trees, built on first exact query
+        # One tree over all points serves the fast path of `query`: k nearest candidates, filtered by
+        # cell; only points whose k candidates are all in forbidden cells fall back to the per-cell
+        # trees. The result is the same exact cell-restricted nearest neighbour.
+        self._all: Any = cKDTree(self.points) if n else None
+
+    @staticmethod
+    def plain(points: F64) -> PlainKDTree:
+        """Ablation: a single k-d tree that ignores normals and colours."""
+        return PlainKDTree(points)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def _trees(self) -> list[Any]:
+        if self._trees_cache is None:
+            self._trees_cache = [cKDTree(self.points[m]) for m in self._members]
+        return self._trees_cache
+
+    @property
+    def n_nonempty_cells(self) -> int:
+        return len(self._members)
+
+    def query(
+        self,
+        points: F64,
+        normals: F64,
+        colors: U8,
+        max_dist_m: float = np.inf,
+        candidates: int = 8,
+        exact: bool = True,
+        query_cells: IntArray | None = None,
+    ) -> tuple[F64, IntArray]:
+        """Nearest target point among the cells neighbouring each query point's own cell.
+
+        points, normals: (M, 3) float64 in the target's frame; colors: (M, 3) uint8 RGB. Returns dist
+        (M,) float64 metres and index (M,) int64 into the original target points; inf / -1 where no
+        allowed target point lies within max_dist_m (inclusive). One vectorized k-nearest query
+        (k = `candidates`) answers almost every point; the rest go to `query_cells` when `exact`,
+        or count as unmatched otherwise (what a real-time tracker wants: a point whose 8 nearest
+        neighbours all face elsewhere or have another colour is an outlier anyway).
+        """
+        q = _as_points(points, "points")
+        m = q.shape[0]
+        ub = _upper_bound(max_dist_m)
+        if np.asarray(normals).shape != (m, 3):
+            raise ValueError(f"normals must be ({m}, 3), got shape {np.asarray(normals).shape}")
+        dist, idx = _empty_result(m)
+        if m == 0 or self._all is None:
+            return dist, idx
+        n = len(self.points)
+        k = max(1, min(candidates, n))
+        qcells = (
+            cell_coordinates(normals, _as_colors(colors, m), self.cfg) if query_cells is None else query_cells
+        )
+        d, j = self._all.query(q, k=k, distance_upper_bound=ub)
+        d = np.asarray(d, dtype=np.float64).reshape(m, k)
+        j = np.asarray(j, dtype=np.int64).reshape(m, k)
+        valid = j < n
+        ok = valid & compatible(qcells[:, None, :], self.cells[np.where(valid, j, 0)], self.cfg)
+        first = np.argmax(ok, axis=1)
+        has = ok[np.arange(m), first]
+        rows = np.flatnonzero(has)
+        dist[rows] = d[rows, first[rows]]
+        idx[rows] = j[rows, first[rows]]
+        # No allowed candidate, yet all k were in range: an allowed point may lie further out.
+        unresolved = np.flatnonzero(~has & valid[:, -1])
+        if unresolved.size and exact:
+            du, iu = self.query_cells(
+                q[unresolved], np.asarray(normals)[unresolved], _as_colors(colors, m)[unresolved], max_dist_m
+            )
+            dist[unresolved] = du
+            idx[unresolved] = iu
+        miss = ~(dist <= max_dist_m)
+        dist[miss] = np.inf
+        idx[miss] = -1
+        return dist, idx
+
+    def query_cells(
+        self, points: F64, normals: F64, colors: U8, max_dist_m: float = np.inf
+    ) -> tuple[F64, IntArray]:
+        """Nearest target point among the cells neighbouring each query point's own cell.
+
+        points, normals: (M, 3) float64 in the target's frame; colors: (M, 3) uint8 RGB. Returns dist
+        (M,) float64 metres and index (M,) int64 into the original target points; inf / -1 where no
+        allowed target point lies within max_dist_m (inclusive).
+        """
+        q = _as_points(points, "points")
+        m = q.shape[0]
+        ub = _upper_bound(max_dist_m)
+        if np.asarray(normals).shape != (m, 3):
+            raise ValueError(f"normals must be ({m}, 3), got shape {np.asarray(normals).shape}")
+        dist, idx = _empty_result(m)
+        if m == 0 or not self._trees:
+            return dist, idx
+        qcells = cell_coordinates(normals, _as_colors(colors, m), self.cfg)
+        quniq, qfirst, qinv = np.unique(
+            _flat_cell_id(qcells, self.cfg), return_index=True, return_inverse=True
+        )
+        order = np.argsort(qinv, kind="stable")
+        bounds = np.searchsorted(qinv[order], np.arange(len(quniq) + 1))
+        allowed = neighbour_mask(qcells[qfirst], self._cell_coords, self.cfg)  # (G, C)
+
+        # Loop over query cells and their neighbour cells; each tree is queried with a whole group.
+        for g in range(len(quniq)):
+            members = order[bounds[g] : bounds[g + 1]]
+            qp = q[members]
+            best_d = np.full(len(members), np.inf)
+            best_i = np.full(len(members), -1, dtype=np.int64)
+            for c in np.flatnonzero(allowed[g]):
+                d, j = self._trees[c].query(qp, k=1, distance_upper_bound=ub)
+                better = d < best_d  # misses come back as inf, never better
+                best_d[better] = d[better]
+                best_i[better] = self._members[c][j[better]]
+            dist[members] = best_d
+            idx[members] = best_i
+        miss = ~(dist <= max_dist_m)
+        dist[miss] = np.inf
+        idx[miss] = -1
+        return dist, idx

@@ -1,0 +1,167 @@
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from skelcomp_core.camera import transform_points
+from skelcomp_core.icp import ICPConfig, icp, kabsch, kabsch_about, rigid_transform
+from skelcomp_core.nckdtree import NCKDTree, PlainKDTree, estimate_normals
+
+F64 = npt.NDArray[np.float64]
+
+
+def _rot(axis: F64 | list[float], deg: float) -> F64:
+    """Rodrigues rotation matrix about a (3,) axis."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    th = np.radians(deg)
+    R: F64 = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+    return R
+
+
+def _angle_deg(R: F64) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def _cylinder(rng: np.random.Generator, n: int, radius: float = 0.06, length: float = 0.35) -> F64:
+    """A 240-degree partial cylinder along z (a limb seen from one side), metres."""
+    th = rng.uniform(0, np.radians(240), n)
+    z = rng.uniform(0, length, n)
+    return np.stack([radius * np.cos(th), radius * np.sin(th), z], axis=1)
+
+
+def test_kabsch_recovers_exact_motion() -> None:
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(50, 3))
+    R_true = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+    t_true = np.array([0.3, -0.2, 1.5])
+    q = p @ R_true.T + t_true
+    R, t = kabsch(p, q)
+    np.testing.assert_allclose(R, R_true, atol=1e-12)
+    np.testing.assert_allclose(t, t_true, atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_kabsch_weights_ignore_zero_weight_outliers() -> None:
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(40, 3))
+    R_true, t_true = _rot([1, 2, 3], 37), np.array([0.1, 0.2, 0.3])
+    q = p @ R_true.T + t_true
+    q[:10] += rng.normal(scale=0.5, size=(10, 3))  # corrupted pairs
+    w = np.ones(40)
+    w[:10] = 0.0
+    R, t = kabsch(p, q, w)
+    np.testing.assert_allclose(R, R_true, atol=1e-12)
+    np.testing.assert_allclose(t, t_true, atol=1e-12)
+    # Uniform scaling of the weights changes nothing; the unweighted fit is pulled off.
+    R2, t2 = kabsch(p, q, 7.0 * w)
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-12)
+    assert not np.allclose(kabsch(p, q)[0], R_true, atol=1e-3)
+
+
+def test_kabsch_returns_rotation_not_reflection() -> None:
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(30, 3))
+    q = p * np.array([1.0, 1.0, -1.0])  # a mirror image: best orthogonal fit would be a reflection
+    R, _ = kabsch(p, q)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_kabsch_about_keeps_pivot_fixed() -> None:
+    rng = np.random.default_rng(3)
+    pivot = np.array([0.2, -0.1, 1.0])
+    p = pivot + rng.normal(scale=0.2, size=(60, 3))
+    R_true = _rot([0.3, -1, 0.5], 25)
+    q = (p - pivot) @ R_true.T + pivot
+    R = kabsch_about(p, q, pivot)
+    np.testing.assert_allclose(R, R_true, atol=1e-12)
+    t = pivot - R @ pivot
+    np.testing.assert_allclose(R @ pivot + t, pivot, atol=1e-15)
+    # With a translated target the constrained fit still only rotates about the pivot.
+    R2 = kabsch_about(p, q + np.array([0.05, 0, 0]), pivot)
+    assert np.linalg.det(R2) == pytest.approx(1.0)
+
+
+def test_icp_error_non_increasing_with_fixed_target() -> None:
+    rng = np.random.default_rng(4)
+    target = _cylinder(rng, 3000)
+    source = transform_points(rigid_transform(_rot([1, 1, 0], 15), np.array([0.03, -0.02, 0.04])), target)
+    source = source[rng.random(len(source)) < 0.5]
+    cfg = ICPConfig(max_iterations=40, max_corr_dist_m=np.inf, trim_fraction=0.0, convergence_m=0.0)
+    res = icp(source, target, PlainKDTree(target).query, cfg)
+    assert len(res.errors) > 5
+    assert np.all(np.diff(res.errors) <= 1e-12)
+    # Theorem 3.1: the same holds with the clustered tree when each source point's cells stay fixed.
+    tn = estimate_normals(target)
+    tc = np.tile(np.array([[200, 40, 40]], np.uint8), (len(target), 1))
+    tree = NCKDTree(target, tn, tc)
+    sn, sc = estimate_normals(source), tc[: len(source)]
+    res_nc = icp(source, target, lambda x: tree.query(x, sn, sc), cfg)
+    assert np.all(np.diff(res_nc.errors) <= 1e-12)
+
+
+@pytest.mark.parametrize("clustered", [False, True])
+def test_icp_recovers_motion_of_noisy_partial_cylinder(clustered: bool) -> None:
+    rng = np.random.default_rng(0)
+    source = _cylinder(rng, 4000)
+    R_true = _rot([1, 0.5, 0.2], 10)
+    t_true = np.array([0.02, -0.015, 0.015])  # |t| = 2.9 cm
+    assert np.linalg.norm(t_true) == pytest.approx(0.03, abs=1e-3)
+    target = source @ R_true.T + t_true + rng.normal(scale=0.002, size=source.shape)
+    target = target[rng.random(len(target)) < 0.25]  # 75% of the target points dropped
+    # No trimming: on a near-symmetric limb, dropping the worst pairs (those at the ends, which pin
+    # the sliding and rolling) lets trimmed ICP settle on a slid pose (~2 deg / 2 cm off here).
+    cfg = ICPConfig(max_iterations=100, trim_fraction=0.0)
+    if clustered:
+        colors = np.tile(np.array([[180, 120, 90]], np.uint8), (len(target), 1))
+        # Normals point away from the cylinder axis; the source gets its own, unmoved, normals.
+        tree = NCKDTree(target, estimate_normals(target), colors)
+        sn = estimate_normals(source)
+        sc = np.tile(colors[:1], (len(source), 1))
+        res = icp(source, target, lambda x: tree.query(x, sn, sc), cfg)
+    else:
+        res = icp(source, target, PlainKDTree(target).query, cfg)
+    assert res.converged
+    assert _angle_deg(res.T[:3, :3] @ R_true.T) < 1.0
+    # Compare where the transform sends the cylinder's centre rather than t (t depends on the origin).
+    centre = source.mean(axis=0)
+    assert np.linalg.norm(transform_points(res.T, centre[None])[0] - (R_true @ centre + t_true)) < 0.005
+    assert res.error_m < 0.007  # 2 mm noise plus ~9 mm spacing of the thinned target
+
+
+def test_articulated_icp_keeps_joint_attached() -> None:
+    rng = np.random.default_rng(6)
+    link = _cylinder(rng, 3000)  # the joint sits at the base of the limb
+    joint = np.array([0.0, 0.0, 0.0])
+    R_true = _rot([1, 0, 0.3], 12)
+    target = (link - joint) @ R_true.T + joint + rng.normal(scale=0.001, size=link.shape)
+    target = target[rng.random(len(target)) < 0.25]
+    res = icp(link, target, PlainKDTree(target).query, ICPConfig(max_iterations=50), pivot=joint)
+    np.testing.assert_allclose(transform_points(res.T, joint[None])[0], joint, atol=1e-9)
+    assert _angle_deg(res.T[:3, :3] @ R_true.T) < 1.0
+    # A joint moved by the parent: T_init carries it there, the pivot is its new position.
+    T_parent = rigid_transform(_rot([0, 0, 1], 20), np.array([0.1, 0.2, 0.0]))
+    new_joint = transform_points(T_parent, joint[None])[0]
+    target2 = transform_points(T_parent, target)
+    res2 = icp(link, target2, PlainKDTree(target2).query, pivot=new_joint, T_init=T_parent)
+    np.testing.assert_allclose(transform_points(res2.T, joint[None])[0], new_joint, atol=1e-9)
+
+
+def test_too_few_pairs_returns_identity_unconverged() -> None:
+    rng = np.random.default_rng(7)
+    source = rng.normal(size=(100, 3))
+    target = source[:5] + 0.01  # only five possible pairs, min_pairs is 10
+    res = icp(source, target, PlainKDTree(target).query, ICPConfig(max_corr_dist_m=0.05))
+    assert not res.converged
+    np.testing.assert_array_equal(res.T, np.eye(4))
+    assert res.iterations == 0 and res.errors == () and res.error_m == np.inf
+
+    def nothing(x: F64) -> tuple[F64, npt.NDArray[np.int64]]:
+        return np.full(len(x), np.inf), np.full(len(x), -1, dtype=np.int64)
+
+    res = icp(source, target, nothing)
+    assert not res.converged and np.array_equal(res.T, np.eye(4))
