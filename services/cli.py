@@ -154,9 +154,57 @@ def _cmd_demo(a: argparse.Namespace) -> int:
     return 0
 
 
+def _add_track(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "track",
+        help="track the skeleton through a capture (ARTICP) and score it",
+        description=(
+            "Fit the articulated skeleton to every frame of a capture, starting from its initial "
+            "skeleton, and report speed and, for synthesized captures, the paper's normalized joint "
+            "error e_t. --sweep reproduces the paper's Figures 5-7 as tables and PNG plots."
+        ),
+    )
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--frames", type=_positive_int, default=None, help="track only the first N frames")
+    p.add_argument(
+        "--downsample", type=_fraction, default=0.15, help="share of the first frame kept in the model (0.15)"
+    )
+    p.add_argument("--no-global", action="store_true", help="ablation: no global fitting (Sec. 3.4)")
+    p.add_argument("--no-articulation", action="store_true", help="ablation: links fitted as free bodies")
+    p.add_argument("--plain-kdtree", action="store_true", help="ablation: one k-d tree, no (n,c) clusters")
+    p.add_argument("--sweep", action="store_true", help="run the Figures 5-7 sweep (slow)")
+    p.add_argument("--out", type=Path, default=None, help="sweep output folder (default CAPTURE-sweep)")
+    p.set_defaults(func=_cmd_track)
+
+
+def _fraction(s: str) -> float:
+    v = _positive_float(s)
+    if v > 1.0:
+        raise argparse.ArgumentTypeError(f"must be within (0, 1], got {v}")
+    return v
+
+
+def _cmd_track(a: argparse.Namespace) -> int:
+    from services.track import format_sweep, format_table, load_truth, run_from_flags, sweep, track_capture
+
+    cap = Capture(a.capture)
+    progress = not a.json and sys.stderr.isatty()
+    if a.sweep:
+        out = a.out if a.out is not None else a.capture.parent / (a.capture.name + "-sweep")
+        r = sweep(cap, a.frames or 60, out, progress=progress)
+        print(json.dumps(r) if a.json else format_sweep(r))
+        return 0
+    run = run_from_flags(a.frames, a.downsample, a.no_global, a.no_articulation, a.plain_kdtree)
+    s = track_capture(cap, run, load_truth(a.capture), progress=progress)
+    print(json.dumps(s) if a.json else format_table(s))
+    return 0
+
+
 COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
     _add_synth,
     _add_inspect,
+    _add_track,
     _add_demo,
 )
 
@@ -183,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rc: int = args.func(args)
         return rc
-    except (UserError, CaptureError) as e:
+    except (UserError, CaptureError, ValueError) as e:
         print(f"skelcomp {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -106,7 +106,128 @@ def run_from_flags(
 
 
 def load_truth(path: Path) -> GroundTruth | None:
-    try:
-        return load_ground_truth(path)
-    except Exception:
+    """The capture's ground truth, or None for a capture that has none (a real recording)."""
+    if not (path / "truth" / "truth.json").exists():
         return None
+    return load_ground_truth(path)
+
+
+def format_table(s: dict[str, Any]) -> str:
+    rows = [
+        ("frames", f"{s['frames']}"),
+        ("model points", f"{s['model_points']}"),
+        ("input points (median)", f"{s['input_points_median']}"),
+        ("tracking ms/frame (median)", f"{s['ms_per_frame_median']:.1f}  ({s['fps_median']:.1f} fps)"),
+        ("fusion ms/frame (median)", f"{s['fuse_ms_median']:.1f}  (not included above)"),
+        ("degraded frames", f"{s['degraded_frames']}"),
+        ("frames with global refits", f"{s['refits']}"),
+    ]
+    if "mean_e_t" in s:
+        rows += [
+            ("e_t mean", f"{s['mean_e_t']:.4f}"),
+            ("e_t p95", f"{s['p95_e_t']:.4f}"),
+            ("e_t max", f"{s['max_e_t']:.4f}"),
+        ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+SWEEP_DOWNSAMPLE = (0.01, 0.05, 0.10, 0.25, 0.50, 1.00)
+SWEEP_NOISE = ("none", "low", "ti", "high")
+
+
+def sweep(capture: Capture, frames: int, out_dir: Path, progress: bool = False) -> dict[str, Any]:
+    """The paper's Figures 5-7: global constraints on/off, downsampling factors, noise levels.
+
+    Noise levels need captures of the same clip at other noise levels: they are synthesized from the
+    capture's own provenance (same clip, start, seed) next to `out_dir`, once.
+    """
+    from services.synth import SynthConfig, synthesize
+
+    truth = load_truth(capture.path)
+    if truth is None:
+        raise ValueError(f"{capture.path} has no ground truth: a sweep needs a synthesized capture")
+    n = min(frames, capture.frame_count)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = TrackRun(frames=n)
+    result: dict[str, Any] = {"capture": str(capture.path), "frames": n}
+
+    def run(cap: Capture, tr: TrackerConfig, gt: GroundTruth) -> dict[str, Any]:
+        return track_capture(cap, replace(base, tracker=tr), gt, progress=progress)
+
+    glob = {
+        "with_global": run(capture, base.tracker, truth),
+        "without_global": run(capture, replace(base.tracker, global_fitting=False), truth),
+    }
+    result["global"] = {k: _brief(v) for k, v in glob.items()}
+    down = {f"{f:g}": run(capture, replace(base.tracker, model_fraction=f), truth) for f in SWEEP_DOWNSAMPLE}
+    result["downsample"] = {k: _brief(v) for k, v in down.items()}
+    src = capture.meta.get("source", {})
+    noise: dict[str, dict[str, Any]] = {}
+    for level in SWEEP_NOISE:
+        path = out_dir / f"noise-{level}"
+        cfg = SynthConfig(
+            motion=str(src.get("motion")), out=path, frames=n, start=src.get("start_frame"),
+            noise=level, seed=int(src.get("seed", 0)), garment=str(src.get("garment", "none")), force=True,
+            clusters=len(capture.cameras), width=capture.cameras[0].intrinsics.width,
+            height=capture.cameras[0].intrinsics.height, fps=capture.fps,
+        )  # fmt: skip
+        try:
+            cap = Capture(path)
+            if cap.frame_count != n:
+                raise ValueError
+        except Exception:
+            cap = synthesize(cfg, progress=progress)
+        gt = load_ground_truth(path)
+        noise[level] = run(cap, base.tracker, gt)
+    result["noise"] = {k: _brief(v) for k, v in noise.items()}
+    result["plots"] = _plots(glob, down, noise, out_dir)
+    return result
+
+
+def _brief(s: dict[str, Any]) -> dict[str, Any]:
+    keys = ("mean_e_t", "p95_e_t", "max_e_t", "fps_median", "model_points", "e_t")
+    return {k: s[k] for k in keys if k in s}
+
+
+def _plots(glob: dict[str, Any], down: dict[str, Any], noise: dict[str, Any], out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for name, runs, title in (
+        ("fig5_global.png", glob, "Tracking error with and without global fitting (Fig. 5)"),
+        ("fig6_downsample.png", down, "Tracking error vs model downsampling (Fig. 6)"),
+        ("fig7_noise.png", noise, "Tracking error vs noise level (Fig. 7)"),
+    ):
+        fig, ax = plt.subplots(figsize=(8, 3.5), dpi=100)
+        for label, s in runs.items():
+            ax.plot(s["e_t"], label=f"{label} (mean {s['mean_e_t']:.3f})")
+        ax.set_xlabel("frame")
+        ax.set_ylabel("e_t (joint error / bounding radius)")
+        ax.set_title(title)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / name)
+        plt.close(fig)
+        paths.append(str(out / name))
+    return paths
+
+
+def format_sweep(r: dict[str, Any]) -> str:
+    lines = [f"sweep over {r['frames']} frames of {r['capture']}", ""]
+    for section, title in (
+        ("global", "global fitting"),
+        ("downsample", "model fraction"),
+        ("noise", "noise"),
+    ):
+        lines.append(f"{title:<16} {'mean e_t':>9} {'p95 e_t':>9} {'max e_t':>9} {'fps':>7}")
+        for k, v in r[section].items():
+            e = (v["mean_e_t"], v["p95_e_t"], v["max_e_t"])
+            lines.append(f"{k:<16} {e[0]:>9.4f} {e[1]:>9.4f} {e[2]:>9.4f} {v['fps_median']:>7.1f}")
+        lines.append("")
+    lines.append("plots: " + ", ".join(r["plots"]))
+    return "\n".join(lines)

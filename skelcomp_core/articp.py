@@ -75,7 +75,7 @@ class TrackResult:
 
     T_world_link: F64  # (L, 4, 4)
     points_m: F64  # (P, 3) world positions of `Tracker.point_names`
-    degraded: bool  # pose held (too few points), not fitted
+    degraded: bool  # pose held (too few points), or fitted on fewer clusters than the rig has
     reason: str
     iterations: I64  # (L,) ICP updates per link, all passes
     link_error_m: F64  # (L,) final RMS correspondence distance per link (nan if not fitted)
@@ -363,8 +363,13 @@ class Tracker:
             err[i] = float(np.linalg.norm(second_moments(ql) - mp)) / max(float(np.linalg.norm(mp)), 1e-12)
         return err
 
-    def track(self, cloud: FusedCloud) -> TrackResult:
-        """Fit the skeleton to one fused cloud (with normals for the clustered tree)."""
+    def track(self, cloud: FusedCloud, missing_clusters: tuple[str, ...] = ()) -> TrackResult:
+        """Fit the skeleton to one fused cloud (with normals for the clustered tree).
+
+        A cloud with fewer than `min_points` points holds the last pose and is flagged degraded. A
+        cloud fused without some clusters (`missing_clusters`) is still fitted, and flagged degraded
+        with the clusters named, so a consumer knows the fit saw less of the body.
+        """
         t0 = self._now()
         timings: dict[str, float] = {}
         L = len(self.skeleton)
@@ -426,8 +431,9 @@ class Tracker:
         self._poses = [self._poses[-1], T]
         self._centroid = centroid
         self.frames += 1
+        missing = f"clusters missing: {', '.join(missing_clusters)}" if missing_clusters else ""
         return TrackResult(
-            T, self.points_of(T), False, "", iterations, errors, gerr,
+            T, self.points_of(T), bool(missing_clusters), missing, iterations, errors, gerr,
             tuple(dict.fromkeys(refitted)), len(cloud), timings,
         )  # fmt: skip
 

@@ -1,0 +1,134 @@
+"""ARTICP: recover known articulated motion, keep joints attached, degrade cleanly."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skelcomp_core.articp import Tracker, TrackerConfig
+from skelcomp_core.body import TRACKED_POINT_NAMES, initial_skeleton, skin, tracked_points, vertex_normals
+from skelcomp_core.camera import FusedCloud
+from skelcomp_core.metrics import bounding_ball, normalized_joint_error
+from skelcomp_core.texture import albedo
+from tests.conftest import require_cmu
+
+
+def _cloud(scene, frame: int, keep: float, rng: np.random.Generator) -> FusedCloud:  # type: ignore[no-untyped-def]
+    """The skinned body's vertices at a frame, with normals and colours, keeping a random share."""
+    v = skin(scene.body, scene.motion.rotations[frame], scene.motion.joints[frame])
+    n = vertex_normals(v, scene.body.faces)
+    col = (255 * albedo(scene.body.region, scene.body.rest_vertices)).astype(np.uint8)
+    k = rng.random(len(v)) < keep
+    return FusedCloud(v[k].astype(np.float32), col[k], np.zeros(k.sum(), np.uint8), n[k].astype(np.float32))
+
+
+@pytest.fixture(scope="module")
+def walk():  # type: ignore[no-untyped-def]
+    from services.synth import SynthConfig, build_scene
+
+    cfg = SynthConfig(motion=str(require_cmu()), out=Path("unused"), frames=8, noise="none")
+    scene, _ = build_scene(cfg)
+    return scene
+
+
+def test_recovers_known_articulated_motion_with_75_percent_dropped(walk) -> None:  # type: ignore[no-untyped-def]
+    """Real CMU motion skinned onto the body; each frame keeps a fresh random 25% of the points, so
+    no point has its exact correspondence (as in the paper). Joints within 3 cm mean, 8 cm worst."""
+    rng = np.random.default_rng(0)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig(model_fraction=0.5))
+    names = list(TRACKED_POINT_NAMES)
+    idx = [names.index(n) for n in tracker.point_names]
+    for f in range(1, walk.motion.frame_count):
+        res = tracker.track(_cloud(walk, f, 0.25, rng))
+        assert not res.degraded
+        pts = tracked_points(walk.body, walk.motion, f)
+        truth = np.array([pts[n] for n in names])[idx]
+        err = np.linalg.norm(res.points_m - truth, axis=1)
+        assert err.mean() < 0.03 and err.max() < 0.08, (f, err.mean(), err.max())
+    start = np.array([tracked_points(walk.body, walk.motion, 0)[n] for n in names])[idx]
+    end = np.array([tracked_points(walk.body, walk.motion, walk.motion.frame_count - 1)[n] for n in names])[
+        idx
+    ]
+    assert np.max(np.linalg.norm(end - start, axis=1)) > 0.05  # the test really moves
+
+
+def test_joints_stay_attached_under_articulation(walk) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(1)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig())
+    for f in (2, 4):
+        T = tracker.track(_cloud(walk, f, 0.25, rng)).T_world_link
+        for i, lk in enumerate(skel.links):
+            if lk.parent < 0:
+                continue
+            attach = T[lk.parent, :3, :3] @ tracker.joint_in_parent[i] + T[lk.parent, :3, 3]
+            np.testing.assert_allclose(T[i, :3, 3], attach, atol=1e-9)
+
+
+def test_ablations_run_and_free_links_may_detach(walk) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(2)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    first = _cloud(walk, 0, 1.0, rng)
+    cfg = TrackerConfig(articulation=False, global_fitting=False, clustered_kdtree=False)
+    tracker = Tracker(skel, first, cfg)
+    res = tracker.track(_cloud(walk, 3, 0.25, rng))
+    assert not res.degraded and np.all(np.isfinite(res.T_world_link))
+    gaps = [
+        np.linalg.norm(
+            res.T_world_link[i, :3, 3]
+            - (
+                res.T_world_link[lk.parent, :3, :3] @ tracker.joint_in_parent[i]
+                + res.T_world_link[lk.parent, :3, 3]
+            )
+        )
+        for i, lk in enumerate(skel.links)
+        if lk.parent >= 0
+    ]
+    assert max(gaps) > 1e-6  # nothing pins a free link to its parent
+
+
+def test_too_few_points_holds_pose_and_flags(walk) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(3)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig())
+    before = tracker.track(_cloud(walk, 1, 0.25, rng)).T_world_link
+    sparse = _cloud(walk, 2, 0.005, rng)
+    res = tracker.track(sparse)
+    assert res.degraded and "input points" in res.reason
+    np.testing.assert_array_equal(res.T_world_link, before)
+    empty = FusedCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8))
+    assert tracker.track(empty).degraded
+
+
+def test_missing_cluster_is_fitted_and_flagged(walk) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(4)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig())
+    res = tracker.track(_cloud(walk, 1, 0.25, rng), missing_clusters=("c03",))
+    assert res.degraded and "c03" in res.reason
+    assert np.all(np.isfinite(res.T_world_link))
+
+
+def test_first_cloud_without_normals_is_rejected(walk) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(5)
+    c = _cloud(walk, 0, 1.0, rng)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    with pytest.raises(ValueError, match="normals"):
+        Tracker(skel, replace(c, normals_world=None))
+
+
+def test_bounding_ball_and_e_t() -> None:
+    rng = np.random.default_rng(6)
+    d = rng.standard_normal((5000, 3))
+    pts = 0.8 * d / np.linalg.norm(d, axis=1, keepdims=True) + [1.0, 2.0, 3.0]
+    c, r = bounding_ball(pts)
+    assert r == pytest.approx(0.8, rel=0.02)
+    np.testing.assert_allclose(c, [1.0, 2.0, 3.0], atol=0.02)
+    truth = rng.standard_normal((20, 3))
+    est = truth + np.array([0.03, 0.0, 0.04])  # every joint 5 cm off
+    assert normalized_joint_error(est, truth, 1.0) == pytest.approx(0.05)
+    assert normalized_joint_error(truth, truth, 1.0) == 0.0
