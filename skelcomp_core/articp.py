@@ -41,6 +41,7 @@ class TrackerConfig:
 
     model_fraction: float = 0.15  # share of the first (dense) cloud's points kept in the model P
     min_link_points: int = 60  # but never fewer than this per link (thin limbs need points to fit)
+    max_link_points: int = 100_000  # and never more (bounds the ICP cost of big links)
     icp: ICPConfig = field(
         default_factory=lambda: ICPConfig(
             max_iterations=20, max_corr_dist_m=0.08, trim_fraction=0.1, min_pairs=12, convergence_m=1e-4
@@ -48,6 +49,7 @@ class TrackerConfig:
     )
     clusters: ClusterConfig = field(default_factory=ClusterConfig)
     clustered_kdtree: bool = True  # ablation: False uses one plain k-d tree
+    candidates: int = 4  # nearest neighbours examined for the first one in an allowed cluster
     articulation: bool = True  # ablation: False fits every link as a free rigid body
     global_fitting: bool = True  # ablation: False skips Sec. 3.4
     global_threshold: float = 0.35  # relative second-moment error above which a link is in S-
@@ -196,6 +198,7 @@ class Tracker:
         for i in range(len(self.skeleton)):
             members = np.flatnonzero(labels == i)
             want = max(round(self.cfg.model_fraction * len(members)), self.cfg.min_link_points)
+            want = min(want, self.cfg.max_link_points)
             keep_parts.append(rng.choice(members, min(want, len(members)), replace=False))
         keep = np.sort(np.concatenate(keep_parts))
         pts, nrm, lab, col = pts_all[keep], nrm_all[keep], labels[keep], cloud.colors[keep]
@@ -342,7 +345,9 @@ class Tracker:
 
     def _searcher(self, q: F64, qn: F64 | None, colors: U8, idx: I64) -> Searcher:
         if self.cfg.clustered_kdtree and qn is not None:
-            return _Subset(NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters), idx)
+            return _Subset(
+                NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters), idx, self.cfg.candidates
+            )
         return _Subset(PlainKDTree(q[idx]), idx)
 
     def _global_errors(self, T: F64, q: F64, labels: I64) -> F64:
@@ -406,8 +411,10 @@ class Tracker:
                     break
                 # Two restarts for S-: from where ICP left it, and re-seeded at its start pose
                 # relative to its parent (a limb that flipped onto a wrong local minimum).
-                best = None
+                best: tuple[float, F64, I64, F64, F64, I64] | None = None
                 for reseed in (False, True):
+                    if reseed and best is not None and np.all(best[3][bad] <= self.cfg.global_threshold):
+                        break  # refitting from where ICP left them already fixed them
                     T_try = T.copy()
                     if reseed:
                         self._reseed(T_try, bad)
@@ -428,6 +435,18 @@ class Tracker:
         t3 = self._now()
         timings["global_ms"] = 1e3 * (t3 - t2)
         timings["total_ms"] = 1e3 * (t3 - t0)
+        if not np.all(np.isfinite(T)):
+            # A numerical failure must not poison the stream: hold the last pose, say so.
+            T = self._poses[-1].copy()
+            self._poses = [T, T]
+            self.frames += 1
+            return TrackResult(
+                T, self.points_of(T), True, "fit diverged; pose held", iterations, errors, gerr, (),
+                len(cloud), timings,
+            )  # fmt: skip
+        # Re-project rotations onto SO(3): thousands of composed updates drift off orthonormality.
+        U, _, Vt = np.linalg.svd(T[:, :3, :3])
+        T[:, :3, :3] = U @ Vt
         self._poses = [self._poses[-1], T]
         self._centroid = centroid
         self.frames += 1
@@ -447,14 +466,16 @@ class Searcher(Protocol):
 class _Subset:
     """A tree over a subset of Q whose answers index the whole of Q."""
 
-    def __init__(self, tree: NCKDTree | PlainKDTree, idx: I64) -> None:
-        self.tree, self.idx = tree, idx
+    def __init__(self, tree: NCKDTree | PlainKDTree, idx: I64, candidates: int = 8) -> None:
+        self.tree, self.idx, self.candidates = tree, idx, candidates
 
     def query(
         self, points: F64, normals: F64, colors: U8, max_dist_m: float, cells: I64 | None = None
     ) -> tuple[F64, I64]:
         if isinstance(self.tree, NCKDTree):
-            d, j = self.tree.query(points, normals, colors, max_dist_m, exact=False, query_cells=cells)
+            d, j = self.tree.query(
+                points, normals, colors, max_dist_m, self.candidates, exact=False, query_cells=cells
+            )
         else:
             d, j = self.tree.query(points, normals, colors, max_dist_m)
         out = np.where(j >= 0, self.idx[np.maximum(j, 0)], -1)
