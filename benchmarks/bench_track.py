@@ -17,10 +17,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.synth import SynthConfig, synthesize  # noqa: E402
-from services.track import TrackRun, load_truth, track_capture  # noqa: E402
-from skelcomp_core.articp import TrackerConfig  # noqa: E402
-from skelcomp_core.capture import Capture, CaptureError  # noqa: E402
+from services.synth import SynthConfig, synthesize
+from services.track import TrackRun, load_truth, track_capture
+from skelcomp_core.articp import TrackerConfig
+from skelcomp_core.capture import Capture, CaptureError
 
 
 def main() -> None:
