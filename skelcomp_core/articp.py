@@ -159,6 +159,7 @@ class Tracker:
         self.model = self._build_model(first_cloud, T0)
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._centroid: F64 | None = None
+        self._frame_cells: I64 | None = None
         self.frames = 0
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -345,9 +346,10 @@ class Tracker:
 
     def _searcher(self, q: F64, qn: F64 | None, colors: U8, idx: I64) -> Searcher:
         if self.cfg.clustered_kdtree and qn is not None:
-            return _Subset(
-                NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters), idx, self.cfg.candidates
-            )
+            if self._frame_cells is None or len(self._frame_cells) != len(q):
+                self._frame_cells = cell_coordinates(qn, colors, self.cfg.clusters)
+            tree = NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters, cells=self._frame_cells[idx])
+            return _Subset(tree, idx, self.cfg.candidates)
         return _Subset(PlainKDTree(q[idx]), idx)
 
     def _global_errors(self, T: F64, q: F64, labels: I64) -> F64:
@@ -392,6 +394,7 @@ class Tracker:
             )  # fmt: skip
         q = cloud.points_world.astype(np.float64)
         qn = None if cloud.normals_world is None else cloud.normals_world.astype(np.float64)
+        self._frame_cells = None  # Q's clusters, binned once per frame on first use
         t1 = self._now()
         timings["prepare_ms"] = 1e3 * (t1 - t0)
         self._fit_links(T, list(range(L)), q, qn, cloud.colors, np.ones(len(q), bool), iterations, errors)

@@ -257,14 +257,31 @@ class PlainKDTree:
 class NCKDTree:
     """(n, c)-clustered k-d tree over target points (Lien & Bajcsy Sec. 3.3, Fig. 3)."""
 
-    def __init__(self, points: F64, normals: F64, colors: U8, cfg: ClusterConfig | None = None) -> None:
-        """points, normals: (N, 3) float64, same frame (metres / unit vectors); colors: (N, 3) uint8 RGB."""
+    def __init__(
+        self,
+        points: F64,
+        normals: F64,
+        colors: U8,
+        cfg: ClusterConfig | None = None,
+        cells: IntArray | None = None,
+    ) -> None:
+        """points, normals: (N, 3) float64, same frame (metres / unit vectors); colors: (N, 3) uint8 RGB.
+
+        `cells` may pass the points' (N, 4) cell coordinates when the caller already has them (a
+        tracker bins each frame once and builds many trees over subsets of it).
+        """
         self.cfg = cfg if cfg is not None else ClusterConfig()
         self.points = _as_points(points, "points")
         n = self.points.shape[0]
         if np.asarray(normals).shape != (n, 3):
             raise ValueError(f"normals must be ({n}, 3), got shape {np.asarray(normals).shape}")
-        self.cells: IntArray = cell_coordinates(normals, _as_colors(colors, n), self.cfg)
+        if cells is not None and np.asarray(cells).shape != (n, 4):
+            raise ValueError(f"cells must be ({n}, 4), got shape {np.asarray(cells).shape}")
+        self.cells: IntArray = (
+            cell_coordinates(normals, _as_colors(colors, n), self.cfg)
+            if cells is None
+            else np.asarray(cells, dtype=np.int64)
+        )
         flat = _flat_cell_id(self.cells, self.cfg)
         uniq, first, inv = np.unique(flat, return_index=True, return_inverse=True)
         # Original indices grouped by cell: a stable sort keeps each group in ascending index order.
@@ -315,8 +332,8 @@ class NCKDTree:
         (M,) float64 metres and index (M,) int64 into the original target points; inf / -1 where no
         allowed target point lies within max_dist_m (inclusive). One vectorized k-nearest query
         (k = `candidates`) answers almost every point; the rest go to `query_cells` when `exact`,
-        or count as unmatched otherwise (what a real-time tracker wants: a point whose 8 nearest
-        neighbours all face elsewhere or have another colour is an outlier anyway).
+        or count as unmatched otherwise (what a real-time tracker wants: a point whose nearest
+        candidates all face elsewhere or have another colour is an outlier anyway).
         """
         q = _as_points(points, "points")
         m = q.shape[0]

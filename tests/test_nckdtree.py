@@ -209,3 +209,24 @@ def test_estimate_normals_sphere_and_viewpoints() -> None:
     # Viewpoints inside the sphere flip every normal inwards.
     n_in = estimate_normals(pts, k=12, viewpoints=np.tile([1.0, 2.0, 3.0], (3000, 1)))
     np.testing.assert_allclose(n_in, -n, atol=1e-12)
+
+
+def test_fast_query_with_one_candidate_equals_exact_cell_search() -> None:
+    """With k = 1 almost every point needs the exact fallback; the answers must not change."""
+    rng = np.random.default_rng(11)
+    pts = rng.random((1500, 3))
+    nrm = rng.standard_normal((1500, 3))
+    col = rng.integers(0, 256, (1500, 3), dtype=np.uint8)
+    tree = NCKDTree(pts, nrm, col)
+    q = rng.random((400, 3))
+    qn = rng.standard_normal((400, 3))
+    qc = rng.integers(0, 256, (400, 3), dtype=np.uint8)
+    d_fast, i_fast = tree.query(q, qn, qc, 0.2, candidates=1)
+    d_ref, i_ref = tree.query_cells(q, qn, qc, 0.2)
+    np.testing.assert_array_equal(i_fast, i_ref)
+    np.testing.assert_allclose(d_fast, d_ref)
+    # Without the fallback, answers are a subset: found ones are right, the rest are misses.
+    d_inexact, i_inexact = tree.query(q, qn, qc, 0.2, candidates=1, exact=False)
+    found = i_inexact >= 0
+    np.testing.assert_array_equal(i_inexact[found], i_ref[found])
+    assert found.sum() < (i_ref >= 0).sum()
