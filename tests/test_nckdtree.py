@@ -226,7 +226,7 @@ def test_fast_query_with_one_candidate_equals_exact_cell_search() -> None:
     np.testing.assert_array_equal(i_fast, i_ref)
     np.testing.assert_allclose(d_fast, d_ref)
     # Without the fallback, answers are a subset: found ones are right, the rest are misses.
-    d_inexact, i_inexact = tree.query(q, qn, qc, 0.2, candidates=1, exact=False)
+    _, i_inexact = tree.query(q, qn, qc, 0.2, candidates=1, exact=False)
     found = i_inexact >= 0
     np.testing.assert_array_equal(i_inexact[found], i_ref[found])
     assert found.sum() < (i_ref >= 0).sum()
