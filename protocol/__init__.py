@@ -1,1 +1,103 @@
-"""skelcomp wire protocol: the one place that turns messages into bytes and back."""
+"""skelcomp wire protocol: the one place that turns messages into bytes and back.
+
+Version 1.  Public API::
+
+    encode(msg) -> bytes            decode(data) -> Message          peek_kind(data) -> MessageKind | int
+    ModelPacket / LinkSpec          FramePacket / ResidualMap        ControlMessage   StatsMessage
+    StreamWriter / StreamReader     (``.skc`` files, see protocol.stream)
+    ProtocolError > BadMagic, UnsupportedVersion, UnknownKind, Truncated, LimitExceeded, InvalidField
+
+See :mod:`protocol.codec` for the byte layout and :mod:`protocol.limits` for every limit.
+Only numpy and msgpack are imported here (no skelcomp_core, no transport).
+"""
+
+from __future__ import annotations
+
+from .codec import decode, encode, peek_kind
+from .errors import (
+    BadMagic,
+    InvalidField,
+    LimitExceeded,
+    ProtocolError,
+    Truncated,
+    UnknownKind,
+    UnsupportedVersion,
+)
+from .limits import (
+    ALLOWED_ARRAY_DTYPES,
+    CONTROL_COMMANDS,
+    HEADER_SIZE,
+    MAGIC,
+    MAX_CODEC_LEN,
+    MAX_LINK_NAME_LEN,
+    MAX_LINKS,
+    MAX_MAP_BYTES,
+    MAX_MAP_CELLS,
+    MAX_MAP_DIM,
+    MAX_MAPS,
+    MAX_PACKET_BYTES,
+    MAX_POINTS,
+    MAX_SITE_LEN,
+    MAX_STATS_KEY_LEN,
+    MAX_STATS_KEYS,
+    PROTOCOL_VERSION,
+    RESIDUAL_CHANNELS,
+    RESIDUAL_DTYPES,
+    STREAM_MAGIC,
+)
+from .messages import (
+    ControlMessage,
+    FrameFlags,
+    FramePacket,
+    LinkSpec,
+    Message,
+    MessageKind,
+    ModelPacket,
+    ResidualMap,
+    StatsMessage,
+)
+from .stream import StreamReader, StreamWriter
+
+__all__ = [
+    "ALLOWED_ARRAY_DTYPES",
+    "CONTROL_COMMANDS",
+    "HEADER_SIZE",
+    "MAGIC",
+    "MAX_CODEC_LEN",
+    "MAX_LINKS",
+    "MAX_LINK_NAME_LEN",
+    "MAX_MAPS",
+    "MAX_MAP_BYTES",
+    "MAX_MAP_CELLS",
+    "MAX_MAP_DIM",
+    "MAX_PACKET_BYTES",
+    "MAX_POINTS",
+    "MAX_SITE_LEN",
+    "MAX_STATS_KEYS",
+    "MAX_STATS_KEY_LEN",
+    "PROTOCOL_VERSION",
+    "RESIDUAL_CHANNELS",
+    "RESIDUAL_DTYPES",
+    "STREAM_MAGIC",
+    "BadMagic",
+    "ControlMessage",
+    "FrameFlags",
+    "FramePacket",
+    "InvalidField",
+    "LimitExceeded",
+    "LinkSpec",
+    "Message",
+    "MessageKind",
+    "ModelPacket",
+    "ProtocolError",
+    "ResidualMap",
+    "StatsMessage",
+    "StreamReader",
+    "StreamWriter",
+    "Truncated",
+    "UnknownKind",
+    "UnsupportedVersion",
+    "decode",
+    "encode",
+    "peek_kind",
+]

@@ -1,0 +1,402 @@
+"""Packet encoding and decoding.
+
+Packet layout (protocol version 1)::
+
+    offset  size  field
+    0       4     magic     b"SKC\\0"
+    4       2     version   u16 little-endian, PROTOCOL_VERSION
+    6       1     kind      u8, MessageKind
+    7       1     reserved  u8, must be 0
+    8       ...   body      one msgpack map (string keys = dataclass field names), nothing after it
+
+Arrays travel as ``{"dtype": "<f4", "shape": [M, 3], "data": <bin, C order, little-endian>}``; the
+dtype must be in :data:`ALLOWED_ARRAY_DTYPES` *and* equal the field's canonical dtype.  No pickle, no
+msgpack ext types.  Decoding is defensive: sizes are checked against the limits before allocating,
+msgpack runs with explicit ``max_*_len`` limits, and every failure is a :class:`ProtocolError`:
+
+* short header / incomplete msgpack body -> :class:`Truncated`
+* bytes after the msgpack body           -> :class:`InvalidField` ("trailing bytes")
+* declared lengths over the limits       -> :class:`LimitExceeded`
+* anything else malformed                -> :class:`InvalidField`
+
+Decoded arrays are read-only zero-copy views into the body bytes (see :mod:`protocol.messages`).
+The body map must have exactly the expected keys: unknown keys are rejected, since adding a field
+requires a version bump.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from typing import Any
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import (
+    BadMagic,
+    InvalidField,
+    LimitExceeded,
+    ProtocolError,
+    Truncated,
+    UnknownKind,
+    UnsupportedVersion,
+)
+from .limits import (
+    ALLOWED_ARRAY_DTYPES,
+    HEADER_SIZE,
+    MAGIC,
+    MAX_MAP_BYTES,
+    MAX_PACKET_BYTES,
+    MAX_POINTS,
+    PROTOCOL_VERSION,
+)
+from .messages import (
+    F32,
+    F64,
+    U8,
+    ControlMessage,
+    FramePacket,
+    LinkSpec,
+    Message,
+    MessageKind,
+    ModelPacket,
+    ResidualMap,
+    StatsMessage,
+)
+
+__all__ = ["decode", "encode", "peek_kind"]
+
+_HEADER = struct.Struct("<4sHBB")
+assert _HEADER.size == HEADER_SIZE
+
+# msgpack-level limits: generous relative to the message limits so that most violations reach the
+# field validators (clearer messages), yet small enough that no declared length can blow up memory.
+_MP_MAX_STR = 256  # bytes; 64 chars of 4-byte UTF-8
+_MP_MAX_BIN = MAX_MAP_BYTES  # largest single blob (the biggest point array, 500k x 3 x f4, is 6 MB)
+_MP_MAX_ARRAY = 1024
+_MP_MAX_MAP = 256
+_MAX_NDIM = 3
+_MAX_DIM = max(MAX_POINTS, MAX_MAP_BYTES)
+
+
+# --------------------------------------------------------------------------------------------------
+# Header
+# --------------------------------------------------------------------------------------------------
+
+
+def _header_kind(data: object) -> int:
+    """Validate the 8-byte header of ``data`` and return the raw kind byte."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise InvalidField(f"packet: expected bytes, got {type(data).__name__}")
+    if len(data) < HEADER_SIZE:
+        raise Truncated(f"packet: {len(data)} bytes is shorter than the {HEADER_SIZE}-byte header")
+    magic, version, kind, reserved = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise BadMagic(f"packet: bad magic {bytes(magic)!r}, expected {MAGIC!r}")
+    if version != PROTOCOL_VERSION:
+        raise UnsupportedVersion(
+            f"packet: protocol version {version} is not supported (this reader speaks {PROTOCOL_VERSION})",
+            version=version,
+        )
+    if reserved != 0:
+        raise InvalidField(f"packet: reserved header byte is {reserved}, expected 0")
+    return int(kind)
+
+
+def peek_kind(data: bytes | bytearray | memoryview) -> MessageKind | int:
+    """Return the message kind from the header only (no body parsing).
+
+    Returns a :class:`MessageKind` for known kinds and the raw ``int`` for kinds this version does not
+    know.  Raises :class:`Truncated`, :class:`BadMagic`, :class:`UnsupportedVersion` or
+    :class:`InvalidField` for a bad header.
+    """
+    kind = _header_kind(data)
+    try:
+        return MessageKind(kind)
+    except ValueError:
+        return kind
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoding
+# --------------------------------------------------------------------------------------------------
+
+
+def _enc_array(arr: NDArray[Any]) -> dict[str, Any]:
+    # Messages only hold canonical little-endian C-contiguous arrays, so tobytes() is the wire format.
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes(order="C")}
+
+
+def _enc_link(link: LinkSpec) -> dict[str, Any]:
+    return {
+        "name": link.name,
+        "parent": link.parent,
+        "joint_m": _enc_array(link.joint_m),
+        "axis": _enc_array(link.axis),
+        "length_m": link.length_m,
+        "radius_m": link.radius_m,
+    }
+
+
+def _enc_model(msg: ModelPacket) -> dict[str, Any]:
+    return {
+        "epoch": msg.epoch,
+        "site": msg.site,
+        "fps": msg.fps,
+        "raw_bytes_per_frame": msg.raw_bytes_per_frame,
+        "links": [_enc_link(link) for link in msg.links],
+        "point_link": _enc_array(msg.point_link),
+        "points_link": _enc_array(msg.points_link),
+        "colors": _enc_array(msg.colors),
+        "normals_link": _enc_array(msg.normals_link),
+    }
+
+
+def _enc_residual(rmap: ResidualMap) -> dict[str, Any]:
+    return {
+        "link": rmap.link,
+        "channel": rmap.channel,
+        "codec": rmap.codec,
+        "height": rmap.height,
+        "width": rmap.width,
+        "dtype": rmap.dtype,
+        "channels": rmap.channels,
+        "scale": rmap.scale,
+        "data": rmap.data,
+    }
+
+
+def _enc_frame(msg: FramePacket) -> dict[str, Any]:
+    return {
+        "epoch": msg.epoch,
+        "seq": msg.seq,
+        "capture_time_s": msg.capture_time_s,
+        "poses": _enc_array(msg.poses),
+        "residual_level": msg.residual_level,
+        "flags": msg.flags,
+        "residuals": [_enc_residual(r) for r in msg.residuals],
+    }
+
+
+def _enc_control(msg: ControlMessage) -> dict[str, Any]:
+    return {"command": msg.command, "value": msg.value, "site": msg.site}
+
+
+def _enc_stats(msg: StatsMessage) -> dict[str, Any]:
+    # Sorted keys make the bytes independent of dict insertion order (deterministic golden files).
+    return {"site": msg.site, "seq": msg.seq, "values": {k: msg.values[k] for k in sorted(msg.values)}}
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise ``msg`` to one packet (header + msgpack body).
+
+    Re-validates the message first.  Raises :class:`InvalidField` for a non-message or invalid field and
+    :class:`LimitExceeded` if the packet would exceed :data:`MAX_PACKET_BYTES`.
+    """
+    body: dict[str, Any]
+    if isinstance(msg, ModelPacket):
+        msg.validate()
+        body = _enc_model(msg)
+    elif isinstance(msg, FramePacket):
+        msg.validate()
+        body = _enc_frame(msg)
+    elif isinstance(msg, ControlMessage):
+        msg.validate()
+        body = _enc_control(msg)
+    elif isinstance(msg, StatsMessage):
+        msg.validate()
+        body = _enc_stats(msg)
+    else:
+        raise InvalidField(f"encode: expected a protocol message, got {type(msg).__name__}")
+    payload: bytes = msgpack.packb(body, use_bin_type=True)
+    size = HEADER_SIZE + len(payload)
+    if size > MAX_PACKET_BYTES:
+        raise LimitExceeded(f"{type(msg).__name__}: packet of {size} bytes exceeds {MAX_PACKET_BYTES}")
+    return _HEADER.pack(MAGIC, PROTOCOL_VERSION, int(msg.kind), 0) + payload
+
+
+# --------------------------------------------------------------------------------------------------
+# Decoding
+# --------------------------------------------------------------------------------------------------
+
+
+def _unpack_body(body: bytes | bytearray | memoryview) -> Any:
+    try:
+        return msgpack.unpackb(
+            body,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_str_len=_MP_MAX_STR,
+            max_bin_len=_MP_MAX_BIN,
+            max_array_len=_MP_MAX_ARRAY,
+            max_map_len=_MP_MAX_MAP,
+            max_ext_len=0,
+        )
+    except msgpack.ExtraData:
+        raise InvalidField("packet: trailing bytes after the msgpack body") from None
+    except msgpack.OutOfData:
+        raise Truncated("packet: msgpack body is incomplete") from None
+    except UnicodeDecodeError:
+        raise InvalidField("packet: msgpack string is not valid UTF-8") from None
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        text = str(exc)
+        if "incomplete" in text:
+            raise Truncated("packet: msgpack body is incomplete") from None
+        if "exceeds max_" in text:
+            raise LimitExceeded(f"packet: msgpack {text}") from None
+        raise InvalidField(
+            f"packet: malformed msgpack body ({type(exc).__name__}: {text or 'no detail'})"
+        ) from None
+
+
+def _fields(obj: Any, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """Return ``obj`` as a dict after checking it is a map with exactly ``keys``."""
+    if not isinstance(obj, dict):
+        raise InvalidField(f"{where}: expected a map, got {type(obj).__name__}")
+    if obj.keys() != set(keys):
+        missing = sorted(set(keys) - obj.keys())
+        extra = sorted(str(k) for k in obj.keys() - set(keys))
+        raise InvalidField(f"{where}: missing keys {missing}, unexpected keys {extra}")
+    return obj
+
+
+def _dec_array(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
+    """Decode an array map into a read-only view, checking dtype allow-list and byte length."""
+    d = _fields(obj, where, ("dtype", "shape", "data"))
+    dt, shape, data = d["dtype"], d["shape"], d["data"]
+    if not isinstance(dt, str) or dt not in ALLOWED_ARRAY_DTYPES:
+        raise InvalidField(f"{where}.dtype: {dt!r} is not an allowed array dtype")
+    if dt != dtype.str:
+        raise InvalidField(f"{where}.dtype: {dt!r}, expected {dtype.str!r}")
+    if not isinstance(shape, list) or len(shape) > _MAX_NDIM:
+        raise InvalidField(f"{where}.shape: expected a list of at most {_MAX_NDIM} ints")
+    count = 1
+    for dim in shape:
+        if not isinstance(dim, int) or isinstance(dim, bool) or dim < 0:
+            raise InvalidField(f"{where}.shape: {shape!r} must contain non-negative ints")
+        if dim > _MAX_DIM:
+            raise LimitExceeded(f"{where}.shape: dimension {dim} exceeds {_MAX_DIM}")
+        count *= dim
+    if not isinstance(data, bytes):
+        raise InvalidField(f"{where}.data: expected bin, got {type(data).__name__}")
+    # Python ints: no overflow, and the check happens before numpy touches the buffer.
+    if len(data) != count * dtype.itemsize:
+        raise InvalidField(
+            f"{where}.data: {len(data)} bytes, expected {count} x {dtype.itemsize} for shape {shape}"
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def _list(obj: Any, where: str) -> list[Any]:
+    if not isinstance(obj, list):
+        raise InvalidField(f"{where}: expected a list, got {type(obj).__name__}")
+    return obj
+
+
+def _dec_model(body: Any) -> ModelPacket:
+    w = "ModelPacket"
+    d = _fields(
+        body,
+        w,
+        (
+            "epoch",
+            "site",
+            "fps",
+            "raw_bytes_per_frame",
+            "links",
+            "point_link",
+            "points_link",
+            "colors",
+            "normals_link",
+        ),
+    )
+    links = []
+    for i, item in enumerate(_list(d["links"], f"{w}.links")):
+        lw = f"{w}.links[{i}]"
+        ld = _fields(item, lw, ("name", "parent", "joint_m", "axis", "length_m", "radius_m"))
+        links.append(
+            LinkSpec(
+                name=ld["name"],
+                parent=ld["parent"],
+                joint_m=_dec_array(ld["joint_m"], f"{lw}.joint_m", F64),
+                axis=_dec_array(ld["axis"], f"{lw}.axis", F64),
+                length_m=ld["length_m"],
+                radius_m=ld["radius_m"],
+            )
+        )
+    return ModelPacket(
+        epoch=d["epoch"],
+        site=d["site"],
+        fps=d["fps"],
+        raw_bytes_per_frame=d["raw_bytes_per_frame"],
+        links=tuple(links),
+        point_link=_dec_array(d["point_link"], f"{w}.point_link", U8),
+        points_link=_dec_array(d["points_link"], f"{w}.points_link", F32),
+        colors=_dec_array(d["colors"], f"{w}.colors", U8),
+        normals_link=_dec_array(d["normals_link"], f"{w}.normals_link", F32),
+    )
+
+
+def _dec_frame(body: Any) -> FramePacket:
+    w = "FramePacket"
+    d = _fields(body, w, ("epoch", "seq", "capture_time_s", "poses", "residual_level", "flags", "residuals"))
+    residuals = []
+    for i, item in enumerate(_list(d["residuals"], f"{w}.residuals")):
+        rd = _fields(
+            item,
+            f"{w}.residuals[{i}]",
+            ("link", "channel", "codec", "height", "width", "dtype", "channels", "scale", "data"),
+        )
+        residuals.append(ResidualMap(**rd))
+    return FramePacket(
+        epoch=d["epoch"],
+        seq=d["seq"],
+        capture_time_s=d["capture_time_s"],
+        poses=_dec_array(d["poses"], f"{w}.poses", F32),
+        residual_level=d["residual_level"],
+        flags=d["flags"],
+        residuals=tuple(residuals),
+    )
+
+
+def _dec_control(body: Any) -> ControlMessage:
+    d = _fields(body, "ControlMessage", ("command", "value", "site"))
+    return ControlMessage(**d)
+
+
+def _dec_stats(body: Any) -> StatsMessage:
+    d = _fields(body, "StatsMessage", ("site", "seq", "values"))
+    return StatsMessage(**d)
+
+
+_DECODERS: dict[MessageKind, Callable[[Any], Message]] = {
+    MessageKind.MODEL: _dec_model,
+    MessageKind.FRAME: _dec_frame,
+    MessageKind.CONTROL: _dec_control,
+    MessageKind.STATS: _dec_stats,
+}
+
+
+def decode(data: bytes | bytearray | memoryview) -> Message:
+    """Parse one packet into its message.
+
+    Raises a :class:`ProtocolError` subclass (and nothing else) for any invalid input; a valid header
+    with a kind unknown to this version raises :class:`UnknownKind` (catch it to skip the packet).
+    """
+    kind = _header_kind(data)
+    if len(data) > MAX_PACKET_BYTES:
+        raise LimitExceeded(f"packet: {len(data)} bytes exceed the maximum {MAX_PACKET_BYTES}")
+    try:
+        mkind = MessageKind(kind)
+    except ValueError:
+        raise UnknownKind(f"packet: unknown message kind {kind}", kind=kind) from None
+    body = _unpack_body(memoryview(data)[HEADER_SIZE:])
+    try:
+        return _DECODERS[mkind](body)
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:  # defence in depth: never leak a raw error
+        raise InvalidField(f"{mkind.name.title()}: invalid body ({type(exc).__name__}: {exc})") from None

@@ -1,0 +1,77 @@
+"""Explicit limits and constants of protocol version 1.
+
+Limits exist so that a hostile or corrupted packet can never make a reader allocate unbounded memory:
+every count and size declared on the wire is checked against these *before* anything is allocated.
+Exceeding one raises :class:`protocol.errors.LimitExceeded`.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+__all__ = [
+    "ALLOWED_ARRAY_DTYPES",
+    "AXIS_UNIT_TOL",
+    "CONTROL_COMMANDS",
+    "HEADER_SIZE",
+    "MAGIC",
+    "MAX_CODEC_LEN",
+    "MAX_LINKS",
+    "MAX_LINK_NAME_LEN",
+    "MAX_MAPS",
+    "MAX_MAP_BYTES",
+    "MAX_MAP_CELLS",
+    "MAX_MAP_DIM",
+    "MAX_PACKET_BYTES",
+    "MAX_POINTS",
+    "MAX_SITE_LEN",
+    "MAX_STATS_KEYS",
+    "MAX_STATS_KEY_LEN",
+    "NORMAL_UNIT_TOL",
+    "PROTOCOL_VERSION",
+    "RESIDUAL_CHANNELS",
+    "RESIDUAL_DTYPES",
+    "STREAM_MAGIC",
+    "U32_MAX",
+    "U64_MAX",
+]
+
+#: Packet magic: the first 4 bytes of every packet.
+MAGIC: Final = b"SKC\0"
+#: Wire protocol version written in every header (u16 little-endian).
+PROTOCOL_VERSION: Final = 1
+#: magic (4) + version u16 (2) + kind u8 (1) + reserved u8 (1).
+HEADER_SIZE: Final = 8
+#: File magic of a ``.skc`` stream file.
+STREAM_MAGIC: Final = b"SKCSTRM1"
+
+U32_MAX: Final = 2**32 - 1
+U64_MAX: Final = 2**64 - 1
+
+MAX_PACKET_BYTES: Final = 64 * 1024 * 1024
+MAX_LINKS: Final = 64
+MAX_POINTS: Final = 500_000
+MAX_MAPS: Final = 256
+MAX_MAP_BYTES: Final = 16 * 1024 * 1024
+#: Each residual grid dimension is in 1..MAX_MAP_DIM.
+MAX_MAP_DIM: Final = 4096
+#: height * width of a residual grid.
+MAX_MAP_CELLS: Final = 4 * 1024 * 1024
+MAX_SITE_LEN: Final = 64
+MAX_LINK_NAME_LEN: Final = 64
+MAX_CODEC_LEN: Final = 16
+MAX_STATS_KEYS: Final = 64
+MAX_STATS_KEY_LEN: Final = 64
+
+#: | |v| - 1 | tolerance for float64 joint axes.
+AXIS_UNIT_TOL: Final = 1e-6
+#: | |n| - 1 | tolerance for float32 point normals (float32 rounding plus upstream renormalisation).
+NORMAL_UNIT_TOL: Final = 1e-3
+
+#: dtypes an array may declare on the wire.  Anything else (notably ``|O`` object arrays) is rejected
+#: before numpy sees the bytes; only little-endian or byte-order-free types so the wire is canonical.
+ALLOWED_ARRAY_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f4", "<f8"})
+#: dtypes a residual map may declare for its (decoded) grid.
+RESIDUAL_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f2", "<f4"})
+RESIDUAL_CHANNELS: Final = frozenset({"depth", "color"})
+CONTROL_COMMANDS: Final = frozenset({"set_residual_level", "set_live", "request_model"})
