@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from skelcomp_core.articp import Tracker, TrackerConfig, TrackResult
+from skelcomp_core.articp import Tracker, TrackerConfig
 from skelcomp_core.capture import Capture, GroundTruth, load_ground_truth, load_initial_skeleton
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
 
@@ -31,24 +31,21 @@ def track_capture(
     """Track a capture from its initial skeleton; returns the summary `skelcomp track --json` prints."""
     skel = load_initial_skeleton(capture.path)
     n = capture.frame_count if run.frames is None else min(run.frames, capture.frame_count)
-    t = time.perf_counter()
     dense = capture.fuse(0, stride=run.model_stride, normals=True)
     tracker = Tracker(skel, dense, run.tracker, clock=time.perf_counter)
-    first = capture.fuse(0, stride=run.input_stride, normals=True)
+    # The joints both skeletons have (all of them for a synthesized capture), matched by name.
+    names = () if truth is None else truth.joint_names
+    pairs = [(k, names.index(nm)) for k, nm in enumerate(tracker.point_names) if nm in names]
+    est_idx = [k for k, _ in pairs]
+    gt_idx = [g for _, g in pairs]
     e_t: list[float] = []
     ms: list[float] = []
     fuse_ms: list[float] = []
     inputs: list[int] = []
-    degraded = 0
-    results: list[TrackResult] = []
-    gt_idx = None
-    if truth is not None:
-        gt_idx = [truth.joint_names.index(nm) for nm in tracker.point_names if nm in truth.joint_names]
-        est_idx = [k for k, nm in enumerate(tracker.point_names) if nm in truth.joint_names]
-    del t
+    degraded = refits = 0
     for i in tqdm(range(n), desc="tracking", unit="frame", disable=not progress, leave=False):
         t0 = time.perf_counter()
-        cloud = first if i == 0 else capture.fuse(i, stride=run.input_stride, normals=True)
+        cloud = capture.fuse(i, stride=run.input_stride, normals=True)
         t1 = time.perf_counter()
         res = tracker.track(cloud)
         t2 = time.perf_counter()
@@ -56,8 +53,8 @@ def track_capture(
         ms.append(1e3 * (t2 - t1))
         inputs.append(res.input_points)
         degraded += int(res.degraded)
-        results.append(res)
-        if truth is not None and gt_idx is not None and len(cloud):
+        refits += int(bool(res.refitted))
+        if truth is not None and pairs and len(cloud):
             _, radius = bounding_ball(cloud.points_world)
             e_t.append(normalized_joint_error(res.points_m[est_idx], truth.joints_m[i, gt_idx], radius))
     med = float(np.median(ms))
@@ -70,7 +67,7 @@ def track_capture(
         "fps_median": 1e3 / med if med > 0 else float("inf"),
         "fuse_ms_median": float(np.median(fuse_ms)),
         "degraded_frames": degraded,
-        "refits": sum(1 for r in results if r.refitted),
+        "refits": refits,
         "settings": {
             "downsample": run.tracker.model_fraction,
             "global_fitting": run.tracker.global_fitting,
