@@ -1,0 +1,189 @@
+"""Prediction residuals on per-link cylindrical grids (Lien & Bajcsy, Sec. 4).
+
+Each link l carries a 2-D grid wrapped around its cylinder: rows run along the link axis (over the
+axial extent of the link's model points), columns around it (2 pi R_l). Points in link coordinates
+project to a cell by (axial position, azimuth); a map stores per cell the mean radial distance and
+the mean colour. The projection is invariant to the link's rigid motion, so the model's maps are
+computed once; every frame only the current points Q_l are re-sampled.
+
+Grid size follows the paper: with S = sqrt(|P_l| / (pi R_l L_l)) the grid is (L_l S) x (2 pi R_l S),
+about 2 |P_l| cells; a level of x% scales the cell count by x / 100.
+
+Residuals are the current map minus the model's map. Cells the model never saw use the cylinder
+itself (radius R_l, mid-grey) as the reference, so a residual there is absolute and the decoder adds
+new points: surface seen now that the first frame missed. Cells with no current points carry
+`NO_DATA`, and the decoder leaves the model there as rigid motion predicts it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+I16 = npt.NDArray[np.int16]
+U8 = npt.NDArray[np.uint8]
+
+NO_DATA = np.int16(-32768)  # depth-residual code of a cell without current points
+
+
+@dataclass(frozen=True)
+class LinkGrid:
+    """The cylindrical grid of one link: `height` rows over [z_min, z_max], `width` columns."""
+
+    height: int
+    width: int
+    z_min_m: float
+    z_max_m: float
+    radius_m: float
+
+    @property
+    def cells(self) -> int:
+        return self.height * self.width
+
+    def centres_link(self, radial: F64) -> F64:
+        """(H*W, 3) link-frame points at every cell centre with the given (H*W,) radial distances."""
+        rows, cols = np.divmod(np.arange(self.cells), self.width)
+        theta = (cols + 0.5) / self.width * 2 * np.pi - np.pi
+        z = self.z_min_m + (rows + 0.5) / self.height * (self.z_max_m - self.z_min_m)
+        return np.stack([radial * np.cos(theta), radial * np.sin(theta), z], axis=1)
+
+
+def make_grid(
+    n_points: int, radius_m: float, z_min_m: float, z_max_m: float, level: float
+) -> LinkGrid | None:
+    """The paper's grid for a link with `n_points` model points at residual level `level` (0-100 %).
+
+    Returns None at level 0 or for a link without points.
+    """
+    if not 0.0 <= level <= 100.0:
+        raise ValueError(f"residual level must be within [0, 100], got {level}")
+    length = max(z_max_m - z_min_m, 1e-3)
+    if level == 0.0 or n_points == 0:
+        return None
+    s = np.sqrt(n_points / (np.pi * radius_m * length)) * np.sqrt(level / 100.0)
+    return LinkGrid(
+        height=max(1, round(length * s)),
+        width=max(1, round(2 * np.pi * radius_m * s)),
+        z_min_m=z_min_m,
+        z_max_m=z_max_m,
+        radius_m=radius_m,
+    )
+
+
+def cell_of(points_link: F64, grid: LinkGrid, margin_m: float = 0.02) -> I64:
+    """(N,) flat cell index of link-frame points; -1 for points beyond the axial extent + margin."""
+    theta = np.arctan2(points_link[:, 1], points_link[:, 0])
+    col = np.floor((theta + np.pi) / (2 * np.pi) * grid.width).astype(np.int64) % grid.width
+    z = points_link[:, 2]
+    u = (z - grid.z_min_m) / max(grid.z_max_m - grid.z_min_m, 1e-9)
+    row = np.clip(np.floor(u * grid.height).astype(np.int64), 0, grid.height - 1)
+    out = row * grid.width + col
+    outside = (z < grid.z_min_m - margin_m) | (z > grid.z_max_m + margin_m)
+    out[outside] = -1
+    return out
+
+
+def sample_maps(points_link: F64, colors: U8, grid: LinkGrid) -> tuple[F64, F64, I64]:
+    """Per-cell mean radial distance (H*W,), mean colour (H*W, 3) and point count (H*W,)."""
+    cell = cell_of(points_link, grid)
+    ok = cell >= 0
+    c = cell[ok]
+    count = np.bincount(c, minlength=grid.cells)
+    r = np.hypot(points_link[ok, 0], points_link[ok, 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        radial = np.bincount(c, weights=r, minlength=grid.cells) / count
+        col = np.stack(
+            [
+                np.bincount(c, weights=colors[ok, k].astype(np.float64), minlength=grid.cells) / count
+                for k in range(3)
+            ],
+            axis=1,
+        )
+    radial[count == 0] = np.nan
+    col[count == 0] = np.nan
+    return radial, col, count.astype(np.int64)
+
+
+@dataclass(frozen=True)
+class ReferenceMaps:
+    """What residuals are measured against: the model's maps, or the bare cylinder where empty."""
+
+    radial_m: F64  # (H*W,)
+    color: F64  # (H*W, 3)
+    model_has: npt.NDArray[np.bool_]  # (H*W,) the model has points in the cell
+
+
+def reference_maps(model_points_link: F64, model_colors: U8, grid: LinkGrid) -> ReferenceMaps:
+    radial, col, count = sample_maps(model_points_link, model_colors, grid)
+    has = count > 0
+    radial = np.where(has, radial, grid.radius_m)
+    # Mid-grey where the model saw nothing: any absolute colour is then a residual within +-128.
+    col = np.where(has[:, None], col, 128.0)
+    return ReferenceMaps(radial, col, has)
+
+
+@dataclass(frozen=True)
+class Residual:
+    """One link's quantized residual maps, ready for an image codec."""
+
+    depth: I16  # (H, W) radial residual in units of `depth_step_m`; NO_DATA where nothing was seen
+    color: U8  # (H, W, 3) colour residual + 128, clipped to [-128, 127]
+    depth_step_m: float
+
+
+def compute_residual(
+    ref: ReferenceMaps, points_link: F64, colors: U8, grid: LinkGrid, depth_step_m: float = 0.001
+) -> Residual:
+    """Residual of the current frame's link points (already in the link frame) against `ref`."""
+    radial, col, count = sample_maps(points_link, colors, grid)
+    seen = count > 0
+    d = np.full(grid.cells, NO_DATA, np.int16)
+    q = np.rint((radial[seen] - ref.radial_m[seen]) / depth_step_m)
+    d[seen] = np.clip(q, -32767, 32767).astype(np.int16)
+    c = np.full((grid.cells, 3), 128, np.uint8)
+    c[seen] = np.clip(np.rint(col[seen] - ref.color[seen]) + 128, 0, 255).astype(np.uint8)
+    return Residual(d.reshape(grid.height, grid.width), c.reshape(grid.height, grid.width, 3), depth_step_m)
+
+
+def apply_residual(
+    model_points_link: F64,
+    model_colors: U8,
+    model_cells: I64,
+    ref: ReferenceMaps,
+    grid: LinkGrid,
+    res: Residual,
+) -> tuple[F64, U8]:
+    """Reconstruct one link: model points moved radially by their cell's residual, recoloured, plus
+    new points at the centres of cells the model never saw but the frame did. Link frame.
+
+    model_cells: (M,) precomputed `cell_of(model_points_link, grid)`.
+    Returns (K, 3) link-frame points and (K, 3) uint8 colours.
+    """
+    d = res.depth.reshape(-1)
+    dc = res.color.reshape(-1, 3).astype(np.float64) - 128.0
+    seen = d != NO_DATA
+    pts = model_points_link.copy()
+    col = model_colors.astype(np.float64)
+    inside = model_cells >= 0
+    mc = model_cells[inside]
+    upd = seen[mc]
+    rows = np.flatnonzero(inside)[upd]
+    cells = mc[upd]
+    # Move each model point by its cell's change of mean radius: the cell's surface moves as a whole.
+    r_old = np.hypot(pts[rows, 0], pts[rows, 1])
+    r_new = np.maximum(r_old + d[cells] * res.depth_step_m, 0.0)
+    k = np.divide(r_new, r_old, out=np.ones_like(r_old), where=r_old > 1e-9)
+    pts[rows, :2] *= k[:, None]
+    col[rows] += dc[cells]
+    new = np.flatnonzero(seen & ~ref.model_has)
+    if new.size:
+        radial = ref.radial_m + d.astype(np.float64) * res.depth_step_m
+        pts = np.concatenate([pts, grid.centres_link(radial)[new]])
+        col = np.concatenate([col, ref.color[new] + dc[new]])
+    out_col: U8 = np.clip(np.rint(col), 0, 255).astype(np.uint8)
+    return pts, out_col
