@@ -26,6 +26,7 @@ longitude bins if that matters.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -63,6 +64,19 @@ class ClusterConfig:
     @property
     def n_cells(self) -> int:
         return self.normal_lat_bins * self.normal_lon_bins * self.hue_bins * self.sat_bins
+
+
+@functools.cache
+def compatibility_table(cfg: ClusterConfig) -> npt.NDArray[np.bool_]:
+    """(C, C) bool over flat cell ids: may a point of cell a match a point of cell b. Built once per
+    configuration, it turns the per-candidate neighbour test into one fancy index."""
+    lat, lon, hue, sat = np.unravel_index(
+        np.arange(cfg.n_cells), (cfg.normal_lat_bins, cfg.normal_lon_bins, cfg.hue_bins, cfg.sat_bins)
+    )
+    coords = np.stack([lat, lon, hue, sat], axis=1).astype(np.int64)
+    table: npt.NDArray[np.bool_] = neighbour_mask(coords, coords, cfg)
+    table.setflags(write=False)
+    return table
 
 
 def _as_points(points: npt.ArrayLike, name: str) -> F64:
@@ -283,6 +297,7 @@ class NCKDTree:
             else np.asarray(cells, dtype=np.int64)
         )
         flat = _flat_cell_id(self.cells, self.cfg)
+        self._flat: IntArray = flat
         uniq, first, inv = np.unique(flat, return_index=True, return_inverse=True)
         # Original indices grouped by cell: a stable sort keeps each group in ascending index order.
         order = np.argsort(inv, kind="stable")
@@ -352,7 +367,8 @@ class NCKDTree:
         d = np.asarray(d, dtype=np.float64).reshape(m, k)
         j = np.asarray(j, dtype=np.int64).reshape(m, k)
         valid = j < n
-        ok = valid & compatible(qcells[:, None, :], self.cells[np.where(valid, j, 0)], self.cfg)
+        table = compatibility_table(self.cfg)
+        ok = valid & table[_flat_cell_id(qcells, self.cfg)[:, None], self._flat[np.where(valid, j, 0)]]
         first = np.argmax(ok, axis=1)
         has = ok[np.arange(m), first]
         rows = np.flatnonzero(has)
