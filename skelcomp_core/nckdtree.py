@@ -220,6 +220,17 @@ def compatible(q: IntArray, c: IntArray, cfg: ClusterConfig) -> npt.NDArray[np.b
     return out
 
 
+def _query_prelude(points: F64, normals: F64, max_dist_m: float) -> tuple[F64, int, float, F64, IntArray]:
+    """Checked query points, their count, scipy's distance bound and an all-miss result to fill."""
+    q = _as_points(points, "points")
+    m = q.shape[0]
+    ub = _upper_bound(max_dist_m)
+    if np.asarray(normals).shape != (m, 3):
+        raise ValueError(f"normals must be ({m}, 3), got shape {np.asarray(normals).shape}")
+    dist, idx = _empty_result(m)
+    return q, m, ub, dist, idx
+
+
 def _empty_result(m: int) -> tuple[F64, IntArray]:
     return np.full(m, np.inf), np.full(m, -1, dtype=np.int64)
 
@@ -350,12 +361,7 @@ class NCKDTree:
         or count as unmatched otherwise (what a real-time tracker wants: a point whose nearest
         candidates all face elsewhere or have another colour is an outlier anyway).
         """
-        q = _as_points(points, "points")
-        m = q.shape[0]
-        ub = _upper_bound(max_dist_m)
-        if np.asarray(normals).shape != (m, 3):
-            raise ValueError(f"normals must be ({m}, 3), got shape {np.asarray(normals).shape}")
-        dist, idx = _empty_result(m)
+        q, m, ub, dist, idx = _query_prelude(points, normals, max_dist_m)
         if m == 0 or self._all is None:
             return dist, idx
         n = len(self.points)
@@ -396,12 +402,7 @@ class NCKDTree:
         (M,) float64 metres and index (M,) int64 into the original target points; inf / -1 where no
         allowed target point lies within max_dist_m (inclusive).
         """
-        q = _as_points(points, "points")
-        m = q.shape[0]
-        ub = _upper_bound(max_dist_m)
-        if np.asarray(normals).shape != (m, 3):
-            raise ValueError(f"normals must be ({m}, 3), got shape {np.asarray(normals).shape}")
-        dist, idx = _empty_result(m)
+        q, m, ub, dist, idx = _query_prelude(points, normals, max_dist_m)
         if m == 0 or not self._trees:
             return dist, idx
         qcells = cell_coordinates(normals, _as_colors(colors, m), self.cfg)
