@@ -54,7 +54,7 @@ class TrackerConfig:
     global_fitting: bool = True  # ablation: False skips Sec. 3.4
     global_threshold: float = 0.35  # relative second-moment error above which a link is in S-
     global_rounds: int = 2
-    min_cover: float = 0.3  # a link explaining fewer of Q's points than this share of its model fails
+    min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
     segment_max_dist_m: float = 0.12
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
     claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
@@ -69,6 +69,12 @@ class TrackerConfig:
             raise ValueError(f"model_fraction must be in (0, 1], got {self.model_fraction}")
         if self.global_threshold <= 0 or self.global_rounds < 0:
             raise ValueError("global_threshold must be > 0 and global_rounds >= 0")
+        if self.prediction not in ("hold", "centroid", "velocity"):
+            raise ValueError(f"prediction must be hold, centroid or velocity, got {self.prediction!r}")
+        if not 1 <= self.min_link_points <= self.max_link_points:
+            raise ValueError("need 1 <= min_link_points <= max_link_points")
+        if self.candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {self.candidates}")
 
 
 @dataclass(frozen=True)

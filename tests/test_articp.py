@@ -132,3 +132,12 @@ def test_bounding_ball_and_e_t() -> None:
     est = truth + np.array([0.03, 0.0, 0.04])  # every joint 5 cm off
     assert normalized_joint_error(est, truth, 1.0) == pytest.approx(0.05)
     assert normalized_joint_error(truth, truth, 1.0) == 0.0
+
+
+def test_config_rejects_nonsense() -> None:
+    with pytest.raises(ValueError, match="prediction"):
+        TrackerConfig(prediction="psychic")
+    with pytest.raises(ValueError, match="model_fraction"):
+        TrackerConfig(model_fraction=0.0)
+    with pytest.raises(ValueError, match="candidates"):
+        TrackerConfig(candidates=0)
