@@ -1,0 +1,121 @@
+"""Image codecs for residual maps, behind one interface (paper Sec. 5.2: PNG for depth, JPEG for colour).
+
+A codec turns a (H, W) or (H, W, 3) integer grid into bytes and back. Depth residuals are int16
+(shifted to uint16 for PNG, which is lossless); colour residuals are uint8 (JPEG, lossy, with a
+quality). New codecs register in `CODECS` under a short name; the name travels in
+`ResidualMap.codec`, so a decoder knows how to read each map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from .errors import InvalidField
+
+Grid = npt.NDArray[np.integer]
+
+
+class MapCodec(Protocol):
+    @property
+    def name(self) -> str: ...
+
+    def encode(self, grid: Grid) -> bytes: ...
+
+    def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid: ...
+
+
+def _check_shape(out: npt.NDArray[np.generic], shape: tuple[int, ...], name: str) -> None:
+    if out.shape != shape:
+        raise InvalidField(f"{name} map decodes to {out.shape}, the packet says {shape}")
+
+
+@dataclass(frozen=True)
+class RawCodec:
+    """Little-endian bytes as they are: the reference, and the lossless baseline."""
+
+    name: str = "raw"
+
+    def encode(self, grid: Grid) -> bytes:
+        return np.ascontiguousarray(grid, dtype=grid.dtype.newbyteorder("<")).tobytes()
+
+    def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid:
+        dt = np.dtype(dtype)
+        if len(data) != int(np.prod(shape)) * dt.itemsize:
+            raise InvalidField(f"raw map holds {len(data)} bytes, {shape} of {dtype} needs more or less")
+        out: Grid = np.frombuffer(data, dtype=dt).reshape(shape).copy()
+        return out
+
+
+@dataclass(frozen=True)
+class PngCodec:
+    """Lossless PNG; int16 grids are offset by 32768 into uint16 (16-bit greyscale PNG)."""
+
+    name: str = "png"
+    level: int = 3  # zlib effort: 3 is near the best size at a fraction of level 9's time
+
+    def encode(self, grid: Grid) -> bytes:
+        img = grid
+        if grid.dtype == np.int16:
+            img = (grid.astype(np.int32) + 32768).astype(np.uint16)
+        if img.ndim == 3:
+            img = img[..., ::-1]  # OpenCV writes BGR
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, self.level])
+        if not ok:
+            raise InvalidField(f"PNG cannot encode a {grid.dtype} grid of shape {grid.shape}")
+        return bytes(buf.tobytes())
+
+    def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InvalidField("PNG map does not decode")
+        img = np.asarray(img)
+        if img.ndim == 3:
+            img = img[..., ::-1]
+        out: Grid = (
+            (img.astype(np.int32) - 32768).astype(np.int16) if dtype == "<i2" else img.astype(np.dtype(dtype))
+        )
+        _check_shape(out, shape, "PNG")
+        return np.ascontiguousarray(out)
+
+
+@dataclass(frozen=True)
+class JpegCodec:
+    """Lossy JPEG of uint8 grids (colour residuals, offset by 128)."""
+
+    name: str = "jpeg"
+    quality: int = 90
+
+    def encode(self, grid: Grid) -> bytes:
+        if grid.dtype != np.uint8:
+            raise InvalidField(f"JPEG takes uint8 grids, got {grid.dtype}")
+        img = grid[..., ::-1] if grid.ndim == 3 else grid
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img), [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        if not ok:
+            raise InvalidField(f"JPEG cannot encode a grid of shape {grid.shape}")
+        return bytes(buf.tobytes())
+
+    def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid:
+        flags = cv2.IMREAD_COLOR if len(shape) == 3 else cv2.IMREAD_GRAYSCALE
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        if img is None:
+            raise InvalidField("JPEG map does not decode")
+        arr = np.asarray(img, dtype=np.uint8)
+        out: Grid = arr[..., ::-1] if len(shape) == 3 else arr
+        _check_shape(out, shape, "JPEG")
+        return np.ascontiguousarray(out)
+
+
+CODECS: dict[str, MapCodec] = {"raw": RawCodec(), "png": PngCodec(), "jpeg": JpegCodec()}
+
+
+def codec(name: str) -> MapCodec:
+    """The registered codec of that name; InvalidField for one this build does not know."""
+    try:
+        return CODECS[name]
+    except KeyError:
+        raise InvalidField(f"unknown residual map codec {name!r} (known: {', '.join(CODECS)})") from None
