@@ -201,10 +201,74 @@ def _cmd_track(a: argparse.Namespace) -> int:
     return 0
 
 
+def _add_compress(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "compress",
+        help="compress a capture into a .skc stream file (motion + residual maps)",
+        description=(
+            "Track the capture and write a model packet, then one packet per frame with the link "
+            "poses and, at residual level X > 0, per-link depth (PNG) and colour (JPEG) residual maps."
+        ),
+    )
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("-o", "--out", type=Path, required=True, help="stream file to write (.skc)")
+    p.add_argument(
+        "--residuals", type=_level, default=100.0, help="residual level in percent, 0-100 (default 100)"
+    )
+    p.add_argument("--frames", type=_positive_int, default=None, help="compress only the first N frames")
+    p.add_argument("--color-codec", choices=["jpeg", "png", "raw"], default="jpeg", help="colour map codec")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_compress)
+
+
+def _level(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a percentage, got {s!r}") from None
+    if not 0.0 <= v <= 100.0:
+        raise argparse.ArgumentTypeError(f"must be within 0..100, got {v}")
+    return v
+
+
+def _cmd_compress(a: argparse.Namespace) -> int:
+    from services.compress import CompressConfig, compress
+
+    cap = Capture(a.capture)
+    cfg = CompressConfig(level=a.residuals, color_codec=a.color_codec, frames=a.frames)
+    s = compress(cap, a.out, cfg, progress=not a.json and sys.stderr.isatty())
+    print(json.dumps(s) if a.json else "\n".join(f"{k:<20} {v}" for k, v in s.items()))
+    return 0
+
+
+def _add_decompress(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "decompress",
+        help="rebuild the frames of a .skc stream as PLY point clouds",
+        description="Decode a .skc stream file and write one binary PLY point cloud per frame.",
+    )
+    p.add_argument("stream", type=Path, help="stream file (.skc)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="directory for frame_NNNNNN.ply files")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_decompress)
+
+
+def _cmd_decompress(a: argparse.Namespace) -> int:
+    from services.compress import decompress
+
+    if not a.stream.is_file():
+        raise CaptureError(f"stream file not found: {a.stream}")
+    s = decompress(a.stream, a.out, progress=not a.json and sys.stderr.isatty())
+    print(json.dumps(s) if a.json else "\n".join(f"{k:<12} {v}" for k, v in s.items()))
+    return 0
+
+
 COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
     _add_synth,
     _add_inspect,
     _add_track,
+    _add_compress,
+    _add_decompress,
     _add_demo,
 )
 
@@ -231,7 +295,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rc: int = args.func(args)
         return rc
-    except (UserError, CaptureError, ValueError) as e:
+    except (UserError, CaptureError, ValueError, OSError) as e:
         print(f"skelcomp {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

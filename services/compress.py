@@ -1,0 +1,202 @@
+"""`skelcomp compress` / `decompress`: a capture to a .skc stream file and back to PLY point clouds.
+
+The adapter between the core (tracker, residual codec) and the wire (protocol messages, map codecs).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from protocol import FramePacket, LinkSpec, ModelPacket, ResidualMap, StreamReader, StreamWriter, encode
+from protocol.mapcodec import codec as map_codec
+from skelcomp_core.articp import Tracker, TrackerConfig
+from skelcomp_core.capture import Capture, load_initial_skeleton
+from skelcomp_core.codec import Codec, SkeletonModel
+from skelcomp_core.residuals import Residual
+from skelcomp_core.skeleton import Link, Skeleton
+
+
+@dataclass(frozen=True)
+class CompressConfig:
+    level: float = 100.0  # residual level, percent of the paper's full grid (0 = motion only)
+    depth_codec: str = "png"
+    color_codec: str = "jpeg"
+    frames: int | None = None
+    input_stride: int = 4
+    model_stride: int = 2
+    site: str = "local"
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+
+
+def model_packet(tracker: Tracker, epoch: int, site: str, fps: float, raw_bytes: int) -> ModelPacket:
+    m = tracker.model
+    links = tuple(
+        LinkSpec(lk.name, lk.parent, lk.joint_m, lk.axis, lk.length_m, lk.radius_m)
+        for lk in tracker.skeleton.links
+    )
+    return ModelPacket(
+        epoch=epoch,
+        site=site,
+        fps=fps,
+        raw_bytes_per_frame=raw_bytes,
+        links=links,
+        point_link=m.link.astype(np.uint8),
+        points_link=m.points_link.astype(np.float32),
+        colors=m.colors,
+        normals_link=m.normals_link.astype(np.float32),
+    )
+
+
+def shared_model(packet: ModelPacket) -> SkeletonModel:
+    """The decoder's (and the encoder's) view of the model: exactly what the packet carries."""
+    skel = Skeleton(
+        tuple(
+            Link(lk.name, lk.parent, np.asarray(lk.joint_m), np.asarray(lk.axis), lk.length_m, lk.radius_m)
+            for lk in packet.links
+        )
+    )
+    return SkeletonModel.create(skel, packet.point_link, packet.points_link, packet.colors)
+
+
+def residual_maps(res: list[Residual | None], depth_codec: str, color_codec: str) -> tuple[ResidualMap, ...]:
+    out = []
+    dc, cc = map_codec(depth_codec), map_codec(color_codec)
+    for i, r in enumerate(res):
+        if r is None:
+            continue
+        h, w = r.depth.shape
+        out.append(ResidualMap(i, "depth", dc.name, h, w, "<i2", 1, r.depth_step_m, dc.encode(r.depth)))
+        out.append(ResidualMap(i, "color", cc.name, h, w, "|u1", 3, 1.0, cc.encode(r.color)))
+    return tuple(out)
+
+
+def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]:
+    depth: dict[int, tuple[np.ndarray, float]] = {}
+    color: dict[int, np.ndarray] = {}
+    for rm in packet.residuals:
+        c = map_codec(rm.codec)
+        shape = (rm.height, rm.width) if rm.channels == 1 else (rm.height, rm.width, rm.channels)
+        grid = c.decode(rm.data, shape, rm.dtype)
+        if rm.channel == "depth":
+            depth[rm.link] = (grid, rm.scale)
+        else:
+            color[rm.link] = grid
+    out: list[Residual | None] = [None] * n_links
+    for i, (d, step) in depth.items():
+        col = color.get(i, np.full((*d.shape, 3), 128, np.uint8))
+        out[i] = Residual(d.astype(np.int16), col.astype(np.uint8), step)
+    return out
+
+
+def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = False) -> Iterator[Any]:
+    """Yield the model packet, then (FramePacket, encode_ms) per frame."""
+    skel = load_initial_skeleton(capture.path)
+    tracker = Tracker(skel, capture.fuse(0, stride=cfg.model_stride, normals=True), cfg.tracker)
+    mp = model_packet(
+        tracker, epoch=1, site=cfg.site, fps=capture.fps, raw_bytes=capture.raw_bytes_per_frame()
+    )
+    yield mp
+    codec = Codec(shared_model(mp))
+    n = capture.frame_count if cfg.frames is None else min(cfg.frames, capture.frame_count)
+    for i in tqdm(range(n), desc="compressing", unit="frame", disable=not progress, leave=False):
+        cloud = capture.fuse(i, stride=cfg.input_stride, normals=True)
+        res = tracker.track(cloud)
+        t0 = time.perf_counter()
+        maps: tuple[ResidualMap, ...] = ()
+        if cfg.level > 0:
+            full = capture.fuse(i, stride=cfg.input_stride)
+            r = codec.residuals(res.T_world_link, full.points_world, full.colors, cfg.level)
+            maps = residual_maps(r, cfg.depth_codec, cfg.color_codec)
+        fp = FramePacket(
+            epoch=1,
+            seq=i,
+            capture_time_s=i / capture.fps,
+            poses=res.T_world_link.astype(np.float32),
+            residual_level=cfg.level,
+            flags=1 if res.degraded else 0,
+            residuals=maps,
+        )
+        yield fp, 1e3 * (time.perf_counter() - t0)
+
+
+def compress(capture: Capture, out: Path, cfg: CompressConfig, progress: bool = False) -> dict[str, Any]:
+    """Write a .skc stream; returns its summary."""
+    sizes: list[int] = []
+    enc_ms: list[float] = []
+    model_bytes = 0
+    with StreamWriter(out) as w:
+        for item in compress_frames(capture, cfg, progress):
+            if isinstance(item, ModelPacket):
+                packet = encode(item)
+                model_bytes = len(packet)
+                w.write_bytes(packet)
+                continue
+            fp, ms = item
+            packet = encode(fp)
+            sizes.append(len(packet))
+            w.write_bytes(packet)
+            enc_ms.append(ms)
+    raw = capture.raw_bytes_per_frame() * len(sizes)
+    total = model_bytes + sum(sizes)
+    return {
+        "stream": str(out),
+        "frames": len(sizes),
+        "residual_level": cfg.level,
+        "model_bytes": model_bytes,
+        "frame_bytes_median": int(np.median(sizes)),
+        "ratio": raw / total,
+        "residual_ms_median": float(np.median(enc_ms)),
+    }
+
+
+def decode_stream(path: Path) -> Iterator[tuple[FramePacket, np.ndarray, np.ndarray]]:
+    """Yield (frame packet, (N, 3) float32 world points, (N, 3) uint8 colours) per frame."""
+    codec: Codec | None = None
+    n_links = 0
+    with StreamReader(path) as reader:
+        for msg in reader:
+            if isinstance(msg, ModelPacket):
+                codec = Codec(shared_model(msg))
+                n_links = len(msg.links)
+            elif isinstance(msg, FramePacket):
+                if codec is None:
+                    raise ValueError(f"{path}: frame {msg.seq} comes before any model packet")
+                pts, col = codec.reconstruct(
+                    msg.poses.astype(np.float64), decode_residuals(msg, n_links), msg.residual_level
+                )
+                yield msg, pts, col
+
+
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
+    """Binary little-endian PLY with x, y, z (float32) and red, green, blue (uint8)."""
+    n = len(points)
+    rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
+    rec["r"], rec["g"], rec["b"] = colors[:, 0], colors[:, 1], colors[:, 2]
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {n}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    with path.open("wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(rec.tobytes())
+
+
+def decompress(path: Path, out_dir: Path, progress: bool = False) -> dict[str, Any]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n = 0
+    points: list[int] = []
+    for msg, pts, col in tqdm(decode_stream(path), desc="decoding", unit="frame", disable=not progress):
+        write_ply(out_dir / f"frame_{msg.seq:06d}.ply", pts, col)
+        n += 1
+        points.append(len(pts))
+    return {"frames": n, "out": str(out_dir), "points_median": int(np.median(points)) if points else 0}

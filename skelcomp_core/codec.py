@@ -1,0 +1,153 @@
+"""The skeleton codec: what the encoder sends beyond the motion, and how the decoder rebuilds a frame.
+
+Both ends share a `SkeletonModel` (the model packet): the skeleton and the segmented model points in
+link coordinates, rounded to float32 as the wire carries them, so that encoder and decoder derive
+bit-identical residual grids from it. Per frame the encoder sends the link poses and, at a residual
+level x > 0, each link's quantized residual maps; the decoder moves the model by the poses and adds
+the residuals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from skelcomp_core.residuals import (
+    LinkGrid,
+    ReferenceMaps,
+    Residual,
+    apply_residual,
+    cell_of,
+    compute_residual,
+    make_grid,
+    reference_maps,
+)
+from skelcomp_core.segment import LinkShapes, segment
+from skelcomp_core.skeleton import Skeleton
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+U8 = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class SkeletonModel:
+    """The shared model: skeleton plus model points (link index, link-frame position, colour)."""
+
+    skeleton: Skeleton
+    link: I64  # (M,)
+    points_link: F64  # (M, 3), exactly float32-representable
+    colors: U8  # (M, 3)
+
+    @staticmethod
+    def create(
+        skeleton: Skeleton, link: npt.ArrayLike, points_link: npt.ArrayLike, colors: npt.ArrayLike
+    ) -> SkeletonModel:
+        pts = np.asarray(points_link, dtype=np.float32).astype(np.float64)
+        return SkeletonModel(
+            skeleton, np.asarray(link, dtype=np.int64), pts, np.asarray(colors, dtype=np.uint8)
+        )
+
+    @property
+    def shapes(self) -> LinkShapes:
+        links = self.skeleton.links
+        return LinkShapes(np.array([lk.length_m for lk in links]), np.array([lk.radius_m for lk in links]))
+
+
+@dataclass(frozen=True)
+class _LinkGrids:
+    grid: LinkGrid
+    ref: ReferenceMaps
+    members: I64  # model point indices of this link
+    cells: I64  # their cells
+
+
+class GridSet:
+    """Every link's grid and reference maps at one residual level (derived, never sent)."""
+
+    def __init__(self, model: SkeletonModel, level: float) -> None:
+        self.level = level
+        self.links: list[_LinkGrids | None] = []
+        for i, lk in enumerate(model.skeleton.links):
+            members = np.flatnonzero(model.link == i)
+            pts = model.points_link[members]
+            if len(members) == 0:
+                self.links.append(None)
+                continue
+            grid = make_grid(len(members), lk.radius_m, float(pts[:, 2].min()), float(pts[:, 2].max()), level)
+            if grid is None:
+                self.links.append(None)
+                continue
+            ref = reference_maps(pts, model.colors[members], grid)
+            self.links.append(_LinkGrids(grid, ref, members, cell_of(pts, grid)))
+
+    def grid(self, link: int) -> LinkGrid | None:
+        g = self.links[link]
+        return None if g is None else g.grid
+
+
+class Codec:
+    """Residual encoding and frame reconstruction over one shared model (both ends use one)."""
+
+    def __init__(self, model: SkeletonModel, depth_step_m: float = 0.001) -> None:
+        self.model = model
+        self.depth_step_m = depth_step_m
+        self._grids: dict[float, GridSet] = {}
+
+    def grids(self, level: float) -> GridSet:
+        if level not in self._grids:
+            self._grids[level] = GridSet(self.model, level)
+        return self._grids[level]
+
+    def residuals(
+        self, T_world_link: F64, points_world: F32 | F64, colors: U8, level: float, max_dist_m: float = 0.12
+    ) -> list[Residual | None]:
+        """Per link, the residual of the current cloud against the model at residual `level`.
+
+        The cloud is segmented onto the fitted skeleton; each link's points are taken into its frame
+        and resampled on its grid. None for links without a grid (level 0, or no model points).
+        """
+        gs = self.grids(level)
+        L = len(self.model.skeleton)
+        out: list[Residual | None] = [None] * L
+        if level == 0.0 or len(points_world) == 0:
+            return out
+        q = np.asarray(points_world, dtype=np.float64)
+        labels, _ = segment(q, T_world_link, self.model.shapes, None, max_dist_m)
+        for i in range(L):
+            g = gs.links[i]
+            if g is None:
+                continue
+            sel = labels == i
+            T = T_world_link[i]
+            q_link = (q[sel] - T[:3, 3]) @ T[:3, :3]
+            out[i] = compute_residual(g.ref, q_link, colors[sel], g.grid, self.depth_step_m)
+        return out
+
+    def reconstruct(
+        self, T_world_link: F64, residuals: list[Residual | None] | None, level: float
+    ) -> tuple[F32, U8]:
+        """The decoded frame: model moved by the poses, plus residuals. (N, 3) float32 world points
+        and (N, 3) uint8 colours."""
+        gs = self.grids(level)
+        m = self.model
+        pts_all: list[F64] = []
+        col_all: list[U8] = []
+        for i in range(len(m.skeleton)):
+            T = T_world_link[i]
+            g = gs.links[i]
+            res = None if residuals is None else residuals[i]
+            if g is None or res is None:
+                members = np.flatnonzero(m.link == i)
+                p, c = m.points_link[members], m.colors[members]
+            else:
+                p, c = apply_residual(
+                    m.points_link[g.members], m.colors[g.members], g.cells, g.ref, g.grid, res
+                )
+            pts_all.append(p @ T[:3, :3].T + T[:3, 3])
+            col_all.append(c)
+        pts = np.concatenate(pts_all).astype(np.float32)
+        return pts, np.concatenate(col_all)

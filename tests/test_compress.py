@@ -1,0 +1,81 @@
+"""compress/decompress: a capture through the .skc stream and back."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from protocol import FramePacket, ModelPacket
+from services.compress import (
+    CompressConfig,
+    compress,
+    compress_frames,
+    decode_residuals,
+    decode_stream,
+    shared_model,
+)
+from skelcomp_core.codec import Codec
+
+
+def test_stream_file_reconstruction_equals_in_memory(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
+    """With lossless map codecs, decoding the file gives exactly what the encoder's own codec
+    reconstructs from the residuals it computed."""
+    _, cap = capture_30
+    cfg = CompressConfig(level=100.0, color_codec="png", frames=4)
+    out = tmp_path / "c.skc"
+    summary = compress(cap, out, cfg)
+    assert summary["frames"] == 4
+    expected = []
+    codec = None
+    for item in compress_frames(cap, cfg):
+        if isinstance(item, ModelPacket):
+            codec = Codec(shared_model(item))
+            n_links = len(item.links)
+            continue
+        fp, _ = item
+        assert isinstance(fp, FramePacket) and codec is not None
+        expected.append(codec.reconstruct(fp.poses.astype(np.float64), decode_residuals(fp, n_links), 100.0))
+    got = [(p, c) for _, p, c in decode_stream(out)]
+    assert len(got) == len(expected) == 4
+    for (p1, c1), (p2, c2) in zip(got, expected, strict=True):
+        np.testing.assert_array_equal(p1, p2)
+        np.testing.assert_array_equal(c1, c2)
+
+
+def test_motion_only_frames_are_small_and_residuals_add_points(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
+    _, cap = capture_30
+    s0 = compress(cap, tmp_path / "m.skc", CompressConfig(level=0.0, frames=3))
+    s100 = compress(cap, tmp_path / "r.skc", CompressConfig(level=100.0, frames=3))
+    assert s0["frame_bytes_median"] < 1500  # 15 link poses and a header
+    assert s100["frame_bytes_median"] > 5 * s0["frame_bytes_median"]
+    n0 = [len(p) for _, p, _ in decode_stream(tmp_path / "m.skc")]
+    n100 = [len(p) for _, p, _ in decode_stream(tmp_path / "r.skc")]
+    assert len(set(n0)) == 1  # motion only: exactly the model, every frame
+    assert min(n100) > n0[0]  # the grids fill in surface the model never saw
+
+
+def test_decompress_writes_ply_and_rejects_a_corrupt_stream(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
+    _, cap = capture_30
+    stream = tmp_path / "s.skc"
+    compress(cap, stream, CompressConfig(level=50.0, frames=2))
+    out = tmp_path / "ply"
+    r = subprocess.run(
+        [sys.executable, "-m", "services.cli", "decompress", str(stream), "-o", str(out), "--json"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    files = sorted(out.glob("*.ply"))
+    assert [f.name for f in files] == ["frame_000000.ply", "frame_000001.ply"]
+    head = files[0].read_bytes()[:300].decode("ascii", errors="replace")
+    n = int(head.split("element vertex ")[1].split()[0])
+    assert files[0].stat().st_size == head.index("end_header\n") + len("end_header\n") + n * 15
+    bad = tmp_path / "bad.skc"
+    bad.write_bytes(stream.read_bytes()[:-7])
+    r = subprocess.run(
+        [sys.executable, "-m", "services.cli", "decompress", str(bad), "-o", str(tmp_path / "x")],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert r.returncode != 0 and "Traceback" not in r.stderr and "bytes present" in r.stderr
