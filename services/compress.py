@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from protocol import FramePacket, LinkSpec, ModelPacket, ResidualMap, StreamReader, StreamWriter, encode
 from protocol.mapcodec import codec as map_codec
-from skelcomp_core.articp import Tracker, TrackerConfig
+from skelcomp_core.articp import Model, Tracker, TrackerConfig, build_model
 from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.codec import Codec, SkeletonModel
 from skelcomp_core.residuals import Residual
@@ -31,15 +31,17 @@ class CompressConfig:
     frames: int | None = None
     input_stride: int = 4
     model_stride: int = 2
+    display_fraction: float = 1.0  # share of the first frame (at model_stride) the decoder animates
     site: str = "local"
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
 
-def model_packet(tracker: Tracker, epoch: int, site: str, fps: float, raw_bytes: int) -> ModelPacket:
-    m = tracker.model
+def model_packet(
+    skeleton: Skeleton, m: Model, epoch: int, site: str, fps: float, raw_bytes: int
+) -> ModelPacket:
+    """The model packet: the skeleton and the segmented display model in link coordinates."""
     links = tuple(
-        LinkSpec(lk.name, lk.parent, lk.joint_m, lk.axis, lk.length_m, lk.radius_m)
-        for lk in tracker.skeleton.links
+        LinkSpec(lk.name, lk.parent, lk.joint_m, lk.axis, lk.length_m, lk.radius_m) for lk in skeleton.links
     )
     return ModelPacket(
         epoch=epoch,
@@ -98,10 +100,13 @@ def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]
 def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = False) -> Iterator[Any]:
     """Yield the model packet, then (FramePacket, encode_ms) per frame."""
     skel = load_initial_skeleton(capture.path)
-    tracker = Tracker(skel, capture.fuse(0, stride=cfg.model_stride, normals=True), cfg.tracker)
-    mp = model_packet(
-        tracker, epoch=1, site=cfg.site, fps=capture.fps, raw_bytes=capture.raw_bytes_per_frame()
-    )
+    dense = capture.fuse(0, stride=cfg.model_stride, normals=True)
+    tracker = Tracker(skel, dense, cfg.tracker)
+    # The decoder re-animates a denser model than the tracker needs: the whole first frame at the
+    # model stride (the tracker keeps only a share of it).
+    display = build_model(dense, tracker.poses, tracker.shapes, cfg.display_fraction)
+    raw = capture.raw_bytes_per_frame()
+    mp = model_packet(skel, display, epoch=1, site=cfg.site, fps=capture.fps, raw_bytes=raw)
     yield mp
     codec = Codec(shared_model(mp))
     n = capture.frame_count if cfg.frames is None else min(cfg.frames, capture.frame_count)

@@ -106,6 +106,44 @@ class Model:
     share: F64  # (L,) share of the first cloud's points each link explained
 
 
+def build_model(
+    cloud: FusedCloud,
+    T0: F64,
+    shapes: LinkShapes,
+    fraction: float = 1.0,
+    min_link_points: int = 60,
+    max_link_points: int = 100_000,
+    segment_max_dist_m: float = 0.12,
+    seed: int = 0,
+) -> Model:
+    """Segment a first cloud onto links at poses T0 and keep `fraction` of each link's points (at
+    least min_link_points, at most max_link_points), in link coordinates. The cloud needs normals."""
+    if cloud.normals_world is None:
+        raise ValueError("the first cloud needs normals (fuse it with normals=True)")
+    rng = np.random.default_rng(seed)
+    pts_all = cloud.points_world.astype(np.float64)
+    nrm_all = cloud.normals_world.astype(np.float64)
+    labels, _ = segment(pts_all, T0, shapes, nrm_all, segment_max_dist_m)
+    L = len(T0)
+    # Keep the same share of every link, but at least min_link_points: a uniform draw would leave a
+    # hand with a dozen points.
+    keep_parts = []
+    for i in range(L):
+        members = np.flatnonzero(labels == i)
+        want = min(max(round(fraction * len(members)), min_link_points), max_link_points)
+        keep_parts.append(rng.choice(members, min(want, len(members)), replace=False))
+    keep = np.sort(np.concatenate(keep_parts))
+    pts, nrm, lab, col = pts_all[keep], nrm_all[keep], labels[keep], cloud.colors[keep]
+    R = T0[lab, :3, :3]
+    t = T0[lab, :3, 3]
+    p_link = np.einsum("nji,nj->ni", R, pts - t)
+    n_link = np.einsum("nji,nj->ni", R, nrm)
+    moments = np.stack([second_moments(p_link[lab == i]) for i in range(L)])
+    counts = np.bincount(lab, minlength=L).astype(np.int64)
+    share = np.bincount(labels[labels >= 0], minlength=L) / max(1, len(labels))
+    return Model(lab.astype(np.int64), p_link, n_link, col, moments, counts, share.astype(np.float64))
+
+
 def _invert(T: F64) -> F64:
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
@@ -191,33 +229,19 @@ class Tracker:
         return tuple(names), src
 
     def _build_model(self, cloud: FusedCloud, T0: F64) -> Model:
-        if cloud.normals_world is None:
-            raise ValueError("the first cloud needs normals (fuse it with normals=True)")
         if len(cloud) < self.cfg.min_points:
             raise ValueError(f"the first cloud has {len(cloud)} points; a model needs {self.cfg.min_points}")
-        rng = np.random.default_rng(self.cfg.seed)
-        pts_all = cloud.points_world.astype(np.float64)
-        nrm_all = cloud.normals_world.astype(np.float64)
-        labels, _ = segment(pts_all, T0, self.shapes, nrm_all, self.cfg.segment_max_dist_m)
-        # Keep the same share of every link, but at least min_link_points: a uniform draw would
-        # leave a hand with a dozen points.
-        keep_parts = []
-        for i in range(len(self.skeleton)):
-            members = np.flatnonzero(labels == i)
-            want = max(round(self.cfg.model_fraction * len(members)), self.cfg.min_link_points)
-            want = min(want, self.cfg.max_link_points)
-            keep_parts.append(rng.choice(members, min(want, len(members)), replace=False))
-        keep = np.sort(np.concatenate(keep_parts))
-        pts, nrm, lab, col = pts_all[keep], nrm_all[keep], labels[keep], cloud.colors[keep]
-        R = T0[lab, :3, :3]
-        t = T0[lab, :3, 3]
-        p_link = np.einsum("nji,nj->ni", R, pts - t)
-        n_link = np.einsum("nji,nj->ni", R, nrm)
-        L = len(self.skeleton)
-        moments = np.stack([second_moments(p_link[lab == i]) for i in range(L)])
-        counts = np.bincount(lab, minlength=L).astype(np.int64)
-        share = np.bincount(labels[labels >= 0], minlength=L) / max(1, len(labels))
-        return Model(lab.astype(np.int64), p_link, n_link, col, moments, counts, share.astype(np.float64))
+        c = self.cfg
+        return build_model(
+            cloud,
+            T0,
+            self.shapes,
+            c.model_fraction,
+            c.min_link_points,
+            c.max_link_points,
+            c.segment_max_dist_m,
+            c.seed,
+        )
 
     # -- per frame ------------------------------------------------------------------------------
     def _now(self) -> float:
