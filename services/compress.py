@@ -116,8 +116,7 @@ def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = Fals
         t0 = time.perf_counter()
         maps: tuple[ResidualMap, ...] = ()
         if cfg.level > 0:
-            full = capture.fuse(i, stride=cfg.input_stride)
-            r = codec.residuals(res.T_world_link, full.points_world, full.colors, cfg.level)
+            r = codec.residuals(res.T_world_link, cloud.points_world, cloud.colors, cfg.level)
             maps = residual_maps(r, cfg.depth_codec, cfg.color_codec)
         fp = FramePacket(
             epoch=1,
