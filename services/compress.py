@@ -116,7 +116,8 @@ def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = Fals
         t0 = time.perf_counter()
         maps: tuple[ResidualMap, ...] = ()
         if cfg.level > 0:
-            r = codec.residuals(res.T_world_link, cloud.points_world, cloud.colors, cfg.level)
+            # The tracker already segmented this cloud under its final poses: reuse it.
+            r = codec.residuals(res.T_world_link, cloud.points_world, cloud.colors, cfg.level, res.labels)
             maps = residual_maps(r, cfg.depth_codec, cfg.color_codec)
         fp = FramePacket(
             epoch=1,

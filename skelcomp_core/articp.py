@@ -91,6 +91,7 @@ class TrackResult:
     refitted: tuple[str, ...]  # links refitted by global fitting
     input_points: int
     timings_ms: dict[str, float]
+    labels: I64 | None = None  # (N,) link of each input point under the final poses, -1 for none
 
 
 @dataclass(frozen=True)
@@ -475,7 +476,7 @@ class Tracker:
             self.frames += 1
             return TrackResult(
                 T, self.points_of(T), True, "fit diverged; pose held", iterations, errors, gerr, (),
-                len(cloud), timings,
+                len(cloud), timings, None,
             )  # fmt: skip
         # Re-project rotations onto SO(3): thousands of composed updates drift off orthonormality.
         U, _, Vt = np.linalg.svd(T[:, :3, :3])
@@ -486,7 +487,7 @@ class Tracker:
         missing = f"clusters missing: {', '.join(missing_clusters)}" if missing_clusters else ""
         return TrackResult(
             T, self.points_of(T), bool(missing_clusters), missing, iterations, errors, gerr,
-            tuple(dict.fromkeys(refitted)), len(cloud), timings,
+            tuple(dict.fromkeys(refitted)), len(cloud), timings, labels,
         )  # fmt: skip
 
 

@@ -103,12 +103,19 @@ class Codec:
         return self._grids[level]
 
     def residuals(
-        self, T_world_link: F64, points_world: F32 | F64, colors: U8, level: float, max_dist_m: float = 0.12
+        self,
+        T_world_link: F64,
+        points_world: F32 | F64,
+        colors: U8,
+        level: float,
+        labels: I64 | None = None,
+        max_dist_m: float = 0.12,
     ) -> list[Residual | None]:
         """Per link, the residual of the current cloud against the model at residual `level`.
 
-        The cloud is segmented onto the fitted skeleton; each link's points are taken into its frame
-        and resampled on its grid. None for links without a grid (level 0, or no model points).
+        The cloud is segmented onto the fitted skeleton (or `labels` says which link each point
+        belongs to: the tracker's own final segmentation); each link's points are taken into its
+        frame and resampled on its grid. None for links without a grid (level 0, or no model points).
         """
         gs = self.grids(level)
         L = len(self.model.skeleton)
@@ -116,7 +123,8 @@ class Codec:
         if level == 0.0 or len(points_world) == 0:
             return out
         q = np.asarray(points_world, dtype=np.float64)
-        labels, _ = segment(q, T_world_link, self.model.shapes, None, max_dist_m)
+        if labels is None or len(labels) != len(q):
+            labels, _ = segment(q, T_world_link, self.model.shapes, None, max_dist_m)
         for i in range(L):
             g = gs.links[i]
             if g is None:
