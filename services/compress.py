@@ -14,9 +14,19 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from protocol import FramePacket, LinkSpec, ModelPacket, ResidualMap, StreamReader, StreamWriter, encode
+from protocol import (
+    FrameFlags,
+    FramePacket,
+    LinkSpec,
+    ModelPacket,
+    ResidualMap,
+    StreamReader,
+    StreamWriter,
+    encode,
+)
 from protocol.mapcodec import codec as map_codec
-from skelcomp_core.articp import Model, Tracker, TrackerConfig, build_model
+from skelcomp_core.articp import Model, Tracker, TrackerConfig, TrackResult, build_model
+from skelcomp_core.camera import FusedCloud
 from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.codec import Codec, SkeletonModel
 from skelcomp_core.residuals import Residual
@@ -97,38 +107,108 @@ def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]
     return out
 
 
+class StreamEncoder:
+    """One site's encoder state: the tracker, the shared model and its codec.
+
+    ``StreamEncoder(skeleton, dense, ...)`` builds the model from the first fused frame (at the model
+    stride, with normals); :meth:`encode` then turns each later fused frame into a :class:`FramePacket`.
+    The live encoder service and ``skelcomp compress`` both drive this class, so they stay identical.
+    """
+
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        dense: FusedCloud,
+        *,
+        raw_bytes_per_frame: int,
+        fps: float,
+        cfg: CompressConfig,
+        epoch: int = 1,
+    ) -> None:
+        self.cfg = cfg
+        self.epoch = epoch
+        self.level = cfg.level
+        self.tracker = Tracker(skeleton, dense, cfg.tracker)
+        # The decoder re-animates a denser model than the tracker needs: the whole first frame at the
+        # model stride (the tracker keeps only a share of it).
+        display = build_model(dense, self.tracker.poses, self.tracker.shapes, cfg.display_fraction)
+        self.model = model_packet(
+            skeleton, display, epoch=epoch, site=cfg.site, fps=fps, raw_bytes=raw_bytes_per_frame
+        )
+        self.codec = Codec(shared_model(self.model))
+
+    def encode(
+        self,
+        cloud: FusedCloud,
+        seq: int,
+        capture_time_s: float,
+        missing_clusters: tuple[str, ...] = (),
+    ) -> tuple[FramePacket, TrackResult, float]:
+        """Track one fused frame and pack it; returns (packet, track result, residual-encode ms)."""
+        res = self.tracker.track(cloud, missing_clusters)
+        t0 = time.perf_counter()
+        maps: tuple[ResidualMap, ...] = ()
+        if self.level > 0:
+            # The tracker already segmented this cloud under its final poses: reuse it.
+            r = self.codec.residuals(
+                res.T_world_link, cloud.points_world, cloud.colors, self.level, res.labels
+            )
+            maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec)
+        fp = FramePacket(
+            epoch=self.epoch,
+            seq=seq,
+            capture_time_s=capture_time_s,
+            poses=res.T_world_link.astype(np.float32),
+            residual_level=self.level,
+            flags=int(FrameFlags.DEGRADED) if res.degraded else 0,
+            residuals=maps,
+        )
+        return fp, res, 1e3 * (time.perf_counter() - t0)
+
+
+class StreamDecoder:
+    """The remote side: holds the newest model packet and rebuilds frames of its epoch."""
+
+    def __init__(self) -> None:
+        self.model: ModelPacket | None = None
+        self._codec: Codec | None = None
+
+    @property
+    def epoch(self) -> int | None:
+        return None if self.model is None else self.model.epoch
+
+    def set_model(self, packet: ModelPacket) -> None:
+        self.model = packet
+        self._codec = Codec(shared_model(packet))
+
+    def decode(self, packet: FramePacket) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) float32 world points and (N, 3) uint8 colours; ValueError without a matching model."""
+        if self.model is None or self._codec is None:
+            raise ValueError(f"frame {packet.seq} arrived before any model packet")
+        if packet.epoch != self.model.epoch:
+            raise ValueError(
+                f"frame {packet.seq} is of epoch {packet.epoch}, the model of {self.model.epoch}"
+            )
+        return self._codec.reconstruct(
+            packet.poses.astype(np.float64),
+            decode_residuals(packet, len(self.model.links)),
+            packet.residual_level,
+        )
+
+
 def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = False) -> Iterator[Any]:
     """Yield the model packet, then (FramePacket, encode_ms) per frame."""
     skel = load_initial_skeleton(capture.path)
     dense = capture.fuse(0, stride=cfg.model_stride, normals=True)
-    tracker = Tracker(skel, dense, cfg.tracker)
-    # The decoder re-animates a denser model than the tracker needs: the whole first frame at the
-    # model stride (the tracker keeps only a share of it).
-    display = build_model(dense, tracker.poses, tracker.shapes, cfg.display_fraction)
-    raw = capture.raw_bytes_per_frame()
-    mp = model_packet(skel, display, epoch=1, site=cfg.site, fps=capture.fps, raw_bytes=raw)
-    yield mp
-    codec = Codec(shared_model(mp))
+    enc = StreamEncoder(
+        skel, dense, raw_bytes_per_frame=capture.raw_bytes_per_frame(), fps=capture.fps, cfg=cfg
+    )
+    yield enc.model
     n = capture.frame_count if cfg.frames is None else min(cfg.frames, capture.frame_count)
     for i in tqdm(range(n), desc="compressing", unit="frame", disable=not progress, leave=False):
         cloud = capture.fuse(i, stride=cfg.input_stride, normals=True)
-        res = tracker.track(cloud)
-        t0 = time.perf_counter()
-        maps: tuple[ResidualMap, ...] = ()
-        if cfg.level > 0:
-            # The tracker already segmented this cloud under its final poses: reuse it.
-            r = codec.residuals(res.T_world_link, cloud.points_world, cloud.colors, cfg.level, res.labels)
-            maps = residual_maps(r, cfg.depth_codec, cfg.color_codec)
-        fp = FramePacket(
-            epoch=1,
-            seq=i,
-            capture_time_s=i / capture.fps,
-            poses=res.T_world_link.astype(np.float32),
-            residual_level=cfg.level,
-            flags=1 if res.degraded else 0,
-            residuals=maps,
-        )
-        yield fp, 1e3 * (time.perf_counter() - t0)
+        fp, _, ms = enc.encode(cloud, i, i / capture.fps)
+        yield fp, ms
 
 
 def compress(capture: Capture, out: Path, cfg: CompressConfig, progress: bool = False) -> dict[str, Any]:
@@ -163,19 +243,16 @@ def compress(capture: Capture, out: Path, cfg: CompressConfig, progress: bool = 
 
 def decode_stream(path: Path) -> Iterator[tuple[FramePacket, np.ndarray, np.ndarray]]:
     """Yield (frame packet, (N, 3) float32 world points, (N, 3) uint8 colours) per frame."""
-    codec: Codec | None = None
-    n_links = 0
+    dec = StreamDecoder()
     with StreamReader(path) as reader:
         for msg in reader:
             if isinstance(msg, ModelPacket):
-                codec = Codec(shared_model(msg))
-                n_links = len(msg.links)
+                dec.set_model(msg)
             elif isinstance(msg, FramePacket):
-                if codec is None:
-                    raise ValueError(f"{path}: frame {msg.seq} comes before any model packet")
-                pts, col = codec.reconstruct(
-                    msg.poses.astype(np.float64), decode_residuals(msg, n_links), msg.residual_level
-                )
+                try:
+                    pts, col = dec.decode(msg)
+                except ValueError as exc:
+                    raise ValueError(f"{path}: {exc}") from None
                 yield msg, pts, col
 
 
