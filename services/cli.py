@@ -121,37 +121,190 @@ def _cmd_inspect(a: argparse.Namespace) -> int:
 def _add_demo(sub: argparse._SubParsersAction[_Parser]) -> None:
     p = sub.add_parser(
         "demo",
-        help="run the main job on the built-in default capture",
-        description="Synthesize (once, then reuse) the default capture and print its summary.",
+        help="two linked TI sites on this machine, each watching the other (bounded time)",
+        description=(
+            "Run two TI sites on this machine: A replays the built-in capture default-a (CMU 01_01), "
+            "B default-b (CMU 01_03); each has its own router, replay, encoder and decoder, the routers "
+            "are linked and each site's decoder rebuilds the other's person into a Rerun recording. "
+            "Synthesizes the captures on first use (about a minute each), then reuses them."
+        ),
     )
+    p.add_argument("--duration", type=_positive_float, default=30.0, help="seconds of streaming (30)")
+    p.add_argument("--json", action="store_true", help="print one JSON object with a sites list")
     p.add_argument("--data", type=Path, default=DEFAULT_CAPTURE_DIR, help="where default captures live")
-    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument(
+        "--rerun-dir", type=Path, default=Path("out/demo"), help="where the .rrd files go (out/demo)"
+    )
+    p.add_argument(
+        "--rerun",
+        choices=["save", "serve"],
+        default="save",
+        help="save: one .rrd per site (default); serve: live web viewers on 127.0.0.1",
+    )
+    p.add_argument("--residuals", type=_level, default=None, help="encoder residual level, percent")
     p.set_defaults(func=_cmd_demo)
 
 
-def default_capture(data: Path, name: str = "default-a", progress: bool = True) -> Capture:
-    """The built-in default capture (CMU 01_01, 150 frames, 10 clusters, ti noise), made once and cached."""
-    from services.synth import SYNTH_VERSION, SynthConfig, synthesize
+# The built-in captures: name -> motion clip. All are 150 frames, default rig, ti noise.
+DEFAULT_CAPTURES = {"default-a": DEFAULT_MOTION, "default-b": "/usr/share/assimp/models/BVH/01_03.bvh"}
 
-    path = data / name
+
+def cached_capture(data: Path, name: str) -> Capture | None:
+    """The built-in capture `name` under `data` if it exists and is of the current synthesis version."""
+    from services.synth import SYNTH_VERSION
+
     try:
-        cap = Capture(path)
-        if cap.meta.get("source", {}).get("synth_version") == SYNTH_VERSION:
-            return cap
+        cap = Capture(data / name)
     except CaptureError:
-        pass
-    motions = {"default-a": DEFAULT_MOTION, "default-b": "/usr/share/assimp/models/BVH/01_03.bvh"}
-    cfg = SynthConfig(motion=motions[name], out=path, frames=150, preview=True, force=True)
+        return None
+    return cap if cap.meta.get("source", {}).get("synth_version") == SYNTH_VERSION else None
+
+
+def default_capture(
+    data: Path, name: str = "default-a", progress: bool = True, motion: str | None = None
+) -> Capture:
+    """A built-in capture (DEFAULT_CAPTURES[name], or `motion`; 150 frames, 10 clusters, ti noise), made
+    once and cached under `data`."""
+    from services.synth import SynthConfig, UserError, synthesize
+
+    cap = cached_capture(data, name)
+    if cap is not None:
+        return cap
+    if motion is None:
+        if name not in DEFAULT_CAPTURES:
+            raise UserError(f"no built-in capture named {name!r} (have {', '.join(DEFAULT_CAPTURES)})")
+        motion = DEFAULT_CAPTURES[name]
+    cfg = SynthConfig(motion=motion, out=data / name, frames=150, preview=True, force=True)
     return synthesize(cfg, progress=progress)
 
 
 def _cmd_demo(a: argparse.Namespace) -> int:
-    from services.synth import format_summary
+    from services.demo import DemoConfig, format_demo, run_demo
 
-    cap = default_capture(a.data, progress=not a.json and sys.stderr.isatty())
-    s = summarize(cap)
-    print(json.dumps(s) if a.json else format_summary(s))
+    caps = []
+    for name in ("default-a", "default-b"):
+        if cached_capture(a.data, name) is None:
+            print(
+                f"demo: synthesizing {name} from {Path(DEFAULT_CAPTURES[name]).name} (once; about a minute)",
+                file=sys.stderr,
+                flush=True,
+            )
+        caps.append(default_capture(a.data, name, progress=sys.stderr.isatty()).path)
+    cfg = DemoConfig(
+        captures=(caps[0], caps[1]),
+        rerun_dir=a.rerun_dir,
+        duration_s=a.duration,
+        rerun=a.rerun,
+        residuals=a.residuals,
+    )
+    r = run_demo(cfg)
+    print(json.dumps(r) if a.json else format_demo(r))
+    return 0 if all(s["error"] is None and s["frames_decoded"] > 0 for s in r["sites"]) else 1
+
+
+def _add_captures(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "captures",
+        help="make (once) the built-in captures default-a and default-b",
+        description=(
+            "Synthesize the built-in captures under --data unless they already exist: default-a (CMU "
+            "01_01) and default-b (CMU 01_03), 150 frames each, default rig, ti noise."
+        ),
+    )
+    p.add_argument("names", nargs="*", default=list(DEFAULT_CAPTURES), help="captures to make (both)")
+    p.add_argument("--data", type=Path, default=DEFAULT_CAPTURE_DIR, help="where default captures live")
+    p.set_defaults(func=_cmd_captures)
+
+
+def _cmd_captures(a: argparse.Namespace) -> int:
+    from services.synth import UserError
+
+    for name in a.names:
+        if name not in DEFAULT_CAPTURES:
+            raise UserError(f"no built-in capture named {name!r} (have {', '.join(DEFAULT_CAPTURES)})")
+    for name in a.names:
+        cached = cached_capture(a.data, name) is not None
+        if not cached:
+            print(f"captures: synthesizing {name} (about a minute)", file=sys.stderr, flush=True)
+        cap = default_capture(a.data, name, progress=sys.stderr.isatty())
+        print(f"{name:<10} {cap.path}  {cap.frame_count} frames{' (cached)' if cached else ''}")
     return 0
+
+
+def _add_site(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "site",
+        help="run one TI site: its router, replay, encoder and decoder as supervised child processes",
+        description=(
+            "Start this site's router (linked to the other sites' routers), a looping replay of the "
+            "capture, the encoder and a decoder watching another site; restart a child that dies (at "
+            "most 3 times), and stop them all on Ctrl-C, SIGTERM or after --duration."
+        ),
+    )
+    p.add_argument("--name", required=True, type=_site_name, help="this site's name, e.g. A")
+    p.add_argument("--capture", required=True, type=Path, help="capture directory to replay")
+    p.add_argument("--listen", required=True, type=_endpoint, help="this site's router, tcp/HOST:PORT")
+    p.add_argument(
+        "--connect", action="append", default=[], type=_endpoint, help="another site's router (repeatable)"
+    )
+    p.add_argument("--watch", required=True, type=_site_name, help="the site whose person to show")
+    p.add_argument(
+        "--rerun", type=_rerun_target, default="none", help="save:PATH.rrd | connect:URL | serve | none"
+    )
+    p.add_argument("--residuals", type=_level, default=None, help="encoder residual level, percent")
+    p.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds")
+    p.add_argument("--summary", type=Path, default=None, help="write the site's JSON summary here")
+    p.add_argument("--workdir", type=Path, default=None, help="children's logs and summaries (a temp dir)")
+    p.add_argument("--frames", type=_positive_int, default=None, help="replay only the first N frames")
+    p.add_argument("--grace", type=_positive_float, default=8.0, help="seconds before SIGKILL on stop (8)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_site)
+
+
+def _site_name(s: str) -> str:
+    if not s or len(s) > 32 or not all(c.isalnum() or c in "-_" for c in s):
+        raise argparse.ArgumentTypeError(f"site names are 1-32 letters, digits, - or _, got {s!r}")
+    return s
+
+
+def _endpoint(s: str) -> str:
+    from services.site import parse_endpoint
+    from services.synth import UserError
+
+    try:
+        parse_endpoint(s)
+    except UserError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return s
+
+
+def _rerun_target(s: str) -> str:
+    kind, sep, rest = s.partition(":")
+    if (s in ("serve", "none")) or (sep and kind in ("save", "connect") and rest):
+        return s
+    raise argparse.ArgumentTypeError(f"expected save:PATH.rrd, connect:URL, serve or none, got {s!r}")
+
+
+def _cmd_site(a: argparse.Namespace) -> int:
+    from services.site import SiteConfig, format_site, run_site
+
+    cfg = SiteConfig(
+        name=a.name,
+        capture=a.capture,
+        listen=a.listen,
+        connect=tuple(a.connect),
+        watch=a.watch,
+        rerun=a.rerun,
+        residuals=a.residuals,
+        duration_s=a.duration,
+        summary=a.summary,
+        workdir=a.workdir,
+        replay_frames=a.frames,
+        grace_s=a.grace,
+    )
+    rc, s = run_site(cfg)
+    print(json.dumps(s) if a.json else format_site(s))
+    return rc
 
 
 def _add_track(sub: argparse._SubParsersAction[_Parser]) -> None:
@@ -269,6 +422,8 @@ COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
     _add_track,
     _add_compress,
     _add_decompress,
+    _add_site,
+    _add_captures,
     _add_demo,
 )
 

@@ -1,0 +1,110 @@
+# Two TI sites on one Docker host, one container per service, routers linked router to router.
+#   docker compose -f docker/compose.yaml up --build        # Ctrl-C (or `down`) stops everything
+# Recordings land in the `recordings` volume: site-A-watching-B.rrd and site-B-watching-A.rrd.
+# For two real machines run only one site's services per machine (see README, "Two machines"):
+#   machine A: docker compose -f docker/compose.yaml up captures router-a replay-a encoder-a decoder-a
+#   machine B: the b services, with router-b's --connect pointing at tcp/<machine A>:7447.
+#
+# Shared memory: each Zenoh session makes a 16 MiB pool in /dev/shm and raw frames (about 230 MB/s
+# per site) travel through it. Docker's default /dev/shm is 64 MB, so every site's router owns a
+# larger one (shm_size) that the site's other containers join (ipc: service:router-x); Zenoh then
+# uses shared memory between them and plain TCP across sites.
+
+x-skelcomp: &skelcomp
+  image: skelcomp:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  init: true
+  stop_signal: SIGTERM
+  stop_grace_period: 15s
+  volumes:
+    - captures:/data/captures
+    - recordings:/data/recordings
+
+x-site-a: &site-a
+  <<: *skelcomp
+  ipc: "service:router-a"
+  restart: on-failure
+  depends_on:
+    captures:
+      condition: service_completed_successfully
+    router-a:
+      condition: service_started
+
+x-site-b: &site-b
+  <<: *skelcomp
+  ipc: "service:router-b"
+  restart: on-failure
+  depends_on:
+    captures:
+      condition: service_completed_successfully
+    router-b:
+      condition: service_started
+
+services:
+  # One-shot: synthesize the two built-in captures into the volume (about a minute each, once).
+  captures:
+    <<: *skelcomp
+    command: ["captures", "--data", "/data/captures", "default-a", "default-b"]
+    restart: "no"
+
+  router-a:
+    <<: *skelcomp
+    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    ipc: shareable
+    shm_size: "1gb"
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+
+  router-b:
+    <<: *skelcomp
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--connect", "tcp/router-a:7447"]
+    ipc: shareable
+    shm_size: "1gb"
+    ports:
+      - "7448:7447"
+    restart: unless-stopped
+
+  replay-a:
+    <<: *site-a
+    command: ["replay", "/data/captures/default-a", "--site", "A", "--connect", "tcp/router-a:7447", "--loop"]
+
+  encoder-a:
+    <<: *site-a
+    command: ["encoder", "--site", "A", "--connect", "tcp/router-a:7447"]
+
+  decoder-a:
+    <<: *site-a
+    command:
+      - decoder
+      - --watch
+      - B
+      - --connect
+      - tcp/router-a:7447
+      - --rerun
+      - save:/data/recordings/site-A-watching-B.rrd
+
+  replay-b:
+    <<: *site-b
+    command: ["replay", "/data/captures/default-b", "--site", "B", "--connect", "tcp/router-b:7447", "--loop"]
+
+  encoder-b:
+    <<: *site-b
+    command: ["encoder", "--site", "B", "--connect", "tcp/router-b:7447"]
+
+  decoder-b:
+    <<: *site-b
+    command:
+      - decoder
+      - --watch
+      - A
+      - --connect
+      - tcp/router-b:7447
+      - --rerun
+      - save:/data/recordings/site-B-watching-A.rrd
+
+volumes:
+  captures:
+  recordings:

@@ -1,0 +1,214 @@
+"""`skelcomp demo`: two linked TI sites on this machine, each watching the other's person.
+
+Site A replays the built-in capture ``default-a`` (CMU 01_01), site B ``default-b`` (CMU 01_03).
+Each site is one ``skelcomp site`` process (router, replay, encoder, decoder); B's router dials A's,
+so A's stream reaches B's decoder through both routers and the other way round. Both sites run for
+a bounded time, then their summaries are merged into one per-site report.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+from services.site import _die_with_parent, format_view, free_port
+
+VIEW_KEYS = (
+    "frames_decoded",
+    "fps",
+    "mbit_s",
+    "ratio",
+    "latency_ms_p50",
+    "latency_ms_p95",
+    "frames_lost",
+)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    captures: tuple[Path, Path]  # site A's and site B's
+    rerun_dir: Path
+    duration_s: float = 30.0
+    rerun: str = "save"  # save: one .rrd per site; serve: web viewers on 127.0.0.1 as well
+    residuals: float | None = None
+    workdir: Path | None = None
+    startup_timeout_s: float = 90.0  # routers up, models built, before the clock starts being generous
+    progress: bool = True
+
+
+def _site_argv(
+    name: str,
+    other: str,
+    capture: Path,
+    listen: str,
+    connect: str | None,
+    rerun: str,
+    cfg: DemoConfig,
+    wd: Path,
+) -> list[str]:
+    argv = [
+        "site",
+        "--name",
+        name,
+        "--capture",
+        str(capture),
+        "--listen",
+        listen,
+        "--watch",
+        other,
+        "--rerun",
+        rerun,
+        "--duration",
+        f"{cfg.duration_s:g}",
+        "--summary",
+        str(wd / f"site-{name}.json"),
+        "--workdir",
+        str(wd / f"site-{name}"),
+    ]
+    if connect is not None:
+        argv += ["--connect", connect]
+    if cfg.residuals is not None:
+        argv += ["--residuals", f"{cfg.residuals:g}"]
+    return argv
+
+
+def rrd_path(cfg: DemoConfig, name: str, other: str) -> Path:
+    return cfg.rerun_dir / f"site-{name}-watching-{other}.rrd"
+
+
+def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
+    """Run both sites for cfg.duration_s; returns {"sites": [...], ...} (see README, "Two sites")."""
+
+    def say(msg: str) -> None:
+        if cfg.progress:
+            print(f"demo: {msg}", file=out, flush=True)
+
+    wd = cfg.workdir or Path(tempfile.mkdtemp(prefix="skelcomp-demo-"))
+    wd.mkdir(parents=True, exist_ok=True)
+    cfg.rerun_dir.mkdir(parents=True, exist_ok=True)
+    port_a, port_b = free_port(), free_port()
+    while port_b == port_a:
+        port_b = free_port()
+    ends = {"A": f"tcp/127.0.0.1:{port_a}", "B": f"tcp/127.0.0.1:{port_b}"}
+    plan = [("A", "B", cfg.captures[0], None), ("B", "A", cfg.captures[1], ends["A"])]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs: dict[str, Path] = {}
+    stop = {"flag": False}
+
+    def on_signal(*_: object) -> None:
+        stop["flag"] = True
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    t0 = time.monotonic()
+    try:
+        for name, other, capture, connect in plan:
+            rerun = f"save:{rrd_path(cfg, name, other)}" if cfg.rerun == "save" else "serve"
+            argv = _site_argv(name, other, capture, ends[name], connect, rerun, cfg, wd)
+            logs[name] = wd / f"site-{name}.log"
+            with logs[name].open("wb") as log:
+                procs[name] = subprocess.Popen(
+                    [sys.executable, "-m", "services.cli", *argv],
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                    preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+                )
+            say(
+                f"site {name} (capture {capture.name}, router {ends[name]}) watching {other}: "
+                f"pid {procs[name].pid}"
+            )
+        say(f"running both sites for {cfg.duration_s:g} s (logs in {wd})")
+        limit = cfg.duration_s + cfg.startup_timeout_s
+        last = 0.0
+        while any(p.poll() is None for p in procs.values()):
+            if stop["flag"]:
+                say("interrupted: stopping both sites")
+                for p in procs.values():
+                    with contextlib.suppress(ProcessLookupError):
+                        p.send_signal(signal.SIGTERM)
+                stop["flag"] = False
+                limit = time.monotonic() - t0 + 30.0
+            elapsed = time.monotonic() - t0
+            if elapsed > limit:
+                say("sites did not stop in time: stopping them")
+                for p in procs.values():
+                    with contextlib.suppress(ProcessLookupError):
+                        p.send_signal(signal.SIGTERM)
+                limit = elapsed + 30.0
+            if elapsed - last >= 5.0:
+                last = elapsed
+                say(f"{elapsed:.0f} s elapsed ({cfg.duration_s:g} s of streaming after start-up)")
+            time.sleep(0.2)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+    sites = []
+    for name, other, _, _ in plan:
+        sites.append(_site_entry(name, other, wd / f"site-{name}.json", procs[name].returncode, logs[name]))
+    return {"duration_s": cfg.duration_s, "workdir": str(wd), "sites": sites}
+
+
+def _site_entry(name: str, other: str, summary: Path, rc: int | None, log: Path) -> dict[str, Any]:
+    entry: dict[str, Any] = {"site": name, "watching": other}
+    try:
+        s = json.loads(summary.read_text())
+    except (OSError, ValueError):
+        s = None
+    dec = (s or {}).get("services", {}).get("decoder", {}).get("summary") or {}
+    enc = (s or {}).get("services", {}).get("encoder", {}).get("summary") or {}
+    rep = (s or {}).get("services", {}).get("replay", {}).get("summary") or {}
+    for k in VIEW_KEYS:
+        entry[k] = dec.get(k)
+    if entry["frames_decoded"] is None:
+        entry["frames_decoded"] = 0
+    entry["rrd"] = dec.get("rrd")
+    entry["encoder"] = {k: enc.get(k) for k in ("frames_encoded", "fps", "steps_dropped", "steps_incomplete")}
+    entry["replay"] = {k: rep.get(k) for k in ("frames_published", "achieved_fps")}
+    error = (s or {}).get("error")
+    if s is None:
+        tail = log.read_text(errors="replace").strip().splitlines()[-1:] if log.exists() else []
+        error = f"site exited with code {rc} without a summary" + (f": {tail[0]}" if tail else "")
+    entry["error"] = error
+    return entry
+
+
+def format_demo(r: dict[str, Any]) -> str:
+    lines = []
+    for s in r["sites"]:
+        lines.append(f"site {s['site']} watching {s['watching']}: " + format_view(s))
+        enc, rep = s["encoder"], s["replay"]
+        if enc.get("frames_encoded") is not None:
+            lines.append(
+                f"  its own encoder: {enc['frames_encoded']} frames encoded, {_num(enc.get('fps'))} fps, "
+                f"{enc.get('steps_dropped')} time steps dropped; replay {_num(rep.get('achieved_fps'))} fps"
+            )
+        if s.get("error"):
+            lines.append(f"  error: {s['error']}")
+    rrds = [s["rrd"] for s in r["sites"] if s.get("rrd")]
+    if rrds:
+        lines.append("open the recordings with:")
+        lines += [f"  rerun {p}" for p in rrds]
+    lines.append("watch live instead: skelcomp demo --rerun serve (web viewers on 127.0.0.1)")
+    return "\n".join(lines)
+
+
+def _num(v: Any) -> str:
+    return "n/a" if v is None else f"{v:.1f}"

@@ -1,0 +1,381 @@
+"""`skelcomp site`: one TI site's router, replay, encoder and decoder as supervised child processes.
+
+Each child is ``python -m services.cli <service> ...`` in its own session (so its process group is
+its own: a Ctrl-C in the terminal reaches only the site, which then stops the children in order,
+and ``killpg`` also reaches anything a child started, such as a Rerun viewer). On Linux each child
+also gets SIGTERM from the kernel if the site itself dies without cleaning up (PR_SET_PDEATHSIG).
+
+Restart policy:
+
+- a child that exits by itself while the site runs is reported (exit code and the last line of its
+  log) and restarted after ``restart_delay_s``, at most ``max_restarts`` times per child; the others
+  keep running meanwhile (the services reconnect to a restarted router, and a restarted encoder
+  starts a new epoch that the decoders follow);
+- a child that exits with code 2 rejected its arguments or input (a bad capture, a bad flag):
+  restarting cannot help, so the whole site stops and exits 2 with that child's error line;
+- a child that used up its restarts stays down, the rest keep running, and the summary says so.
+
+Shutdown (SIGINT, SIGTERM or ``--duration``): SIGTERM to the replay, encoder and decoder groups at
+once, then the router's; whatever has not exited after ``grace_s`` gets SIGKILL. Each service
+writes its JSON summary on the way out; the site collects them into one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.synth import UserError
+
+SERVICES = ("router", "encoder", "decoder", "replay")  # start order; stop order is replay-first
+_PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    name: str
+    capture: Path
+    listen: str  # tcp/HOST:PORT of this site's router
+    watch: str  # the site whose stream this site's decoder shows
+    rerun: str = "none"  # save:PATH.rrd | connect:URL | serve | none
+    connect: tuple[str, ...] = ()  # other sites' routers
+    residuals: float | None = None  # encoder residual level, percent (None: the encoder's default)
+    duration_s: float | None = None  # None: until SIGINT/SIGTERM
+    summary: Path | None = None
+    workdir: Path | None = None  # child logs and summaries (default: a new temporary directory)
+    replay_frames: int | None = None  # replay only the first N frames of the capture (looped)
+    grace_s: float = 8.0
+    max_restarts: int = 3
+    restart_delay_s: float = 1.0
+    router_timeout_s: float = 20.0
+
+
+def parse_endpoint(ep: str) -> tuple[str, int]:
+    """``tcp/HOST:PORT`` -> (host, port); UserError for anything else."""
+    if not ep.startswith("tcp/"):
+        raise UserError(f"endpoint must look like tcp/HOST:PORT, got {ep!r}")
+    host, sep, port = ep[4:].rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise UserError(f"endpoint must look like tcp/HOST:PORT, got {ep!r}")
+    return host.strip("[]"), int(port)
+
+
+def local_endpoint(listen: str) -> str:
+    """The endpoint a process on this machine dials to reach a router listening on ``listen``."""
+    host, port = parse_endpoint(listen)
+    if host in ("0.0.0.0", ""):
+        host = "127.0.0.1"
+    elif host == "::":
+        return f"tcp/[::1]:{port}"
+    return f"tcp/{host}:{port}" if ":" not in host else f"tcp/[{host}]:{port}"
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for_port(host: str, port: int, timeout_s: float, alive: Callable[[], bool]) -> bool:
+    """Poll until something accepts TCP connections on host:port; False on timeout or if not alive()."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not alive():
+            return False
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False
+
+
+def _die_with_parent() -> None:
+    # Runs in the child between fork and exec: if the site dies, the kernel sends SIGTERM.
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class Child:
+    """One supervised service: its argv (without --summary), current process and run history."""
+
+    name: str
+    argv: list[str]
+    workdir: Path
+    rrd: Path | None = None  # the decoder's save:PATH, renamed per restart
+    proc: subprocess.Popen[bytes] | None = None
+    runs: list[dict[str, Any]] = field(default_factory=list)
+    restarts: int = 0
+    given_up: bool = False
+    restart_at: float | None = None
+
+    def summary_path(self, run: int) -> Path:
+        return self.workdir / f"{self.name}.{run}.json"
+
+    def log_path(self, run: int) -> Path:
+        return self.workdir / f"{self.name}.{run}.log"
+
+    def rrd_path(self, run: int) -> Path | None:
+        if self.rrd is None or run == 0:
+            return self.rrd
+        return self.rrd.with_name(f"{self.rrd.stem}.restart{run}{self.rrd.suffix}")
+
+    def start(self) -> None:
+        run = len(self.runs)
+        argv = list(self.argv)
+        rrd = self.rrd_path(run)
+        if rrd is not None:
+            argv[argv.index("--rerun") + 1] = f"save:{rrd}"
+        argv += ["--summary", str(self.summary_path(run))]
+        cmd = [sys.executable, "-m", "services.cli", *argv]
+        with self.log_path(run).open("wb") as log:
+            self.proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+            )
+        self.runs.append(
+            {"pid": self.proc.pid, "argv": argv, "exit_code": None, "log": str(self.log_path(run))}
+        )
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def last_log_line(self) -> str:
+        if not self.runs:
+            return ""
+        try:
+            lines = Path(self.runs[-1]["log"]).read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+    def signal(self, sig: int) -> None:
+        if self.proc is None:
+            return
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, sig)
+
+    def reap(self) -> int | None:
+        """Record the exit code of the current run once it has exited."""
+        if self.proc is None:
+            return None
+        rc = self.proc.poll()
+        if rc is not None and self.runs[-1]["exit_code"] is None:
+            self.runs[-1]["exit_code"] = rc
+        return rc
+
+
+class Site:
+    """Start, supervise and stop one site's four services."""
+
+    def __init__(self, cfg: SiteConfig, log: Callable[[str], None] | None = None) -> None:
+        self.cfg = cfg
+        self.log = log or (lambda msg: print(f"site {cfg.name}: {msg}", file=sys.stderr, flush=True))
+        self.stop_event = threading.Event()
+        self.workdir = cfg.workdir or Path(tempfile.mkdtemp(prefix=f"skelcomp-site-{cfg.name}-"))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.children = self._children()
+        self.fatal: str | None = None
+        self.started_s = 0.0
+        self.stopped_s = 0.0
+
+    def _children(self) -> dict[str, Child]:
+        c = self.cfg
+        local = local_endpoint(c.listen)
+        router = ["router", "--listen", c.listen]
+        for ep in c.connect:
+            router += ["--connect", ep]
+        encoder = ["encoder", "--site", c.name, "--connect", local]
+        if c.residuals is not None:
+            encoder += ["--residuals", f"{c.residuals:g}"]
+        decoder = ["decoder", "--watch", c.watch, "--connect", local, "--rerun", c.rerun]
+        replay = ["replay", str(c.capture), "--site", c.name, "--connect", local, "--loop"]
+        if c.replay_frames is not None:
+            replay += ["--frames", str(c.replay_frames)]
+        rrd = Path(c.rerun[5:]) if c.rerun.startswith("save:") else None
+        argvs = {"router": router, "encoder": encoder, "decoder": decoder, "replay": replay}
+        return {n: Child(n, argvs[n], self.workdir, rrd=rrd if n == "decoder" else None) for n in SERVICES}
+
+    # -- lifecycle -------------------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        """Start everything, supervise until stopped, stop everything; returns the site summary."""
+        try:
+            self._start_all()
+            if self.fatal is None:
+                self._supervise()
+        finally:
+            self._stop_all()
+        return self.summary()
+
+    def request_stop(self) -> None:
+        self.stop_event.set()
+
+    def _start_all(self) -> None:
+        self.log(f"starting (logs and summaries in {self.workdir})")
+        router = self.children["router"]
+        router.start()
+        host, port = parse_endpoint(local_endpoint(self.cfg.listen))
+        if not wait_for_port(host, port, self.cfg.router_timeout_s, router.alive):
+            router.reap()
+            self.fatal = (
+                f"router did not come up on {self.cfg.listen}: {router.last_log_line() or 'no output'}"
+            )
+            return
+        for name in SERVICES[1:]:
+            if self.stop_event.is_set():
+                return
+            self.children[name].start()
+        self.started_s = time.monotonic()
+        pids = ", ".join(f"{n} {ch.proc.pid}" for n, ch in self.children.items() if ch.proc is not None)
+        self.log(f"running: {pids}")
+
+    def _supervise(self) -> None:
+        deadline = None if self.cfg.duration_s is None else self.started_s + self.cfg.duration_s
+        while not self.stop_event.wait(0.2):
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                return
+            for ch in self.children.values():
+                if ch.given_up:
+                    continue
+                if ch.restart_at is not None:
+                    if now >= ch.restart_at:
+                        ch.restart_at = None
+                        ch.restarts += 1
+                        ch.start()
+                        self.log(f"{ch.name} restarted (pid {ch.proc.pid if ch.proc else '?'})")
+                    continue
+                rc = ch.reap()
+                if rc is None:
+                    continue
+                why = ch.last_log_line()
+                self.log(f"{ch.name} (pid {ch.runs[-1]['pid']}) exited with code {rc}: {why or 'no output'}")
+                if rc == 2:
+                    self.fatal = f"{ch.name} rejected its input: {why or 'exit code 2'}"
+                    return
+                if ch.restarts >= self.cfg.max_restarts:
+                    ch.given_up = True
+                    self.log(f"{ch.name} stays down after {ch.restarts} restarts")
+                else:
+                    ch.restart_at = now + self.cfg.restart_delay_s
+
+    def _stop_all(self) -> None:
+        self.stopped_s = time.monotonic()
+        workers = [self.children[n] for n in ("replay", "encoder", "decoder")]
+        self._stop_group(workers)
+        self._stop_group([self.children["router"]])
+
+    def _stop_group(self, group: list[Child]) -> None:
+        for ch in group:
+            if ch.alive():
+                ch.signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.cfg.grace_s
+        for ch in group:
+            if ch.proc is None:
+                continue
+            try:
+                ch.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.log(f"{ch.name} (pid {ch.proc.pid}) ignored SIGTERM for {self.cfg.grace_s:g} s: SIGKILL")
+                ch.signal(signal.SIGKILL)
+                ch.proc.wait()
+            ch.reap()
+            # Anything the child started in its group (and left behind) goes too.
+            ch.signal(signal.SIGKILL)
+
+    # -- results ---------------------------------------------------------------------------------
+
+    def summary(self) -> dict[str, Any]:
+        services: dict[str, Any] = {}
+        for name, ch in self.children.items():
+            runs = []
+            for i, r in enumerate(ch.runs):
+                s = None
+                with contextlib.suppress(OSError, ValueError):
+                    s = json.loads(ch.summary_path(i).read_text())
+                runs.append({**r, "summary": s})
+            services[name] = {
+                "restarts": ch.restarts,
+                "given_up": ch.given_up,
+                "runs": runs,
+                "summary": runs[-1]["summary"] if runs else None,
+            }
+        return {
+            "site": self.cfg.name,
+            "watching": self.cfg.watch,
+            "listen": self.cfg.listen,
+            "connect": list(self.cfg.connect),
+            "capture": str(self.cfg.capture),
+            "ran_s": round(max(0.0, self.stopped_s - self.started_s), 3) if self.started_s else 0.0,
+            "error": self.fatal,
+            "workdir": str(self.workdir),
+            "services": services,
+        }
+
+
+def run_site(cfg: SiteConfig) -> tuple[int, dict[str, Any]]:
+    """The `skelcomp site` job: run until SIGINT/SIGTERM or the duration; (exit code, summary)."""
+    if not cfg.capture.is_dir():
+        raise UserError(f"capture directory not found: {cfg.capture}")
+    parse_endpoint(cfg.listen)
+    for ep in cfg.connect:
+        parse_endpoint(ep)
+    site = Site(cfg)
+    previous = {s: signal.signal(s, lambda *_: site.request_stop()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        s = site.run()
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    if cfg.summary is not None:
+        cfg.summary.parent.mkdir(parents=True, exist_ok=True)
+        cfg.summary.write_text(json.dumps(s, indent=2))
+    site.log("stopped" + (f": {site.fatal}" if site.fatal else ""))
+    return (2 if site.fatal else 0), s
+
+
+def format_site(s: dict[str, Any]) -> str:
+    """A few lines for a terminal: what each service did, and the decoder's view of the other site."""
+    lines = [f"site {s['site']} (watching {s['watching']}), ran {s['ran_s']:.1f} s"]
+    for name, svc in s["services"].items():
+        runs = svc["runs"]
+        codes = ",".join(str(r["exit_code"]) for r in runs) or "-"
+        extra = f", restarts {svc['restarts']}" if svc["restarts"] else ""
+        lines.append(f"  {name:<8} exit {codes}{extra}")
+    dec = s["services"]["decoder"]["summary"] or {}
+    if dec:
+        lines.append("  " + format_view(dec))
+    if s["error"]:
+        lines.append(f"  error: {s['error']}")
+    return "\n".join(lines)
+
+
+def format_view(dec: dict[str, Any]) -> str:
+    def f(key: str, fmt: str) -> str:
+        v = dec.get(key)
+        return "n/a" if v is None else format(v, fmt)
+
+    return (
+        f"decoded {dec.get('frames_decoded', 0)} frames, {f('fps', '.1f')} fps, {f('mbit_s', '.2f')} Mbit/s, "
+        f"ratio {f('ratio', '.0f')}:1, latency p50 {f('latency_ms_p50', '.0f')} ms "
+        f"p95 {f('latency_ms_p95', '.0f')} ms, lost {dec.get('frames_lost', 'n/a')}"
+    )
