@@ -1,0 +1,180 @@
+"""Live benchmark: one site's replay and encoder, the other site's decoder, through two linked routers.
+
+    python benchmarks/bench_live.py [--capture data/captures/default-a] [--duration 60]
+    python benchmarks/bench_live.py --both [--capture-b data/captures/default-b]   # both directions
+
+``one`` (default): router A and router B (B dials A), replay + encoder of site A on router A, a
+decoder watching A on router B (``--rerun none``), all separate processes. ``--both``: two full
+sites at once, each decoder watching the other (what ``skelcomp demo`` runs).
+
+Every process runs for --duration seconds after the last one started, is stopped with SIGTERM and
+writes its JSON summary; this prints one JSON object with the figures of issue 5's targets:
+encoder fps, share of time steps dropped, latency p50/p95 and the replay's achieved rate.
+Never run by CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from services.site import Child, free_port, wait_for_port
+
+TARGET_FPS = 15.0
+TARGET_DROPPED_PCT = 1.0
+TARGET_P95_MS = 150.0
+
+
+def _start(children: list[Child], routers: int) -> None:
+    for i, ch in enumerate(children):
+        ch.start()
+        if i < routers:  # the routers first, and listening, before anyone dials them
+            ep = ch.argv[ch.argv.index("--listen") + 1]
+            host, _, port = ep[4:].rpartition(":")
+            if not wait_for_port(host, int(port), 20.0, ch.alive):
+                raise SystemExit(f"bench_live: {ch.name} did not come up: {ch.last_log_line()}")
+
+
+def _stop(children: list[Child], grace_s: float = 15.0) -> None:
+    # Workers first, then routers: the same order as `skelcomp site`.
+    for group in (
+        [c for c in children if not c.name.startswith("router")],
+        [c for c in children if c.name.startswith("router")],
+    ):
+        for ch in group:
+            if ch.alive():
+                ch.signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for ch in group:
+            assert ch.proc is not None
+            try:
+                ch.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except Exception:
+                ch.signal(signal.SIGKILL)
+                ch.proc.wait()
+            ch.reap()
+            ch.signal(signal.SIGKILL)
+
+
+def _summary(ch: Child) -> dict[str, Any]:
+    try:
+        s = json.loads(ch.summary_path(0).read_text())
+        return s if isinstance(s, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _direction(enc: dict[str, Any], rep: dict[str, Any], dec: dict[str, Any]) -> dict[str, Any]:
+    encoded = enc.get("frames_encoded") or 0
+    dropped = enc.get("steps_dropped") or 0
+    incomplete = enc.get("steps_incomplete") or 0
+    published = rep.get("frames_published") or 0
+    steps = encoded + dropped
+    dropped_pct = 100.0 * dropped / steps if steps else None
+    # Independent of how the encoder counts: time steps the replay sent that never got encoded.
+    not_encoded_pct = 100.0 * max(0, published - encoded) / published if published else None
+    p95 = dec.get("latency_ms_p95")
+    return {
+        "encoder_fps": enc.get("fps"),
+        "frames_encoded": encoded,
+        "steps_dropped": dropped,
+        "steps_incomplete": incomplete,
+        "steps_dropped_pct": dropped_pct,
+        "published_not_encoded_pct": not_encoded_pct,
+        "replay_frames_published": published,
+        "replay_achieved_fps": rep.get("achieved_fps"),
+        "decoder_frames_decoded": dec.get("frames_decoded"),
+        "decoder_fps": dec.get("fps"),
+        "frames_lost": dec.get("frames_lost"),
+        "mbit_s": dec.get("mbit_s"),
+        "ratio": dec.get("ratio"),
+        "latency_ms_p50": dec.get("latency_ms_p50"),
+        "latency_ms_p95": p95,
+        "targets_met": {
+            "encoder_fps>=15": (enc.get("fps") or 0.0) >= TARGET_FPS,
+            "dropped<=1%": dropped_pct is not None and dropped_pct <= TARGET_DROPPED_PCT,
+            "latency_p95<=150ms": p95 is not None and p95 <= TARGET_P95_MS,
+        },
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--capture", type=Path, default=Path("data/captures/default-a"))
+    ap.add_argument("--capture-b", type=Path, default=Path("data/captures/default-b"))
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds of streaming (60)")
+    ap.add_argument("--both", action="store_true", help="both directions at once (two full sites)")
+    ap.add_argument("--residuals", type=float, default=None, help="encoder residual level, percent")
+    ap.add_argument("--workdir", type=Path, default=None, help="logs and summaries (a temp dir)")
+    a = ap.parse_args()
+    for cap in [a.capture] + ([a.capture_b] if a.both else []):
+        if not (cap / "capture.json").is_file():
+            print(f"bench_live: no capture at {cap} (run `skelcomp captures`)", file=sys.stderr)
+            return 2
+    wd = a.workdir or Path(tempfile.mkdtemp(prefix="skelcomp-bench-live-"))
+    wd.mkdir(parents=True, exist_ok=True)
+    pa, pb = free_port(), free_port()
+    ea, eb = f"tcp/127.0.0.1:{pa}", f"tcp/127.0.0.1:{pb}"
+    res = [] if a.residuals is None else ["--residuals", f"{a.residuals:g}"]
+
+    def child(name: str, *argv: str) -> Child:
+        return Child(name, list(argv), wd)
+
+    children = [
+        child("router-A", "router", "--listen", ea),
+        child("router-B", "router", "--listen", eb, "--connect", ea),
+        child("encoder-A", "encoder", "--site", "A", "--connect", ea, *res),
+        child("decoder-B", "decoder", "--watch", "A", "--connect", eb, "--rerun", "none"),
+    ]
+    if a.both:
+        children += [
+            child("encoder-B", "encoder", "--site", "B", "--connect", eb, *res),
+            child("decoder-A", "decoder", "--watch", "B", "--connect", ea, "--rerun", "none"),
+            child("replay-B", "replay", str(a.capture_b), "--site", "B", "--connect", eb, "--loop"),
+        ]
+    children.append(child("replay-A", "replay", str(a.capture), "--site", "A", "--connect", ea, "--loop"))
+    stop = {"flag": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.update(flag=True))
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
+    t_start = time.monotonic()
+    try:
+        _start(children, routers=2)
+        t_run = time.monotonic()
+        while time.monotonic() - t_run < a.duration and not stop["flag"]:
+            dead = [c for c in children if not c.alive()]
+            if dead:
+                print(f"bench_live: {dead[0].name} exited: {dead[0].last_log_line()}", file=sys.stderr)
+                break
+            time.sleep(0.2)
+        ran_s = time.monotonic() - t_run
+    finally:
+        _stop(children)
+    s = {c.name: _summary(c) for c in children}
+    out: dict[str, Any] = {
+        "benchmark": "live",
+        "mode": "both" if a.both else "one",
+        "duration_s": round(ran_s, 1),
+        "startup_s": round(t_run - t_start, 1),
+        "capture": str(a.capture),
+        "residuals": a.residuals,
+        "workdir": str(wd),
+        "exit_codes": {c.name: c.runs[-1]["exit_code"] for c in children if c.runs},
+        "A_to_B": _direction(s["encoder-A"], s["replay-A"], s["decoder-B"]),
+    }
+    if a.both:
+        out["capture_b"] = str(a.capture_b)
+        out["B_to_A"] = _direction(s["encoder-B"], s["replay-B"], s["decoder-A"])
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
