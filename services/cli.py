@@ -142,6 +142,7 @@ def _add_demo(sub: argparse._SubParsersAction[_Parser]) -> None:
         help="save: one .rrd per site (default); serve: live web viewers on 127.0.0.1",
     )
     p.add_argument("--residuals", type=_level, default=None, help="encoder residual level, percent")
+    p.add_argument("--workdir", type=Path, default=None, help="the sites' logs and summaries (a temp dir)")
     p.set_defaults(func=_cmd_demo)
 
 
@@ -196,6 +197,7 @@ def _cmd_demo(a: argparse.Namespace) -> int:
         duration_s=a.duration,
         rerun=a.rerun,
         residuals=a.residuals,
+        workdir=a.workdir,
     )
     r = run_demo(cfg)
     print(json.dumps(r) if a.json else format_demo(r))
