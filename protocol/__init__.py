@@ -1,6 +1,6 @@
 """skelcomp wire protocol: the one place that turns messages into bytes and back.
 
-Version 1.  Public API::
+Version 2.  Public API::
 
     encode(msg) -> bytes            decode(data) -> Message          peek_kind(data) -> MessageKind | int
     ModelPacket / LinkSpec          FramePacket / ResidualMap        ControlMessage   StatsMessage

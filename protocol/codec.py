@@ -1,6 +1,6 @@
 """Packet encoding and decoding.
 
-Packet layout (protocol version 1)::
+Packet layout (protocol version 2)::
 
     offset  size  field
     0       4     magic     b"SKC\\0"
@@ -9,9 +9,16 @@ Packet layout (protocol version 1)::
     7       1     reserved  u8, must be 0
     8       ...   body      one msgpack map (string keys = dataclass field names), nothing after it
 
-Arrays travel as ``{"dtype": "<f4", "shape": [M, 3], "data": <bin, C order, little-endian>}``; the
-dtype must be in :data:`ALLOWED_ARRAY_DTYPES` *and* equal the field's canonical dtype.  No pickle, no
-msgpack ext types.  Decoding is defensive: sizes are checked against the limits before allocating,
+Arrays travel as ``{"dtype": "<i2", "shape": [M, 3], "codec": "raw" | "zlib", "data": <bin>}``:
+``data`` is the C-order little-endian bytes, deflated (zlib) when that is smaller, which the encoder
+decides per array.  The dtype must be in :data:`ALLOWED_ARRAY_DTYPES` *and* equal the field's wire
+dtype.  No pickle, no msgpack ext types.  Inflation is bounded by the declared size (no zip bombs).
+
+Version 2 quantizes on the wire (:mod:`protocol.quant`): the model's points travel as ``points_q``
+(M, 3) int16 in 2^-12 m steps and its normals as ``normals_oct`` (M, 2) int8 octahedral codes; a
+frame's poses as ``rotations_q`` (L, 4) int16 quaternions (largest component +32767) and
+``translations_q`` (L, 3) int32 in 2^-16 m steps.  Messages hold the dequantized values, so the round
+trip is exact.  Decoding is defensive: sizes are checked against the limits before allocating,
 msgpack runs with explicit ``max_*_len`` limits, and every failure is a :class:`ProtocolError`:
 
 * short header / incomplete msgpack body -> :class:`Truncated`
@@ -27,6 +34,7 @@ requires a version bump.
 from __future__ import annotations
 
 import struct
+import zlib
 from collections.abc import Callable
 from typing import Any
 
@@ -47,13 +55,13 @@ from .limits import (
     ALLOWED_ARRAY_DTYPES,
     HEADER_SIZE,
     MAGIC,
+    MAX_LINKS,
     MAX_MAP_BYTES,
     MAX_PACKET_BYTES,
     MAX_POINTS,
     PROTOCOL_VERSION,
 )
 from .messages import (
-    F32,
     F64,
     U8,
     ControlMessage,
@@ -64,6 +72,14 @@ from .messages import (
     ModelPacket,
     ResidualMap,
     StatsMessage,
+)
+from .quant import (
+    dequantize_normals,
+    dequantize_points,
+    dequantize_poses,
+    quantize_normals,
+    quantize_points,
+    quantize_poses,
 )
 
 __all__ = ["decode", "encode", "peek_kind"]
@@ -79,6 +95,10 @@ _MP_MAX_ARRAY = 1024
 _MP_MAX_MAP = 256
 _MAX_NDIM = 3
 _MAX_DIM = max(MAX_POINTS, MAX_MAP_BYTES)
+_ZLIB_LEVEL = 9  # arrays are small or sent once (the model), so the best ratio is affordable
+I8: np.dtype[np.int8] = np.dtype("|i1")
+I16: np.dtype[np.int16] = np.dtype("<i2")
+I32: np.dtype[np.int32] = np.dtype("<i4")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -126,7 +146,10 @@ def peek_kind(data: bytes | bytearray | memoryview) -> MessageKind | int:
 
 def _enc_array(arr: NDArray[Any]) -> dict[str, Any]:
     # Messages only hold canonical little-endian C-contiguous arrays, so tobytes() is the wire format.
-    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes(order="C")}
+    raw = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<")).tobytes(order="C")
+    packed = zlib.compress(raw, _ZLIB_LEVEL)
+    codec, data = ("zlib", packed) if len(packed) < len(raw) else ("raw", raw)
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "codec": codec, "data": data}
 
 
 def _enc_link(link: LinkSpec) -> dict[str, Any]:
@@ -148,9 +171,9 @@ def _enc_model(msg: ModelPacket) -> dict[str, Any]:
         "raw_bytes_per_frame": msg.raw_bytes_per_frame,
         "links": [_enc_link(link) for link in msg.links],
         "point_link": _enc_array(msg.point_link),
-        "points_link": _enc_array(msg.points_link),
+        "points_q": _enc_array(quantize_points("ModelPacket.points_link", msg.points_link)),
         "colors": _enc_array(msg.colors),
-        "normals_link": _enc_array(msg.normals_link),
+        "normals_oct": _enc_array(quantize_normals(msg.normals_link)),
     }
 
 
@@ -169,11 +192,13 @@ def _enc_residual(rmap: ResidualMap) -> dict[str, Any]:
 
 
 def _enc_frame(msg: FramePacket) -> dict[str, Any]:
+    rot_q, trans_q = quantize_poses("FramePacket.poses", msg.poses)
     return {
         "epoch": msg.epoch,
         "seq": msg.seq,
         "capture_time_s": msg.capture_time_s,
-        "poses": _enc_array(msg.poses),
+        "rotations_q": _enc_array(rot_q),
+        "translations_q": _enc_array(trans_q),
         "residual_level": msg.residual_level,
         "flags": msg.flags,
         "residuals": [_enc_residual(r) for r in msg.residuals],
@@ -265,8 +290,8 @@ def _fields(obj: Any, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
 
 def _dec_array(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
     """Decode an array map into a read-only view, checking dtype allow-list and byte length."""
-    d = _fields(obj, where, ("dtype", "shape", "data"))
-    dt, shape, data = d["dtype"], d["shape"], d["data"]
+    d = _fields(obj, where, ("dtype", "shape", "codec", "data"))
+    dt, shape, codec, data = d["dtype"], d["shape"], d["codec"], d["data"]
     if not isinstance(dt, str) or dt not in ALLOWED_ARRAY_DTYPES:
         raise InvalidField(f"{where}.dtype: {dt!r} is not an allowed array dtype")
     if dt != dtype.str:
@@ -283,7 +308,21 @@ def _dec_array(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
     if not isinstance(data, bytes):
         raise InvalidField(f"{where}.data: expected bin, got {type(data).__name__}")
     # Python ints: no overflow, and the check happens before numpy touches the buffer.
-    if len(data) != count * dtype.itemsize:
+    want = count * dtype.itemsize
+    if codec == "zlib":
+        if want > _MP_MAX_BIN:
+            raise LimitExceeded(f"{where}: {want} inflated bytes exceed {_MP_MAX_BIN}")
+        inflater = zlib.decompressobj()
+        try:
+            # At most want + 1 bytes come out, so a hostile stream cannot inflate beyond the limit.
+            data = inflater.decompress(data, want + 1)
+        except zlib.error as exc:
+            raise InvalidField(f"{where}.data: corrupt zlib data ({exc})") from None
+        if not inflater.eof or inflater.unconsumed_tail or inflater.unused_data:
+            raise InvalidField(f"{where}.data: zlib data does not inflate to exactly {want} bytes")
+    elif codec != "raw":
+        raise InvalidField(f"{where}.codec: {codec!r}, expected 'raw' or 'zlib'")
+    if len(data) != want:
         raise InvalidField(
             f"{where}.data: {len(data)} bytes, expected {count} x {dtype.itemsize} for shape {shape}"
         )
@@ -308,9 +347,9 @@ def _dec_model(body: Any) -> ModelPacket:
             "raw_bytes_per_frame",
             "links",
             "point_link",
-            "points_link",
+            "points_q",
             "colors",
-            "normals_link",
+            "normals_oct",
         ),
     )
     links = []
@@ -334,15 +373,44 @@ def _dec_model(body: Any) -> ModelPacket:
         raw_bytes_per_frame=d["raw_bytes_per_frame"],
         links=tuple(links),
         point_link=_dec_array(d["point_link"], f"{w}.point_link", U8),
-        points_link=_dec_array(d["points_link"], f"{w}.points_link", F32),
+        points_link=dequantize_points(_points_q(d["points_q"], w)),
         colors=_dec_array(d["colors"], f"{w}.colors", U8),
-        normals_link=_dec_array(d["normals_link"], f"{w}.normals_link", F32),
+        normals_link=dequantize_normals(_normals_oct(d["normals_oct"], w)),
     )
+
+
+def _points_q(obj: Any, w: str) -> NDArray[np.int16]:
+    q = _dec_array(obj, f"{w}.points_q", I16)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise InvalidField(f"{w}.points_q: shape {q.shape}, expected (*, 3)")
+    if q.shape[0] > MAX_POINTS:
+        raise LimitExceeded(f"{w}.points_q: {q.shape[0]} points exceed the maximum {MAX_POINTS}")
+    return q
+
+
+def _normals_oct(obj: Any, w: str) -> NDArray[np.int8]:
+    q = _dec_array(obj, f"{w}.normals_oct", I8)
+    if q.ndim != 2 or q.shape[1] != 2:
+        raise InvalidField(f"{w}.normals_oct: shape {q.shape}, expected (*, 2)")
+    if q.size and int(np.abs(q.astype(np.int16)).max()) > 127:
+        raise InvalidField(f"{w}.normals_oct: code -128 is outside [-127, 127]")
+    return q
+
+
+def _poses(rot: Any, trans: Any, w: str) -> NDArray[np.float32]:
+    rq = _dec_array(rot, f"{w}.rotations_q", I16)
+    tq = _dec_array(trans, f"{w}.translations_q", I32)
+    if rq.ndim != 2 or rq.shape[1] != 4 or tq.ndim != 2 or tq.shape[1] != 3 or len(rq) != len(tq):
+        raise InvalidField(f"{w}.poses: rotations_q {rq.shape} and translations_q {tq.shape} do not match")
+    if len(rq) > MAX_LINKS:
+        raise LimitExceeded(f"{w}.poses: {len(rq)} poses exceed the maximum {MAX_LINKS}")
+    return dequantize_poses(f"{w}.poses", rq, tq)
 
 
 def _dec_frame(body: Any) -> FramePacket:
     w = "FramePacket"
-    d = _fields(body, w, ("epoch", "seq", "capture_time_s", "poses", "residual_level", "flags", "residuals"))
+    keys = ("epoch", "seq", "capture_time_s", "rotations_q", "translations_q", "residual_level", "flags")
+    d = _fields(body, w, (*keys, "residuals"))
     residuals = []
     for i, item in enumerate(_list(d["residuals"], f"{w}.residuals")):
         rd = _fields(
@@ -355,7 +423,7 @@ def _dec_frame(body: Any) -> FramePacket:
         epoch=d["epoch"],
         seq=d["seq"],
         capture_time_s=d["capture_time_s"],
-        poses=_dec_array(d["poses"], f"{w}.poses", F32),
+        poses=_poses(d["rotations_q"], d["translations_q"], w),
         residual_level=d["residual_level"],
         flags=d["flags"],
         residuals=tuple(residuals),

@@ -1,4 +1,4 @@
-"""Explicit limits and constants of protocol version 1.
+"""Explicit limits and constants of protocol version 2.
 
 Limits exist so that a hostile or corrupted packet can never make a reader allocate unbounded memory:
 every count and size declared on the wire is checked against these *before* anything is allocated.
@@ -39,7 +39,7 @@ __all__ = [
 #: Packet magic: the first 4 bytes of every packet.
 MAGIC: Final = b"SKC\0"
 #: Wire protocol version written in every header (u16 little-endian).
-PROTOCOL_VERSION: Final = 1
+PROTOCOL_VERSION: Final = 2
 #: magic (4) + version u16 (2) + kind u8 (1) + reserved u8 (1).
 HEADER_SIZE: Final = 8
 #: File magic of a ``.skc`` stream file.

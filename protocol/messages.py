@@ -1,7 +1,9 @@
-"""Message record types of protocol version 1 (one frozen dataclass per message kind).
+"""Message record types of protocol version 2 (one frozen dataclass per message kind).
 
 Construction normalises inputs (lists -> tuples, array-likes -> canonical little-endian dtype,
 numpy scalars -> Python scalars) and then runs :meth:`validate`, so an instance that exists is valid.
+Quantized fields (model points and normals, frame poses; see :mod:`protocol.quant`) are then snapped
+to their wire grid, so a message holds exactly what a receiver decodes: ``decode(encode(m)) == m``.
 :func:`protocol.encode` calls :meth:`validate` again before serialising, and :func:`protocol.decode`
 goes through the same constructors, so both directions enforce identical rules.
 
@@ -45,6 +47,14 @@ from .limits import (
     RESIDUAL_DTYPES,
     U32_MAX,
     U64_MAX,
+)
+from .quant import (
+    dequantize_normals,
+    dequantize_points,
+    quantize_normals,
+    quantize_points,
+    quantize_poses,
+    snap_poses,
 )
 
 __all__ = [
@@ -170,6 +180,11 @@ def _norm_array(field: str, value: object, dtype: np.dtype[Any]) -> NDArray[Any]
     if arr.flags.writeable or not arr.flags.c_contiguous:
         arr = np.array(arr, dtype=dtype, order="C", copy=True)
         arr.flags.writeable = False
+    return arr
+
+
+def _readonly(arr: NDArray[Any]) -> NDArray[Any]:
+    arr.flags.writeable = False
     return arr
 
 
@@ -301,9 +316,11 @@ class ModelPacket(_NumpyEq):
         raw_bytes_per_frame: size of one uncompressed frame in bytes (for compression-ratio stats), >= 0.
         links: 1..MAX_LINKS links; ``links[0]`` is the only root (parent -1), parents precede children.
         point_link: (M,) uint8, owning link index of each point, < len(links).
-        points_link: (M, 3) float32, point positions in metres in their link's frame.
+        points_link: (M, 3) float32, point positions in metres in their link's frame, within +-8 m;
+            snapped at construction to the wire grid of 2^-12 m (0.244 mm) steps.
         colors: (M, 3) uint8 RGB.
-        normals_link: (M, 3) float32 unit normals in their link's frame.
+        normals_link: (M, 3) float32 unit normals in their link's frame; snapped at construction to
+            their octahedral int8 wire code (error below 1 degree).
     """
 
     kind: ClassVar[MessageKind] = MessageKind.MODEL
@@ -333,6 +350,12 @@ class ModelPacket(_NumpyEq):
         _set(self, "colors", _norm_array("ModelPacket.colors", self.colors, U8))
         _set(self, "normals_link", _norm_array("ModelPacket.normals_link", self.normals_link, F32))
         self.validate()
+        _set(
+            self,
+            "points_link",
+            _readonly(dequantize_points(quantize_points("ModelPacket.points_link", self.points_link))),
+        )
+        _set(self, "normals_link", _readonly(dequantize_normals(quantize_normals(self.normals_link))))
 
     def validate(self) -> None:
         """Raise :class:`InvalidField`/:class:`LimitExceeded` unless every field is valid."""
@@ -374,6 +397,7 @@ class ModelPacket(_NumpyEq):
         _check_array("ModelPacket.colors", self.colors, U8, (m, 3))
         _check_array("ModelPacket.normals_link", self.normals_link, F32, (m, 3), finite=True)
         _check_unit_rows("ModelPacket.normals_link", self.normals_link, NORMAL_UNIT_TOL)
+        quantize_points("ModelPacket.points_link", self.points_link)  # range check
         if m and int(self.point_link.max()) >= n:
             raise InvalidField(
                 f"ModelPacket.point_link: index {int(self.point_link.max())} >= len(links) {n}"
@@ -473,8 +497,10 @@ class FramePacket(_NumpyEq):
         epoch: model epoch the frame refers to, u32.
         seq: frame sequence number, u32.
         capture_time_s: capture timestamp in seconds (float64, finite; sender's clock).
-        poses: (L, 4, 4) float32, ``T_world_link`` rigid transforms, last row exactly ``0 0 0 1``;
-            1 <= L <= MAX_LINKS.
+        poses: (L, 4, 4) float32, ``T_world_link`` rigid transforms (rotation block orthonormal within
+            1e-4, det +1, translation within +-256 m), last row exactly ``0 0 0 1``; 1 <= L <= MAX_LINKS.
+            Snapped at construction to the wire code (quaternion int16 scaled to its largest component,
+            translation int32 in 2^-16 m steps): < 0.1 mm change at 1 m from the link origin.
         residual_level: requested residual detail, finite, in [0, 100].
         flags: u32 bitfield of :class:`FrameFlags`.
         residuals: 0..MAX_MAPS residual maps, at most one per ``(link, channel)``, ``link < L``.
@@ -500,6 +526,7 @@ class FramePacket(_NumpyEq):
         if isinstance(self.residuals, list):
             _set(self, "residuals", tuple(self.residuals))
         self.validate()
+        _set(self, "poses", _readonly(snap_poses("FramePacket.poses", self.poses)))
 
     def validate(self) -> None:
         """Raise :class:`InvalidField`/:class:`LimitExceeded` unless every field is valid."""
@@ -516,6 +543,7 @@ class FramePacket(_NumpyEq):
             raise InvalidField("FramePacket.poses: at least one pose is required")
         if not bool((poses[:, 3, :] == np.array([0, 0, 0, 1], dtype=F32)).all()):
             raise InvalidField("FramePacket.poses: last row of every pose must be exactly [0, 0, 0, 1]")
+        quantize_poses("FramePacket.poses", poses)  # rigidity and range check
         _check_float("FramePacket.residual_level", self.residual_level, 0.0, 100.0)
         _check_int("FramePacket.flags", self.flags, 0, U32_MAX)
         if not isinstance(self.residuals, tuple):

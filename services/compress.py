@@ -25,6 +25,7 @@ from protocol import (
     encode,
 )
 from protocol.mapcodec import codec as map_codec
+from protocol.quant import snap_poses
 from skelcomp_core.articp import Model, Tracker, TrackerConfig, TrackResult, build_model
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.capture import Capture, load_initial_skeleton
@@ -147,18 +148,21 @@ class StreamEncoder:
         """Track one fused frame and pack it; returns (packet, track result, residual-encode ms)."""
         res = self.tracker.track(cloud, missing_clusters)
         t0 = time.perf_counter()
+        # The poses exactly as the decoder will see them (quantized on the wire), so that the residuals
+        # are taken against the same moved model the decoder rebuilds.
+        poses = snap_poses("poses", res.T_world_link)
         maps: tuple[ResidualMap, ...] = ()
         if self.level > 0:
             # The tracker already segmented this cloud under its final poses: reuse it.
             r = self.codec.residuals(
-                res.T_world_link, cloud.points_world, cloud.colors, self.level, res.labels
+                poses.astype(np.float64), cloud.points_world, cloud.colors, self.level, res.labels
             )
             maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec)
         fp = FramePacket(
             epoch=self.epoch,
             seq=seq,
             capture_time_s=capture_time_s,
-            poses=res.T_world_link.astype(np.float32),
+            poses=poses,
             residual_level=self.level,
             flags=int(FrameFlags.DEGRADED) if res.degraded else 0,
             residuals=maps,

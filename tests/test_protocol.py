@@ -16,6 +16,7 @@ import io
 import math
 import os
 import struct
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ import numpy as np
 import pytest
 
 import protocol as p
+import protocol.quant as q
 from protocol import (
     BadMagic,
     ControlMessage,
@@ -138,8 +140,9 @@ def body_of(msg: p.Message) -> dict[str, Any]:
     return body
 
 
-def arr_map(a: np.ndarray) -> dict[str, Any]:
-    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+def arr_map(a: np.ndarray, codec: str = "raw") -> dict[str, Any]:
+    data = zlib.compress(a.tobytes()) if codec == "zlib" else a.tobytes()
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "codec": codec, "data": data}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -207,6 +210,126 @@ def test_equality_is_numpy_aware() -> None:
 
 
 # --------------------------------------------------------------------------------------------------
+# Version 2 wire quantization: within the stated step, idempotent, and compact
+# --------------------------------------------------------------------------------------------------
+
+
+def _random_poses(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1),
+        ],
+        axis=1,
+    )
+    T[:, :3, 3] = rng.uniform(-4.0, 4.0, size=(n, 3))
+    return T
+
+
+def test_pose_round_trip_within_the_quantization_step() -> None:
+    T = _random_poses(60, seed=3)
+    frame = FramePacket(1, 2, 0.5, T, 0.0, 0, ())
+    got = frame.poses.astype(np.float64)
+    # Translation: half of the 2^-16 m step (plus float32 rounding of a few-metre value).
+    assert np.abs(got[:, :3, 3] - T[:, :3, 3]).max() <= q.TRANSLATION_STEP_M / 2 + 1e-6
+    # Rotation: each entry within 1e-4, i.e. < 0.1 mm at 1 m from the link origin.
+    err = np.abs(got[:, :3, :3] - T[:, :3, :3]).max()
+    assert 1e-7 < err < 1e-4
+    # Still a rotation, and the wire reproduces the snapped pose exactly (idempotent code).
+    assert np.abs(np.einsum("lji,ljk->lik", got[:, :3, :3], got[:, :3, :3]) - np.eye(3)).max() < 1e-5
+    out = decode(encode(frame))
+    assert_messages_equal(out, frame)
+    assert encode(out) == encode(frame)
+
+
+def test_model_round_trip_within_the_quantization_step() -> None:
+    rng = np.random.default_rng(11)
+    m = 4000
+    pts = rng.uniform(-0.6, 0.6, size=(m, 3))
+    normals = _unit_rows(rng.normal(size=(m, 3)))
+    base = example_model()
+    model = ModelPacket(
+        **{
+            **base.__dict__,
+            "point_link": np.sort(rng.integers(0, 3, m)).astype(np.uint8),
+            "points_link": pts,
+            "colors": rng.integers(0, 256, (m, 3)).astype(np.uint8),
+            "normals_link": normals,
+        }
+    )
+    assert np.abs(model.points_link - pts).max() <= q.POINT_STEP_M / 2 + 1e-7
+    assert q.POINT_STEP_M <= 0.001
+    cos = (model.normals_link.astype(np.float64) * normals).sum(axis=1)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 1.0
+    data = encode(model)
+    assert_messages_equal(decode(data), model)
+    # int16 points, 2-byte normals, colours and link ids: at most 12 bytes a point before deflate.
+    assert len(data) < 12 * m + 1000
+
+
+def test_normals_code_is_idempotent_everywhere() -> None:
+    rng = np.random.default_rng(5)
+    n = _unit_rows(rng.normal(size=(20000, 3)))
+    n = np.concatenate([n, np.eye(3), -np.eye(3), _unit_rows(np.array([[1.0, 1, 0], [0, -1, -1]]))])
+    once = q.dequantize_normals(q.quantize_normals(n))
+    assert np.array_equal(q.dequantize_normals(q.quantize_normals(once)), once)
+    assert np.abs(np.linalg.norm(once, axis=1) - 1).max() < 1e-6
+
+
+def test_quantization_rejects_what_it_cannot_carry() -> None:
+    m = example_model().__dict__
+    with pytest.raises(InvalidField, match="int16 point grid"):
+        ModelPacket(**{**m, "points_link": np.full((5, 3), 9.0)})
+    scaled = np.eye(4, dtype=np.float32)[None] * np.float32(2.0)
+    scaled[0, 3, 3] = 1.0
+    with pytest.raises(InvalidField, match="rigid"):
+        FramePacket(0, 0, 0.0, scaled, 0.0, 0, ())
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0]).astype(np.float32)[None]
+    with pytest.raises(InvalidField, match="det"):
+        FramePacket(0, 0, 0.0, mirror, 0.0, 0, ())
+    far = np.eye(4, dtype=np.float32)[None].copy()
+    far[0, 0, 3] = 300.0
+    with pytest.raises(InvalidField, match="256 m"):
+        FramePacket(0, 0, 0.0, far, 0.0, 0, ())
+    body = body_of(example_frame())
+    body["translations_q"] = arr_map(np.full((3, 3), 2**31 - 1, dtype="<i4"))
+    with pytest.raises(InvalidField, match="256 m"):
+        decode(raw_packet(MessageKind.FRAME, body))
+    body = body_of(example_model())
+    body["normals_oct"] = arr_map(np.full((5, 2), -128, dtype=np.int8))
+    with pytest.raises(InvalidField, match="normals_oct"):
+        decode(raw_packet(MessageKind.MODEL, body))
+
+
+def test_deflated_arrays_are_bounded_and_checked() -> None:
+    body = body_of(example_model())
+    pts = np.zeros((5, 3), dtype="<i2")
+    body["points_q"] = arr_map(pts, codec="zlib")
+    out = decode(raw_packet(MessageKind.MODEL, body))
+    assert isinstance(out, ModelPacket) and not out.points_link.any()
+    # A stream that inflates beyond its declared shape (a zip bomb in miniature) is refused.
+    body["points_q"] = {"dtype": "<i2", "shape": [5, 3], "codec": "zlib", "data": zlib.compress(b"\0" * 10**6)}
+    with pytest.raises(InvalidField, match="inflate"):
+        decode(raw_packet(MessageKind.MODEL, body))
+    body["points_q"] = {"dtype": "<i2", "shape": [5, 3], "codec": "zlib", "data": b"not zlib"}
+    with pytest.raises(InvalidField, match="zlib"):
+        decode(raw_packet(MessageKind.MODEL, body))
+    body["points_q"] = dict(arr_map(pts), codec="lzma")
+    with pytest.raises(InvalidField, match="codec"):
+        decode(raw_packet(MessageKind.MODEL, body))
+
+
+def test_motion_only_frame_is_small() -> None:
+    frame = FramePacket(1, 10, 0.5, _random_poses(15, seed=8), 0.0, 0, ())
+    assert len(encode(frame)) < 500  # 15 x (8 + 12) bytes of pose code, ~190 of keys and header
+
+
+# --------------------------------------------------------------------------------------------------
 # Header errors
 # --------------------------------------------------------------------------------------------------
 
@@ -231,7 +354,7 @@ def test_wrong_magic() -> None:
         peek_kind(bytes(data))
 
 
-@pytest.mark.parametrize("version", [0, 2, 65535])
+@pytest.mark.parametrize("version", [0, 1, 3, 65535])
 def test_wrong_version(version: int) -> None:
     data = raw_packet(MessageKind.CONTROL, body_of(example_control()), version=version)
     with pytest.raises(UnsupportedVersion) as info:
@@ -269,9 +392,10 @@ def test_nan_pose_and_inf_time_rejected() -> None:
         FramePacket(7, 1, 0.0, bad, 0.0, 0, ())
     with pytest.raises(InvalidField, match="capture_time_s"):
         FramePacket(7, 1, math.inf, frame.poses, 0.0, 0, ())
+    # NaN cannot travel in the integer pose code; a zero quaternion is the wire's degenerate pose.
     body = body_of(frame)
-    body["poses"] = arr_map(bad)
-    with pytest.raises(InvalidField, match="poses"):
+    body["rotations_q"] = arr_map(np.zeros((3, 4), dtype="<i2"))
+    with pytest.raises(InvalidField, match="quaternion"):
         decode(raw_packet(MessageKind.FRAME, body))
     body = body_of(frame)
     body["capture_time_s"] = math.inf
@@ -290,14 +414,14 @@ def test_encode_revalidates() -> None:
 
 def test_disallowed_dtype_and_length_mismatch() -> None:
     body = body_of(example_frame())
-    body["poses"] = {"dtype": "|O", "shape": [3, 4, 4], "data": b"\0" * 8 * 48}
+    body["rotations_q"] = {"dtype": "|O", "shape": [3, 4], "codec": "raw", "data": b"\0" * 8 * 12}
     with pytest.raises(InvalidField, match="dtype"):
         decode(raw_packet(MessageKind.FRAME, body))
-    body["poses"] = {"dtype": "<f8", "shape": [3, 4, 4], "data": b"\0" * 8 * 48}
+    body["rotations_q"] = {"dtype": "<f8", "shape": [3, 4], "codec": "raw", "data": b"\0" * 8 * 12}
     with pytest.raises(InvalidField, match="dtype"):
         decode(raw_packet(MessageKind.FRAME, body))
-    good = arr_map(example_frame().poses)
-    body["poses"] = dict(good, data=good["data"][:-1])
+    good = body_of(example_frame())["rotations_q"]
+    body["rotations_q"] = dict(good, data=good["data"][:-1])
     with pytest.raises(InvalidField, match="bytes"):
         decode(raw_packet(MessageKind.FRAME, body))
     with pytest.raises(InvalidField, match="dtype"):
@@ -382,9 +506,9 @@ def test_oversized_counts() -> None:
     n = p.MAX_POINTS + 1
     body = body_of(m)
     body["point_link"] = arr_map(np.zeros(n, dtype=np.uint8))
-    body["points_link"] = arr_map(np.zeros((n, 3), dtype=np.float32))
+    body["points_q"] = arr_map(np.zeros((n, 3), dtype="<i2"))
     body["colors"] = arr_map(np.zeros((n, 3), dtype=np.uint8))
-    body["normals_link"] = arr_map(np.tile(np.array([1, 0, 0], dtype=np.float32), (n, 1)))
+    body["normals_oct"] = arr_map(np.tile(np.array([127, 0], dtype=np.int8), (n, 1)))
     with pytest.raises(LimitExceeded, match="points"):
         decode(raw_packet(MessageKind.MODEL, body))
     # Oversized msgpack containers are stopped inside msgpack.
