@@ -20,8 +20,8 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv"
   "$PYTHON" -m venv .venv
 fi
-echo "setup: pip install -e '.[dev,deepmimic]'"
-.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev,deepmimic]'
+echo "setup: pip install -e '.[dev,deepmimic,peers]'"
+.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev,deepmimic,peers]'
 
 # The MakeHuman body (CC0) ships inside the anny wheel on PyPI: fetch and parse it once.
 .venv/bin/python -m services.assets

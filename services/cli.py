@@ -418,12 +418,44 @@ def _cmd_decompress(a: argparse.Namespace) -> int:
     return 0
 
 
+def _add_evaluate(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="measure skelcomp at residual levels 0/25/50/100 against yang, rvl-jpeg, h264 and draco",
+        description=(
+            "Track the capture once, pack every frame at residual levels 0, 25, 50 and 100, run the peer "
+            "codecs on the same frames, and report ratio, bits per point, Mbit/s, encode/decode ms, "
+            "render-PSNR, D1 PSNR and Y PSNR per method (means; per frame with --json)."
+        ),
+    )
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--frames", type=_positive_int, default=None, help="evaluate only the first N frames")
+    p.add_argument("--stride", type=_positive_int, default=2, help="pixel stride of the reference cloud (2)")
+    p.add_argument("--plot", type=Path, default=None, help="write a rate-distortion PNG here")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(a: argparse.Namespace) -> int:
+    from services.evaluate import evaluate, format_table, plot_rd
+
+    cap = Capture(a.capture)
+    if a.plot is not None and not a.plot.parent.is_dir():
+        raise CaptureError(f"--plot: directory {a.plot.parent} does not exist")
+    s = evaluate(cap, frames=a.frames, stride=a.stride, progress=True)
+    if a.plot is not None:
+        plot_rd(s, a.plot)
+    print(json.dumps(s) if a.json else format_table(s))
+    return 0
+
+
 COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
     _add_synth,
     _add_inspect,
     _add_track,
     _add_compress,
     _add_decompress,
+    _add_evaluate,
     _add_site,
     _add_captures,
     _add_demo,

@@ -147,15 +147,27 @@ class StreamEncoder:
     ) -> tuple[FramePacket, TrackResult, float]:
         """Track one fused frame and pack it; returns (packet, track result, residual-encode ms)."""
         res = self.tracker.track(cloud, missing_clusters)
+        fp, ms = self.pack(cloud, res, seq, capture_time_s)
+        return fp, res, ms
+
+    def pack(
+        self, cloud: FusedCloud, res: TrackResult, seq: int, capture_time_s: float, level: float | None = None
+    ) -> tuple[FramePacket, float]:
+        """Pack an already tracked frame at ``level`` (default: the encoder's); returns (packet, ms).
+
+        The motion does not depend on the residual level, so one tracking result can be packed at
+        several levels (``skelcomp evaluate`` does).
+        """
+        level = self.level if level is None else level
         t0 = time.perf_counter()
         # The poses exactly as the decoder will see them (quantized on the wire), so that the residuals
         # are taken against the same moved model the decoder rebuilds.
         poses = snap_poses("poses", res.T_world_link)
         maps: tuple[ResidualMap, ...] = ()
-        if self.level > 0:
+        if level > 0:
             # The tracker already segmented this cloud under its final poses: reuse it.
             r = self.codec.residuals(
-                poses.astype(np.float64), cloud.points_world, cloud.colors, self.level, res.labels
+                poses.astype(np.float64), cloud.points_world, cloud.colors, level, res.labels
             )
             maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec)
         fp = FramePacket(
@@ -163,11 +175,11 @@ class StreamEncoder:
             seq=seq,
             capture_time_s=capture_time_s,
             poses=poses,
-            residual_level=self.level,
+            residual_level=level,
             flags=int(FrameFlags.DEGRADED) if res.degraded else 0,
             residuals=maps,
         )
-        return fp, res, 1e3 * (time.perf_counter() - t0)
+        return fp, 1e3 * (time.perf_counter() - t0)
 
 
 class StreamDecoder:

@@ -1,0 +1,262 @@
+"""`skelcomp evaluate`: skelcomp at several residual levels against peer codecs, on the same frames.
+
+One pass over the capture.  Per frame: the tracker runs once (the motion does not depend on the
+residual level) and its result is packed at every level; each peer codes the frame's raw maps.  Every
+method's output cloud is scored against the same **reference**: the frame's clusters fused at the
+evaluation stride (2 by default: the density skelcomp's display model has, and the one the splat
+renderer's 320x240 views resolve).
+
+Per method and frame: bytes on the wire (skelcomp: the encoded FramePacket, with the ModelPacket
+counted once in the totals; peers: their payloads, no container), encode and decode ms (skelcomp:
+residual grids + packing + protocol encode, not tracking; decode = protocol decode + reconstruction;
+map peers' decode includes fusing the decoded maps into the cloud), render-PSNR (six splat views 60
+degrees apart), D1 PSNR (peak = the reference's bounding-box diagonal) and Y PSNR.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from protocol import FramePacket, ModelPacket, decode, encode
+from services.compress import CompressConfig, StreamDecoder, StreamEncoder
+from services.peers import PEERS, Decoded, make_peer
+from skelcomp_core.capture import Capture, load_initial_skeleton
+from skelcomp_core.metrics import d1_psnr, psnr, ring_views, splat, y_psnr
+
+LEVELS = (0.0, 25.0, 50.0, 100.0)
+METHODS = (*(f"skelcomp-{int(x)}" for x in LEVELS), *PEERS)
+
+
+@dataclass
+class _Series:
+    name: str
+    bytes: list[int] = field(default_factory=list)
+    encode_ms: list[float] = field(default_factory=list)
+    decode_ms: list[float] = field(default_factory=list)
+    render: list[float] = field(default_factory=list)
+    d1: list[float] = field(default_factory=list)
+    y: list[float] = field(default_factory=list)
+    points_out: list[int] = field(default_factory=list)
+    fixed_bytes: int = 0  # sent once (the model packet)
+
+
+def _db(v: float) -> float | None:
+    # JSON has no infinity: identical outputs (lossless geometry) report null.
+    return None if math.isinf(v) else round(v, 3)
+
+
+def _mean_db(values: list[float]) -> float:
+    """Mean in dB over frames; +inf only if every frame was identical (else the finite frames' mean)."""
+    finite = [v for v in values if not math.isinf(v)]
+    return float(np.mean(finite)) if finite else float("inf")
+
+
+class _Reference:
+    """The reference cloud of one frame and its six splat views, rendered once for all methods."""
+
+    def __init__(self, points: np.ndarray, colors: np.ndarray) -> None:
+        self.points = points
+        self.colors = colors
+        lo, hi = points.min(axis=0).astype(np.float64), points.max(axis=0).astype(np.float64)
+        self.peak_m = float(np.linalg.norm(hi - lo))
+        self.views = ring_views((lo + hi) / 2, 6)
+        self.images = [splat(points, colors, T).astype(np.float64) for T in self.views]
+
+    def render_psnr(self, points: np.ndarray, colors: np.ndarray) -> float:
+        """Exactly :func:`skelcomp_core.metrics.render_psnr` with the reference's renders cached."""
+        vals = [
+            psnr(float(np.mean((ref - splat(points, colors, T).astype(np.float64)) ** 2)), 255.0)
+            for ref, T in zip(self.images, self.views, strict=True)
+        ]
+        return float(np.mean(vals))
+
+    def score(self, s: _Series, out: Decoded) -> None:
+        s.points_out.append(len(out.points_world))
+        if len(out.points_world) == 0:
+            raise ValueError(f"{s.name} decoded an empty cloud")
+        s.render.append(self.render_psnr(out.points_world, out.colors))
+        s.d1.append(d1_psnr(self.points, out.points_world, self.peak_m))
+        s.y.append(y_psnr(self.points, self.colors, out.points_world, out.colors))
+
+
+def evaluate(
+    capture: Capture,
+    frames: int | None = None,
+    stride: int = 2,
+    methods: tuple[str, ...] = METHODS,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Run every method over the first ``frames`` frames; returns the summary (see module doc)."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    n = capture.frame_count if frames is None else min(frames, capture.frame_count)
+    levels = [float(m.split("-")[1]) for m in methods if m.startswith("skelcomp-")]
+    peer_names = [m for m in methods if not m.startswith("skelcomp-")]
+    cfg = CompressConfig(level=0.0)
+    raw = capture.raw_bytes_per_frame()
+    series = {m: _Series(m) for m in methods}
+
+    enc: StreamEncoder | None = None
+    decoders: dict[float, StreamDecoder] = {}
+    if levels:
+        dense = capture.fuse(0, stride=cfg.model_stride, normals=True)
+        enc = StreamEncoder(
+            load_initial_skeleton(capture.path), dense, raw_bytes_per_frame=raw, fps=capture.fps, cfg=cfg
+        )
+        model_bytes = encode(enc.model)
+        for lv in levels:
+            model = decode(model_bytes)
+            if not isinstance(model, ModelPacket):
+                raise TypeError("the model packet did not decode to a ModelPacket")
+            decoders[lv] = StreamDecoder()
+            decoders[lv].set_model(model)
+            series[f"skelcomp-{int(lv)}"].fixed_bytes = len(model_bytes)
+    peers = {name: make_peer(name, capture.fuser, stride) for name in peer_names}
+    track_ms: list[float] = []
+    ref_points: list[int] = []
+
+    for i in tqdm(range(n), desc="evaluating", unit="frame", disable=not progress, leave=False):
+        frame = capture.frame(i)
+        ref_cloud = capture.fuse(frame, stride=stride)
+        ref = _Reference(ref_cloud.points_world, ref_cloud.colors)
+        ref_points.append(len(ref_cloud))
+        if enc is not None:
+            cloud = capture.fuse(frame, stride=cfg.input_stride, normals=True)
+            t0 = time.perf_counter()
+            res = enc.tracker.track(cloud)
+            track_ms.append(1e3 * (time.perf_counter() - t0))
+            for lv in levels:
+                s = series[f"skelcomp-{int(lv)}"]
+                t0 = time.perf_counter()
+                fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv)
+                data = encode(fp)
+                t1 = time.perf_counter()
+                msg = decode(data)
+                if not isinstance(msg, FramePacket):
+                    raise TypeError("a frame packet did not decode to a FramePacket")
+                pts, col = decoders[lv].decode(msg)
+                t2 = time.perf_counter()
+                s.bytes.append(len(data))
+                s.encode_ms.append(1e3 * (t1 - t0))
+                s.decode_ms.append(1e3 * (t2 - t1))
+                ref.score(s, Decoded(pts, col))
+        for name, peer in peers.items():
+            s = series[name]
+            t0 = time.perf_counter()
+            payloads = peer.encode(frame.depth_mm, frame.color_rgb)
+            t1 = time.perf_counter()
+            out = peer.decode(payloads)
+            t2 = time.perf_counter()
+            s.bytes.append(sum(len(p) for p in payloads))
+            s.encode_ms.append(1e3 * (t1 - t0))
+            s.decode_ms.append(1e3 * (t2 - t1))
+            ref.score(s, out)
+
+    seconds = n / capture.fps
+    total_points = sum(ref_points)
+    entries = []
+    for m in methods:
+        s = series[m]
+        total = s.fixed_bytes + sum(s.bytes)
+        entry: dict[str, Any] = {
+            "name": m,
+            "ratio": raw * n / total,
+            "bits_per_point": 8.0 * total / total_points,
+            "mbit_s": 8.0 * total / seconds / 1e6,
+            "encode_ms": float(np.median(s.encode_ms)),
+            "decode_ms": float(np.median(s.decode_ms)),
+            "render_psnr_db": _db(_mean_db(s.render)),
+            "d1_psnr_db": _db(_mean_db(s.d1)),
+            "y_psnr_db": _db(_mean_db(s.y)),
+            "bytes_total": total,
+            "model_bytes": s.fixed_bytes,
+            "frame_bytes_median": int(np.median(s.bytes)),
+            "points_out_median": int(np.median(s.points_out)),
+            "per_frame": {
+                "bytes": s.bytes,
+                "ratio": [round(raw / b, 2) for b in s.bytes],
+                "encode_ms": [round(v, 2) for v in s.encode_ms],
+                "decode_ms": [round(v, 2) for v in s.decode_ms],
+                "render_psnr_db": [_db(v) for v in s.render],
+                "d1_psnr_db": [_db(v) for v in s.d1],
+                "y_psnr_db": [_db(v) for v in s.y],
+            },
+        }
+        entries.append(entry)
+    return {
+        "frames": n,
+        "capture": str(capture.path),
+        "fps": capture.fps,
+        "raw_bytes_per_frame": raw,
+        "reference": f"all clusters fused at pixel stride {stride}",
+        "reference_points_median": int(np.median(ref_points)),
+        "d1_peak": "bounding-box diagonal of the reference, metres",
+        "timing": "median ms per frame; encode excludes tracking (track_ms_median)",
+        "track_ms_median": float(np.median(track_ms)) if track_ms else None,
+        "methods": entries,
+    }
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """The summary as a plain-text table (means over the frames; null dB = identical, infinite)."""
+
+    def db(v: float | None) -> str:
+        return "inf" if v is None else f"{v:.2f}"
+
+    head = (
+        f"{'method':<13} {'ratio':>9} {'bits/pt':>8} {'Mbit/s':>8} {'enc ms':>7} {'dec ms':>7} "
+        f"{'render dB':>9} {'D1 dB':>7} {'Y dB':>7}"
+    )
+    lines = [f"{summary['frames']} frames, reference: {summary['reference']}", head]
+    lines.extend(
+        f"{e['name']:<13} {e['ratio']:>9.1f} {e['bits_per_point']:>8.3f} {e['mbit_s']:>8.3f} "
+        f"{e['encode_ms']:>7.1f} {e['decode_ms']:>7.1f} {db(e['render_psnr_db']):>9} "
+        f"{db(e['d1_psnr_db']):>7} {db(e['y_psnr_db']):>7}"
+        for e in summary["methods"]
+    )
+    return "\n".join(lines)
+
+
+def plot_rd(summary: dict[str, Any], path: Path) -> None:
+    """Rate-distortion PNG: bits per point (log) against render-PSNR, one marker per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+    sk = [e for e in summary["methods"] if e["name"].startswith("skelcomp-")]
+    if sk:
+        ax.plot(
+            [e["bits_per_point"] for e in sk],
+            [e["render_psnr_db"] for e in sk],
+            "o-",
+            color="tab:blue",
+            label="skelcomp (residual level)",
+        )
+        for e in sk:
+            ax.annotate(e["name"].split("-")[1] + "%", (e["bits_per_point"], e["render_psnr_db"]),
+                        textcoords="offset points", xytext=(5, -12), fontsize=8)  # fmt: skip
+    markers = {"yang": "s", "rvl-jpeg": "D", "h264": "^", "draco": "v"}
+    for e in summary["methods"]:
+        if e["name"] in markers and e["render_psnr_db"] is not None:
+            ax.plot(
+                e["bits_per_point"], e["render_psnr_db"], markers[e["name"]], label=e["name"], markersize=8
+            )
+    ax.set_xscale("log")
+    ax.set_xlabel("bits per reference point (log)")
+    ax.set_ylabel("render-PSNR (dB, six views)")
+    ax.set_title(f"rate-distortion, {summary['frames']} frames ({summary['reference']})", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
