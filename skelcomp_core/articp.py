@@ -23,8 +23,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.camera import FusedCloud, transform_points
-from skelcomp_core.icp import ICPConfig, icp, limit_twist
+from skelcomp_core.camera import FusedCloud
+from skelcomp_core.icp import ICPConfig, limit_twist, multi_icp
 from skelcomp_core.nckdtree import ClusterConfig, NCKDTree, PlainKDTree, cell_coordinates
 from skelcomp_core.segment import LinkShapes, second_moments, segment
 from skelcomp_core.skeleton import Skeleton
@@ -202,6 +202,8 @@ class Tracker:
             if lk.parent < 0:
                 self.twist_gain[i] = 1.0
         self.model = self._build_model(first_cloud, T0)
+        self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
+        self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._centroid: F64 | None = None
         self._frame_cells: I64 | None = None
@@ -288,69 +290,77 @@ class Tracker:
         iterations: I64,
         errors: F64,
     ) -> None:
-        """Hierarchical ICP over `links` in breadth-first order, updating T (and `available`) in place.
+        """Hierarchical ICP over `links`, one tree depth at a time, updating T (and `available`).
 
-        A link matches only points of Q still available near it; once fitted, it claims the points on
+        The links of one depth are independent given their parents, so they are fitted side by side:
+        one correspondence query per iteration for all of them, batched Kabsch (`multi_icp`). Each
+        level matches only the points of Q not yet claimed: once fitted, a link claims the points on
         its surface, so a child fitted after its parent is not pulled onto the parent (a forearm
         folded against the upper arm, a hand resting on the chest).
         """
         m = self.model
-        max_d = self.cfg.icp.max_corr_dist_m
-        for i in self.order:
-            if i not in links:
+        c = self.cfg
+        wanted = set(links)
+        for level in self.levels:
+            lv = np.array([i for i in level if i in wanted and self._rows[i].size], dtype=np.int64)
+            if lv.size == 0:
                 continue
-            sel = m.link == i
-            if not sel.any():
-                continue
-            reach = self.shapes.lengths_m[i] + self.shapes.radii_m[i] + max_d + 0.1
-            near = available & (np.sum((q - T[i, :3, 3]) ** 2, axis=1) < reach * reach)
-            idx = np.flatnonzero(near)
-            if idx.size < self.cfg.icp.min_pairs:
+            idx = np.flatnonzero(available)
+            if idx.size < c.icp.min_pairs:
                 continue
             tree = self._searcher(q, qn, colors, idx)
-            src = m.points_link[sel] @ T[i, :3, :3].T + T[i, :3, 3]
+            rows = np.concatenate([self._rows[i] for i in lv])
+            grp = np.repeat(np.arange(lv.size), [self._rows[i].size for i in lv])
+            R0, t0 = T[lv, :3, :3], T[lv, :3, 3]
+            src = np.einsum("nij,nj->ni", R0[grp], m.points_link[rows]) + t0[grp]
             # Bind the normals and colours at the start pose: each point searches the same cells in
             # every iteration, which keeps ICP monotone (Theorem 3.1).
-            nrm = m.normals_link[sel] @ T[i, :3, :3].T
-            col = m.colors[sel]
-
-            cells = cell_coordinates(nrm, col, self.cfg.clusters)
+            nrm = np.einsum("nij,nj->ni", R0[grp], m.normals_link[rows])
+            col = m.colors[rows]
+            cells = cell_coordinates(nrm, col, c.clusters)
 
             def find(
                 x: F64,
+                sel: npt.NDArray[np.bool_],
+                d: float,
                 nrm: F64 = nrm,
                 col: U8 = col,
                 tree: Searcher = tree,
                 cells: I64 = cells,
-                d: float = max_d,
             ) -> tuple[F64, I64]:
-                return tree.query(x, nrm, col, d, cells)
+                return tree.query(x, nrm[sel], col[sel], d, cells[sel])
 
-            pivot = T[i, :3, 3].copy() if (self.cfg.articulation and self.parents[i] >= 0) else None
-            if self.parents[i] < 0 and self.cfg.coarse_corr_dist_m > max_d:
-                # The root first matches far (whole-body jumps), then refines at the normal distance.
-                coarse = replace(self.cfg.icp, max_corr_dist_m=self.cfg.coarse_corr_dist_m, max_iterations=5)
-                find_far = partial(find, d=self.cfg.coarse_corr_dist_m)
-                r0 = icp(src, q, find_far, coarse)
-                if r0.pairs >= self.cfg.icp.min_pairs:
-                    T[self.subtree[i]] = r0.T @ T[self.subtree[i]]
-                    src = transform_points(r0.T, src)
-            res = icp(src, q, find, self.cfg.icp, pivot=pivot)
-            iterations[i] += res.iterations
-            errors[i] = res.error_m
-            if res.pairs < self.cfg.icp.min_pairs or not np.all(np.isfinite(res.T)):
-                continue
-            dT = res.T
-            if self.twist_gain[i] < 1.0:
-                R = limit_twist(dT[:3, :3], T[i, :3, 2], self.twist_gain[i])
-                c = T[i, :3, 3] if pivot is None else pivot
-                dT = np.eye(4)
-                dT[:3, :3] = R
-                dT[:3, 3] = c - R @ c + (res.T[:3, :3] @ c + res.T[:3, 3] - c)
-            # Apply the link's update to its whole subtree before the children are fitted.
-            T[self.subtree[i]] = dT @ T[self.subtree[i]]
-            if self.cfg.claim:
-                available[idx[self._on_surface(q[idx], T, i)]] = False
+            is_root = self.parents[lv] < 0
+            articulated = ~is_root & c.articulation
+            dT = np.tile(np.eye(4), (lv.size, 1, 1))
+            if is_root.any() and c.coarse_corr_dist_m > c.icp.max_corr_dist_m:
+                # Roots first match far (whole-body jumps), then refine at the normal distance.
+                coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
+                r0 = multi_icp(src, grp, q, partial(find, d=c.coarse_corr_dist_m), coarse, t0, articulated)
+                ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
+                dT[ok0] = r0.T[ok0]
+                src = np.einsum("nij,nj->ni", dT[grp, :3, :3], src) + dT[grp, :3, 3]
+            res = multi_icp(src, grp, q, partial(find, d=c.icp.max_corr_dist_m), c.icp, t0, articulated)
+            for k, i in enumerate(lv):
+                iterations[i] += res.iterations[k]
+                errors[i] = res.error_m[k]
+                if res.pairs[k] < c.icp.min_pairs or not np.all(np.isfinite(res.T[k])):
+                    step = dT[k]
+                else:
+                    step = res.T[k] @ dT[k]
+                if self.twist_gain[i] < 1.0:
+                    R = limit_twist(step[:3, :3], T[i, :3, 2], self.twist_gain[i])
+                    piv = T[i, :3, 3]
+                    moved_piv = step[:3, :3] @ piv + step[:3, 3]
+                    step = np.eye(4)
+                    step[:3, :3] = R
+                    step[:3, 3] = moved_piv - R @ piv
+                # Apply the link's update to its whole subtree before the children are fitted.
+                T[self.subtree[i]] = step @ T[self.subtree[i]]
+            if c.claim:
+                for i in lv:
+                    avail = np.flatnonzero(available)
+                    available[avail[self._on_surface(q[avail], T, int(i))]] = False
 
     def _reseed(self, T: F64, links: list[int]) -> None:
         """Put each non-root link back at its start rotation relative to its parent (joint kept)."""

@@ -232,3 +232,127 @@ def limit_twist(R: F64, axis: F64, gain: float) -> F64:
     angle = 2.0 * np.arctan2(float(qt[:3] @ a), qt[3])
     out: F64 = (swing * Rotation.from_rotvec(a * angle * gain)).as_matrix()
     return out
+
+
+GroupCorrespondenceFn = Callable[[F64, npt.NDArray[np.bool_]], tuple[F64, IntArray]]
+
+
+@dataclass(frozen=True)
+class MultiICPResult:
+    T: F64 = field(repr=False)  # (K, 4, 4) per-group update (source -> target)
+    error_m: F64  # (K,) RMS distance over each group's inlier pairs at T (inf if never evaluated)
+    iterations: IntArray  # (K,) updates applied per group
+    pairs: IntArray  # (K,) inlier pairs at T
+    converged: npt.NDArray[np.bool_]  # (K,)
+
+
+def _group_inliers(dist: F64, idx: IntArray, group: IntArray, k: int, cfg: ICPConfig) -> IntArray:
+    """Per group: matched pairs within max_corr_dist_m, the best (1 - trim) part of each group."""
+    ok = np.flatnonzero((idx >= 0) & (dist <= cfg.max_corr_dist_m))
+    if cfg.trim_fraction == 0 or ok.size == 0:
+        return ok.astype(np.int64)
+    g = group[ok]
+    order = np.lexsort((dist[ok], g))  # by group, then by distance
+    g_sorted = g[order]
+    counts = np.bincount(g_sorted, minlength=k)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    rank = np.arange(order.size) - starts[g_sorted]
+    keep = rank < np.ceil((1.0 - cfg.trim_fraction) * counts[g_sorted])
+    out: IntArray = np.sort(ok[order[keep]]).astype(np.int64)
+    return out
+
+
+def _rotations(H: F64) -> F64:
+    """(K, 3, 3) proper rotations maximising trace(R H_k) for a stack of cross-covariances."""
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, 1, 2)
+    Ut = np.swapaxes(U, 1, 2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    d[d == 0] = 1.0
+    V[:, :, 2] *= d[:, None]
+    R: F64 = V @ Ut
+    return R
+
+
+def multi_icp(
+    source: F64,
+    group: IntArray,
+    target: F64,
+    find_correspondences: GroupCorrespondenceFn,
+    cfg: ICPConfig,
+    pivots: F64,
+    articulated: npt.NDArray[np.bool_],
+) -> MultiICPResult:
+    """Independent ICP problems solved side by side: one correspondence call per iteration for all.
+
+    source: (N, 3) float64 points, target frame, metres; group: (N,) int64 in [0, K), which problem
+    each point belongs to. find_correspondences(moved (M, 3), rows (N,) bool) -> (dist (M,), idx
+    (M,)) for the source rows still iterating. pivots: (K, 3) joint positions; a group with
+    articulated[k] rotates about pivots[k] (kabsch_about), the others are free rigid bodies (kabsch).
+
+    Each group follows exactly the steps of `icp` (same inliers, trimming, convergence test and
+    fall-back when it loses its pairs); a group stops once it converges or runs out of iterations,
+    and only the groups still running are queried. Kabsch and the SVDs are batched over groups.
+    """
+    k = len(pivots)
+    src = np.asarray(source, dtype=np.float64)
+    g_all = np.asarray(group, dtype=np.int64)
+    piv = np.asarray(pivots, dtype=np.float64)
+    art = np.asarray(articulated, dtype=bool)
+    R_acc = np.tile(np.eye(3), (k, 1, 1))
+    t_acc = np.zeros((k, 3))
+    R_prev, t_prev = R_acc.copy(), t_acc.copy()
+    updates = np.zeros(k, np.int64)
+    pairs = np.zeros(k, np.int64)
+    err = np.full(k, np.inf)
+    converged = np.zeros(k, bool)
+    running = np.bincount(g_all, minlength=k) > 0
+    while running.any():
+        rows = running[g_all]
+        g = g_all[rows]
+        moved = np.einsum("nij,nj->ni", R_acc[g], src[rows]) + t_acc[g]
+        dist, idx = find_correspondences(moved, rows)
+        sel = _group_inliers(np.asarray(dist, np.float64), np.asarray(idx, np.int64), g, k, cfg)
+        gs = g[sel]
+        n_g = np.bincount(gs, minlength=k)
+        lost = running & (n_g < cfg.min_pairs)
+        # A group that lost its pairs falls back to the transform that still had them.
+        back = lost & (updates > 0)
+        R_acc[back], t_acc[back] = R_prev[back], t_prev[back]
+        updates[back] -= 1
+        converged[lost] = False
+        running &= ~lost
+        p, q = moved[sel], target[idx[sel]]
+        d2 = np.sum((p - q) ** 2, axis=1)
+        e = np.sqrt(np.bincount(gs, weights=d2, minlength=k) / np.maximum(n_g, 1))
+        err[running] = e[running]
+        pairs[running] = n_g[running]
+        running &= ~(converged | (updates >= cfg.max_iterations))
+        if not running.any():
+            break
+        ui = np.flatnonzero(running)
+        onehot = (gs[:, None] == ui[None, :]).astype(np.float64)  # (M, U): pairs feeding each group
+        cnt = n_g[ui].astype(np.float64)
+        cp = (onehot.T @ p) / cnt[:, None]
+        cq = (onehot.T @ q) / cnt[:, None]
+        a = art[ui]
+        cp[a] = piv[ui][a]
+        cq[a] = piv[ui][a]
+        H = np.einsum("mu,mi,mj->uij", onehot, p - onehot @ cp, q - onehot @ cq)
+        R = _rotations(H)
+        t = cq - np.einsum("uij,uj->ui", R, cp)
+        R_prev[ui], t_prev[ui] = R_acc[ui], t_acc[ui]
+        R_acc[ui] = R @ R_acc[ui]
+        t_acc[ui] = np.einsum("uij,uj->ui", R, t_acc[ui]) + t
+        updates[ui] += 1
+        # Convergence: how far the update moved each group's paired points (RMS).
+        R_full = np.tile(np.eye(3), (k, 1, 1))
+        t_full = np.zeros((k, 3))
+        R_full[ui], t_full[ui] = R, t
+        shift = np.einsum("mij,mj->mi", R_full[gs], p) + t_full[gs] - p
+        step = np.sqrt(np.bincount(gs, weights=np.sum(shift**2, axis=1), minlength=k) / np.maximum(n_g, 1))
+        converged[ui] = step[ui] < cfg.convergence_m
+    T = np.tile(np.eye(4), (k, 1, 1))
+    T[:, :3, :3] = R_acc
+    T[:, :3, 3] = t_acc
+    return MultiICPResult(T=T, error_m=err, iterations=updates, pairs=pairs, converged=converged)

@@ -66,17 +66,30 @@ def segment(
     """
     if len(points) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
-    d, rdir = cylinder_distance(points, T_world_link, shapes)
-    cost = d
-    if normals is not None:
-        agree = np.einsum("nlk,nk->nl", rdir, normals)
-        cost = d + normal_weight_m * (1.0 - agree)
-    if allowed is not None:
-        cost = np.where(allowed[None, :], cost, np.inf)
-    labels = np.argmin(cost, axis=1)
-    best = d[np.arange(len(points)), labels]
-    labels[best > max_dist_m] = -1
-    return labels.astype(np.int64), best
+    n = len(points)
+    best_cost = np.full(n, np.inf)
+    best = np.full(n, np.inf)
+    labels = np.zeros(n, np.int64)
+    # One link at a time on (N,) arrays: no (N, L, 3) temporaries, same result as cylinder_distance.
+    for i, T in enumerate(T_world_link):
+        if allowed is not None and not allowed[i]:
+            continue
+        R, t = T[:3, :3], T[:3, 3]
+        pl = (points - t) @ R
+        radial = np.hypot(pl[:, 0], pl[:, 1])
+        over = np.maximum(0.0, np.maximum(-pl[:, 2], pl[:, 2] - shapes.lengths_m[i]))
+        d = np.hypot(radial - shapes.radii_m[i], over)
+        cost = d
+        if normals is not None:
+            nl = normals @ R[:, :2]  # the normal's radial components in the link frame
+            agree = (pl[:, 0] * nl[:, 0] + pl[:, 1] * nl[:, 1]) / np.maximum(radial, 1e-9)
+            cost = d + normal_weight_m * (1.0 - agree)
+        win = cost < best_cost
+        best_cost[win] = cost[win]
+        best[win] = d[win]
+        labels[win] = i
+    labels[~(best <= max_dist_m)] = -1
+    return labels, best
 
 
 def second_moments(points_link: F64) -> F64:

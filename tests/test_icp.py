@@ -5,7 +5,7 @@ import numpy.typing as npt
 import pytest
 
 from skelcomp_core.camera import transform_points
-from skelcomp_core.icp import ICPConfig, icp, kabsch, kabsch_about, rigid_transform
+from skelcomp_core.icp import ICPConfig, icp, kabsch, kabsch_about, multi_icp, rigid_transform
 from skelcomp_core.nckdtree import NCKDTree, PlainKDTree, estimate_normals
 
 F64 = npt.NDArray[np.float64]
@@ -165,3 +165,39 @@ def test_too_few_pairs_returns_identity_unconverged() -> None:
 
     res = icp(source, target, nothing)
     assert not res.converged and np.array_equal(res.T, np.eye(4))
+
+
+def test_multi_icp_matches_separate_icp_runs() -> None:
+    """Batched ICP over three independent limbs (one free, two about joints) gives what three
+    separate `icp` calls give: same transforms, errors, iteration and pair counts."""
+    rng = np.random.default_rng(8)
+    cfg = ICPConfig(max_iterations=30, max_corr_dist_m=0.08, trim_fraction=0.1)
+    offsets = [np.array([0.0, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]), np.array([0.0, 0.6, 0.0])]
+    motions = [_rot([1, 0, 0.3], 10), _rot([0, 1, 0.2], -8), _rot([0.3, 0.2, 1], 15)]
+    sources, targets = [], []
+    for off, R in zip(offsets, motions, strict=True):
+        link = _cylinder(rng, 400) + off
+        tgt = (link - off) @ R.T + off + np.array([0.01, 0.0, 0.0]) + rng.normal(scale=0.002, size=link.shape)
+        sources.append(link)
+        targets.append(tgt[rng.random(len(tgt)) < 0.5])
+    pivots = np.stack(offsets)
+    articulated = np.array([False, True, True])
+    target = np.concatenate(targets)
+    tree = PlainKDTree(target)
+    source = np.concatenate(sources)
+    group = np.repeat(np.arange(3), [len(s) for s in sources])
+
+    def find(x: F64, rows: npt.NDArray[np.bool_]) -> tuple[F64, npt.NDArray[np.int64]]:
+        return tree.query(x, max_dist_m=cfg.max_corr_dist_m)
+
+    res = multi_icp(source, group, target, find, cfg, pivots, articulated)
+    for k in range(3):
+        one = icp(sources[k], target, tree.query, cfg, pivot=pivots[k] if articulated[k] else None)
+        np.testing.assert_allclose(res.T[k], one.T, atol=1e-9)
+        assert res.error_m[k] == pytest.approx(one.error_m, rel=1e-9)
+        assert res.iterations[k] == one.iterations and res.pairs[k] == one.pairs
+        assert bool(res.converged[k]) == one.converged
+        assert one.iterations > 2  # a real multi-step problem, not a one-shot fit
+    # The articulated groups kept their joints fixed.
+    for k in (1, 2):
+        np.testing.assert_allclose(transform_points(res.T[k], pivots[k][None])[0], pivots[k], atol=1e-9)
