@@ -4,6 +4,7 @@ Version 2.  Public API::
 
     encode(msg) -> bytes            decode(data) -> Message          peek_kind(data) -> MessageKind | int
     ModelPacket / LinkSpec          FramePacket / ResidualMap        ControlMessage   StatsMessage
+    CaptureFrame / RigInfo / RigCamera   (the live capture side: one cluster's images, the rig)
     StreamWriter / StreamReader     (``.skc`` files, see protocol.stream)
     ProtocolError > BadMagic, UnsupportedVersion, UnknownKind, Truncated, LimitExceeded, InvalidField
 
@@ -46,6 +47,7 @@ from .limits import (
     STREAM_MAGIC,
 )
 from .messages import (
+    CaptureFrame,
     ControlMessage,
     FrameFlags,
     FramePacket,
@@ -54,6 +56,8 @@ from .messages import (
     MessageKind,
     ModelPacket,
     ResidualMap,
+    RigCamera,
+    RigInfo,
     StatsMessage,
 )
 from .stream import StreamReader, StreamWriter
@@ -80,6 +84,7 @@ __all__ = [
     "RESIDUAL_DTYPES",
     "STREAM_MAGIC",
     "BadMagic",
+    "CaptureFrame",
     "ControlMessage",
     "FrameFlags",
     "FramePacket",
@@ -91,6 +96,8 @@ __all__ = [
     "ModelPacket",
     "ProtocolError",
     "ResidualMap",
+    "RigCamera",
+    "RigInfo",
     "StatsMessage",
     "StreamReader",
     "StreamWriter",

@@ -64,6 +64,8 @@ from .limits import (
 from .messages import (
     F64,
     U8,
+    U16,
+    CaptureFrame,
     ControlMessage,
     FramePacket,
     LinkSpec,
@@ -71,6 +73,8 @@ from .messages import (
     MessageKind,
     ModelPacket,
     ResidualMap,
+    RigCamera,
+    RigInfo,
     StatsMessage,
 )
 from .quant import (
@@ -214,6 +218,62 @@ def _enc_stats(msg: StatsMessage) -> dict[str, Any]:
     return {"site": msg.site, "seq": msg.seq, "values": {k: msg.values[k] for k in sorted(msg.values)}}
 
 
+# Live capture side (issue 5): CaptureFrame and RigInfo.  Their arrays always travel raw (no
+# deflate): a 640x480 depth + colour frame is 1.5 MB that must be packed ~150 times a second, and
+# zlib costs ~20 ms per MB; these helpers are private to the two kinds so the stream kinds' array
+# encoding can evolve on its own.
+
+
+def _enc_raw(arr: NDArray[Any]) -> dict[str, Any]:
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes(order="C")}
+
+
+def _enc_raw_link(link: LinkSpec) -> dict[str, Any]:
+    return {
+        "name": link.name,
+        "parent": link.parent,
+        "joint_m": _enc_raw(link.joint_m),
+        "axis": _enc_raw(link.axis),
+        "length_m": link.length_m,
+        "radius_m": link.radius_m,
+    }
+
+
+def _enc_capture_frame(msg: CaptureFrame) -> dict[str, Any]:
+    return {
+        "cluster": msg.cluster,
+        "frame": msg.frame,
+        "step": msg.step,
+        "capture_time_s": msg.capture_time_s,
+        "depth_mm": _enc_raw(msg.depth_mm),
+        "color_rgb": _enc_raw(msg.color_rgb),
+    }
+
+
+def _enc_rig(msg: RigInfo) -> dict[str, Any]:
+    cams = [
+        {
+            "name": c.name,
+            "fx": c.fx,
+            "fy": c.fy,
+            "cx": c.cx,
+            "cy": c.cy,
+            "width": c.width,
+            "height": c.height,
+            "T_world_camera": _enc_raw(c.T_world_camera),
+        }
+        for c in msg.cameras
+    ]
+    return {
+        "site": msg.site,
+        "fps": msg.fps,
+        "frame_count": msg.frame_count,
+        "cameras": cams,
+        "skeleton": [_enc_raw_link(link) for link in msg.skeleton],
+        "skeleton_frame": msg.skeleton_frame,
+    }
+
+
 def encode(msg: Message) -> bytes:
     """Serialise ``msg`` to one packet (header + msgpack body).
 
@@ -233,6 +293,9 @@ def encode(msg: Message) -> bytes:
     elif isinstance(msg, StatsMessage):
         msg.validate()
         body = _enc_stats(msg)
+    elif isinstance(msg, CaptureFrame | RigInfo):
+        msg.validate()
+        body = _enc_capture_frame(msg) if isinstance(msg, CaptureFrame) else _enc_rig(msg)
     else:
         raise InvalidField(f"encode: expected a protocol message, got {type(msg).__name__}")
     payload: bytes = msgpack.packb(body, use_bin_type=True)
@@ -440,11 +503,76 @@ def _dec_stats(body: Any) -> StatsMessage:
     return StatsMessage(**d)
 
 
+def _dec_raw(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
+    """Decode a raw array map into a read-only view: exact dtype, shape and byte length."""
+    d = _fields(obj, where, ("dtype", "shape", "data"))
+    dt, shape, data = d["dtype"], d["shape"], d["data"]
+    if dt != dtype.str:
+        raise InvalidField(f"{where}.dtype: {dt!r}, expected {dtype.str!r}")
+    if not isinstance(shape, list) or len(shape) > _MAX_NDIM:
+        raise InvalidField(f"{where}.shape: expected a list of at most {_MAX_NDIM} ints")
+    count = 1
+    for dim in shape:
+        if not isinstance(dim, int) or isinstance(dim, bool) or dim < 0:
+            raise InvalidField(f"{where}.shape: {shape!r} must contain non-negative ints")
+        if dim > _MAX_DIM:
+            raise LimitExceeded(f"{where}.shape: dimension {dim} exceeds {_MAX_DIM}")
+        count *= dim
+    if not isinstance(data, bytes):
+        raise InvalidField(f"{where}.data: expected bin, got {type(data).__name__}")
+    if len(data) != count * dtype.itemsize:
+        raise InvalidField(
+            f"{where}.data: {len(data)} bytes, expected {count} x {dtype.itemsize} for shape {shape}"
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def _dec_capture_frame(body: Any) -> CaptureFrame:
+    w = "CaptureFrame"
+    d = _fields(body, w, ("cluster", "frame", "step", "capture_time_s", "depth_mm", "color_rgb"))
+    return CaptureFrame(
+        cluster=d["cluster"],
+        frame=d["frame"],
+        step=d["step"],
+        capture_time_s=d["capture_time_s"],
+        depth_mm=_dec_raw(d["depth_mm"], f"{w}.depth_mm", U16),
+        color_rgb=_dec_raw(d["color_rgb"], f"{w}.color_rgb", U8),
+    )
+
+
+def _dec_rig(body: Any) -> RigInfo:
+    w = "RigInfo"
+    d = _fields(body, w, ("site", "fps", "frame_count", "cameras", "skeleton", "skeleton_frame"))
+    cams = []
+    for i, item in enumerate(_list(d["cameras"], f"{w}.cameras")):
+        cw = f"{w}.cameras[{i}]"
+        cd = _fields(item, cw, ("name", "fx", "fy", "cx", "cy", "width", "height", "T_world_camera"))
+        cd["T_world_camera"] = _dec_raw(cd["T_world_camera"], f"{cw}.T_world_camera", F64)
+        cams.append(RigCamera(**cd))
+    links = []
+    for i, item in enumerate(_list(d["skeleton"], f"{w}.skeleton")):
+        lw = f"{w}.skeleton[{i}]"
+        ld = _fields(item, lw, ("name", "parent", "joint_m", "axis", "length_m", "radius_m"))
+        ld["joint_m"] = _dec_raw(ld["joint_m"], f"{lw}.joint_m", F64)
+        ld["axis"] = _dec_raw(ld["axis"], f"{lw}.axis", F64)
+        links.append(LinkSpec(**ld))
+    return RigInfo(
+        site=d["site"],
+        fps=d["fps"],
+        frame_count=d["frame_count"],
+        cameras=tuple(cams),
+        skeleton=tuple(links),
+        skeleton_frame=d["skeleton_frame"],
+    )
+
+
 _DECODERS: dict[MessageKind, Callable[[Any], Message]] = {
     MessageKind.MODEL: _dec_model,
     MessageKind.FRAME: _dec_frame,
     MessageKind.CONTROL: _dec_control,
     MessageKind.STATS: _dec_stats,
+    MessageKind.CAPTURE_FRAME: _dec_capture_frame,
+    MessageKind.RIG: _dec_rig,
 }
 
 

@@ -75,3 +75,12 @@ ALLOWED_ARRAY_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4
 RESIDUAL_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f2", "<f4"})
 RESIDUAL_CHANNELS: Final = frozenset({"depth", "color"})
 CONTROL_COMMANDS: Final = frozenset({"set_residual_level", "set_live", "request_model"})
+
+# Live capture messages (CaptureFrame, RigInfo; issue 5).
+#: Largest image side of a captured depth/colour frame, in pixels.
+MAX_IMAGE_DIM: Final = 4096
+#: Largest number of camera clusters in a rig.
+MAX_CLUSTERS: Final = 64
+MAX_CLUSTER_NAME_LEN: Final = 64
+#: | R R^T - I | tolerance (max abs entry) for a camera rotation.
+ROTATION_TOL: Final = 1e-5

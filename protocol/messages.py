@@ -31,7 +31,10 @@ from .errors import InvalidField, LimitExceeded
 from .limits import (
     AXIS_UNIT_TOL,
     CONTROL_COMMANDS,
+    MAX_CLUSTER_NAME_LEN,
+    MAX_CLUSTERS,
     MAX_CODEC_LEN,
+    MAX_IMAGE_DIM,
     MAX_LINK_NAME_LEN,
     MAX_LINKS,
     MAX_MAP_BYTES,
@@ -45,6 +48,7 @@ from .limits import (
     NORMAL_UNIT_TOL,
     RESIDUAL_CHANNELS,
     RESIDUAL_DTYPES,
+    ROTATION_TOL,
     U32_MAX,
     U64_MAX,
 )
@@ -58,6 +62,7 @@ from .quant import (
 )
 
 __all__ = [
+    "CaptureFrame",
     "ControlMessage",
     "FrameFlags",
     "FramePacket",
@@ -66,12 +71,15 @@ __all__ = [
     "MessageKind",
     "ModelPacket",
     "ResidualMap",
+    "RigCamera",
+    "RigInfo",
     "StatsMessage",
 ]
 
 F32: np.dtype[np.float32] = np.dtype("<f4")
 F64: np.dtype[np.float64] = np.dtype("<f8")
 U8: np.dtype[np.uint8] = np.dtype("|u1")
+U16: np.dtype[np.uint16] = np.dtype("<u2")
 
 
 class MessageKind(IntEnum):
@@ -81,6 +89,9 @@ class MessageKind(IntEnum):
     FRAME = 2
     CONTROL = 3
     STATS = 4
+    # 16+: live capture-side messages (issue 5), kept apart from the stream kinds above.
+    CAPTURE_FRAME = 16
+    RIG = 17
 
 
 class FrameFlags(IntFlag):
@@ -660,4 +671,181 @@ class StatsMessage(_NumpyEq):
             _check_float(f"StatsMessage.values[{key!r}]", val)
 
 
-Message: TypeAlias = ModelPacket | FramePacket | ControlMessage | StatsMessage
+# --------------------------------------------------------------------------------------------------
+# Live capture side (issue 5): one camera cluster's frame, and the rig a replay or camera site serves
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureFrame(_NumpyEq):
+    """One camera cluster's depth and colour images of one time step, as a live site publishes them.
+
+    Attributes:
+        cluster: cluster name, 1..MAX_CLUSTER_NAME_LEN characters.
+        frame: index of the frame in its capture, u32 (restarts at 0 when a replay loops).
+        step: the publisher's running time-step counter, u64: consecutive for consecutive published
+            time steps, so a receiver counts the steps it missed from its gaps.
+        capture_time_s: wall-clock time (``time.time()``, seconds) at which the time step was
+            published; every cluster of one step carries the same value.
+        depth_mm: (H, W) uint16 millimetres along the optical axis, 0 = no measurement;
+            1 <= H, W <= MAX_IMAGE_DIM.
+        color_rgb: (H, W, 3) uint8 RGB, the same H and W.
+    """
+
+    kind: ClassVar[MessageKind] = MessageKind.CAPTURE_FRAME
+
+    cluster: str
+    frame: int
+    step: int
+    capture_time_s: float
+    depth_mm: NDArray[np.uint16]
+    color_rgb: NDArray[np.uint8]
+
+    def __post_init__(self) -> None:
+        _set(self, "frame", _norm_int("CaptureFrame.frame", self.frame))
+        _set(self, "step", _norm_int("CaptureFrame.step", self.step))
+        _set(self, "capture_time_s", _norm_float("CaptureFrame.capture_time_s", self.capture_time_s))
+        _set(self, "depth_mm", _norm_array("CaptureFrame.depth_mm", self.depth_mm, U16))
+        _set(self, "color_rgb", _norm_array("CaptureFrame.color_rgb", self.color_rgb, U8))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`InvalidField`/:class:`LimitExceeded` unless every field is valid."""
+        _check_str("CaptureFrame.cluster", self.cluster, MAX_CLUSTER_NAME_LEN, min_len=1)
+        _check_int("CaptureFrame.frame", self.frame, 0, U32_MAX)
+        _check_int("CaptureFrame.step", self.step, 0, U64_MAX)
+        _check_float("CaptureFrame.capture_time_s", self.capture_time_s)
+        depth = _check_array("CaptureFrame.depth_mm", self.depth_mm, U16, (None, None))
+        h, w = depth.shape
+        for name, v in (("height", h), ("width", w)):
+            _check_int(f"CaptureFrame.depth_mm {name}", v, 1, MAX_IMAGE_DIM, limit=True)
+        _check_array("CaptureFrame.color_rgb", self.color_rgb, U8, (h, w, 3))
+
+
+@dataclass(frozen=True, eq=False)
+class RigCamera(_NumpyEq):
+    """One calibrated camera cluster of a :class:`RigInfo`.
+
+    Attributes:
+        name: cluster name, 1..MAX_CLUSTER_NAME_LEN characters (the last key of its capture topic).
+        fx, fy, cx, cy: pinhole intrinsics in pixels (focal lengths > 0, all finite).
+        width, height: image size in pixels, 1..MAX_IMAGE_DIM.
+        T_world_camera: (4, 4) float64 pose of the camera (OpenCV axes) in the world, metres: a proper
+            rotation (orthonormal within ROTATION_TOL, det > 0), last row exactly ``0 0 0 1``.
+    """
+
+    name: str
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    T_world_camera: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        for f in ("fx", "fy", "cx", "cy"):
+            _set(self, f, _norm_float(f"RigCamera.{f}", getattr(self, f)))
+        _set(self, "width", _norm_int("RigCamera.width", self.width))
+        _set(self, "height", _norm_int("RigCamera.height", self.height))
+        _set(self, "T_world_camera", _norm_array("RigCamera.T_world_camera", self.T_world_camera, F64))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`InvalidField`/:class:`LimitExceeded` unless every field is valid."""
+        _check_str("RigCamera.name", self.name, MAX_CLUSTER_NAME_LEN, min_len=1)
+        for f in ("fx", "fy", "cx", "cy"):
+            _check_float(f"RigCamera.{f}", getattr(self, f))
+        if self.fx <= 0.0 or self.fy <= 0.0:
+            raise InvalidField(f"RigCamera {self.name!r}: focal lengths must be > 0")
+        _check_int("RigCamera.width", self.width, 1, MAX_IMAGE_DIM, limit=True)
+        _check_int("RigCamera.height", self.height, 1, MAX_IMAGE_DIM, limit=True)
+        T = _check_array("RigCamera.T_world_camera", self.T_world_camera, F64, (4, 4), finite=True)
+        if not bool((T[3] == np.array([0.0, 0.0, 0.0, 1.0])).all()):
+            raise InvalidField("RigCamera.T_world_camera: last row must be exactly [0, 0, 0, 1]")
+        R = T[:3, :3]
+        if float(np.abs(R @ R.T - np.eye(3)).max()) > ROTATION_TOL or float(np.linalg.det(R)) <= 0.0:
+            raise InvalidField(f"RigCamera {self.name!r}: T_world_camera rotation is not a proper rotation")
+
+
+@dataclass(frozen=True, eq=False)
+class RigInfo(_NumpyEq):
+    """What an encoder needs to know about a live site's cameras before it can fuse their frames.
+
+    Served by the site's capture side (``skelcomp replay``) on a queryable, so an encoder that starts
+    or restarts at any time learns the rig at once.
+
+    Attributes:
+        site: site name, 0..MAX_SITE_LEN characters.
+        fps: nominal capture rate, finite and > 0.
+        frame_count: frames in the capture (u32, >= 1); a live camera sends its ring-buffer length.
+        cameras: 1..MAX_CLUSTERS cameras with unique names.
+        skeleton: the initial skeleton (1..MAX_LINKS links; ``skeleton[0]`` the only root, parents
+            precede children, unique names) in the pose of frame ``skeleton_frame``.
+        skeleton_frame: the capture frame index the initial skeleton describes, < frame_count.
+    """
+
+    kind: ClassVar[MessageKind] = MessageKind.RIG
+
+    site: str
+    fps: float
+    frame_count: int
+    cameras: tuple[RigCamera, ...]
+    skeleton: tuple[LinkSpec, ...]
+    skeleton_frame: int
+
+    def __post_init__(self) -> None:
+        _set(self, "fps", _norm_float("RigInfo.fps", self.fps))
+        _set(self, "frame_count", _norm_int("RigInfo.frame_count", self.frame_count))
+        _set(self, "skeleton_frame", _norm_int("RigInfo.skeleton_frame", self.skeleton_frame))
+        if isinstance(self.cameras, list):
+            _set(self, "cameras", tuple(self.cameras))
+        if isinstance(self.skeleton, list):
+            _set(self, "skeleton", tuple(self.skeleton))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`InvalidField`/:class:`LimitExceeded` unless every field is valid."""
+        _check_str("RigInfo.site", self.site, MAX_SITE_LEN)
+        _check_float("RigInfo.fps", self.fps, 0.0)
+        if self.fps <= 0.0:
+            raise InvalidField("RigInfo.fps: must be > 0")
+        _check_int("RigInfo.frame_count", self.frame_count, 1, U32_MAX)
+        _check_int("RigInfo.skeleton_frame", self.skeleton_frame, 0, self.frame_count - 1)
+        if not isinstance(self.cameras, tuple):
+            raise InvalidField(f"RigInfo.cameras: expected tuple, got {type(self.cameras).__name__}")
+        if len(self.cameras) > MAX_CLUSTERS:
+            raise LimitExceeded(f"RigInfo.cameras: {len(self.cameras)} exceed the maximum {MAX_CLUSTERS}")
+        if not self.cameras:
+            raise InvalidField("RigInfo.cameras: at least one camera is required")
+        names: set[str] = set()
+        for i, cam in enumerate(self.cameras):
+            if not isinstance(cam, RigCamera):
+                raise InvalidField(f"RigInfo.cameras[{i}]: expected RigCamera, got {type(cam).__name__}")
+            cam.validate()
+            if cam.name in names:
+                raise InvalidField(f"RigInfo.cameras[{i}].name: duplicate camera name {cam.name!r}")
+            names.add(cam.name)
+        if not isinstance(self.skeleton, tuple):
+            raise InvalidField(f"RigInfo.skeleton: expected tuple, got {type(self.skeleton).__name__}")
+        if len(self.skeleton) > MAX_LINKS:
+            raise LimitExceeded(
+                f"RigInfo.skeleton: {len(self.skeleton)} links exceed the maximum {MAX_LINKS}"
+            )
+        if not self.skeleton:
+            raise InvalidField("RigInfo.skeleton: at least one link is required")
+        link_names: set[str] = set()
+        for i, link in enumerate(self.skeleton):
+            if not isinstance(link, LinkSpec):
+                raise InvalidField(f"RigInfo.skeleton[{i}]: expected LinkSpec, got {type(link).__name__}")
+            link.validate()
+            if i == 0 and link.parent != -1:
+                raise InvalidField("RigInfo.skeleton[0].parent: the first link must be the root (-1)")
+            if i > 0 and not 0 <= link.parent < i:
+                raise InvalidField(f"RigInfo.skeleton[{i}].parent: {link.parent} must be in [0, {i - 1}]")
+            if link.name in link_names:
+                raise InvalidField(f"RigInfo.skeleton[{i}].name: duplicate link name {link.name!r}")
+            link_names.add(link.name)
+
+
+Message: TypeAlias = ModelPacket | FramePacket | ControlMessage | StatsMessage | CaptureFrame | RigInfo

@@ -259,6 +259,10 @@ def _add_site(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--workdir", type=Path, default=None, help="children's logs and summaries (a temp dir)")
     p.add_argument("--frames", type=_positive_int, default=None, help="replay only the first N frames")
     p.add_argument("--grace", type=_positive_float, default=8.0, help="seconds before SIGKILL on stop (8)")
+    p.add_argument(
+        "--web-port", type=_positive_int, default=9090, help="--rerun serve: web viewer port (9090)"
+    )
+    p.add_argument("--grpc-port", type=_positive_int, default=9876, help="--rerun serve: gRPC port (9876)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_site)
 
@@ -303,6 +307,8 @@ def _cmd_site(a: argparse.Namespace) -> int:
         workdir=a.workdir,
         replay_frames=a.frames,
         grace_s=a.grace,
+        web_port=a.web_port,
+        grpc_port=a.grpc_port,
     )
     rc, s = run_site(cfg)
     print(json.dumps(s) if a.json else format_site(s))
@@ -449,6 +455,14 @@ def _cmd_evaluate(a: argparse.Namespace) -> int:
     return 0
 
 
+def _add_live(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """The live services of issue 5, one module each: router, replay, encoder, decoder."""
+    from services import decoder, encoder, replay, router
+
+    for mod in (router, replay, encoder, decoder):
+        mod.add_parser(sub)
+
+
 COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
     _add_synth,
     _add_inspect,
@@ -459,6 +473,7 @@ COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
     _add_site,
     _add_captures,
     _add_demo,
+    _add_live,
 )
 
 

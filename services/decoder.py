@@ -1,0 +1,388 @@
+"""`skelcomp decoder`: watch another site's stream, rebuild every frame and show it in Rerun.
+
+Subscribes to ``ti/<watched>/skc/frame`` and ``.../model``; queries ``.../model`` at start and whenever
+a frame of an unknown epoch arrives, so a late, restarted or re-epoched stream is followed at once.
+Frames of an epoch whose model has not arrived yet are counted (``frames_no_model``) and skipped;
+corrupt packets are counted (``rejected``) and logged, never fatal.
+
+End-to-end latency is ``time.time()`` once a frame is rebuilt minus the frame's ``capture_time_s``,
+which the replay stamps with the wall clock when it publishes that time step: exact on one machine,
+as good as NTP between two.
+
+Rerun layout: ``world/points`` (Points3D, colours), ``world/skeleton`` (LineStrips3D, one strip per
+link from its joint to its end) on the ``frame`` sequence timeline (the decoder's running frame
+count, monotonic across epochs) and the ``capture_time`` timestamp timeline; scalar plots
+``plots/bytes``, ``plots/latency_ms``, ``plots/residual_level`` and ``plots/points``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, decode
+from services import topics
+from services.runtime import (
+    DEFAULT_ROUTER,
+    Runner,
+    ServiceError,
+    SummaryFile,
+    add_common,
+    percentile,
+    rounded,
+    setup_logging,
+)
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    watch: str
+    rerun: str = "none"  # save:PATH.rrd | connect:URL | serve | none
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    site: str | None = None  # the watching site (only names the liveliness token)
+    max_frames: int = 0  # stop after this many decoded frames (0 = no limit)
+    web_port: int = 9090
+    grpc_port: int = 9876
+    shm: bool = True
+    duration_s: float = 0.0
+    summary: Path | None = None
+
+
+def add_parser(sub: Any) -> None:
+    from services.cli import _positive_int
+
+    p = sub.add_parser(
+        "decoder",
+        help="rebuild another site's stream and log it to Rerun",
+        description=(
+            "Subscribe to ti/WATCH/skc/frame, fetch the model (query, and again on every new epoch), "
+            "rebuild each frame and log points, skeleton and per-frame figures to Rerun."
+        ),
+    )
+    p.add_argument("--watch", required=True, metavar="SITE", help="the site whose stream to rebuild")
+    p.add_argument(
+        "--rerun",
+        default="none",
+        metavar="SINK",
+        help="save:PATH.rrd | connect:URL (e.g. rerun+http://127.0.0.1:9876/proxy) | serve | none",
+    )
+    p.add_argument("--site", default=None, help="the watching site (names the liveliness token)")
+    p.add_argument("--max-frames", type=_positive_int, default=None, help="stop after N decoded frames")
+    p.add_argument("--web-port", type=_positive_int, default=9090, help="web viewer port for --rerun serve")
+    p.add_argument("--grpc-port", type=_positive_int, default=9876, help="gRPC port for --rerun serve")
+    add_common(p)
+    p.set_defaults(func=_cmd)
+
+
+def parse_sink(spec: str) -> tuple[str, str | None]:
+    """``save:PATH`` / ``connect:URL`` / ``connect`` / ``serve`` / ``none`` -> (kind, argument)."""
+    kind, sep, arg = spec.partition(":")
+    if kind == "save" and arg:
+        return kind, arg
+    if kind == "connect":
+        return kind, arg or None
+    if kind in ("serve", "none") and not sep:
+        return kind, None
+    raise ServiceError(f"--rerun {spec!r}: expected save:PATH.rrd, connect:URL, serve or none")
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    topics.check_name("site", a.watch)
+    if a.site is not None:
+        topics.check_name("site", a.site)
+    parse_sink(a.rerun)
+    cfg = DecoderConfig(
+        watch=a.watch,
+        rerun=a.rerun,
+        connect=tuple(a.connect or [DEFAULT_ROUTER]),
+        site=a.site,
+        max_frames=a.max_frames or 0,
+        web_port=a.web_port,
+        grpc_port=a.grpc_port,
+        shm=not a.no_shm,
+        duration_s=a.duration,
+        summary=a.summary,
+    )
+    return run(cfg, setup_logging("decoder", a.log_level))
+
+
+class RerunSink:
+    """The decoder's view: a Rerun recording, or nothing at all for ``none`` (a null sink)."""
+
+    def __init__(self, spec: str, watch: str, web_port: int, grpc_port: int, log: logging.Logger) -> None:
+        self.kind, arg = parse_sink(spec)
+        self.path: str | None = arg if self.kind == "save" else None
+        self.rec: Any = None
+        if self.kind == "none":
+            return
+        import rerun as rr
+        import rerun.blueprint as rrb
+
+        self.rr = rr
+        self.rec = rr.RecordingStream(f"skelcomp-{watch}", recording_id=str(uuid.uuid4()))
+        bp = rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="/world", name=f"site {watch}"),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(origin="/plots/latency_ms", name="latency (ms)"),
+                    rrb.TimeSeriesView(origin="/plots/bytes", name="bytes per frame"),
+                    rrb.TimeSeriesView(origin="/plots/residual_level", name="residual level (%)"),
+                    rrb.TimeSeriesView(origin="/plots/points", name="points"),
+                ),
+                column_shares=[3, 1],
+            ),
+            rrb.TimePanel(timeline="frame"),
+            collapse_panels=True,
+        )
+        if self.kind == "save":
+            assert self.path is not None
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(self.path, default_blueprint=bp)
+        elif self.kind == "connect":
+            if arg:
+                self.rec.connect_grpc(arg, default_blueprint=bp)
+            else:
+                self.rec.connect_grpc(default_blueprint=bp)
+        else:  # serve: the gRPC server plus the bundled web viewer
+            url = self.rec.serve_grpc(grpc_port=grpc_port, default_blueprint=bp)
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=url)
+            log.info("watch live: http://127.0.0.1:%d/?url=%s", web_port, url)
+        self.rec.send_blueprint(bp)
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    def log_frame(
+        self,
+        n: int,
+        capture_time_s: float,
+        points: np.ndarray,
+        colors: np.ndarray,
+        strips: np.ndarray,
+        nbytes: int,
+        latency_ms: float,
+        level: float,
+    ) -> None:
+        if self.rec is None:
+            return
+        rr, rec = self.rr, self.rec
+        rec.set_time("frame", sequence=n)
+        rec.set_time("capture_time", timestamp=capture_time_s)
+        rec.log("world/points", rr.Points3D(points, colors=colors, radii=0.004))
+        rec.log("world/skeleton", rr.LineStrips3D(strips, radii=0.01, colors=[255, 200, 0]))
+        rec.log("plots/bytes", rr.Scalars(float(nbytes)))
+        rec.log("plots/latency_ms", rr.Scalars(latency_ms))
+        rec.log("plots/residual_level", rr.Scalars(level))
+        rec.log("plots/points", rr.Scalars(float(len(points))))
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec.disconnect()  # writes the .rrd footer
+
+
+def skeleton_strips(model: ModelPacket, poses: np.ndarray) -> np.ndarray:
+    """(L, 2, 3) float32: each link from its joint (link origin) to its end (length along link z)."""
+    T = poses.astype(np.float64)
+    lengths = np.array([lk.length_m for lk in model.links])
+    start = T[:, :3, 3]
+    end = start + T[:, :3, 2] * lengths[:, None]
+    return np.stack([start, end], axis=1).astype(np.float32)
+
+
+def run(cfg: DecoderConfig, log: logging.Logger) -> int:
+    from services.compress import StreamDecoder
+
+    runner = Runner(cfg.duration_s)
+    summary = SummaryFile(cfg.summary)
+    sink = RerunSink(cfg.rerun, cfg.watch, cfg.web_port, cfg.grpc_port, log)
+    session = zenoh.open(topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm))
+    wake = threading.Event()
+    frames_in: collections.deque[tuple[bytes, float]] = collections.deque(maxlen=256)
+    models_in: collections.deque[bytes] = collections.deque(maxlen=4)
+    overflow = [0]
+    held: collections.deque[tuple[bytes, float]] = collections.deque(maxlen=32)
+
+    def on_frame(sample: zenoh.Sample) -> None:
+        if len(frames_in) == frames_in.maxlen:
+            overflow[0] += 1
+        frames_in.append((sample.payload.to_bytes(), time.monotonic()))
+        wake.set()
+
+    def on_model(sample: zenoh.Sample) -> None:
+        models_in.append(sample.payload.to_bytes())
+        wake.set()
+
+    def on_reply(reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            on_model(reply.ok)
+
+    frame_sub = session.declare_subscriber(topics.frame(cfg.watch), on_frame)
+    model_sub = session.declare_subscriber(topics.model(cfg.watch), on_model)
+    # Declared after the subscribers: whoever sees the token also sees (is routed to) them.
+    token = session.liveliness().declare_token(topics.alive(cfg.site or cfg.watch, f"decoder-{cfg.watch}"))
+    last_query = -1e9
+
+    def query_model() -> None:
+        nonlocal last_query
+        if time.monotonic() - last_query >= 0.5:
+            last_query = time.monotonic()
+            session.get(topics.model(cfg.watch), on_reply, timeout=2.0)
+
+    dec = StreamDecoder()
+    models: dict[int, ModelPacket] = {}
+    decoded = lost = rejected = no_model = degraded = 0
+    frame_bytes = model_bytes_total = 0
+    last_seq: dict[int, int] = {}
+    epochs: list[int] = []
+    latencies: collections.deque[float] = collections.deque(maxlen=100_000)
+    decode_ms: collections.deque[float] = collections.deque(maxlen=10_000)
+    points_last = 0
+    t_first = t_last = 0.0
+    raw_per_frame = 0
+
+    def state(final: bool = False) -> dict[str, Any]:
+        span = t_last - t_first
+        total = frame_bytes + model_bytes_total
+        lat = list(latencies)
+        return {
+            "service": "decoder",
+            "running": not final,
+            "site": cfg.watch,
+            "watching": cfg.watch,
+            "watcher": cfg.site,
+            "frames_decoded": decoded,
+            "fps": round((decoded - 1) / span, 3) if decoded > 1 and span > 0 else None,
+            "mbit_s": round(total * 8 / span / 1e6, 4) if decoded > 1 and span > 0 else None,
+            "ratio": round(raw_per_frame * decoded / total, 1) if decoded and total else None,
+            "latency_ms_p50": rounded(percentile(lat, 50)),
+            "latency_ms_p95": rounded(percentile(lat, 95)),
+            "frames_lost": lost,
+            "frames_no_model": no_model + len(held),
+            "frames_degraded": degraded,
+            "frame_bytes": frame_bytes,
+            "model_bytes": model_bytes_total,
+            "points_last": points_last,
+            "decode_ms_median": rounded(percentile(list(decode_ms), 50)),
+            "rrd": sink.path,
+            "epochs": len(epochs),
+            "epoch_ids": list(epochs),
+            "rejected": rejected,
+            "queue_overflow": overflow[0],
+        }
+
+    def reject(what: str, e: Exception) -> None:
+        nonlocal rejected
+        rejected += 1
+        if rejected <= 10 or rejected % 100 == 0:
+            log.warning("rejected a %s packet (%d so far): %s", what, rejected, e)
+
+    try:
+        query_model()
+        log.info("watching %s (rerun: %s)", cfg.watch, cfg.rerun)
+        while not runner.should_stop():
+            wake.wait(0.2)
+            wake.clear()
+            while models_in:
+                data = models_in.popleft()
+                try:
+                    m = decode(data)
+                except ProtocolError as e:
+                    reject("model", e)
+                    continue
+                if not isinstance(m, ModelPacket):
+                    reject("model", ValueError(f"a {type(m).__name__} on the model topic"))
+                    continue
+                if m.epoch not in models:
+                    models[m.epoch] = m
+                    frames_in.extendleft(reversed(held))  # retry the held frames first, in order
+                    held.clear()
+                    model_bytes_total += len(data)
+                    log.info("model of epoch %d: %d links, %d points", m.epoch, len(m.links), len(m.colors))
+            while frames_in:
+                data, _arrival = frames_in.popleft()
+                try:
+                    fp = decode(data)
+                except ProtocolError as e:
+                    reject("frame", e)
+                    continue
+                if not isinstance(fp, FramePacket):
+                    reject("frame", ValueError(f"a {type(fp).__name__} on the frame topic"))
+                    continue
+                if dec.epoch != fp.epoch:
+                    model = models.get(fp.epoch)
+                    if model is None:  # hold it: the model may be a moment behind on another topic
+                        if len(held) == held.maxlen:
+                            no_model += 1
+                        held.append((data, _arrival))
+                        query_model()
+                        continue
+                    dec.set_model(model)
+                    raw_per_frame = model.raw_bytes_per_frame
+                    if fp.epoch not in epochs:
+                        epochs.append(fp.epoch)
+                    log.info("decoding epoch %d", fp.epoch)
+                assert dec.model is not None
+                if len(fp.poses) != len(dec.model.links):
+                    reject("frame", ValueError(f"{len(fp.poses)} poses for {len(dec.model.links)} links"))
+                    continue
+                prev = last_seq.get(fp.epoch)
+                log.debug("frame epoch %d seq %d, %d bytes", fp.epoch, fp.seq, len(data))
+                if prev is not None and fp.seq > prev + 1:
+                    lost += fp.seq - prev - 1
+                last_seq[fp.epoch] = fp.seq if prev is None else max(prev, fp.seq)
+                t0 = time.perf_counter()
+                try:
+                    pts, col = dec.decode(fp)
+                except (ValueError, KeyError, IndexError) as e:  # a valid packet the model cannot use
+                    reject("frame", e)
+                    continue
+                decode_ms.append(1e3 * (time.perf_counter() - t0))
+                latency_ms = 1e3 * (time.time() - fp.capture_time_s)
+                latencies.append(latency_ms)
+                if fp.flags & FrameFlags.DEGRADED:
+                    degraded += 1
+                sink.log_frame(
+                    decoded,
+                    fp.capture_time_s,
+                    pts,
+                    col,
+                    skeleton_strips(dec.model, fp.poses),
+                    len(data),
+                    latency_ms,
+                    fp.residual_level,
+                )
+                decoded += 1
+                frame_bytes += len(data)
+                points_last = len(pts)
+                t_last = time.monotonic()
+                if decoded == 1:
+                    t_first = t_last
+                if cfg.max_frames and decoded >= cfg.max_frames:
+                    runner.stop.set()
+                    break
+            summary.maybe_write(state())
+    finally:
+        frame_sub.undeclare()
+        model_sub.undeclare()
+        token.undeclare()
+        session.close()
+        sink.close()
+    final = state(final=True)
+    summary.write(final)
+    print(
+        f"decoder {cfg.watch}: {decoded} frames at {final['fps']} fps, {final['mbit_s']} Mbit/s, "
+        f"ratio {final['ratio']}, latency p50 {final['latency_ms_p50']} / p95 {final['latency_ms_p95']} ms, "
+        f"{lost} lost, {rejected} rejected",
+        file=sys.stderr,
+    )
+    return 0

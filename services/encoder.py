@@ -1,0 +1,600 @@
+"""`skelcomp encoder`: a site's live compressor, from cluster frames to model and frame packets.
+
+Threads: zenoh callbacks only append the raw payload to a bounded deque (the newest few time steps'
+worth; older ones fall off) and set an event.  The main thread does everything else:
+
+1. decode the queued :class:`protocol.CaptureFrame` s into a :class:`StepAssembler`;
+2. take the *newest* closed time step (complete: every cluster reported; or incomplete: the step
+   timeout passed, or a newer step has begun) and drop every older one (``steps_dropped``): latency
+   beats completeness, and nothing ever queues behind a slow tracker;
+3. fuse it with the rig's calibration (learnt from the replay's ``ti/<site>/rig`` queryable), track
+   and encode it with :class:`services.compress.StreamEncoder`, publish the frame packet.
+
+The model is built from the time step of the capture frame the rig's initial skeleton describes
+(frame 0): the tracker can only start from a pose it knows.  An encoder that starts late, or sees the
+replay loop back, (re)initializes at the next such step; until then it counts ``steps_waiting``.
+Each encoder process uses a new epoch (milliseconds of the wall clock, mod 2^32), so a restarted
+encoder's frames never mix with a previous model; re-initializing on a loop keeps the epoch when the
+model is the same bytes.  The model is put on ``ti/<site>/skc/model`` and answered to queries there.
+
+ControlMessages on ``ti/<site>/skc/control``: ``set_residual_level``, ``set_live`` (off: steps are
+taken and discarded, ``steps_paused``), ``request_model`` (re-put the model).  A StatsMessage goes to
+``ti/<site>/skc/stats`` about once a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import zenoh
+
+from protocol import (
+    CaptureFrame,
+    ControlMessage,
+    ProtocolError,
+    RigInfo,
+    StatsMessage,
+    decode,
+    encode,
+)
+from services import topics
+from services.runtime import (
+    DEFAULT_ROUTER,
+    Runner,
+    SummaryFile,
+    add_common,
+    median,
+    percentile,
+    rounded,
+    setup_logging,
+)
+
+if TYPE_CHECKING:
+    from services.compress import StreamEncoder
+    from skelcomp_core.camera import Camera
+    from skelcomp_core.skeleton import Skeleton
+
+U32 = 2**32
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    site: str
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    residuals: float = 100.0
+    step_timeout_ms: float = 60.0
+    input_stride: int = 4
+    model_stride: int = 2
+    stats_period_s: float = 1.0
+    shm: bool = True
+    duration_s: float = 0.0
+    summary: Path | None = None
+
+
+def add_parser(sub: Any) -> None:
+    from services.cli import _level, _positive_float, _positive_int
+
+    p = sub.add_parser(
+        "encoder",
+        help="track and compress a site's live cluster frames into model/frame packets",
+        description=(
+            "Subscribe to ti/SITE/capture/*, assemble time steps (newest first, stale ones dropped), "
+            "fuse, track and encode them, and publish the model (also as a queryable) and one frame "
+            "packet per encoded step on ti/SITE/skc/."
+        ),
+    )
+    p.add_argument("--site", required=True, help="site whose capture to encode")
+    p.add_argument(
+        "--residuals", type=_level, default=100.0, help="residual level in percent, 0-100 (default 100)"
+    )
+    p.add_argument(
+        "--step-timeout-ms",
+        type=_positive_float,
+        default=60.0,
+        help="close an incomplete time step this long after its first cluster arrived (default 60)",
+    )
+    p.add_argument("--input-stride", type=_positive_int, default=4, help="pixel stride of tracked input (4)")
+    p.add_argument("--model-stride", type=_positive_int, default=2, help="pixel stride of the model (2)")
+    p.add_argument(
+        "--stats-period", type=_positive_float, default=1.0, help="seconds between stats messages (1)"
+    )
+    add_common(p)
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    topics.check_name("site", a.site)
+    cfg = EncoderConfig(
+        site=a.site,
+        connect=tuple(a.connect or [DEFAULT_ROUTER]),
+        residuals=a.residuals,
+        step_timeout_ms=a.step_timeout_ms,
+        input_stride=a.input_stride,
+        model_stride=a.model_stride,
+        stats_period_s=a.stats_period,
+        shm=not a.no_shm,
+        duration_s=a.duration,
+        summary=a.summary,
+    )
+    return run(cfg, setup_logging("encoder", a.log_level))
+
+
+# --------------------------------------------------------------------------------------------------
+# Time-step assembly
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Step:
+    """The clusters of one time step received so far."""
+
+    step: int
+    frame: int
+    capture_time_s: float
+    first_arrival: float  # monotonic seconds
+    parts: dict[str, CaptureFrame] = field(default_factory=dict)
+
+
+class StepAssembler:
+    """Groups CaptureFrames by time step; hands out the newest closed step and counts the rest.
+
+    A step is closed when every cluster has reported, when ``timeout_s`` has passed since its first
+    cluster arrived, or when a newer step has begun.  ``take`` returns the newest closed step (or a
+    closed step of ``priority_frame``, the frame a (re)initialization needs, if one is pending) and
+    forgets every older step: those count as ``dropped`` (including steps never seen at all, from the
+    gaps of the publisher's step counter).
+    """
+
+    def __init__(self, clusters: list[str], timeout_s: float) -> None:
+        self.clusters = clusters
+        self.timeout_s = timeout_s
+        self.pending: dict[int, Step] = {}
+        self.last_taken = -1
+        self.dropped = 0
+        self.stale = 0  # messages of a step older than the last one taken
+        self.rejected = 0  # messages that do not fit the rig (unknown cluster, wrong image size)
+        self._shape: dict[str, tuple[int, int]] = {}
+
+    def set_shapes(self, shapes: dict[str, tuple[int, int]]) -> None:
+        self._shape = shapes
+
+    def add(self, msg: CaptureFrame, now: float) -> bool:
+        want = self._shape.get(msg.cluster)
+        if want is None or msg.depth_mm.shape != want:
+            self.rejected += 1
+            return False
+        if msg.step <= self.last_taken:
+            self.stale += 1
+            return False
+        if msg.step < self.last_taken - 10_000:  # the publisher restarted its counter
+            self.reset()
+        st = self.pending.get(msg.step)
+        if st is None:
+            st = self.pending[msg.step] = Step(msg.step, msg.frame, msg.capture_time_s, now)
+        st.parts[msg.cluster] = msg
+        return True
+
+    def reset(self) -> None:
+        self.pending.clear()
+        self.last_taken = -1
+
+    def _closed(self, st: Step, now: float, newest: int) -> bool:
+        return (
+            len(st.parts) == len(self.clusters)
+            or now - st.first_arrival >= self.timeout_s
+            or st.step < newest
+        )
+
+    def take(self, now: float, priority_frame: int | None = None) -> Step | None:
+        if not self.pending:
+            return None
+        newest = max(self.pending)
+        closed = [s for s in self.pending.values() if self._closed(s, now, newest)]
+        if not closed:
+            return None
+        pick = max(closed, key=lambda s: s.step)
+        if priority_frame is not None:
+            prio = [s for s in closed if s.frame == priority_frame]
+            if prio:
+                pick = max(prio, key=lambda s: s.step)
+        if self.last_taken >= 0:
+            self.dropped += max(0, pick.step - self.last_taken - 1)
+        for k in [k for k in self.pending if k <= pick.step]:
+            del self.pending[k]
+        self.last_taken = pick.step
+        return pick
+
+    def queued(self) -> int:
+        return len(self.pending)
+
+
+# --------------------------------------------------------------------------------------------------
+# The service
+# --------------------------------------------------------------------------------------------------
+
+
+def _skeleton(rig: RigInfo) -> Skeleton:
+    from skelcomp_core.skeleton import Link, Skeleton
+
+    return Skeleton(
+        tuple(
+            Link(lk.name, lk.parent, np.asarray(lk.joint_m), np.asarray(lk.axis), lk.length_m, lk.radius_m)
+            for lk in rig.skeleton
+        )
+    )
+
+
+def _cameras(rig: RigInfo) -> list[Camera]:
+    from skelcomp_core.camera import Camera, Intrinsics
+
+    return [
+        Camera(c.name, Intrinsics(c.fx, c.fy, c.cx, c.cy, c.width, c.height), np.asarray(c.T_world_camera))
+        for c in rig.cameras
+    ]
+
+
+def _fetch_rig(session: zenoh.Session, site: str, runner: Runner, log: logging.Logger) -> RigInfo | None:
+    """Query ti/<site>/rig until a valid RigInfo answers (None if asked to stop first)."""
+    said = False
+    while not runner.should_stop():
+        for reply in session.get(topics.rig(site), timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                msg = decode(reply.ok.payload.to_bytes())
+            except ProtocolError as e:
+                log.warning("rejected a rig reply: %s", e)
+                continue
+            if isinstance(msg, RigInfo):
+                return msg
+        if not said:
+            log.info("waiting for the rig of site %s on %s", site, topics.rig(site))
+            said = True
+        runner.wait(0.2)
+    return None
+
+
+class _Stats:
+    """Per-stage timings and sizes of the encoded steps (bounded history for medians)."""
+
+    KEYS = ("fuse_ms", "track_ms", "residual_ms", "pack_ms", "publish_ms", "step_ms", "latency_ms")
+
+    def __init__(self) -> None:
+        self.ms: dict[str, collections.deque[float]] = {k: collections.deque(maxlen=2000) for k in self.KEYS}
+        self.bytes: collections.deque[int] = collections.deque(maxlen=2000)
+        self.times: collections.deque[float] = collections.deque(maxlen=2000)
+
+    def add(self, sizes: int, **ms: float) -> None:
+        self.bytes.append(sizes)
+        self.times.append(time.monotonic())
+        for k, v in ms.items():
+            self.ms[k].append(v)
+
+    def recent_fps(self, window_s: float) -> float:
+        now = time.monotonic()
+        n = sum(1 for t in self.times if now - t <= window_s)
+        return n / window_s
+
+
+def run(cfg: EncoderConfig, log: logging.Logger) -> int:
+    from services.compress import CompressConfig, StreamEncoder
+    from skelcomp_core.camera import Fuser
+
+    runner = Runner(cfg.duration_s)
+    summary = SummaryFile(cfg.summary)
+    # The main thread runs pure-Python tracking for ~100+ ms at a time; a short switch interval lets
+    # the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
+    sys.setswitchinterval(0.001)
+    session = zenoh.open(topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm))
+    wake = threading.Event()
+    inbox: collections.deque[bytes] = collections.deque(maxlen=64)
+    controls: collections.deque[bytes] = collections.deque(maxlen=64)
+    received = [0]
+
+    def on_capture(sample: zenoh.Sample) -> None:
+        inbox.append(sample.payload.to_bytes())
+        received[0] += 1
+        wake.set()
+
+    def on_control(sample: zenoh.Sample) -> None:
+        controls.append(sample.payload.to_bytes())
+        wake.set()
+
+    model_bytes: list[bytes] = []  # [current model packet], read by the queryable's callback
+
+    def on_model_query(q: zenoh.Query) -> None:
+        if model_bytes:
+            q.reply(topics.model(cfg.site), model_bytes[0])
+
+    sub = session.declare_subscriber(topics.capture_all(cfg.site), on_capture)
+    ctl_sub = session.declare_subscriber(topics.control(cfg.site), on_control)
+    model_q = session.declare_queryable(topics.model(cfg.site), on_model_query)
+    model_pub = session.declare_publisher(topics.model(cfg.site))
+    # Frames BLOCK (a few KB each; DROP lost the frames right behind the 0.7 MB model packet in
+    # the same queue), the cameras' side DROPs; a blocked put only delays the newest-step logic.
+    frame_pub = session.declare_publisher(
+        topics.frame(cfg.site), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+    )
+    stats_pub = session.declare_publisher(
+        topics.stats(cfg.site), congestion_control=zenoh.CongestionControl.DROP
+    )
+    token = session.liveliness().declare_token(topics.alive(cfg.site, "encoder"))
+
+    epoch = int(time.time() * 1000) % U32
+    level = cfg.residuals
+    live = True
+    enc: StreamEncoder | None = None
+    waiting_logged = False
+    last_frame = -1
+    seq = 0
+    frames_encoded = steps_incomplete = steps_waiting = steps_paused = rejected = 0
+    epochs: list[int] = []
+    missing: dict[str, int] = {}
+    stats = _Stats()
+    stats_seq = 0
+    next_stats = time.monotonic() + cfg.stats_period_s
+    raw_bytes = 0
+    assembler: StepAssembler | None = None
+    t_first = t_last = 0.0
+    init_s: list[float] = []
+
+    def state(final: bool = False) -> dict[str, Any]:
+        span = t_last - t_first
+        med_bytes = median(list(stats.bytes))
+        out: dict[str, Any] = {
+            "service": "encoder",
+            "running": not final,
+            "site": cfg.site,
+            "frames_encoded": frames_encoded,
+            "steps_received": (assembler.last_taken + 1) if assembler else 0,
+            "steps_dropped": assembler.dropped if assembler else 0,
+            "steps_incomplete": steps_incomplete,
+            "steps_waiting": steps_waiting,
+            "steps_paused": steps_paused,
+            "missing_cluster_counts": dict(missing),
+            "messages_received": received[0],
+            "rejected": rejected + (assembler.rejected if assembler else 0),
+            "stale_messages": assembler.stale if assembler else 0,
+            "fps": round((frames_encoded - 1) / span, 3) if frames_encoded > 1 and span > 0 else None,
+            "bytes_per_frame_median": med_bytes,
+            "ratio": round(raw_bytes / med_bytes, 1) if med_bytes and raw_bytes else None,
+            "residual_level": level,
+            "live": live,
+            "epoch": epoch if epochs else None,
+            "epochs": epochs,
+            "init_s": [round(v, 3) for v in init_s],
+        }
+        for k in _Stats.KEYS:
+            out[f"{k}_median"] = rounded(median(list(stats.ms[k])))
+        out["latency_ms_p95"] = rounded(percentile(list(stats.ms["latency_ms"]), 95))
+        return out
+
+    def publish_model(reason: str) -> None:
+        assert enc is not None
+        data = encode(enc.model)
+        model_bytes[:] = [data]
+        model_pub.put(data)
+        log.info(
+            "model of epoch %d (%s): %d points, %d bytes", epoch, reason, len(enc.model.colors), len(data)
+        )
+
+    def publish_stats() -> None:
+        nonlocal stats_seq
+        s = state()
+        vals = {
+            "fps": stats.recent_fps(max(cfg.stats_period_s, 2.0)),
+            "frames_encoded": float(frames_encoded),
+            "steps_dropped": float(s["steps_dropped"]),
+            "steps_incomplete": float(steps_incomplete),
+            "queue_depth": float(len(inbox) + (assembler.queued() if assembler else 0)),
+            "residual_level": float(level),
+            "live": 1.0 if live else 0.0,
+            "epoch": float(epoch),
+            "rejected": float(s["rejected"]),
+        }
+        if s["bytes_per_frame_median"] is not None:
+            vals["bytes_per_frame"] = float(s["bytes_per_frame_median"])
+        if s["ratio"] is not None:
+            vals["ratio"] = float(s["ratio"])
+        for k in _Stats.KEYS:
+            v = s[f"{k}_median"]
+            if v is not None:
+                vals[k] = float(v)
+        stats_pub.put(encode(StatsMessage(cfg.site, stats_seq, vals)))
+        stats_seq += 1
+
+    try:
+        rig = _fetch_rig(session, cfg.site, runner, log)
+        if rig is None:
+            return _finish(cfg, summary, state, log, session, token, frames_encoded)
+        cameras = _cameras(rig)
+        fuser = Fuser(cameras)
+        skel = _skeleton(rig)
+        names = [c.name for c in cameras]
+        assembler = StepAssembler(names, cfg.step_timeout_ms / 1e3)
+        assembler.set_shapes({c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras})
+        raw_bytes = sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras)
+        log.info(
+            "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
+            cfg.site,
+            len(names),
+            rig.fps,
+            rig.skeleton_frame,
+        )
+
+        while not runner.should_stop():
+            wake.wait(0.05)
+            wake.clear()
+            now = time.monotonic()
+            while inbox:
+                data = inbox.popleft()
+                try:
+                    msg = decode(data)
+                except ProtocolError as e:
+                    rejected += 1
+                    log.warning("rejected a capture packet (%d so far): %s", rejected, e)
+                    continue
+                if not isinstance(msg, CaptureFrame):
+                    rejected += 1
+                    continue
+                assembler.add(msg, now)
+            while controls:
+                level, live, want_model = _apply_control(controls.popleft(), cfg.site, level, live, log)
+                if enc is not None:
+                    enc.level = level
+                    if want_model:
+                        publish_model("requested")
+            if now >= next_stats:
+                publish_stats()
+                next_stats = now + cfg.stats_period_s
+            summary.maybe_write(state())
+
+            need_init = enc is None
+            step = assembler.take(now, rig.skeleton_frame)
+            if step is None:
+                continue
+            if step.frame == rig.skeleton_frame:
+                need_init = True
+            elif enc is not None and step.frame < last_frame:
+                log.info(
+                    "the capture went back from frame %d to %d: waiting for frame %d",
+                    last_frame,
+                    step.frame,
+                    rig.skeleton_frame,
+                )
+                enc = None
+                need_init = True
+            last_frame = step.frame
+            if not live:
+                steps_paused += 1
+                continue
+            miss = tuple(n for n in names if n not in step.parts)
+            if need_init:
+                if step.frame != rig.skeleton_frame or miss:
+                    steps_waiting += 1
+                    if not waiting_logged:
+                        log.info(
+                            "waiting for a complete step of frame %d to build the model", rig.skeleton_frame
+                        )
+                        waiting_logged = True
+                    continue
+                t_init = time.perf_counter()
+                dense = fuser.fuse(
+                    [step.parts[n].depth_mm for n in names],
+                    [step.parts[n].color_rgb for n in names],
+                    cfg.model_stride,
+                    normals=True,
+                )
+                ccfg = CompressConfig(
+                    level=level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
+                )
+                new = StreamEncoder(
+                    skel, dense, raw_bytes_per_frame=raw_bytes, fps=rig.fps, cfg=ccfg, epoch=epoch
+                )
+                same = bool(model_bytes) and encode(new.model) == model_bytes[0]
+                if model_bytes and not same:
+                    epoch = (epoch + 1) % U32
+                    new.epoch = epoch
+                    new.model = dataclasses.replace(new.model, epoch=epoch)
+                enc = new
+                init_s.append(time.perf_counter() - t_init)
+                if not same:
+                    seq = 0
+                    epochs.append(epoch)
+                    publish_model("new" if len(epochs) == 1 else "changed")
+                waiting_logged = False
+            if miss:
+                steps_incomplete += 1
+                for n in miss:
+                    missing[n] = missing.get(n, 0) + 1
+            assert enc is not None
+            t0 = time.perf_counter()
+            depths = [step.parts[n].depth_mm if n in step.parts else None for n in names]
+            colors = [step.parts[n].color_rgb if n in step.parts else None for n in names]
+            cloud = fuser.fuse(depths, colors, cfg.input_stride, normals=True)
+            t1 = time.perf_counter()
+            fp, res, residual_ms = enc.encode(cloud, seq, step.capture_time_s, miss)
+            t2 = time.perf_counter()
+            data = encode(fp)
+            t3 = time.perf_counter()
+            frame_pub.put(data)
+            log.debug(
+                "published frame %d (step %d, capture frame %d), %d bytes",
+                seq,
+                step.step,
+                step.frame,
+                len(data),
+            )
+            t4 = time.perf_counter()
+            seq = (seq + 1) % U32
+            frames_encoded += 1
+            t_last = time.monotonic()
+            if frames_encoded == 1:
+                t_first = t_last
+            stats.add(
+                len(data),
+                fuse_ms=1e3 * (t1 - t0),
+                track_ms=1e3 * (t2 - t1) - residual_ms,
+                residual_ms=residual_ms,
+                pack_ms=1e3 * (t3 - t2),
+                publish_ms=1e3 * (t4 - t3),
+                step_ms=1e3 * (t4 - t0),
+                latency_ms=1e3 * (time.time() - step.capture_time_s),
+            )
+            if res.degraded:
+                log.debug("frame %d degraded: %s", step.frame, res.reason)
+    finally:
+        for ent in (sub, ctl_sub, model_q, model_pub, frame_pub, stats_pub):
+            ent.undeclare()
+    return _finish(cfg, summary, state, log, session, token, frames_encoded)
+
+
+def _finish(
+    cfg: EncoderConfig,
+    summary: SummaryFile,
+    state: Any,
+    log: logging.Logger,
+    session: zenoh.Session,
+    token: zenoh.LivelinessToken,
+    frames_encoded: int,
+) -> int:
+    token.undeclare()
+    session.close()
+    final = state(final=True)
+    summary.write(final)
+    print(
+        f"encoder {cfg.site}: {frames_encoded} frames at {final['fps']} fps, "
+        f"{final['steps_dropped']} steps dropped, {final['steps_incomplete']} incomplete, "
+        f"step {final['step_ms_median']} ms median",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _apply_control(
+    data: bytes, site: str, level: float, live: bool, log: logging.Logger
+) -> tuple[float, bool, bool]:
+    """(residual level, live, model requested) after one control packet."""
+    try:
+        msg = decode(data)
+    except ProtocolError as e:
+        log.warning("rejected a control packet: %s", e)
+        return level, live, False
+    if not isinstance(msg, ControlMessage) or msg.site not in ("", site):
+        return level, live, False
+    log.info("control: %s %s", msg.command, msg.value)
+    if msg.command == "set_residual_level" and isinstance(msg.value, float):
+        return msg.value, live, False
+    if msg.command == "set_live" and isinstance(msg.value, bool):
+        return level, msg.value, False
+    return level, live, msg.command == "request_model"

@@ -1,0 +1,251 @@
+"""`skelcomp replay`: a capture played back as a live TI site's cameras.
+
+Each cluster's depth + colour of a time step goes out as one :class:`protocol.CaptureFrame` on
+``ti/<site>/capture/<cluster>``, with congestion control DROP (a slow receiver loses frames, the
+cameras never stall).  Time steps are paced against the monotonic clock: step n is due at
+``t0 + n / fps``; when the replay is a whole period or more late it skips the missed steps (counted
+as ``late_frames``) instead of falling behind, so the capture's motion stays in real time.
+
+``capture_time_s`` of every message of a step is the wall clock (``time.time()``) when that step's
+publication began: the other site's decoder, on the same machine (or an NTP-synced one), measures its
+end-to-end latency against it.
+
+The rig (cameras, calibration, the initial skeleton of frame 0) is served as a
+:class:`protocol.RigInfo` on the queryable ``ti/<site>/rig``, so an encoder learns it whenever it
+starts.  By default the replay waits (up to ``--wait`` seconds) until something subscribes to its
+cluster topics, so the encoder sees frame 0, the frame the initial skeleton describes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from protocol import CaptureFrame, LinkSpec, RigCamera, RigInfo, encode
+from services import topics
+from services.runtime import (
+    DEFAULT_ROUTER,
+    Runner,
+    ServiceError,
+    SummaryFile,
+    add_common,
+    nonneg_float,
+    setup_logging,
+)
+from skelcomp_core.capture import Capture, load_initial_skeleton
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    capture: Path
+    site: str
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    loop: bool = False
+    frames: int | None = None  # use only the first N frames of the capture
+    fps: float | None = None  # pace at this rate instead of the capture's
+    drop_cluster: str | None = None  # stop publishing this cluster ...
+    drop_after: int = 0  # ... after this many published time steps
+    wait_s: float = 10.0  # wait this long for a subscriber before starting (0 = do not wait)
+    shm: bool = True
+    duration_s: float = 0.0
+    summary: Path | None = None
+
+
+def add_parser(sub: Any) -> None:
+    from services.cli import _positive_float, _positive_int
+
+    p = sub.add_parser(
+        "replay",
+        help="publish a capture's cluster frames live, paced in real time",
+        description=(
+            "Publish every cluster's depth and colour frames of a capture on ti/SITE/capture/CLUSTER at "
+            "the capture's frame rate, paced against a monotonic clock (late steps are skipped, never "
+            "queued), and serve the rig (calibration, initial skeleton) on ti/SITE/rig."
+        ),
+    )
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--site", required=True, help="site name (the topic namespace ti/SITE/)")
+    p.add_argument("--loop", action="store_true", help="start over after the last frame")
+    p.add_argument("--frames", type=_positive_int, default=None, help="replay only the first N frames")
+    p.add_argument("--fps", type=_positive_float, default=None, help="pace at FPS instead of the capture's")
+    p.add_argument("--drop-cluster", default=None, metavar="NAME", help="stop publishing this cluster ...")
+    p.add_argument(
+        "--after", type=int, default=0, metavar="N", help="... after N published time steps (default 0)"
+    )
+    p.add_argument(
+        "--wait",
+        type=nonneg_float,
+        default=10.0,
+        metavar="SECONDS",
+        help="wait up to SECONDS for a subscriber before the first frame (default 10; 0 = start at once)",
+    )
+    add_common(p)
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    topics.check_name("site", a.site)
+    if a.after < 0:
+        raise ServiceError(f"--after must be >= 0, got {a.after}")
+    if a.drop_cluster is None and a.after:
+        raise ServiceError("--after needs --drop-cluster")
+    cfg = ReplayConfig(
+        capture=a.capture,
+        site=a.site,
+        connect=tuple(a.connect or [DEFAULT_ROUTER]),
+        loop=a.loop,
+        frames=a.frames,
+        fps=a.fps,
+        drop_cluster=a.drop_cluster,
+        drop_after=a.after,
+        wait_s=a.wait,
+        shm=not a.no_shm,
+        duration_s=a.duration,
+        summary=a.summary,
+    )
+    return run(cfg, setup_logging("replay", a.log_level))
+
+
+def rig_info(cap: Capture, site: str) -> RigInfo:
+    """The capture's cameras and initial skeleton (frame 0) as the protocol's RigInfo."""
+    skel = load_initial_skeleton(cap.path)
+    cams = tuple(
+        RigCamera(
+            c.name,
+            c.intrinsics.fx,
+            c.intrinsics.fy,
+            c.intrinsics.cx,
+            c.intrinsics.cy,
+            c.intrinsics.width,
+            c.intrinsics.height,
+            c.T_world_camera,
+        )
+        for c in cap.cameras
+    )
+    links = tuple(
+        LinkSpec(lk.name, lk.parent, lk.joint_m, lk.axis, lk.length_m, lk.radius_m) for lk in skel.links
+    )
+    return RigInfo(site, cap.fps, cap.frame_count, cams, links, 0)
+
+
+def run(cfg: ReplayConfig, log: logging.Logger) -> int:
+    cap = Capture(cfg.capture)
+    names = cap.cluster_names
+    for n in names:
+        topics.check_name("cluster", n)
+    if cfg.drop_cluster is not None and cfg.drop_cluster not in names:
+        raise ServiceError(f"--drop-cluster {cfg.drop_cluster!r} is not a cluster of {cfg.capture} {names}")
+    n_frames = cap.frame_count if cfg.frames is None else min(cfg.frames, cap.frame_count)
+    fps = cfg.fps or cap.fps
+    rig_bytes = encode(rig_info(cap, cfg.site))
+    runner = Runner(cfg.duration_s)
+    summary = SummaryFile(cfg.summary)
+
+    session = zenoh.open(topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm))
+    token = session.liveliness().declare_token(topics.alive(cfg.site, "replay"))
+    rig_queries = [0]
+
+    def on_rig_query(q: zenoh.Query) -> None:
+        q.reply(topics.rig(cfg.site), rig_bytes)
+        rig_queries[0] += 1
+
+    queryable = session.declare_queryable(topics.rig(cfg.site), on_rig_query)
+    pubs = [
+        session.declare_publisher(
+            topics.capture(cfg.site, n), congestion_control=zenoh.CongestionControl.DROP, express=True
+        )
+        for n in names
+    ]
+    raw = cap.raw_bytes_per_frame()
+    published = late = 0
+    bytes_out = 0
+    t_first = t_last = 0.0
+    put_ms: list[float] = []
+
+    def state(final: bool = False) -> dict[str, Any]:
+        span = t_last - t_first
+        return {
+            "service": "replay",
+            "running": not final,
+            "site": cfg.site,
+            "capture": str(cfg.capture),
+            "clusters": len(names),
+            "fps_target": fps,
+            "frames_published": published,
+            "achieved_fps": round((published - 1) / span, 3) if published > 1 and span > 0 else None,
+            "mb_s": round(bytes_out / span / 1e6, 2) if published > 1 and span > 0 else None,
+            "late_frames": late,
+            "put_ms_median": round(sorted(put_ms)[len(put_ms) // 2], 3) if put_ms else None,
+            "raw_bytes_per_frame": raw,
+            "rig_queries": rig_queries[0],
+        }
+
+    try:
+        if cfg.wait_s > 0:
+            log.info("waiting up to %.0f s for a subscriber of %s", cfg.wait_s, topics.capture_all(cfg.site))
+            t_wait = time.monotonic() + cfg.wait_s
+            while not any(p.matching_status.matching for p in pubs) and time.monotonic() < t_wait:
+                if runner.wait(0.05):
+                    break
+        log.info(
+            "replaying %d frames of %s at %.2f fps%s",
+            n_frames,
+            cfg.capture,
+            fps,
+            " (loop)" if cfg.loop else "",
+        )
+        t0 = time.monotonic()
+        tick = 0
+        while not runner.should_stop():
+            due = t0 + tick / fps
+            now = time.monotonic()
+            if now < due:
+                runner.wait(due - now)
+                continue
+            behind = int((now - due) * fps)
+            if behind:  # a whole period or more late: skip ahead, never queue
+                late += behind
+                tick += behind
+            if not cfg.loop and tick >= n_frames:
+                break
+            frame = tick % n_frames
+            images = cap.frame(frame)  # memory-mapped views, no copy
+            stamp = time.time()
+            t_pub = time.perf_counter()
+            for k, (name, pub) in enumerate(zip(names, pubs, strict=True)):
+                if cfg.drop_cluster == name and published >= cfg.drop_after:
+                    continue
+                msg = CaptureFrame(name, frame, published, stamp, images.depth_mm[k], images.color_rgb[k])
+                data = encode(msg)
+                pub.put(data)
+                bytes_out += len(data)
+            put_ms.append(1e3 * (time.perf_counter() - t_pub))
+            if len(put_ms) > 1000:
+                del put_ms[:500]
+            t_last = time.monotonic()
+            if published == 0:
+                t_first = t_last
+            published += 1
+            tick += 1
+            summary.maybe_write(state())
+    finally:
+        for p in pubs:
+            p.undeclare()
+        queryable.undeclare()
+        token.undeclare()
+        session.close()
+    final = state(final=True)
+    summary.write(final)
+    print(
+        f"replay {cfg.site}: {published} time steps at {final['achieved_fps']} fps "
+        f"(target {fps:g}), {final['mb_s']} MB/s, {late} late steps skipped",
+        file=sys.stderr,
+    )
+    return 0

@@ -1,0 +1,112 @@
+"""`skelcomp router`: one site's Zenoh router, a plain Python process in router mode.
+
+No zenohd binary is needed: ``zenoh.open`` with ``mode: router`` is the router.  ``--connect`` names
+the other site's router; the link is retried forever in the background, so the two routers may start
+in any order and a lost site link comes back by itself (about 2 s after the other side returns).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from services import topics
+from services.runtime import Runner, ServiceError, SummaryFile, add_common, endpoint, setup_logging
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    listen: tuple[str, ...]
+    connect: tuple[str, ...] = ()
+    site: str | None = None  # only names the liveliness token ti/<site>/alive/router
+    shm: bool = True
+    duration_s: float = 0.0
+    summary: Path | None = None
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "router",
+        help="run one site's Zenoh router (linked to the other site's router)",
+        description=(
+            "A Zenoh router in router mode. Services of the site connect to its --listen endpoint; "
+            "--connect links it to the other site's router, retried until it answers and after any loss."
+        ),
+    )
+    p.add_argument(
+        "--listen", type=endpoint, action="append", required=True, metavar="ENDPOINT", help="tcp/HOST:PORT"
+    )
+    p.add_argument(
+        "--connect",
+        type=endpoint,
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="the other site's router, tcp/HOST:PORT (repeatable)",
+    )
+    p.add_argument("--site", default=None, help="site name for the liveliness token ti/<site>/alive/router")
+    p.add_argument("--no-shm", action="store_true", help="turn zenoh's shared-memory transport off")
+    add_common(p, connect=False)
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    if a.site is not None:
+        topics.check_name("site", a.site)
+    cfg = RouterConfig(
+        listen=tuple(a.listen),
+        connect=tuple(a.connect),
+        site=a.site,
+        shm=not a.no_shm,
+        duration_s=a.duration,
+        summary=a.summary,
+    )
+    return run(cfg, setup_logging("router", a.log_level))
+
+
+def run(cfg: RouterConfig, log: logging.Logger) -> int:
+    runner = Runner(cfg.duration_s)
+    summary = SummaryFile(cfg.summary)
+    try:
+        session = zenoh.open(topics.zenoh_config("router", cfg.listen, cfg.connect, shm=cfg.shm))
+    except zenoh.ZError as e:
+        raise ServiceError(f"cannot start the router on {', '.join(cfg.listen)}: {e}") from None
+    log.info("router %s listening on %s, linking to %s", session.zid(), cfg.listen, cfg.connect or "-")
+    token = session.liveliness().declare_token(topics.alive(cfg.site, "router")) if cfg.site else None
+    routers_seen: set[str] = set()
+    linked = False
+
+    def state() -> dict[str, Any]:
+        return {
+            "service": "router",
+            "running": not runner.stop.is_set(),
+            "zid": str(session.zid()),
+            "listen": list(cfg.listen),
+            "connect": list(cfg.connect),
+            "routers_linked": len(routers_seen),
+            "uptime_s": round(runner.elapsed(), 2),
+        }
+
+    try:
+        while not runner.wait(0.2):
+            now = {str(z) for z in session.info.routers_zid()}
+            if bool(now) != linked:
+                linked = bool(now)
+                log.info("site link %s (%s)", "up" if linked else "down", ", ".join(sorted(now)) or "-")
+            routers_seen |= now
+            summary.maybe_write(state())
+    finally:
+        if token is not None:
+            token.undeclare()
+        session.close()
+    final = state()
+    final["running"] = False
+    summary.write(final)
+    print(f"router: stopped after {final['uptime_s']} s ({runner.signal or 'duration'})", file=sys.stderr)
+    return 0
