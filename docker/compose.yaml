@@ -51,7 +51,7 @@ services:
 
   router-a:
     <<: *skelcomp
-    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--site", "A"]
     ipc: shareable
     shm_size: "1gb"
     ports:
@@ -60,7 +60,7 @@ services:
 
   router-b:
     <<: *skelcomp
-    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--connect", "tcp/router-a:7447"]
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--connect", "tcp/router-a:7447", "--site", "B"]
     ipc: shareable
     shm_size: "1gb"
     ports:
@@ -81,6 +81,8 @@ services:
       - decoder
       - --watch
       - B
+      - --site
+      - A
       - --connect
       - tcp/router-a:7447
       - --rerun
@@ -100,6 +102,8 @@ services:
       - decoder
       - --watch
       - A
+      - --site
+      - B
       - --connect
       - tcp/router-b:7447
       - --rerun

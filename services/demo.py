@@ -14,12 +14,13 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from services.site import _die_with_parent, format_view, free_port
+from services.site import _die_with_parent, format_view, free_port, wait_for_port
 
 VIEW_KEYS = (
     "frames_decoded",
@@ -80,6 +81,66 @@ def _site_argv(
     return argv
 
 
+class StatusWatch:
+    """What the demo shows while it runs: which services are up (liveliness tokens) and each
+    encoder's latest stats, seen through a zenoh client of site A's router (linked to B's)."""
+
+    def __init__(self, endpoint: str) -> None:
+        import zenoh
+
+        from services import topics
+
+        self._lock = threading.Lock()
+        self.alive: dict[str, set[str]] = {}
+        self.stats: dict[str, dict[str, float]] = {}
+        self.session = zenoh.open(topics.zenoh_config("client", connect=[endpoint]))
+        self._subs = [
+            self.session.liveliness().declare_subscriber(topics.alive_all("*"), self._on_alive, history=True),
+            self.session.declare_subscriber(topics.stats("*"), self._on_stats),
+        ]
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        parts = str(sample.key_expr).split("/")  # ti/<site>/alive/<service>
+        if len(parts) < 4:
+            return
+        with self._lock:
+            up = self.alive.setdefault(parts[1], set())
+            if sample.kind == zenoh.SampleKind.DELETE:
+                up.discard("/".join(parts[3:]))
+            else:
+                up.add("/".join(parts[3:]))
+
+    def _on_stats(self, sample: Any) -> None:
+        from protocol import ProtocolError, StatsMessage, decode
+
+        try:
+            msg = decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        if isinstance(msg, StatsMessage):
+            with self._lock:
+                self.stats[msg.site] = dict(msg.values)
+
+    def line(self) -> str:
+        with self._lock:
+            parts = []
+            for site in sorted(set(self.alive) | set(self.stats)):
+                up = ",".join(sorted(self.alive.get(site, ()))) or "-"
+                st = self.stats.get(site, {})
+                fps = st.get("fps")
+                parts.append(f"{site}: up {up}" + (f", encoding {fps:.1f} fps" if fps is not None else ""))
+        return "; ".join(parts) or "waiting for services"
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        with contextlib.suppress(Exception):
+            self.session.close()
+
+
 def rrd_path(cfg: DemoConfig, name: str, other: str) -> Path:
     return cfg.rerun_dir / f"site-{name}-watching-{other}.rrd"
 
@@ -107,6 +168,7 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
         stop["flag"] = True
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    watch: StatusWatch | None = None
     t0 = time.monotonic()
     try:
         for name, other, capture, connect in plan:
@@ -129,6 +191,9 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
         say(f"running both sites for {cfg.duration_s:g} s (logs in {wd})")
         limit = cfg.duration_s + cfg.startup_timeout_s
         last = 0.0
+        if cfg.progress and wait_for_port("127.0.0.1", port_a, 20.0, lambda: procs["A"].poll() is None):
+            with contextlib.suppress(Exception):  # progress only; the run does not depend on it
+                watch = StatusWatch(ends["A"])
         while any(p.poll() is None for p in procs.values()):
             if stop["flag"]:
                 say("interrupted: stopping both sites")
@@ -146,9 +211,11 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
                 limit = elapsed + 30.0
             if elapsed - last >= 5.0:
                 last = elapsed
-                say(f"{elapsed:.0f} s elapsed ({cfg.duration_s:g} s of streaming after start-up)")
+                say(f"{elapsed:3.0f} s  " + (watch.line() if watch is not None else "running"))
             time.sleep(0.2)
     finally:
+        if watch is not None:
+            watch.close()
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)

@@ -57,6 +57,8 @@ class SiteConfig:
     summary: Path | None = None
     workdir: Path | None = None  # child logs and summaries (default: a new temporary directory)
     replay_frames: int | None = None  # replay only the first N frames of the capture (looped)
+    web_port: int = 9090  # --rerun serve: the web viewer's port (on 127.0.0.1)
+    grpc_port: int = 9876  # --rerun serve: the gRPC port the viewer reads from
     grace_s: float = 8.0
     max_restarts: int = 3
     restart_delay_s: float = 1.0
@@ -200,13 +202,15 @@ class Site:
     def _children(self) -> dict[str, Child]:
         c = self.cfg
         local = local_endpoint(c.listen)
-        router = ["router", "--listen", c.listen]
+        router = ["router", "--listen", c.listen, "--site", c.name]
         for ep in c.connect:
             router += ["--connect", ep]
         encoder = ["encoder", "--site", c.name, "--connect", local]
         if c.residuals is not None:
             encoder += ["--residuals", f"{c.residuals:g}"]
-        decoder = ["decoder", "--watch", c.watch, "--connect", local, "--rerun", c.rerun]
+        decoder = ["decoder", "--watch", c.watch, "--site", c.name, "--connect", local, "--rerun", c.rerun]
+        if c.rerun == "serve":
+            decoder += ["--web-port", str(c.web_port), "--grpc-port", str(c.grpc_port)]
         replay = ["replay", str(c.capture), "--site", c.name, "--connect", local, "--loop"]
         if c.replay_frames is not None:
             replay += ["--frames", str(c.replay_frames)]
