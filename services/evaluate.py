@@ -242,9 +242,10 @@ def plot_rd(summary: dict[str, Any], path: Path) -> None:
             color="tab:blue",
             label="skelcomp (residual level)",
         )
-        for e in sk:
+        for j, e in enumerate(sk):
             ax.annotate(e["name"].split("-")[1] + "%", (e["bits_per_point"], e["render_psnr_db"]),
-                        textcoords="offset points", xytext=(5, -12), fontsize=8)  # fmt: skip
+                        textcoords="offset points", xytext=(4, 7 if j % 2 else -13), fontsize=8)  # fmt: skip
+    ax.axhline(30.0, color="grey", linestyle="--", linewidth=1, label="issue 4 target at 100%: 30 dB")
     markers = {"yang": "s", "rvl-jpeg": "D", "h264": "^", "draco": "v"}
     for e in summary["methods"]:
         if e["name"] in markers and e["render_psnr_db"] is not None:
