@@ -1,0 +1,384 @@
+"""The live services end to end: real Zenoh routers, each service its own OS process, a real .rrd.
+
+Every process is ``python -m services.cli <service> ...`` in its own process group on free 127.0.0.1
+ports; a fixture kills whatever is left in ``finally``.  Waits are on conditions (summary files the
+services rewrite about once a second, liveliness tokens) with generous timeouts, never bare sleeps.
+The capture is small (4 clusters of 320x240, 24 frames at 15 fps) so the slow tracker still
+encodes a handful of frames per second on a loaded 2-core machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from protocol import FramePacket, ModelPacket, decode, encode
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAMES = 24
+DROPPED = "c01"
+
+
+@pytest.fixture(scope="module")
+def live_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from services.synth import SynthConfig, synthesize
+    from tests.conftest import require_cmu
+
+    out = tmp_path_factory.mktemp("live") / "cap"
+    cfg = SynthConfig(motion=str(require_cmu()), out=out, frames=FRAMES, clusters=4, width=320, height=240)
+    synthesize(cfg, progress=False)
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def port_is_free(port: int) -> bool:
+    """No process listens on it any more (TIME_WAIT leftovers of closed connections are fine)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+            s.listen()
+        except OSError:
+            return False
+        return True
+
+
+class Service:
+    """One ``skelcomp`` service process in its own process group, logging to a file."""
+
+    def __init__(self, name: str, args: list[str], workdir: Path) -> None:
+        self.name = name
+        self.log = workdir / f"{name}.log"
+        self.summary = workdir / f"{name}.json"
+        env = {**os.environ, "CI": "true", "PYTHONUNBUFFERED": "1"}
+        with self.log.open("wb") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", *args, "--summary", str(self.summary)],
+                cwd=ROOT,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+
+    def state(self) -> dict[str, Any] | None:
+        try:
+            out: dict[str, Any] = json.loads(self.summary.read_text())
+            return out
+        except (OSError, ValueError):
+            return None
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            os.killpg(self.proc.pid, sig)
+
+    def stop(self, timeout_s: float = 30.0) -> int:
+        """SIGTERM, then the exit code (SIGKILL and a failure if it does not exit in time)."""
+        self.signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.signal(signal.SIGKILL)
+            self.proc.wait(10)
+            raise AssertionError(f"{self.name} did not exit on SIGTERM:\n{self.tail()}") from None
+
+    def tail(self, n: int = 25) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(f"  {self.name}| {line}" for line in lines[-n:])
+
+
+class Site:
+    """Starts services and owns their cleanup."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.workdir = workdir
+        self.services: list[Service] = []
+
+    def start(self, name: str, *args: str) -> Service:
+        svc = Service(name, list(args), self.workdir)
+        self.services.append(svc)
+        return svc
+
+    def logs(self) -> str:
+        return "\n".join(s.tail() for s in self.services)
+
+    def wait(self, what: str, cond: Callable[[], Any], timeout_s: float = 60.0) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            value = cond()
+            if value:
+                return value
+            dead = [s.name for s in self.services if not s.alive() and s.proc.returncode not in (0, -9)]
+            if dead:
+                raise AssertionError(f"{dead} died while waiting for {what}:\n{self.logs()}")
+            time.sleep(0.1)
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}:\n{self.logs()}")
+
+    def kill_all(self) -> None:
+        for s in self.services:
+            if s.alive():
+                s.signal(signal.SIGKILL)
+                s.proc.wait(10)
+
+
+@pytest.fixture
+def site(tmp_path: Path) -> Iterator[Site]:
+    s = Site(tmp_path)
+    try:
+        yield s
+    finally:
+        s.kill_all()
+
+
+def ep(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def zenoh_client(port: int) -> Any:
+    import zenoh
+
+    from services.topics import zenoh_config
+
+    return zenoh.open(zenoh_config("client", connect=[ep(port)]))
+
+
+def tokens(session: Any) -> set[str]:
+    return {str(r.ok.key_expr) for r in session.liveliness().get("ti/**", timeout=1.0) if r.ok is not None}
+
+
+def query_model(session: Any, site: str) -> ModelPacket | None:
+    for r in session.get(f"ti/{site}/skc/model", timeout=2.0):
+        if r.ok is not None:
+            m = decode(r.ok.payload.to_bytes())
+            assert isinstance(m, ModelPacket)
+            return m
+    return None
+
+
+def field(svc: Service, key: str, default: Any = 0) -> Any:
+    s = svc.state()
+    return default if s is None or s.get(key) is None else s[key]
+
+
+ENCODER_ARGS = ("--input-stride", "2", "--model-stride", "1")
+
+
+def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: Path) -> None:
+    pa, pb = free_port(), free_port()
+    ra = site.start("router-a", "router", "--listen", ep(pa), "--site", "A")
+    rb = site.start("router-b", "router", "--listen", ep(pb), "--connect", ep(pa), "--site", "B")
+    enc = site.start(
+        "encoder", "encoder", "--site", "A", "--connect", ep(pa), "--residuals", "0", *ENCODER_ARGS
+    )
+    rrd = tmp_path / "b-watches-a.rrd"
+    dec = site.start(
+        "decoder", "decoder", "--watch", "A", "--site", "B", "--connect", ep(pb), "--rerun", f"save:{rrd}"
+    )
+    probe = zenoh_client(pa)
+    try:
+        # Both sites' services are routed to each other once router A sees B's decoder token.
+        want = {"ti/A/alive/router", "ti/B/alive/router", "ti/A/alive/encoder", "ti/B/alive/decoder-A"}
+        site.wait("all liveliness tokens on router A", lambda: want <= tokens(probe))
+        rep = site.start("replay", "replay", str(live_capture), "--site", "A", "--connect", ep(pa))
+        assert rep.proc.wait(60) == 0, rep.tail()
+        r = rep.state()
+        assert r is not None and r["frames_published"] == FRAMES and r["late_frames"] == 0
+        assert r["rig_queries"] >= 1
+        site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == FRAMES)
+        model = query_model(probe, "A")
+        assert model is not None and len(model.links) == 15
+    finally:
+        probe.close()
+    assert enc.stop() == 0
+    e = enc.state()
+    assert e is not None and not e["running"]
+    n = e["frames_encoded"]
+    # Every step was either encoded or dropped for being stale; the model step is encoded first.
+    assert n >= 2 and n + e["steps_dropped"] == FRAMES and e["steps_incomplete"] == 0
+    assert e["rejected"] == 0 and len(e["epochs"]) == 1
+    site.wait(f"the decoder to rebuild all {n} frames", lambda: field(dec, "frames_decoded") == n)
+    assert dec.stop() == 0
+    d = dec.state()
+    assert d is not None
+    assert d["site"] == "A" and d["frames_decoded"] == n and d["frames_lost"] == 0 and d["rejected"] == 0
+    assert d["epochs"] == 1 and d["epoch_ids"] == e["epochs"] and d["rrd"] == str(rrd)
+    assert 0 < d["latency_ms_p50"] <= d["latency_ms_p95"] < 10_000
+    assert d["ratio"] > 1 and d["mbit_s"] > 0
+    assert ra.stop() == 0 and rb.stop() == 0
+    assert port_is_free(pa) and port_is_free(pb)
+
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd)
+    counts = [
+        len(row)
+        for chunk in reader.stream().filter(content="/world/points", components="Points3D:positions")
+        for row in chunk.to_record_batch().column("Points3D:positions")
+    ]
+    # Motion only (--residuals 0): every rebuilt frame is the whole model, moved.
+    assert counts == [len(model.colors)] * n
+    strips = [
+        len(row)
+        for chunk in reader.stream().filter(content="/world/skeleton", components="LineStrips3D:strips")
+        for row in chunk.to_record_batch().column("LineStrips3D:strips")
+    ]
+    assert strips == [15] * n
+    summary = reader.store().summary()
+    assert "/plots/latency_ms" in summary and "/plots/bytes" in summary
+
+
+def test_late_join_corrupt_packets_and_decoder_kill(live_capture: Path, site: Site) -> None:
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start("encoder", "encoder", "--site", "L", "--connect", ep(p), *ENCODER_ARGS)
+    rep = site.start("replay", "replay", str(live_capture), "--site", "L", "--connect", ep(p), "--loop")
+    site.wait("the encoder to encode", lambda: field(enc, "frames_encoded") >= 3, 90)
+    # Late join: the stream is well under way; the decoder gets the model by query.
+    d1 = site.start("decoder-1", "decoder", "--watch", "L", "--connect", ep(p), "--rerun", "none")
+    site.wait("the late decoder to rebuild frames", lambda: field(d1, "frames_decoded") >= 3)
+    probe = zenoh_client(p)
+    try:
+        bad = [
+            b"not a packet",
+            encode(FramePacket(1, 0, 0.0, np.eye(4, dtype=np.float32)[None], 0.0, 0, ()))[:-3],
+        ]
+        for data in bad:
+            probe.put("ti/L/skc/frame", data)
+        probe.put("ti/L/capture/c00", b"\x00" * 64)
+        site.wait("the decoder to count the corrupt packets", lambda: field(d1, "rejected") >= 2)
+        site.wait("the encoder to count the corrupt packet", lambda: field(enc, "rejected") >= 1)
+        before = field(d1, "frames_decoded")
+        site.wait("the decoder to go on decoding", lambda: field(d1, "frames_decoded") >= before + 2)
+    finally:
+        probe.close()
+    assert field(d1, "epochs") == 1
+    # Killing the decoder leaves the rest running.
+    d1.signal(signal.SIGKILL)
+    d1.proc.wait(10)
+    e0 = field(enc, "frames_encoded")
+    site.wait("the encoder to go on without a decoder", lambda: field(enc, "frames_encoded") >= e0 + 3)
+    assert rep.alive() and enc.alive()
+    d2 = site.start("decoder-2", "decoder", "--watch", "L", "--connect", ep(p), "--rerun", "none")
+    site.wait("a new decoder to rebuild frames", lambda: field(d2, "frames_decoded") >= 2)
+    assert {s.name: s.stop() for s in site.services if s.alive()} == {
+        "router": 0,
+        "encoder": 0,
+        "replay": 0,
+        "decoder-2": 0,
+    }
+    assert field(d2, "rejected") == 0 and len(field(enc, "epochs")) == 1
+
+
+def test_encoder_restart_starts_a_new_epoch_the_decoder_follows(live_capture: Path, site: Site) -> None:
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    rep = site.start("replay", "replay", str(live_capture), "--site", "R", "--connect", ep(p), "--loop")
+    e1 = site.start("encoder-1", "encoder", "--site", "R", "--connect", ep(p), *ENCODER_ARGS)
+    dec = site.start("decoder", "decoder", "--watch", "R", "--connect", ep(p), "--rerun", "none")
+    site.wait("frames of the first epoch", lambda: field(dec, "frames_decoded") >= 3, 90)
+    first = field(dec, "epoch_ids")[0]
+    e1.signal(signal.SIGKILL)
+    e1.proc.wait(10)
+    n1 = field(dec, "frames_decoded")
+    e2 = site.start("encoder-2", "encoder", "--site", "R", "--connect", ep(p), *ENCODER_ARGS)
+    site.wait("the decoder to follow the new epoch", lambda: field(dec, "epochs") == 2, 90)
+    site.wait("frames of the new epoch", lambda: field(dec, "frames_decoded") >= n1 + 3)
+    ids = field(dec, "epoch_ids")
+    assert ids[0] == first and ids[1] != first and field(e2, "epochs") == [ids[1]]
+    assert rep.alive() and dec.alive()
+    for s in (rep, e2, dec):
+        assert s.stop() == 0, s.tail()
+    d = dec.state()
+    assert d is not None and d["rejected"] == 0 and d["frames_lost"] == 0
+
+
+def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: Path, site: Site) -> None:
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start(
+        "encoder", "encoder", "--site", "M", "--connect", ep(p), "--step-timeout-ms", "40", *ENCODER_ARGS
+    )
+    dec = site.start("decoder", "decoder", "--watch", "M", "--connect", ep(p), "--rerun", "none")
+    rep = site.start(
+        "replay",
+        "replay",
+        str(live_capture),
+        *("--site", "M", "--connect", ep(p), "--loop", "--drop-cluster", DROPPED, "--after", "12"),
+    )
+    site.wait(
+        "the encoder to see the cluster missing",
+        lambda: field(enc, "missing_cluster_counts", {}).get(DROPPED, 0) >= 3,
+        90,
+    )
+    e0 = field(enc, "frames_encoded")
+    site.wait("the encoder to keep encoding", lambda: field(enc, "frames_encoded") >= e0 + 3)
+    site.wait("degraded frames at the decoder", lambda: field(dec, "frames_degraded") >= 2)
+    for s in (rep, enc, dec):
+        assert s.stop() == 0, s.tail()
+    e = enc.state()
+    assert e is not None
+    assert set(e["missing_cluster_counts"]) == {DROPPED}
+    assert e["steps_incomplete"] == e["missing_cluster_counts"][DROPPED]
+    # Incomplete steps are encoded with the clusters that did report: the frame count keeps growing.
+    assert e["frames_encoded"] >= e0 + 3
+
+
+@pytest.mark.parametrize(
+    ("args", "text"),
+    [
+        (["router", "--listen", "bogus"], "tcp/HOST:PORT"),
+        (["replay", "/nonexistent/capture", "--site", "A", "--wait", "0"], "not a capture directory"),
+        (["replay", "/nonexistent", "--site", "a/b"], "site name"),
+        (["decoder", "--watch", "A", "--rerun", "nowhere"], "--rerun"),
+        (["encoder", "--site", "A", "--residuals", "150"], "0..100"),
+    ],
+)
+def test_bad_arguments_are_one_line_exit_2(args: list[str], text: str) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "CI": "true"},
+    )
+    assert r.returncode == 2
+    assert text in r.stderr and "Traceback" not in r.stderr
+
+
+def test_router_on_a_busy_port_is_a_clear_error() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run(
+            [sys.executable, "-m", "services.cli", "router", "--listen", ep(port), "--duration", "5"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert r.returncode == 2 and "cannot start the router" in r.stderr and "Traceback" not in r.stderr
