@@ -3,7 +3,8 @@
 # Recordings land in the `recordings` volume: site-A-watching-B.rrd and site-B-watching-A.rrd.
 # For two real machines run only one site's services per machine (see README, "Two machines"):
 #   machine A: docker compose -f docker/compose.yaml up captures router-a replay-a encoder-a decoder-a
-#   machine B: the b services, with router-b's --connect pointing at tcp/<machine A>:7447.
+#   machine B: SKELCOMP_SITE_A_ROUTER=tcp/<machine A>:7447 docker compose -f docker/compose.yaml \
+#                up captures router-b replay-b encoder-b decoder-b
 #
 # Shared memory: each Zenoh session makes a 16 MiB pool in /dev/shm and raw frames (about 230 MB/s
 # per site) travel through it. Docker's default /dev/shm is 64 MB, so every site's router owns a
@@ -60,7 +61,14 @@ services:
 
   router-b:
     <<: *skelcomp
-    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--connect", "tcp/router-a:7447", "--site", "B"]
+    command:
+      - router
+      - --listen
+      - tcp/0.0.0.0:7447
+      - --connect
+      - ${SKELCOMP_SITE_A_ROUTER:-tcp/router-a:7447}  # machine A's router when the sites are apart
+      - --site
+      - B
     ipc: shareable
     shm_size: "1gb"
     ports:

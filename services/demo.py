@@ -38,7 +38,7 @@ class DemoConfig:
     captures: tuple[Path, Path]  # site A's and site B's
     rerun_dir: Path
     duration_s: float = 30.0
-    rerun: str = "save"  # save: one .rrd per site; serve: web viewers on 127.0.0.1 as well
+    rerun: str = "save"  # save: one .rrd per site; serve: a live web viewer per site on 127.0.0.1
     residuals: float | None = None
     workdir: Path | None = None
     startup_timeout_s: float = 90.0  # routers up, models built, before the clock starts being generous
@@ -141,6 +141,14 @@ class StatusWatch:
             self.session.close()
 
 
+# --rerun serve: each site's decoder serves its own web viewer (web port, gRPC port), on 127.0.0.1.
+SERVE_PORTS = {"A": (9090, 9876), "B": (9091, 9877)}
+
+
+def viewer_url(web_port: int, grpc_port: int) -> str:
+    return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp://127.0.0.1:{grpc_port}/proxy"
+
+
 def rrd_path(cfg: DemoConfig, name: str, other: str) -> Path:
     return cfg.rerun_dir / f"site-{name}-watching-{other}.rrd"
 
@@ -174,6 +182,10 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
         for name, other, capture, connect in plan:
             rerun = f"save:{rrd_path(cfg, name, other)}" if cfg.rerun == "save" else "serve"
             argv = _site_argv(name, other, capture, ends[name], connect, rerun, cfg, wd)
+            if cfg.rerun == "serve":
+                web, grpc = SERVE_PORTS[name]
+                argv += ["--web-port", str(web), "--grpc-port", str(grpc)]
+                say(f"site {name}'s view of {other}, live: {viewer_url(web, grpc)}")
             logs[name] = wd / f"site-{name}.log"
             with logs[name].open("wb") as log:
                 procs[name] = subprocess.Popen(
@@ -273,7 +285,8 @@ def format_demo(r: dict[str, Any]) -> str:
     if rrds:
         lines.append("open the recordings with:")
         lines += [f"  rerun {p}" for p in rrds]
-    lines.append("watch live instead: skelcomp demo --rerun serve (web viewers on 127.0.0.1)")
+    if rrds:
+        lines.append("or watch live: skelcomp demo --rerun serve (a web viewer per site on 127.0.0.1)")
     return "\n".join(lines)
 
 

@@ -24,9 +24,15 @@ def _compose() -> dict[str, Any]:
     return d
 
 
+def _interpolate(s: str) -> str:
+    """Compose's ${VAR:-default}, with every VAR unset (the one-machine setup)."""
+    return re.sub(r"\$\{[A-Za-z_][A-Za-z0-9_]*:-([^}]*)\}", r"\1", s)
+
+
 def _command(svc: dict[str, Any]) -> list[str]:
     cmd = svc["command"]
-    return shlex.split(cmd) if isinstance(cmd, str) else [str(c) for c in cmd]
+    argv = shlex.split(cmd) if isinstance(cmd, str) else [str(c) for c in cmd]
+    return [_interpolate(c) for c in argv]
 
 
 def _parse(argv: list[str]) -> Any:
@@ -51,7 +57,9 @@ def test_every_compose_command_is_a_valid_skelcomp_command_line() -> None:
     services = _compose()["services"]
     kinds: dict[str, set[str]] = {}
     for name, svc in services.items():
-        a = _parse(_command(svc))
+        argv = _command(svc)
+        assert "$" not in " ".join(argv), f"{name}: a variable without a default: {argv}"
+        a = _parse(argv)
         assert callable(a.func), name
         kinds.setdefault(a.command, set()).add(name)
     # Two sites: two routers, and a replay, encoder and decoder per site.
