@@ -313,7 +313,12 @@ def test_deflated_arrays_are_bounded_and_checked() -> None:
     out = decode(raw_packet(MessageKind.MODEL, body))
     assert isinstance(out, ModelPacket) and not out.points_link.any()
     # A stream that inflates beyond its declared shape (a zip bomb in miniature) is refused.
-    body["points_q"] = {"dtype": "<i2", "shape": [5, 3], "codec": "zlib", "data": zlib.compress(b"\0" * 10**6)}
+    body["points_q"] = {
+        "dtype": "<i2",
+        "shape": [5, 3],
+        "codec": "zlib",
+        "data": zlib.compress(b"\0" * 10**6),
+    }
     with pytest.raises(InvalidField, match="inflate"):
         decode(raw_packet(MessageKind.MODEL, body))
     body["points_q"] = {"dtype": "<i2", "shape": [5, 3], "codec": "zlib", "data": b"not zlib"}
