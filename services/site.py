@@ -379,7 +379,8 @@ def format_view(dec: dict[str, Any]) -> str:
         return "n/a" if v is None else format(v, fmt)
 
     return (
-        f"decoded {dec.get('frames_decoded', 0)} frames, {f('fps', '.1f')} fps, {f('mbit_s', '.2f')} Mbit/s, "
+        f"decoded {dec.get('frames_decoded') or 0} frames, {f('fps', '.1f')} fps, "
+        f"{f('mbit_s', '.2f')} Mbit/s, "
         f"ratio {f('ratio', '.0f')}:1, latency p50 {f('latency_ms_p50', '.0f')} ms "
-        f"p95 {f('latency_ms_p95', '.0f')} ms, lost {dec.get('frames_lost', 'n/a')}"
+        f"p95 {f('latency_ms_p95', '.0f')} ms, lost {f('frames_lost', 'd')}"
     )
