@@ -14,7 +14,7 @@ Only numpy and msgpack are imported here (no skelcomp_core, no transport).
 
 from __future__ import annotations
 
-from .codec import decode, encode, peek_kind
+from .codec import CAPTURE_TAG_SIZE, capture_tag, decode, encode, parse_capture_tag, peek_kind
 from .errors import (
     BadMagic,
     InvalidField,
@@ -64,6 +64,7 @@ from .stream import StreamReader, StreamWriter
 
 __all__ = [
     "ALLOWED_ARRAY_DTYPES",
+    "CAPTURE_TAG_SIZE",
     "CONTROL_COMMANDS",
     "HEADER_SIZE",
     "MAGIC",
@@ -104,7 +105,9 @@ __all__ = [
     "Truncated",
     "UnknownKind",
     "UnsupportedVersion",
+    "capture_tag",
     "decode",
     "encode",
+    "parse_capture_tag",
     "peek_kind",
 ]

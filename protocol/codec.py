@@ -86,7 +86,7 @@ from .quant import (
     quantize_poses,
 )
 
-__all__ = ["decode", "encode", "peek_kind"]
+__all__ = ["CAPTURE_TAG_SIZE", "capture_tag", "decode", "encode", "parse_capture_tag", "peek_kind"]
 
 _HEADER = struct.Struct("<4sHBB")
 assert _HEADER.size == HEADER_SIZE
@@ -596,3 +596,29 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
         raise
     except (TypeError, ValueError, OverflowError) as exc:  # defence in depth: never leak a raw error
         raise InvalidField(f"{mkind.name.title()}: invalid body ({type(exc).__name__}: {exc})") from None
+
+
+# --------------------------------------------------------------------------------------------------
+# Capture tag: a CaptureFrame's time step and frame in 16 bytes, sent beside the packet (as the
+# transport's attachment) so a receiver can group and drop frames without copying or parsing the
+# 1.5 MB packets it will not use.  The packet stays authoritative: receivers check that it agrees.
+# --------------------------------------------------------------------------------------------------
+
+_TAG = struct.Struct("<4sQI")
+_TAG_MAGIC = b"SKCT"
+CAPTURE_TAG_SIZE = _TAG.size
+
+
+def capture_tag(msg: CaptureFrame) -> bytes:
+    """16 bytes: magic ``SKCT``, ``step`` u64, ``frame`` u32 (little-endian)."""
+    return _TAG.pack(_TAG_MAGIC, msg.step, msg.frame)
+
+
+def parse_capture_tag(data: bytes | bytearray | memoryview) -> tuple[int, int]:
+    """``(step, frame)`` of a capture tag; :class:`Truncated`/:class:`BadMagic` for anything else."""
+    if len(data) != _TAG.size:
+        raise Truncated(f"capture tag: {len(data)} bytes, expected {_TAG.size}")
+    magic, step, frame = _TAG.unpack(data)
+    if magic != _TAG_MAGIC:
+        raise BadMagic(f"capture tag: bad magic {bytes(magic)!r}")
+    return int(step), int(frame)

@@ -41,11 +41,13 @@ import zenoh
 from protocol import (
     CaptureFrame,
     ControlMessage,
+    InvalidField,
     ProtocolError,
     RigInfo,
     StatsMessage,
     decode,
     encode,
+    parse_capture_tag,
 )
 from services import topics
 from services.runtime import (
@@ -135,58 +137,69 @@ def _cmd(a: argparse.Namespace) -> int:
 
 
 @dataclass
+class Part:
+    """One cluster's message of a time step: decoded, or still the raw payload (decoded if taken)."""
+
+    cluster: str
+    step: int
+    frame: int
+    msg: CaptureFrame | None = None
+    payload: Any = None  # zenoh.ZBytes, copied and decoded only if its step is taken
+
+
+@dataclass
 class Step:
     """The clusters of one time step received so far."""
 
     step: int
     frame: int
-    capture_time_s: float
     first_arrival: float  # monotonic seconds
-    parts: dict[str, CaptureFrame] = field(default_factory=dict)
+    parts: dict[str, Part] = field(default_factory=dict)
+
+
+#: A jump of the publisher's step counter larger than this is a restarted publisher, not drops.
+RESTART_GAP = 1000
 
 
 class StepAssembler:
-    """Groups CaptureFrames by time step; hands out the newest closed step and counts the rest.
+    """Groups a site's cluster messages by time step; hands out the newest closed step, counts the rest.
 
     A step is closed when every cluster has reported, when ``timeout_s`` has passed since its first
     cluster arrived, or when a newer step has begun.  ``take`` returns the newest closed step (or a
     closed step of ``priority_frame``, the frame a (re)initialization needs, if one is pending) and
     forgets every older step: those count as ``dropped`` (including steps never seen at all, from the
-    gaps of the publisher's step counter).
+    gaps of the publisher's step counter).  At most ``keep`` steps are held (plus any of the
+    priority frame), so memory stays bounded however slow the consumer is.
     """
 
-    def __init__(self, clusters: list[str], timeout_s: float) -> None:
+    def __init__(self, clusters: list[str], timeout_s: float, keep: int = 4) -> None:
         self.clusters = clusters
         self.timeout_s = timeout_s
+        self.keep = keep
         self.pending: dict[int, Step] = {}
         self.last_taken = -1
         self.dropped = 0
+        self.restarts = 0
+        self.taken = 0
         self.stale = 0  # messages of a step older than the last one taken
-        self.rejected = 0  # messages that do not fit the rig (unknown cluster, wrong image size)
-        self._shape: dict[str, tuple[int, int]] = {}
+        self.rejected = 0  # messages that do not fit the rig (unknown cluster)
 
-    def set_shapes(self, shapes: dict[str, tuple[int, int]]) -> None:
-        self._shape = shapes
-
-    def add(self, msg: CaptureFrame, now: float) -> bool:
-        want = self._shape.get(msg.cluster)
-        if want is None or msg.depth_mm.shape != want:
+    def add(self, part: Part, now: float, priority_frame: int | None = None) -> bool:
+        if part.cluster not in self.clusters:
             self.rejected += 1
             return False
-        if msg.step <= self.last_taken:
+        if part.step <= self.last_taken:
             self.stale += 1
             return False
-        if msg.step < self.last_taken - 10_000:  # the publisher restarted its counter
-            self.reset()
-        st = self.pending.get(msg.step)
+        st = self.pending.get(part.step)
         if st is None:
-            st = self.pending[msg.step] = Step(msg.step, msg.frame, msg.capture_time_s, now)
-        st.parts[msg.cluster] = msg
+            st = self.pending[part.step] = Step(part.step, part.frame, now)
+            if len(self.pending) > self.keep:
+                old = [k for k in sorted(self.pending) if self.pending[k].frame != priority_frame]
+                for k in old[: len(self.pending) - self.keep]:
+                    del self.pending[k]
+        st.parts[part.cluster] = part
         return True
-
-    def reset(self) -> None:
-        self.pending.clear()
-        self.last_taken = -1
 
     def _closed(self, st: Step, now: float, newest: int) -> bool:
         return (
@@ -207,11 +220,15 @@ class StepAssembler:
             prio = [s for s in closed if s.frame == priority_frame]
             if prio:
                 pick = max(prio, key=lambda s: s.step)
-        if self.last_taken >= 0:
-            self.dropped += max(0, pick.step - self.last_taken - 1)
+        gap = pick.step - self.last_taken - 1
+        if self.last_taken >= 0 and gap > RESTART_GAP:
+            self.restarts += 1
+        elif self.last_taken >= 0:
+            self.dropped += max(0, gap)
         for k in [k for k in self.pending if k <= pick.step]:
             del self.pending[k]
         self.last_taken = pick.step
+        self.taken += 1
         return pick
 
     def queued(self) -> int:
@@ -297,12 +314,14 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     sys.setswitchinterval(0.001)
     session = zenoh.open(topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm))
     wake = threading.Event()
-    inbox: collections.deque[bytes] = collections.deque(maxlen=64)
+    # (key, capture tag, payload) of the newest messages; payloads are not copied until used.
+    box: list[collections.deque[tuple[str, bytes | None, Any]]] = [collections.deque(maxlen=64)]
     controls: collections.deque[bytes] = collections.deque(maxlen=64)
     received = [0]
 
     def on_capture(sample: zenoh.Sample) -> None:
-        inbox.append(sample.payload.to_bytes())
+        att = sample.attachment
+        box[0].append((str(sample.key_expr), None if att is None else att.to_bytes(), sample.payload))
         received[0] += 1
         wake.set()
 
@@ -356,7 +375,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "running": not final,
             "site": cfg.site,
             "frames_encoded": frames_encoded,
-            "steps_received": (assembler.last_taken + 1) if assembler else 0,
+            "steps_received": (assembler.taken + assembler.dropped) if assembler else 0,
+            "publisher_restarts": assembler.restarts if assembler else 0,
             "steps_dropped": assembler.dropped if assembler else 0,
             "steps_incomplete": steps_incomplete,
             "steps_waiting": steps_waiting,
@@ -396,7 +416,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "frames_encoded": float(frames_encoded),
             "steps_dropped": float(s["steps_dropped"]),
             "steps_incomplete": float(steps_incomplete),
-            "queue_depth": float(len(inbox) + (assembler.queued() if assembler else 0)),
+            "queue_depth": float(len(box[0]) + (assembler.queued() if assembler else 0)),
             "residual_level": float(level),
             "live": 1.0 if live else 0.0,
             "epoch": float(epoch),
@@ -422,7 +442,10 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         skel = _skeleton(rig)
         names = [c.name for c in cameras]
         assembler = StepAssembler(names, cfg.step_timeout_ms / 1e3)
-        assembler.set_shapes({c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras})
+        shapes = {c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras}
+        # Hold about three time steps of payloads: newest-only, and zenoh's shared-memory pool of the
+        # publisher is not pinned by frames that will be dropped anyway.
+        box[0] = collections.deque(box[0], maxlen=3 * len(names))
         raw_bytes = sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras)
         log.info(
             "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
@@ -436,18 +459,13 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             wake.wait(0.05)
             wake.clear()
             now = time.monotonic()
-            while inbox:
-                data = inbox.popleft()
-                try:
-                    msg = decode(data)
-                except ProtocolError as e:
+            while box[0]:
+                part = _part(*box[0].popleft())
+                if isinstance(part, ProtocolError):
                     rejected += 1
-                    log.warning("rejected a capture packet (%d so far): %s", rejected, e)
+                    log.warning("rejected a capture packet (%d so far): %s", rejected, part)
                     continue
-                if not isinstance(msg, CaptureFrame):
-                    rejected += 1
-                    continue
-                assembler.add(msg, now)
+                assembler.add(part, now, rig.skeleton_frame)
             while controls:
                 level, live, want_model = _apply_control(controls.popleft(), cfg.site, level, live, log)
                 if enc is not None:
@@ -462,6 +480,12 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             need_init = enc is None
             step = assembler.take(now, rig.skeleton_frame)
             if step is None:
+                continue
+            frames, bad = _materialize(step, shapes)
+            rejected += len(bad)
+            for e in bad:
+                log.warning("rejected a capture packet (%d so far): %s", rejected, e)
+            if not frames:
                 continue
             if step.frame == rig.skeleton_frame:
                 need_init = True
@@ -478,7 +502,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             if not live:
                 steps_paused += 1
                 continue
-            miss = tuple(n for n in names if n not in step.parts)
+            miss = tuple(n for n in names if n not in frames)
             if need_init:
                 if step.frame != rig.skeleton_frame or miss:
                     steps_waiting += 1
@@ -490,8 +514,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                     continue
                 t_init = time.perf_counter()
                 dense = fuser.fuse(
-                    [step.parts[n].depth_mm for n in names],
-                    [step.parts[n].color_rgb for n in names],
+                    [frames[n].depth_mm for n in names],
+                    [frames[n].color_rgb for n in names],
                     cfg.model_stride,
                     normals=True,
                 )
@@ -519,11 +543,12 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                     missing[n] = missing.get(n, 0) + 1
             assert enc is not None
             t0 = time.perf_counter()
-            depths = [step.parts[n].depth_mm if n in step.parts else None for n in names]
-            colors = [step.parts[n].color_rgb if n in step.parts else None for n in names]
+            depths = [frames[n].depth_mm if n in frames else None for n in names]
+            colors = [frames[n].color_rgb if n in frames else None for n in names]
+            capture_time_s = next(iter(frames.values())).capture_time_s
             cloud = fuser.fuse(depths, colors, cfg.input_stride, normals=True)
             t1 = time.perf_counter()
-            fp, res, residual_ms = enc.encode(cloud, seq, step.capture_time_s, miss)
+            fp, res, residual_ms = enc.encode(cloud, seq, capture_time_s, miss)
             t2 = time.perf_counter()
             data = encode(fp)
             t3 = time.perf_counter()
@@ -549,7 +574,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                 pack_ms=1e3 * (t3 - t2),
                 publish_ms=1e3 * (t4 - t3),
                 step_ms=1e3 * (t4 - t0),
-                latency_ms=1e3 * (time.time() - step.capture_time_s),
+                latency_ms=1e3 * (time.time() - capture_time_s),
             )
             if res.degraded:
                 log.debug("frame %d degraded: %s", step.frame, res.reason)
@@ -579,6 +604,55 @@ def _finish(
         file=sys.stderr,
     )
     return 0
+
+
+def _part(key: str, tag: bytes | None, payload: Any) -> Part | ProtocolError:
+    """A queued message as an assembler part: from its capture tag if it has one (no copy), else decoded."""
+    cluster = topics.cluster_of(key)
+    if tag is not None:
+        try:
+            step, frame = parse_capture_tag(tag)
+            return Part(cluster, step, frame, payload=payload)
+        except ProtocolError:
+            pass  # a foreign attachment: fall back to the packet itself
+    try:
+        msg = decode(payload.to_bytes())
+    except ProtocolError as e:
+        return e
+    if not isinstance(msg, CaptureFrame):
+        return InvalidField(f"a {type(msg).__name__} on a capture topic")
+    if msg.cluster != cluster:
+        return InvalidField(f"cluster {msg.cluster!r} published on the topic of {cluster!r}")
+    return Part(cluster, msg.step, msg.frame, msg=msg)
+
+
+def _materialize(
+    step: Step, shapes: dict[str, tuple[int, int]]
+) -> tuple[dict[str, CaptureFrame], list[ProtocolError]]:
+    """Decode a taken step's parts and check them against their tag and the rig."""
+    out: dict[str, CaptureFrame] = {}
+    bad: list[ProtocolError] = []
+    for name, part in step.parts.items():
+        msg = part.msg
+        if msg is None:
+            try:
+                m = decode(part.payload.to_bytes())
+            except ProtocolError as e:
+                bad.append(e)
+                continue
+            if not isinstance(m, CaptureFrame) or (m.cluster, m.step, m.frame) != (
+                name,
+                part.step,
+                part.frame,
+            ):
+                bad.append(InvalidField(f"capture packet on {name!r} does not match its tag"))
+                continue
+            msg = m
+        if msg.depth_mm.shape != shapes[name]:
+            bad.append(InvalidField(f"{name}: image {msg.depth_mm.shape}, the rig says {shapes[name]}"))
+            continue
+        out[name] = msg
+    return out, bad
 
 
 def _apply_control(

@@ -28,7 +28,7 @@ from typing import Any
 
 import zenoh
 
-from protocol import CaptureFrame, LinkSpec, RigCamera, RigInfo, encode
+from protocol import CaptureFrame, LinkSpec, RigCamera, RigInfo, capture_tag, encode
 from services import topics
 from services.runtime import (
     DEFAULT_ROUTER,
@@ -203,6 +203,8 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
         )
         t0 = time.monotonic()
         tick = 0
+        # Steps count on from the wall clock's milliseconds, so a restarted replay's steps are newer.
+        step_base = time.time_ns() // 1_000_000
         while not runner.should_stop():
             due = t0 + tick / fps
             now = time.monotonic()
@@ -222,9 +224,11 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
             for k, (name, pub) in enumerate(zip(names, pubs, strict=True)):
                 if cfg.drop_cluster == name and published >= cfg.drop_after:
                     continue
-                msg = CaptureFrame(name, frame, published, stamp, images.depth_mm[k], images.color_rgb[k])
+                msg = CaptureFrame(
+                    name, frame, step_base + published, stamp, images.depth_mm[k], images.color_rgb[k]
+                )
                 data = encode(msg)
-                pub.put(data)
+                pub.put(data, attachment=capture_tag(msg))
                 bytes_out += len(data)
             put_ms.append(1e3 * (time.perf_counter() - t_pub))
             if len(put_ms) > 1000:

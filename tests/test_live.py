@@ -208,8 +208,8 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
         assert r is not None and r["frames_published"] == FRAMES and r["late_frames"] == 0
         assert r["rig_queries"] >= 1
         site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == FRAMES)
-        model = query_model(probe, "A")
-        assert model is not None and len(model.links) == 15
+        model = site.wait("an answer to a model query", lambda: query_model(probe, "A"))
+        assert len(model.links) == 15
     finally:
         probe.close()
     assert enc.stop() == 0
@@ -250,6 +250,10 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     assert "/plots/latency_ms" in summary and "/plots/bytes" in summary
 
 
+def rejected_by(dec: Service, enc: Service) -> bool:
+    return bool(field(dec, "rejected") >= 2 and field(enc, "rejected") >= 1)
+
+
 def test_late_join_corrupt_packets_and_decoder_kill(live_capture: Path, site: Site) -> None:
     p = free_port()
     site.start("router", "router", "--listen", ep(p))
@@ -265,11 +269,14 @@ def test_late_join_corrupt_packets_and_decoder_kill(live_capture: Path, site: Si
             b"not a packet",
             encode(FramePacket(1, 0, 0.0, np.eye(4, dtype=np.float32)[None], 0.0, 0, ()))[:-3],
         ]
-        for data in bad:
-            probe.put("ti/L/skc/frame", data)
-        probe.put("ti/L/capture/c00", b"\x00" * 64)
-        site.wait("the decoder to count the corrupt packets", lambda: field(d1, "rejected") >= 2)
-        site.wait("the encoder to count the corrupt packet", lambda: field(enc, "rejected") >= 1)
+
+        def send_bad() -> None:
+            # Repeated until counted: a put from a session this young may precede its routes.
+            for data in bad:
+                probe.put("ti/L/skc/frame", data)
+            probe.put("ti/L/capture/c00", b"\x00" * 64)
+
+        site.wait("the services to count corrupt packets", lambda: send_bad() or rejected_by(d1, enc))
         before = field(d1, "frames_decoded")
         site.wait("the decoder to go on decoding", lambda: field(d1, "frames_decoded") >= before + 2)
     finally:
