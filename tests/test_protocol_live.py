@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from protocol import (
+    CAPTURE_TAG_SIZE,
     HEADER_SIZE,
+    BadMagic,
     CaptureFrame,
     InvalidField,
     LimitExceeded,
@@ -26,8 +28,10 @@ from protocol import (
     RigCamera,
     RigInfo,
     Truncated,
+    capture_tag,
     decode,
     encode,
+    parse_capture_tag,
     peek_kind,
 )
 
@@ -232,3 +236,14 @@ def test_corrupt_packets_raise_protocol_errors_only() -> None:
         flipped[i] ^= 0x5A
         with contextlib.suppress(ProtocolError):
             decode(bytes(flipped))
+
+
+def test_capture_tag_round_trip_and_rejects() -> None:
+    msg = example_capture_frame()
+    tag = capture_tag(msg)
+    assert len(tag) == CAPTURE_TAG_SIZE == 16
+    assert parse_capture_tag(tag) == (msg.step, msg.frame)
+    with pytest.raises(Truncated):
+        parse_capture_tag(tag[:-1])
+    with pytest.raises(BadMagic):
+        parse_capture_tag(b"XXXX" + tag[4:])
