@@ -280,3 +280,32 @@ def test_demo_json_two_sites(tiny_data: Path, tmp_path: Path) -> None:
         assert Path(s["rrd"]).is_file() and Path(s["rrd"]).parent == rrd_dir
     assert sites[0]["rrd"] != sites[1]["rrd"]
     assert _leftovers(str(tmp_path)) == []
+
+
+def test_children_of_a_killed_site_exit_too(tiny_data: Path, tmp_path: Path) -> None:
+    # SIGKILL gives the site no chance to clean up: the kernel's parent-death signal must.
+    site = subprocess.Popen(
+        _cli(
+            "site",
+            "--name",
+            "A",
+            "--capture",
+            str(tiny_data / "default-a"),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--watch",
+            "A",
+            "--workdir",
+            str(tmp_path / "wd"),
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        _wait(lambda: len(_descendants(site.pid)) >= 4, 30, "four children")
+        kids = _descendants(site.pid)
+    finally:
+        site.kill()
+        site.wait()
+    _wait(lambda: not (kids & set(_procs())), 30, "the orphaned children to exit")
+    assert _leftovers(str(tmp_path), kids) == []
