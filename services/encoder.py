@@ -28,6 +28,7 @@ import argparse
 import collections
 import dataclasses
 import logging
+import struct
 import sys
 import threading
 import time
@@ -319,9 +320,15 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     controls: collections.deque[bytes] = collections.deque(maxlen=64)
     received = [0]
 
+    # The frame the model is built from (frame 0) must survive a burst that overflows the box, or a
+    # (re)start waits a whole loop of the capture: its messages get a box of their own.
+    prio: list[Any] = [None, collections.deque(maxlen=64)]  # [tag bytes of that frame, its box]
+
     def on_capture(sample: zenoh.Sample) -> None:
         att = sample.attachment
-        box[0].append((str(sample.key_expr), None if att is None else att.to_bytes(), sample.payload))
+        tag = None if att is None else att.to_bytes()
+        q = prio[1] if tag is not None and prio[0] is not None and tag[12:] == prio[0] else box[0]
+        q.append((str(sample.key_expr), tag, sample.payload))
         received[0] += 1
         wake.set()
 
@@ -446,6 +453,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         # Hold about three time steps of payloads: newest-only, and zenoh's shared-memory pool of the
         # publisher is not pinned by frames that will be dropped anyway.
         box[0] = collections.deque(box[0], maxlen=3 * len(names))
+        prio[1] = collections.deque(maxlen=2 * len(names))
+        prio[0] = struct.pack("<I", rig.skeleton_frame)  # the frame field of a capture tag
         raw_bytes = sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras)
         log.info(
             "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
@@ -459,8 +468,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             wake.wait(0.05)
             wake.clear()
             now = time.monotonic()
-            while box[0]:
-                part = _part(*box[0].popleft())
+            while prio[1] or box[0]:
+                part = _part(*(prio[1] or box[0]).popleft())
                 if isinstance(part, ProtocolError):
                     rejected += 1
                     log.warning("rejected a capture packet (%d so far): %s", rejected, part)
