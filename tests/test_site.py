@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from rerun.chunk import RrdReader
 
 from services.site import free_port
 from tests.conftest import require_cmu
@@ -278,6 +280,11 @@ def test_demo_json_two_sites(tiny_data: Path, tmp_path: Path) -> None:
         assert 0 < s["latency_ms_p50"] <= s["latency_ms_p95"]
         assert s["frames_lost"] >= 0
         assert Path(s["rrd"]).is_file() and Path(s["rrd"]).parent == rrd_dir
+        # The recording holds what the site says it decoded: one point cloud per frame, a skeleton.
+        summary = str(RrdReader(s["rrd"]).store().summary())
+        rows = sum(int(n) for n in re.findall(r"^/world/points rows=(\d+)", summary, re.M))
+        assert rows == s["frames_decoded"]
+        assert re.search(r"^/world/skeleton ", summary, re.M)
     assert sites[0]["rrd"] != sites[1]["rrd"]
     assert _leftovers(str(tmp_path)) == []
 
