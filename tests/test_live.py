@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from protocol import FramePacket, ModelPacket, decode, encode
+from protocol import ControlMessage, FramePacket, ModelPacket, StatsMessage, decode, encode
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 24
@@ -279,6 +279,38 @@ def test_late_join_corrupt_packets_and_decoder_kill(live_capture: Path, site: Si
         site.wait("the services to count corrupt packets", lambda: send_bad() or rejected_by(d1, enc))
         before = field(d1, "frames_decoded")
         site.wait("the decoder to go on decoding", lambda: field(d1, "frames_decoded") >= before + 2)
+        # Stats on ti/L/skc/stats; control messages obeyed.
+        stats: list[StatsMessage] = []
+        sub = probe.declare_subscriber(
+            "ti/L/skc/stats", lambda smp: stats.append(decode(smp.payload.to_bytes()))
+        )
+        site.wait("a stats message", lambda: stats)
+        assert {"fps", "bytes_per_frame", "ratio", "queue_depth", "track_ms", "fuse_ms"} <= set(
+            stats[-1].values
+        )
+        sub.undeclare()
+
+        def control(command: str, value: float | bool | None) -> Callable[[], None]:
+            return lambda: probe.put("ti/L/skc/control", encode(ControlMessage(command, value, "L")))
+
+        site.wait(
+            "residual level 0",
+            lambda: control("set_residual_level", 0.0)() or field(enc, "residual_level") == 0,
+        )
+        site.wait(
+            "the encoder to pause", lambda: control("set_live", False)() or field(enc, "steps_paused") >= 3
+        )
+        p0 = site.wait("a summary", enc.state)
+        site.wait(
+            "steps discarded while paused", lambda: field(enc, "steps_paused") >= p0["steps_paused"] + 3
+        )
+        p1 = site.wait("a summary", enc.state)
+        assert not p1["live"] and p1["frames_encoded"] == p0["frames_encoded"]
+        paused = p1["frames_encoded"]
+        site.wait(
+            "the encoder to resume",
+            lambda: control("set_live", True)() or field(enc, "frames_encoded") > paused + 1,
+        )
     finally:
         probe.close()
     assert field(d1, "epochs") == 1
