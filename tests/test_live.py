@@ -228,6 +228,7 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     assert 0 < d["latency_ms_p50"] <= d["latency_ms_p95"] < 10_000
     assert d["ratio"] > 1 and d["mbit_s"] > 0
     assert ra.stop() == 0 and rb.stop() == 0
+    assert not [s.name for s in site.services if s.alive()]
     assert port_is_free(pa) and port_is_free(pb)
 
     from rerun.chunk import RrdReader
