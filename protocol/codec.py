@@ -226,7 +226,7 @@ def _enc_stats(msg: StatsMessage) -> dict[str, Any]:
 
 def _enc_raw(arr: NDArray[Any]) -> dict[str, Any]:
     # msgpack packs any buffer as bin: a flat view of the (C-contiguous) array saves one copy.
-    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": memoryview(arr).cast("B")}
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.data.cast("B")}
 
 
 def _enc_raw_link(link: LinkSpec) -> dict[str, Any]:
