@@ -85,7 +85,9 @@ def _leftovers(marker: str, pgids: set[int] = frozenset()) -> list[str]:  # type
 
 
 def _port_free(port: int) -> bool:
+    """Nothing listens on the port (closed connections may linger in TIME_WAIT, which is fine)."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
