@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import tempfile
@@ -62,6 +63,16 @@ def _stop(children: list[Child], grace_s: float = 15.0) -> None:
                 ch.proc.wait()
             ch.reap()
             ch.signal(signal.SIGKILL)
+
+
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a live process (all its threads), from /proc."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _summary(ch: Child) -> dict[str, Any]:
@@ -148,6 +159,7 @@ def main() -> int:
     try:
         _start(children, routers=2)
         t_run = time.monotonic()
+        cpu0 = {c.name: _cpu_s(c.proc.pid) for c in children if c.proc is not None}
         while time.monotonic() - t_run < a.duration and not stop["flag"]:
             dead = [c for c in children if not c.alive()]
             if dead:
@@ -155,6 +167,13 @@ def main() -> int:
                 break
             time.sleep(0.2)
         ran_s = time.monotonic() - t_run
+        # Where the two cores went during the run: cores used by each process (1.0 = one core).
+        cores: dict[str, float | None] = {}
+        for c in children:
+            c1 = _cpu_s(c.proc.pid) if c.proc is not None else None
+            c0 = cpu0.get(c.name)
+            cores[c.name] = round((c1 - c0) / ran_s, 2) if c1 is not None and c0 is not None else None
+        load = os.getloadavg()
     finally:
         _stop(children)
     s = {c.name: _summary(c) for c in children}
@@ -167,6 +186,9 @@ def main() -> int:
         "residuals": a.residuals,
         "workdir": str(wd),
         "exit_codes": {c.name: c.runs[-1]["exit_code"] for c in children if c.runs},
+        "cores_used": cores,
+        "machine_cores": os.cpu_count(),
+        "load_avg_1_5_15_at_end": [round(v, 2) for v in load],
         "A_to_B": _direction(s["encoder-A"], s["replay-A"], s["decoder-B"]),
     }
     if a.both:
