@@ -7,8 +7,7 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    SKELCOMP_CACHE=/opt/skelcomp/cache \
-    RERUN_ANALYTICS=0
+    SKELCOMP_CACHE=/opt/skelcomp/cache
 
 # The same system packages as scripts/setup.sh: the CMU motion-capture clips (BVH) that the
 # built-in captures are synthesized from.
