@@ -206,10 +206,10 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
         if cfg.progress and wait_for_port("127.0.0.1", port_a, 20.0, lambda: procs["A"].poll() is None):
             with contextlib.suppress(Exception):  # progress only; the run does not depend on it
                 watch = StatusWatch(ends["A"])
-        early = False
+        early = stopping = False
         while any(p.poll() is None for p in procs.values()):
             gone = [n for n, p in procs.items() if p.poll() is not None]
-            if gone and not early and time.monotonic() - t0 < cfg.duration_s:
+            if gone and not early and not stopping and time.monotonic() - t0 < cfg.duration_s:
                 # A site that ends before its time failed (it says why in its summary): stop the other.
                 early = True
                 rc = procs[gone[0]].returncode
@@ -218,6 +218,7 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
             if stop["flag"]:
                 if not early:
                     say("interrupted: stopping both sites")
+                stopping = True
                 for p in procs.values():
                     with contextlib.suppress(ProcessLookupError):
                         p.send_signal(signal.SIGTERM)
