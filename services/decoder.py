@@ -39,6 +39,7 @@ from services.runtime import (
     ServiceError,
     SummaryFile,
     add_common,
+    open_session,
     percentile,
     rounded,
     setup_logging,
@@ -199,13 +200,34 @@ def skeleton_strips(model: ModelPacket, poses: np.ndarray) -> np.ndarray:
     return np.stack([start, end], axis=1).astype(np.float32)
 
 
+def _empty_summary(cfg: DecoderConfig, rrd: str | None) -> dict[str, Any]:
+    keys = ("frames_decoded", "frames_lost", "epochs", "rejected")
+    nones = ("fps", "mbit_s", "ratio", "latency_ms_p50", "latency_ms_p95")
+    return {
+        "service": "decoder",
+        "running": False,
+        "site": cfg.watch,
+        "watching": cfg.watch,
+        "rrd": rrd,
+        **dict.fromkeys(keys, 0),
+        **dict.fromkeys(nones),
+        "note": "stopped before its router answered",
+    }
+
+
 def run(cfg: DecoderConfig, log: logging.Logger) -> int:
     from services.compress import StreamDecoder
 
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
     sink = RerunSink(cfg.rerun, cfg.watch, cfg.web_port, cfg.grpc_port, log)
-    session = zenoh.open(topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm))
+    session = open_session(
+        topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
+    )
+    if session is None:  # stopped while waiting for the router
+        sink.close()
+        summary.write(_empty_summary(cfg, sink.path))
+        return 0
     wake = threading.Event()
     frames_in: collections.deque[tuple[bytes, float]] = collections.deque(maxlen=256)
     models_in: collections.deque[bytes] = collections.deque(maxlen=4)

@@ -57,6 +57,7 @@ from services.runtime import (
     SummaryFile,
     add_common,
     median,
+    open_session,
     percentile,
     rounded,
     setup_logging,
@@ -313,7 +314,21 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     # The main thread runs pure-Python tracking for ~100+ ms at a time; a short switch interval lets
     # the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
     sys.setswitchinterval(0.001)
-    session = zenoh.open(topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm))
+    session = open_session(
+        topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
+    )
+    if session is None:  # stopped while waiting for the router
+        summary.write(
+            {
+                "service": "encoder",
+                "running": False,
+                "site": cfg.site,
+                "frames_encoded": 0,
+                "steps_dropped": 0,
+            }
+            | {"steps_incomplete": 0, "missing_cluster_counts": {}, "fps": None}
+        )
+        return 0
     wake = threading.Event()
     # (key, capture tag, payload) of the newest messages; payloads are not copied until used.
     box: list[collections.deque[tuple[str, bytes | None, Any]]] = [collections.deque(maxlen=64)]

@@ -37,6 +37,7 @@ from services.runtime import (
     SummaryFile,
     add_common,
     nonneg_float,
+    open_session,
     setup_logging,
 )
 from skelcomp_core.capture import Capture, load_initial_skeleton
@@ -148,7 +149,15 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
 
-    session = zenoh.open(topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm))
+    session = open_session(
+        topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
+    )
+    if session is None:  # stopped while waiting for the router
+        summary.write(
+            {"service": "replay", "running": False, "site": cfg.site, "frames_published": 0}
+            | {"achieved_fps": None, "mb_s": None, "late_frames": 0}
+        )
+        return 0
     token = session.liveliness().declare_token(topics.alive(cfg.site, "replay"))
     rig_queries = [0]
 

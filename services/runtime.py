@@ -143,3 +143,34 @@ def percentile(values: Sequence[float], q: float) -> float | None:
 
 def rounded(v: float | None, nd: int = 2) -> float | None:
     return None if v is None else round(v, nd)
+
+
+def open_session(cfg: Any, runner: Runner, log: logging.Logger, what: str) -> Any:
+    """``zenoh.open(cfg)`` that a stop request can interrupt; None if asked to stop first.
+
+    A client waits for its router forever (``connect/timeout_ms: -1``) inside ``zenoh.open``, which
+    no signal interrupts; the open runs on a daemon thread so SIGTERM or ``--duration`` still end
+    the service while its router is down.
+    """
+    import zenoh
+
+    box: list[Any] = []
+
+    def target() -> None:
+        try:
+            box.append(zenoh.open(cfg))
+        except zenoh.ZError as e:
+            box.append(e)
+
+    t = threading.Thread(target=target, name="zenoh-open", daemon=True)
+    t.start()
+    said = False
+    while t.is_alive():
+        if runner.wait(0.1):
+            return None
+        if not said and runner.elapsed() > 2.0:
+            log.info("waiting for the router at %s", what)
+            said = True
+    if isinstance(box[0], Exception):
+        raise ServiceError(f"cannot open a zenoh session to {what}: {box[0]}")
+    return box[0]
