@@ -422,3 +422,11 @@ def test_router_on_a_busy_port_is_a_clear_error() -> None:
             timeout=60,
         )
     assert r.returncode == 2 and "cannot start the router" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_service_waiting_for_its_router_still_stops_on_sigterm(site: Site) -> None:
+    dec = site.start("decoder", "decoder", "--watch", "A", "--connect", ep(free_port()), "--rerun", "none")
+    site.wait("the decoder to wait for its router", lambda: "waiting for the router" in dec.log.read_text())
+    assert dec.stop() == 0
+    s = dec.state()
+    assert s is not None and s["frames_decoded"] == 0 and not s["running"]
