@@ -20,6 +20,8 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import os
+import subprocess
 import sys
 import threading
 import time
@@ -125,6 +127,7 @@ class RerunSink:
         self.kind, arg = parse_sink(spec)
         self.path: str | None = arg if self.kind == "save" else None
         self.rec: Any = None
+        self.server: subprocess.Popen[bytes] | None = None
         if self.kind == "none":
             return
         import rerun as rr
@@ -155,9 +158,19 @@ class RerunSink:
                 self.rec.connect_grpc(arg, default_blueprint=bp)
             else:
                 self.rec.connect_grpc(default_blueprint=bp)
-        else:  # serve: the gRPC server plus the bundled web viewer
-            url = self.rec.serve_grpc(grpc_port=grpc_port, default_blueprint=bp)
-            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=url)
+        else:  # serve: the bundled web viewer and a gRPC proxy, on 127.0.0.1 only
+            # rr.serve_grpc / serve_web_viewer bind 0.0.0.0 and take no address in Rerun 0.41, so
+            # the real rerun binary (not the Python wrapper, which orphans it on SIGTERM) serves.
+            import rerun_cli
+
+            exe = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
+            args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port)]
+            args += ["--web-viewer-port", str(web_port), "--server-memory-limit", "1GB"]
+            self.server = subprocess.Popen(
+                [exe, *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True
+            )
+            url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+            self.rec.connect_grpc(url, default_blueprint=bp)
             log.info("watch live: http://127.0.0.1:%d/?url=%s", web_port, url)
         self.rec.send_blueprint(bp)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -189,6 +202,13 @@ class RerunSink:
         if self.rec is not None:
             self.rec.flush()
             self.rec.disconnect()  # writes the .rrd footer
+        if self.server is not None:
+            self.server.terminate()
+            try:
+                self.server.wait(5)
+            except subprocess.TimeoutExpired:
+                self.server.kill()
+                self.server.wait(5)
 
 
 def skeleton_strips(model: ModelPacket, poses: np.ndarray) -> np.ndarray:

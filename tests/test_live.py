@@ -430,3 +430,18 @@ def test_a_service_waiting_for_its_router_still_stops_on_sigterm(site: Site) -> 
     assert dec.stop() == 0
     s = dec.state()
     assert s is not None and s["frames_decoded"] == 0 and not s["running"]
+
+
+def test_rerun_serve_binds_loopback_and_leaves_no_server_behind(site: Site) -> None:
+    web, grpc = free_port(), free_port()
+    dec = site.start(
+        "decoder",
+        "decoder",
+        *("--watch", "A", "--connect", ep(free_port()), "--rerun", "serve"),
+        *("--web-port", str(web), "--grpc-port", str(grpc)),
+    )
+    site.wait("the web viewer to listen", lambda: not port_is_free(web) and not port_is_free(grpc))
+    with socket.create_connection(("127.0.0.1", web), timeout=10):
+        pass
+    assert dec.stop() == 0
+    site.wait("the viewer's ports to be released", lambda: port_is_free(web) and port_is_free(grpc), 20)
