@@ -432,7 +432,7 @@ def test_a_service_waiting_for_its_router_still_stops_on_sigterm(site: Site) -> 
     assert s is not None and s["frames_decoded"] == 0 and not s["running"]
 
 
-def test_rerun_serve_binds_loopback_and_leaves_no_server_behind(site: Site) -> None:
+def test_rerun_serve_listens_and_leaves_no_server_behind(site: Site) -> None:
     web, grpc = free_port(), free_port()
     dec = site.start(
         "decoder",
