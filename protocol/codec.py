@@ -1,6 +1,6 @@
 """Packet encoding and decoding.
 
-Packet layout (protocol version 2)::
+Packet layout (protocol version 3)::
 
     offset  size  field
     0       4     magic     b"SKC\\0"

@@ -1,4 +1,4 @@
-"""Explicit limits and constants of protocol version 2.
+"""Explicit limits and constants of protocol version 3.
 
 Limits exist so that a hostile or corrupted packet can never make a reader allocate unbounded memory:
 every count and size declared on the wire is checked against these *before* anything is allocated.
@@ -39,7 +39,7 @@ __all__ = [
 #: Packet magic: the first 4 bytes of every packet.
 MAGIC: Final = b"SKC\0"
 #: Wire protocol version written in every header (u16 little-endian).
-PROTOCOL_VERSION: Final = 2
+PROTOCOL_VERSION: Final = 3  # 3: the residual map channel "offset"
 #: magic (4) + version u16 (2) + kind u8 (1) + reserved u8 (1).
 HEADER_SIZE: Final = 8
 #: File magic of a ``.skc`` stream file.
@@ -73,7 +73,8 @@ NORMAL_UNIT_TOL: Final = 1e-3
 ALLOWED_ARRAY_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f4", "<f8"})
 #: dtypes a residual map may declare for its (decoded) grid.
 RESIDUAL_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f2", "<f4"})
-RESIDUAL_CHANNELS: Final = frozenset({"depth", "color"})
+#: "offset" (new in version 3): where in each cell its points lie, 1 channel of uint8.
+RESIDUAL_CHANNELS: Final = frozenset({"depth", "color", "offset"})
 CONTROL_COMMANDS: Final = frozenset({"set_residual_level", "set_live", "request_model"})
 
 # Live capture messages (CaptureFrame, RigInfo; issue 5).

@@ -8,6 +8,7 @@ quality). New codecs register in `CODECS` under a short name; the name travels i
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -110,7 +111,67 @@ class JpegCodec:
         return np.ascontiguousarray(out)
 
 
-CODECS: dict[str, MapCodec] = {"raw": RawCodec(), "png": PngCodec(), "jpeg": JpegCodec()}
+def _sentinel(dt: np.dtype[np.generic]) -> int:
+    """The "no data" value of a sparse grid: the smallest signed value, the largest unsigned one."""
+    info = np.iinfo(dt)  # type: ignore[type-var]
+    return int(info.min) if info.min < 0 else int(info.max)
+
+
+@dataclass(frozen=True)
+class SparseCodec:
+    """Lossless, for single-channel integer grids where most cells hold no data (the sentinel: the
+    dtype's minimum if signed, e.g. int16 -32768 = NO_DATA, else its maximum, e.g. uint8 255).
+
+    Layout, deflated as one block: the occupancy mask (numpy packbits, row-major), then the values
+    of the occupied cells in row-major order as byte planes (all low bytes, then the next byte, ...).
+    About half the size of PNG on residual grids, where the mask's noise defeats PNG's filters.
+    """
+
+    name: str = "zsparse"
+    level: int = 1  # zlib effort: level 6 saves 3% of the bytes for 2.5x the time
+
+    def encode(self, grid: Grid) -> bytes:
+        if grid.ndim != 2 or grid.dtype.kind not in "iu":
+            raise InvalidField(f"zsparse takes 2-D integer grids, got {grid.dtype} of shape {grid.shape}")
+        flat = grid.reshape(-1)
+        has = flat != _sentinel(grid.dtype)
+        vals = np.ascontiguousarray(flat[has], dtype=grid.dtype.newbyteorder("<"))
+        planes = vals.view(np.uint8).reshape(-1, grid.dtype.itemsize).T
+        return zlib.compress(np.packbits(has).tobytes() + planes.tobytes(), self.level)
+
+    def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid:
+        dt = np.dtype(dtype)
+        if len(shape) != 2 or dt.kind not in "iu":
+            raise InvalidField(f"zsparse decodes 2-D integer grids, the packet says {shape} of {dtype}")
+        cells = int(np.prod(shape))
+        mask_bytes = (cells + 7) // 8
+        limit = mask_bytes + cells * dt.itemsize
+        inflater = zlib.decompressobj()
+        try:
+            raw = inflater.decompress(data, limit + 1)
+        except zlib.error as exc:
+            raise InvalidField(f"zsparse map: corrupt zlib data ({exc})") from None
+        if len(raw) > limit or inflater.unconsumed_tail or not inflater.eof:
+            raise InvalidField("zsparse map: the data does not end where the grid's shape says")
+        if len(raw) < mask_bytes:
+            raise InvalidField(f"zsparse map: {len(raw)} bytes hold no {cells}-cell mask")
+        has = np.unpackbits(np.frombuffer(raw, np.uint8, mask_bytes))[:cells].astype(bool)
+        n = int(has.sum())
+        body = np.frombuffer(raw, np.uint8, offset=mask_bytes)
+        if len(body) != n * dt.itemsize:
+            raise InvalidField(f"zsparse map: {len(body)} value bytes for {n} cells of {dtype}")
+        vals = body.reshape(dt.itemsize, n).T.copy().view(dt.newbyteorder("<")).reshape(-1)
+        out: Grid = np.full(cells, _sentinel(dt), dt)
+        out[has] = vals
+        return out.reshape(shape)
+
+
+CODECS: dict[str, MapCodec] = {
+    "raw": RawCodec(),
+    "png": PngCodec(),
+    "jpeg": JpegCodec(),
+    "zsparse": SparseCodec(),
+}
 
 
 def codec(name: str) -> MapCodec:

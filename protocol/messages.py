@@ -1,4 +1,4 @@
-"""Message record types of protocol version 2 (one frozen dataclass per message kind).
+"""Message record types of protocol version 3 (one frozen dataclass per message kind).
 
 Construction normalises inputs (lists -> tuples, array-likes -> canonical little-endian dtype,
 numpy scalars -> Python scalars) and then runs :meth:`validate`, so an instance that exists is valid.
@@ -422,17 +422,18 @@ class ModelPacket(_NumpyEq):
 
 @dataclass(frozen=True, eq=False)
 class ResidualMap(_NumpyEq):
-    """One encoded residual grid (depth or colour) attached to one link.
+    """One encoded residual grid (depth, colour or cell offsets) attached to one link.
 
     Attributes:
         link: index of the link (and of its pose in :attr:`FramePacket.poses`), 0..MAX_LINKS-1.
-        channel: ``"depth"`` (exactly 1 channel) or ``"color"``.
+        channel: ``"depth"`` (exactly 1 channel), ``"color"`` or ``"offset"`` (1 channel of
+            ``|u1``: where in its cell each cell's points lie, see ``skelcomp_core.residuals``).
         codec: codec name; ``"raw"``, ``"png"``, ``"jpeg"`` or any other printable-ASCII name of
             1..MAX_CODEC_LEN characters (unknown codecs are carried, not interpreted).
         height, width: grid shape in cells, each 1..MAX_MAP_DIM, ``height * width <= MAX_MAP_CELLS``.
         dtype: numpy dtype string of the *decoded* grid, one of :data:`RESIDUAL_DTYPES`.
         channels: 1 or 3 values per cell.
-        scale: metres per unit for depth (finite, > 0); exactly 1.0 for colour.
+        scale: metres per unit for depth (finite, > 0); exactly 1.0 for colour and offsets.
         data: the encoded map, <= MAX_MAP_BYTES.  For ``codec == "raw"`` it must be exactly
             ``height * width * channels * itemsize`` bytes (row-major, little-endian).
     """
@@ -485,6 +486,11 @@ class ResidualMap(_NumpyEq):
             raise InvalidField(f"ResidualMap.scale: depth scale must be > 0, got {self.scale}")
         if self.channel == "color" and self.scale != 1.0:
             raise InvalidField(f"ResidualMap.scale: colour scale must be 1.0, got {self.scale}")
+        if self.channel == "offset" and (self.channels != 1 or self.dtype != "|u1" or self.scale != 1.0):
+            raise InvalidField(
+                f"ResidualMap: offset maps are 1 channel of |u1 at scale 1.0, got {self.channels} of "
+                f"{self.dtype} at {self.scale}"
+            )
         if not isinstance(self.data, bytes):
             raise InvalidField(f"ResidualMap.data: expected bytes, got {type(self.data).__name__}")
         if len(self.data) > MAX_MAP_BYTES:

@@ -1,4 +1,4 @@
-"""Wire quantization of protocol version 2: model points, model normals and link poses.
+"""Wire quantization of protocols version 2 and 3: model points, model normals and link poses.
 
 Every quantizer here has a matching dequantizer, and a message stores the *dequantized* value (see
 :mod:`protocol.messages`), so ``decode(encode(msg)) == msg`` holds exactly.  That needs each

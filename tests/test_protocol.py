@@ -359,7 +359,7 @@ def test_wrong_magic() -> None:
         peek_kind(bytes(data))
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, 65535])
+@pytest.mark.parametrize("version", [0, 1, 2, 4, 65535])
 def test_wrong_version(version: int) -> None:
     data = raw_packet(MessageKind.CONTROL, body_of(example_control()), version=version)
     with pytest.raises(UnsupportedVersion) as info:
