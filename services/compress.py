@@ -37,10 +37,12 @@ from skelcomp_core.skeleton import Link, Skeleton
 @dataclass(frozen=True)
 class CompressConfig:
     level: float = 100.0  # residual level, percent of the paper's full grid (0 = motion only)
-    depth_codec: str = "png"
+    depth_codec: str = "zsparse"  # lossless; half of PNG's bytes on these sparse grids
     color_codec: str = "jpeg"
+    offset_codec: str = "zsparse"  # where in each cell its points lie; "" sends none (cell centres)
     frames: int | None = None
     input_stride: int = 4
+    residual_stride: int = 2  # residuals are sampled from the frame fused at this stride
     model_stride: int = 2
     display_fraction: float = 1.0  # share of the first frame (at model_stride) the decoder animates
     site: str = "local"
@@ -78,33 +80,47 @@ def shared_model(packet: ModelPacket) -> SkeletonModel:
     return SkeletonModel.create(skel, packet.point_link, packet.points_link, packet.colors)
 
 
-def residual_maps(res: list[Residual | None], depth_codec: str, color_codec: str) -> tuple[ResidualMap, ...]:
+def residual_maps(
+    res: list[Residual | None], depth_codec: str, color_codec: str, offset_codec: str = "zsparse"
+) -> tuple[ResidualMap, ...]:
     out = []
     dc, cc = map_codec(depth_codec), map_codec(color_codec)
+    oc = map_codec(offset_codec) if offset_codec else None
     for i, r in enumerate(res):
         if r is None:
             continue
         h, w = r.depth.shape
         out.append(ResidualMap(i, "depth", dc.name, h, w, "<i2", 1, r.depth_step_m, dc.encode(r.depth)))
         out.append(ResidualMap(i, "color", cc.name, h, w, "|u1", 3, 1.0, cc.encode(r.color)))
+        if oc is not None and r.offset is not None:
+            out.append(ResidualMap(i, "offset", oc.name, h, w, "|u1", 1, 1.0, oc.encode(r.offset)))
     return tuple(out)
 
 
 def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]:
     depth: dict[int, tuple[np.ndarray, float]] = {}
     color: dict[int, np.ndarray] = {}
+    offset: dict[int, np.ndarray] = {}
     for rm in packet.residuals:
         c = map_codec(rm.codec)
         shape = (rm.height, rm.width) if rm.channels == 1 else (rm.height, rm.width, rm.channels)
         grid = c.decode(rm.data, shape, rm.dtype)
         if rm.channel == "depth":
             depth[rm.link] = (grid, rm.scale)
-        else:
+        elif rm.channel == "color":
             color[rm.link] = grid
+        else:
+            offset[rm.link] = grid
     out: list[Residual | None] = [None] * n_links
     for i, (d, step) in depth.items():
         col = color.get(i, np.full((*d.shape, 3), 128, np.uint8))
-        out[i] = Residual(d.astype(np.int16), col.astype(np.uint8), step)
+        off = offset.get(i)
+        for name, g in (("color", col), ("offset", off)):
+            if g is not None and g.shape[:2] != d.shape:
+                raise ValueError(f"link {i}: {name} map {g.shape[:2]} does not match its depth map {d.shape}")
+        out[i] = Residual(
+            d.astype(np.int16), col.astype(np.uint8), step, None if off is None else off.astype(np.uint8)
+        )
     return out
 
 
@@ -136,7 +152,7 @@ class StreamEncoder:
         self.model = model_packet(
             skeleton, display, epoch=epoch, site=cfg.site, fps=fps, raw_bytes=raw_bytes_per_frame
         )
-        self.codec = Codec(shared_model(self.model))
+        self.codec = Codec(shared_model(self.model), offsets=bool(cfg.offset_codec))
 
     def encode(
         self,
@@ -144,19 +160,31 @@ class StreamEncoder:
         seq: int,
         capture_time_s: float,
         missing_clusters: tuple[str, ...] = (),
+        residual_cloud: FusedCloud | None = None,
     ) -> tuple[FramePacket, TrackResult, float]:
-        """Track one fused frame and pack it; returns (packet, track result, residual-encode ms)."""
+        """Track one fused frame and pack it; returns (packet, track result, residual-encode ms).
+
+        ``residual_cloud``: the same frame fused at ``cfg.residual_stride`` (denser than the
+        tracker's input) to sample the residual grids from; without it they come from ``cloud``.
+        """
         res = self.tracker.track(cloud, missing_clusters)
-        fp, ms = self.pack(cloud, res, seq, capture_time_s)
+        fp, ms = self.pack(cloud, res, seq, capture_time_s, residual_cloud=residual_cloud)
         return fp, res, ms
 
     def pack(
-        self, cloud: FusedCloud, res: TrackResult, seq: int, capture_time_s: float, level: float | None = None
+        self,
+        cloud: FusedCloud,
+        res: TrackResult,
+        seq: int,
+        capture_time_s: float,
+        level: float | None = None,
+        residual_cloud: FusedCloud | None = None,
     ) -> tuple[FramePacket, float]:
         """Pack an already tracked frame at ``level`` (default: the encoder's); returns (packet, ms).
 
         The motion does not depend on the residual level, so one tracking result can be packed at
-        several levels (``skelcomp evaluate`` does).
+        several levels (``skelcomp evaluate`` does). ``residual_cloud`` as in :meth:`encode`; it is
+        segmented onto the fitted skeleton here (counted in the ms).
         """
         level = self.level if level is None else level
         t0 = time.perf_counter()
@@ -165,11 +193,13 @@ class StreamEncoder:
         poses = snap_poses("poses", res.T_world_link)
         maps: tuple[ResidualMap, ...] = ()
         if level > 0:
-            # The tracker already segmented this cloud under its final poses: reuse it.
-            r = self.codec.residuals(
-                poses.astype(np.float64), cloud.points_world, cloud.colors, level, res.labels
-            )
-            maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec)
+            if residual_cloud is None:
+                # The tracker already segmented this cloud under its final poses: reuse it.
+                src, labels = cloud, res.labels
+            else:
+                src, labels = residual_cloud, None
+            r = self.codec.residuals(poses.astype(np.float64), src.points_world, src.colors, level, labels)
+            maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec, self.cfg.offset_codec)
         fp = FramePacket(
             epoch=self.epoch,
             seq=seq,
@@ -222,8 +252,10 @@ def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = Fals
     yield enc.model
     n = capture.frame_count if cfg.frames is None else min(cfg.frames, capture.frame_count)
     for i in tqdm(range(n), desc="compressing", unit="frame", disable=not progress, leave=False):
-        cloud = capture.fuse(i, stride=cfg.input_stride, normals=True)
-        fp, _, ms = enc.encode(cloud, i, i / capture.fps)
+        frame = capture.frame(i)
+        cloud = capture.fuse(frame, stride=cfg.input_stride, normals=True)
+        dense_i = capture.fuse(frame, stride=cfg.residual_stride) if cfg.level > 0 else None
+        fp, _, ms = enc.encode(cloud, i, i / capture.fps, residual_cloud=dense_i)
         yield fp, ms
 
 

@@ -8,7 +8,9 @@ renderer's 320x240 views resolve).
 
 Per method and frame: bytes on the wire (skelcomp: the encoded FramePacket, with the ModelPacket
 counted once in the totals; peers: their payloads, no container), encode and decode ms (skelcomp:
-residual grids + packing + protocol encode, not tracking; decode = protocol decode + reconstruction;
+fusing the frame at the residual stride (levels > 0), segmenting it onto the fitted skeleton,
+residual grids, map codecs, packing and protocol encode, not tracking; decode = protocol decode +
+reconstruction;
 map peers' decode includes fusing the decoded maps into the cloud), render-PSNR (six splat views 60
 degrees apart), D1 PSNR (peak = the reference's bounding-box diagonal) and Y PSNR.
 """
@@ -133,10 +135,14 @@ def evaluate(
             t0 = time.perf_counter()
             res = enc.tracker.track(cloud)
             track_ms.append(1e3 * (time.perf_counter() - t0))
+            # The residuals' denser cloud: fused once per frame, its cost charged to every level > 0.
+            t0 = time.perf_counter()
+            dense_i = capture.fuse(frame, stride=cfg.residual_stride)
+            fuse_ms = 1e3 * (time.perf_counter() - t0)
             for lv in levels:
                 s = series[f"skelcomp-{int(lv)}"]
                 t0 = time.perf_counter()
-                fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv)
+                fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv, residual_cloud=dense_i)
                 data = encode(fp)
                 t1 = time.perf_counter()
                 msg = decode(data)
@@ -145,7 +151,7 @@ def evaluate(
                 pts, col = decoders[lv].decode(msg)
                 t2 = time.perf_counter()
                 s.bytes.append(len(data))
-                s.encode_ms.append(1e3 * (t1 - t0))
+                s.encode_ms.append(1e3 * (t1 - t0) + (fuse_ms if lv > 0 else 0.0))
                 s.decode_ms.append(1e3 * (t2 - t1))
                 ref.score(s, Decoded(pts, col))
         for name, peer in peers.items():

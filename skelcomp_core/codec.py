@@ -3,8 +3,13 @@
 Both ends share a `SkeletonModel` (the model packet): the skeleton and the segmented model points in
 link coordinates, rounded to float32 as the wire carries them, so that encoder and decoder derive
 bit-identical residual grids from it. Per frame the encoder sends the link poses and, at a residual
-level x > 0, each link's quantized residual maps; the decoder moves the model by the poses and adds
-the residuals.
+level x > 0, each link's quantized residual maps (depth, colour, and where in each cell its points
+lie). The decoder moves the model by the poses; where a link has residual maps, it resamples the
+link from them (:func:`~skelcomp_core.residuals.resample_residual`): every cell the frame saw becomes
+a point with the current radius and colour, and the model points are used only where the grid saw
+nothing nearby. Resampling restores what rigid motion misses in every direction (a radial-only
+correction, :func:`~skelcomp_core.residuals.apply_residual`, cannot undo a tangential
+misregistration): on the default capture it scores 3 dB higher in render-PSNR.
 """
 
 from __future__ import annotations
@@ -18,13 +23,13 @@ from skelcomp_core.residuals import (
     LinkGrid,
     ReferenceMaps,
     Residual,
-    apply_residual,
     cell_of,
     compute_residual,
     make_grid,
     reference_maps,
+    resample_residual,
 )
-from skelcomp_core.segment import LinkShapes, segment
+from skelcomp_core.segment import LinkShapes
 from skelcomp_core.skeleton import Skeleton
 
 F32 = npt.NDArray[np.float32]
@@ -89,12 +94,38 @@ class GridSet:
         return None if g is None else g.grid
 
 
+def segment_cylinders(points: F64 | F32, T_world_link: F64, shapes: LinkShapes, max_dist_m: float) -> I64:
+    """:func:`skelcomp_core.segment.segment` without normals (each point to the nearest cylinder
+    surface; -1 beyond max_dist_m), in float32 arithmetic: about twice as fast, and a point whose
+    two nearest cylinders lie within float32 rounding of each other may go to either."""
+    p = np.asarray(points, dtype=np.float32)
+    best = np.full(len(p), np.inf, np.float32)
+    labels = np.full(len(p), -1, np.int64)
+    for i, T in enumerate(T_world_link):
+        pl = (p - T[:3, 3].astype(np.float32)) @ T[:3, :3].astype(np.float32)
+        over = np.maximum(np.float32(0.0), np.maximum(-pl[:, 2], pl[:, 2] - np.float32(shapes.lengths_m[i])))
+        d = np.hypot(np.hypot(pl[:, 0], pl[:, 1]) - np.float32(shapes.radii_m[i]), over)
+        win = d < best
+        best = np.where(win, d, best)
+        labels[win] = i
+    labels[~(best <= max_dist_m)] = -1
+    return labels
+
+
 class Codec:
     """Residual encoding and frame reconstruction over one shared model (both ends use one)."""
 
-    def __init__(self, model: SkeletonModel, depth_step_m: float = 0.001) -> None:
+    def __init__(
+        self, model: SkeletonModel, depth_step_m: float = 0.001, offsets: bool = True, reach: int = -1
+    ) -> None:
+        """offsets: send where in its cell each cell's points lie (else the decoder uses the centre).
+        reach: the decoder keeps model points in cells farther than `reach` cells from any cell the
+        frame saw; -1 keeps none (measured best against the current frame: every stale point a grid
+        gap lets through costs render-PSNR)."""
         self.model = model
         self.depth_step_m = depth_step_m
+        self.offsets = offsets
+        self.reach = reach
         self._grids: dict[float, GridSet] = {}
 
     def grids(self, level: float) -> GridSet:
@@ -124,22 +155,24 @@ class Codec:
             return out
         q = np.asarray(points_world, dtype=np.float64)
         if labels is None or len(labels) != len(q):
-            labels, _ = segment(q, T_world_link, self.model.shapes, None, max_dist_m)
+            labels = segment_cylinders(points_world, T_world_link, self.model.shapes, max_dist_m)
+        order = np.argsort(labels, kind="stable")
+        bounds = np.searchsorted(labels[order], np.arange(L + 1))
         for i in range(L):
             g = gs.links[i]
             if g is None:
                 continue
-            sel = labels == i
+            rows = order[bounds[i] : bounds[i + 1]]
             T = T_world_link[i]
-            q_link = (q[sel] - T[:3, 3]) @ T[:3, :3]
-            out[i] = compute_residual(g.ref, q_link, colors[sel], g.grid, self.depth_step_m)
+            q_link = (q[rows] - T[:3, 3]) @ T[:3, :3]
+            out[i] = compute_residual(g.ref, q_link, colors[rows], g.grid, self.depth_step_m, self.offsets)
         return out
 
     def reconstruct(
         self, T_world_link: F64, residuals: list[Residual | None] | None, level: float
     ) -> tuple[F32, U8]:
-        """The decoded frame: model moved by the poses, plus residuals. (N, 3) float32 world points
-        and (N, 3) uint8 colours."""
+        """The decoded frame: the model moved by the poses, each link with residuals resampled from
+        its grid. (N, 3) float32 world points and (N, 3) uint8 colours."""
         gs = self.grids(level)
         m = self.model
         pts_all: list[F64] = []
@@ -152,8 +185,8 @@ class Codec:
                 members = np.flatnonzero(m.link == i)
                 p, c = m.points_link[members], m.colors[members]
             else:
-                p, c = apply_residual(
-                    m.points_link[g.members], m.colors[g.members], g.cells, g.ref, g.grid, res
+                p, c = resample_residual(
+                    m.points_link[g.members], m.colors[g.members], g.cells, g.ref, g.grid, res, self.reach
                 )
             pts_all.append(p @ T[:3, :3].T + T[:3, 3])
             col_all.append(c)

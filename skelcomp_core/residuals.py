@@ -75,17 +75,25 @@ def make_grid(
     )
 
 
-def cell_of(points_link: F64, grid: LinkGrid, margin_m: float = 0.02) -> I64:
-    """(N,) flat cell index of link-frame points; -1 for points beyond the axial extent + margin."""
+def _locate(points_link: F64, grid: LinkGrid, margin_m: float = 0.02) -> tuple[I64, F64, F64]:
+    """(N,) flat cell index (-1 beyond the axial extent + margin) and where in its cell each point
+    lies, (N,) azimuthal and (N,) axial fractions in [0, 1]."""
     theta = np.arctan2(points_link[:, 1], points_link[:, 0])
-    col = np.floor((theta + np.pi) / (2 * np.pi) * grid.width).astype(np.int64) % grid.width
+    uc = (theta + np.pi) / (2 * np.pi) * grid.width
+    fc = np.floor(uc)
+    col = fc.astype(np.int64) % grid.width
     z = points_link[:, 2]
-    u = (z - grid.z_min_m) / max(grid.z_max_m - grid.z_min_m, 1e-9)
-    row = np.clip(np.floor(u * grid.height).astype(np.int64), 0, grid.height - 1)
+    uz = (z - grid.z_min_m) / max(grid.z_max_m - grid.z_min_m, 1e-9) * grid.height
+    row = np.clip(np.floor(uz).astype(np.int64), 0, grid.height - 1)
     out = row * grid.width + col
     outside = (z < grid.z_min_m - margin_m) | (z > grid.z_max_m + margin_m)
     out[outside] = -1
-    return out
+    return out, uc - fc, np.clip(uz - row, 0.0, 1.0)
+
+
+def cell_of(points_link: F64, grid: LinkGrid, margin_m: float = 0.02) -> I64:
+    """(N,) flat cell index of link-frame points; -1 for points beyond the axial extent + margin."""
+    return _locate(points_link, grid, margin_m)[0]
 
 
 def sample_maps(points_link: F64, colors: U8, grid: LinkGrid) -> tuple[F64, F64, I64]:
@@ -134,20 +142,56 @@ class Residual:
     depth: I16  # (H, W) radial residual in units of `depth_step_m`; NO_DATA where nothing was seen
     color: U8  # (H, W, 3) colour residual + 128, clipped to [-128, 127]
     depth_step_m: float
+    # (H, W) where in its cell the cell's points lie on average: the azimuth offset in the high
+    # nibble, the axial offset in the low one, each in OFFSET_LEVELS steps of the cell; OFFSET_NONE
+    # where the cell is empty. None: every point at its cell's centre.
+    offset: U8 | None = None
+
+
+OFFSET_LEVELS = 15  # per axis; packed, the largest code is 0xEE, below OFFSET_NONE
+OFFSET_NONE = np.uint8(255)
 
 
 def compute_residual(
-    ref: ReferenceMaps, points_link: F64, colors: U8, grid: LinkGrid, depth_step_m: float = 0.001
+    ref: ReferenceMaps,
+    points_link: F64,
+    colors: U8,
+    grid: LinkGrid,
+    depth_step_m: float = 0.001,
+    offsets: bool = False,
 ) -> Residual:
-    """Residual of the current frame's link points (already in the link frame) against `ref`."""
-    radial, col, count = sample_maps(points_link, colors, grid)
+    """Residual of the current frame's link points (already in the link frame) against `ref`;
+    with `offsets`, also where in each cell its points lie (for :func:`resample_residual`)."""
+    cell, fu, fz = _locate(points_link, grid)
+    ok = cell >= 0
+    c = cell[ok]
+    count = np.bincount(c, minlength=grid.cells)
     seen = count > 0
+    inv = 1.0 / np.maximum(count, 1)
+
+    def mean(w: F64) -> F64:
+        out: F64 = np.bincount(c, weights=w, minlength=grid.cells) * inv
+        return out
+
+    radial = mean(np.hypot(points_link[ok, 0], points_link[ok, 1]))
+    cv = colors[ok].astype(np.float64)
+    col = np.stack([mean(cv[:, k]) for k in range(3)], axis=1)
     d = np.full(grid.cells, NO_DATA, np.int16)
     q = np.rint((radial[seen] - ref.radial_m[seen]) / depth_step_m)
     d[seen] = np.clip(q, -32767, 32767).astype(np.int16)
-    c = np.full((grid.cells, 3), 128, np.uint8)
-    c[seen] = np.clip(np.rint(col[seen] - ref.color[seen]) + 128, 0, 255).astype(np.uint8)
-    return Residual(d.reshape(grid.height, grid.width), c.reshape(grid.height, grid.width, 3), depth_step_m)
+    cres = np.full((grid.cells, 3), 128, np.uint8)
+    cres[seen] = np.clip(np.rint(col[seen] - ref.color[seen]) + 128, 0, 255).astype(np.uint8)
+    off: U8 | None = None
+    if offsets:
+        n = OFFSET_LEVELS
+        qu = np.clip(np.floor(mean(fu[ok]) * n), 0, n - 1).astype(np.uint8)
+        qz = np.clip(np.floor(mean(fz[ok]) * n), 0, n - 1).astype(np.uint8)
+        packed: U8 = ((qu << 4) | qz).astype(np.uint8)
+        packed[~seen] = OFFSET_NONE
+        off = packed.reshape(grid.height, grid.width)
+    return Residual(
+        d.reshape(grid.height, grid.width), cres.reshape(grid.height, grid.width, 3), depth_step_m, off
+    )
 
 
 def apply_residual(
@@ -187,3 +231,57 @@ def apply_residual(
         col = np.concatenate([col, ref.color[new] + dc[new]])
     out_col: U8 = np.clip(np.rint(col), 0, 255).astype(np.uint8)
     return pts, out_col
+
+
+def covered_cells(seen: npt.NDArray[np.bool_], grid: LinkGrid, reach: int) -> npt.NDArray[np.bool_]:
+    """(H*W,) cells within `reach` cells (rows, and columns around the seam) of a seen cell."""
+    from scipy.ndimage import maximum_filter
+
+    s = seen.reshape(grid.height, grid.width).astype(np.uint8)
+    size = 2 * reach + 1
+    rows = maximum_filter(s, size=(size, 1), mode="constant", cval=0)
+    out = maximum_filter(rows, size=(1, size), mode="wrap")
+    return np.asarray(out.reshape(-1) > 0)
+
+
+def resample_residual(
+    model_points_link: F64,
+    model_colors: U8,
+    model_cells: I64,
+    ref: ReferenceMaps,
+    grid: LinkGrid,
+    res: Residual,
+    reach: int = 2,
+) -> tuple[F64, U8]:
+    """Reconstruct one link from the grid itself: every cell the frame saw becomes one point at its
+    centre (axial position, azimuth) with the current mean radius and colour; model points remain
+    only where no cell within `reach` cells saw anything (surface the frame did not see at all, e.g.
+    behind an occluder), so the grid's sampling gaps do not mix stale points into current surface.
+
+    Unlike :func:`apply_residual` this restores tangential change too (a misregistered stripe is
+    resampled where it is now) and adds the surface the model never saw. Link frame.
+    Returns (K, 3) link-frame points and (K, 3) uint8 colours.
+    """
+    d = res.depth.reshape(-1)
+    seen = d != NO_DATA
+    idx = np.flatnonzero(seen)
+    radial = ref.radial_m[idx] + d[idx].astype(np.float64) * res.depth_step_m
+    rows, cols = np.divmod(idx, grid.width)
+    fu = fz = np.full(len(idx), 0.5)
+    if res.offset is not None:
+        o = res.offset.reshape(-1)[idx]
+        top = OFFSET_LEVELS - 1  # a corrupt code stays within its cell
+        fu = (np.minimum(o >> 4, top) + 0.5) / OFFSET_LEVELS
+        fz = (np.minimum(o & 0x0F, top) + 0.5) / OFFSET_LEVELS
+    theta = (cols + fu) / grid.width * 2 * np.pi - np.pi
+    z = grid.z_min_m + (rows + fz) / grid.height * (grid.z_max_m - grid.z_min_m)
+    pts = np.stack([radial * np.cos(theta), radial * np.sin(theta), z], axis=1)
+    dc = res.color.reshape(-1, 3)[idx].astype(np.float64) - 128.0
+    col: U8 = np.clip(np.rint(ref.color[idx] + dc), 0, 255).astype(np.uint8)
+    if reach >= 0:
+        cov = covered_cells(seen, grid, reach)
+        keep = (model_cells < 0) | ~cov[np.maximum(model_cells, 0)]
+        if keep.any():
+            pts = np.concatenate([pts, model_points_link[keep]])
+            col = np.concatenate([col, model_colors[keep]])
+    return pts, col

@@ -18,6 +18,7 @@ from services.compress import (
     shared_model,
 )
 from skelcomp_core.codec import Codec
+from skelcomp_core.residuals import NO_DATA
 
 
 def test_stream_file_reconstruction_equals_in_memory(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
@@ -45,16 +46,21 @@ def test_stream_file_reconstruction_equals_in_memory(tmp_path: Path, capture_30)
         np.testing.assert_array_equal(c1, c2)
 
 
-def test_motion_only_frames_are_small_and_residuals_add_points(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
+def test_motion_only_frames_are_small_and_residuals_resample_the_frame(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
     _, cap = capture_30
     s0 = compress(cap, tmp_path / "m.skc", CompressConfig(level=0.0, frames=3))
     s100 = compress(cap, tmp_path / "r.skc", CompressConfig(level=100.0, frames=3))
     assert s0["frame_bytes_median"] < 1500  # 15 link poses and a header
     assert s100["frame_bytes_median"] > 5 * s0["frame_bytes_median"]
     n0 = [len(p) for _, p, _ in decode_stream(tmp_path / "m.skc")]
-    n100 = [len(p) for _, p, _ in decode_stream(tmp_path / "r.skc")]
     assert len(set(n0)) == 1  # motion only: exactly the model, every frame
-    assert min(n100) > n0[0]  # the grids fill in surface the model never saw
+    # With residuals, every link is resampled from its grid: one point per cell the frame saw (the
+    # frame fused at stride 2 has ~1.1x as many points as the model: a cell holds about 1.5).
+    for fp, p, _ in decode_stream(tmp_path / "r.skc"):
+        assert {m.channel for m in fp.residuals} == {"depth", "color", "offset"}
+        seen = sum(int(np.count_nonzero(r.depth != NO_DATA)) for r in decode_residuals(fp, 15) if r)
+        assert len(p) == seen
+        assert 0.4 * n0[0] < seen < n0[0]
 
 
 def test_decompress_writes_ply_and_rejects_a_corrupt_stream(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]

@@ -56,7 +56,8 @@ def test_evaluate_json_schema_numbers_and_plot(tmp_path: Path, capture_30) -> No
     assert len({e["model_bytes"] for e in sk}) == 1 and sk[0]["model_bytes"] > 10_000
     assert sk[0]["frame_bytes_median"] < 600
     assert sk[0]["frame_bytes_median"] < sk[1]["frame_bytes_median"] < sk[3]["frame_bytes_median"]
-    assert sk[3]["points_out_median"] > sk[0]["points_out_median"]  # the grids add new surface
+    # Residual levels resample the frame on their grids: finer grids, more points.
+    assert sk[1]["points_out_median"] < sk[2]["points_out_median"] < sk[3]["points_out_median"]
     # Lossless depth: identical geometry (D1 infinite -> null); yang and rvl differ only in depth bytes.
     for name in ("yang", "rvl-jpeg", "h264"):
         assert m[name]["d1_psnr_db"] is None
