@@ -347,7 +347,8 @@ def test_encoder_restart_starts_a_new_epoch_the_decoder_follows(live_capture: Pa
     site.wait("the decoder to follow the new epoch", lambda: field(dec, "epochs") == 2, 90)
     site.wait("frames of the new epoch", lambda: field(dec, "frames_decoded") >= n1 + 3)
     ids = field(dec, "epoch_ids")
-    assert ids[0] == first and ids[1] != first and field(e2, "epochs") == [ids[1]]
+    assert ids[0] == first and ids[1] != first
+    site.wait("the new encoder's summary to name its epoch", lambda: field(e2, "epochs") == [ids[1]])
     assert rep.alive() and dec.alive()
     for s in (rep, e2, dec):
         assert s.stop() == 0, s.tail()
