@@ -21,6 +21,7 @@ import argparse
 import collections
 import logging
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -120,6 +121,14 @@ def _cmd(a: argparse.Namespace) -> int:
     return run(cfg, setup_logging("decoder", a.log_level))
 
 
+def _die_with_parent() -> None:
+    """In the viewer child: SIGTERM when the decoder dies, even by SIGKILL (Linux prctl)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 class RerunSink:
     """The decoder's view: a Rerun recording, or nothing at all for ``none`` (a null sink)."""
 
@@ -167,7 +176,11 @@ class RerunSink:
             args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port)]
             args += ["--web-viewer-port", str(web_port), "--server-memory-limit", "1GB"]
             self.server = subprocess.Popen(
-                [exe, *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True
+                [exe, *args],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                start_new_session=True,
+                preexec_fn=_die_with_parent,
             )
             url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
             self.rec.connect_grpc(url, default_blueprint=bp)
