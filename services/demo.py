@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -294,10 +295,22 @@ def format_demo(r: dict[str, Any]) -> str:
     rrds = [s["rrd"] for s in r["sites"] if s.get("rrd")]
     if rrds:
         lines.append("open the recordings with:")
-        lines += [f"  rerun {p}" for p in rrds]
+        lines += [f"  {rerun_command()} {p}" for p in rrds]
     if rrds:
         lines.append("or watch live: skelcomp demo --rerun serve (a web viewer per site on 127.0.0.1)")
     return "\n".join(lines)
+
+
+def rerun_command() -> str:
+    """How to start this environment's Rerun viewer: `rerun` if that is on PATH, else its path
+    beside this Python (e.g. .venv/bin/rerun after `make demo`, which does not activate the venv)."""
+    mine = Path(sys.executable).parent / "rerun"
+    on_path = shutil.which("rerun")
+    if not mine.exists() or (on_path is not None and Path(on_path).resolve() == mine.resolve()):
+        return "rerun"
+    with contextlib.suppress(ValueError):
+        return str(mine.relative_to(Path.cwd()))
+    return str(mine)
 
 
 def _num(v: Any) -> str:
