@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -30,7 +31,7 @@ from skelcomp_core.articp import Model, Tracker, TrackerConfig, TrackResult, bui
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.codec import Codec, SkeletonModel
-from skelcomp_core.residuals import Residual
+from skelcomp_core.residuals import NO_DATA, Residual
 from skelcomp_core.skeleton import Link, Skeleton
 
 
@@ -38,7 +39,7 @@ from skelcomp_core.skeleton import Link, Skeleton
 class CompressConfig:
     level: float = 100.0  # residual level, percent of the paper's full grid (0 = motion only)
     depth_codec: str = "zsparse"  # lossless; half of PNG's bytes on these sparse grids
-    color_codec: str = "jpeg"
+    color_codec: str = "jpeg444"  # JPEG without chroma subsampling: a cell is a point's own colour
     offset_codec: str = "zsparse"  # where in each cell its points lie; "" sends none (cell centres)
     frames: int | None = None
     input_stride: int = 4
@@ -80,6 +81,29 @@ def shared_model(packet: ModelPacket) -> SkeletonModel:
     return SkeletonModel.create(skel, packet.point_link, packet.points_link, packet.colors)
 
 
+def fill_empty(color: np.ndarray, seen: np.ndarray, sizes: tuple[int, ...] = (3, 7, 15)) -> np.ndarray:
+    """(H, W, 3) uint8 with the cells not `seen` set to the mean of the seen cells in a box around
+    them, the box widening (`sizes`) until every cell is filled (the rest: 128). The decoder never
+    reads those cells; a smooth image codes smaller and rings less into the seen cells (measured on
+    the default capture, JPEG q 90 4:4:4: 40 KB at RMSE 6.0 per frame, against 53 KB at 8.2 with
+    the empty cells left flat)."""
+    if seen.all():
+        return color
+    known = seen[..., None]
+    out = np.where(known, color, 0).astype(np.float32)
+    for k in sizes:
+        # Colour weighted by "known" and "known" itself, one 4-channel box filter.
+        sm = cv2.blur(np.dstack([out, known.astype(np.float32)]), (k, k), borderType=cv2.BORDER_REPLICATE)
+        den = sm[..., 3:]
+        new = ~known & (den > 1e-6)
+        out = np.where(new, sm[..., :3] / np.maximum(den, 1e-6), out)
+        known = known | new
+        if known.all():
+            break
+    out = np.where(known, out, 128.0)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
 def residual_maps(
     res: list[Residual | None], depth_codec: str, color_codec: str, offset_codec: str = "zsparse"
 ) -> tuple[ResidualMap, ...]:
@@ -91,7 +115,8 @@ def residual_maps(
             continue
         h, w = r.depth.shape
         out.append(ResidualMap(i, "depth", dc.name, h, w, "<i2", 1, r.depth_step_m, dc.encode(r.depth)))
-        out.append(ResidualMap(i, "color", cc.name, h, w, "|u1", 3, 1.0, cc.encode(r.color)))
+        col = fill_empty(r.color, r.depth != NO_DATA) if r.absolute_color else r.color
+        out.append(ResidualMap(i, "color", cc.name, h, w, "|u1", 3, 1.0, cc.encode(col)))
         if oc is not None and r.offset is not None:
             out.append(ResidualMap(i, "offset", oc.name, h, w, "|u1", 1, 1.0, oc.encode(r.offset)))
     return tuple(out)
@@ -118,8 +143,13 @@ def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]
         for name, g in (("color", col), ("offset", off)):
             if g is not None and g.shape[:2] != d.shape:
                 raise ValueError(f"link {i}: {name} map {g.shape[:2]} does not match its depth map {d.shape}")
+        # Protocol version 3: colour maps hold the cells' mean colours (not a difference to the model).
         out[i] = Residual(
-            d.astype(np.int16), col.astype(np.uint8), step, None if off is None else off.astype(np.uint8)
+            d.astype(np.int16),
+            col.astype(np.uint8),
+            step,
+            None if off is None else off.astype(np.uint8),
+            absolute_color=True,
         )
     return out
 

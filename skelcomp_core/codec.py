@@ -3,13 +3,13 @@
 Both ends share a `SkeletonModel` (the model packet): the skeleton and the segmented model points in
 link coordinates, rounded to float32 as the wire carries them, so that encoder and decoder derive
 bit-identical residual grids from it. Per frame the encoder sends the link poses and, at a residual
-level x > 0, each link's quantized residual maps (depth, colour, and where in each cell its points
-lie). The decoder moves the model by the poses; where a link has residual maps, it resamples the
-link from them (:func:`~skelcomp_core.residuals.resample_residual`): every cell the frame saw becomes
-a point with the current radius and colour, and the model points are used only where the grid saw
-nothing nearby. Resampling restores what rigid motion misses in every direction (a radial-only
-correction, :func:`~skelcomp_core.residuals.apply_residual`, cannot undo a tangential
-misregistration): on the default capture it scores 3 dB higher in render-PSNR.
+level x > 0, each link's quantized residual maps: depth (against the model's map), the cells' mean
+colour, and where in each cell its points lie. The decoder moves the model by the poses; a link with
+residual maps is resampled from them (:func:`~skelcomp_core.residuals.resample_residual`): every
+cell the frame saw becomes a point with the current radius and colour, and model points remain only
+where the grid saw nothing nearby (by default nowhere). Resampling restores what rigid motion misses
+in every direction; a radial-only correction (:func:`~skelcomp_core.residuals.apply_residual`)
+cannot undo a tangential misregistration.
 """
 
 from __future__ import annotations
@@ -165,7 +165,9 @@ class Codec:
             rows = order[bounds[i] : bounds[i + 1]]
             T = T_world_link[i]
             q_link = (q[rows] - T[:3, 3]) @ T[:3, :3]
-            out[i] = compute_residual(g.ref, q_link, colors[rows], g.grid, self.depth_step_m, self.offsets)
+            out[i] = compute_residual(
+                g.ref, q_link, colors[rows], g.grid, self.depth_step_m, self.offsets, absolute_color=True
+            )
         return out
 
     def reconstruct(

@@ -140,12 +140,14 @@ class Residual:
     """One link's quantized residual maps, ready for an image codec."""
 
     depth: I16  # (H, W) radial residual in units of `depth_step_m`; NO_DATA where nothing was seen
-    color: U8  # (H, W, 3) colour residual + 128, clipped to [-128, 127]
+    color: U8  # (H, W, 3) colour residual + 128, clipped to [-128, 127]; or, if absolute_color, the
+    # cells' mean colour itself (empty cells: any value; 128 here, an image codec may fill them)
     depth_step_m: float
     # (H, W) where in its cell the cell's points lie on average: the azimuth offset in the high
     # nibble, the axial offset in the low one, each in OFFSET_LEVELS steps of the cell; OFFSET_NONE
     # where the cell is empty. None: every point at its cell's centre.
     offset: U8 | None = None
+    absolute_color: bool = False
 
 
 OFFSET_LEVELS = 15  # per axis; packed, the largest code is 0xEE, below OFFSET_NONE
@@ -159,9 +161,11 @@ def compute_residual(
     grid: LinkGrid,
     depth_step_m: float = 0.001,
     offsets: bool = False,
+    absolute_color: bool = False,
 ) -> Residual:
     """Residual of the current frame's link points (already in the link frame) against `ref`;
-    with `offsets`, also where in each cell its points lie (for :func:`resample_residual`)."""
+    with `offsets`, also where in each cell its points lie (for :func:`resample_residual`); with
+    `absolute_color`, the colour map holds the cells' mean colours (see `Residual.color`)."""
     cell, fu, fz = _locate(points_link, grid)
     ok = cell >= 0
     c = cell[ok]
@@ -179,8 +183,12 @@ def compute_residual(
     d = np.full(grid.cells, NO_DATA, np.int16)
     q = np.rint((radial[seen] - ref.radial_m[seen]) / depth_step_m)
     d[seen] = np.clip(q, -32767, 32767).astype(np.int16)
-    cres = np.full((grid.cells, 3), 128, np.uint8)
-    cres[seen] = np.clip(np.rint(col[seen] - ref.color[seen]) + 128, 0, 255).astype(np.uint8)
+    if absolute_color:
+        cres = np.full((grid.cells, 3), 128, np.uint8)
+        cres[seen] = np.clip(np.rint(col[seen]), 0, 255).astype(np.uint8)
+    else:
+        cres = np.full((grid.cells, 3), 128, np.uint8)
+        cres[seen] = np.clip(np.rint(col[seen] - ref.color[seen]) + 128, 0, 255).astype(np.uint8)
     off: U8 | None = None
     if offsets:
         n = OFFSET_LEVELS
@@ -190,7 +198,11 @@ def compute_residual(
         packed[~seen] = OFFSET_NONE
         off = packed.reshape(grid.height, grid.width)
     return Residual(
-        d.reshape(grid.height, grid.width), cres.reshape(grid.height, grid.width, 3), depth_step_m, off
+        d.reshape(grid.height, grid.width),
+        cres.reshape(grid.height, grid.width, 3),
+        depth_step_m,
+        off,
+        absolute_color,
     )
 
 
@@ -276,8 +288,11 @@ def resample_residual(
     theta = (cols + fu) / grid.width * 2 * np.pi - np.pi
     z = grid.z_min_m + (rows + fz) / grid.height * (grid.z_max_m - grid.z_min_m)
     pts = np.stack([radial * np.cos(theta), radial * np.sin(theta), z], axis=1)
-    dc = res.color.reshape(-1, 3)[idx].astype(np.float64) - 128.0
-    col: U8 = np.clip(np.rint(ref.color[idx] + dc), 0, 255).astype(np.uint8)
+    cmap = res.color.reshape(-1, 3)[idx]
+    if res.absolute_color:
+        col: U8 = np.ascontiguousarray(cmap, dtype=np.uint8)
+    else:
+        col = np.clip(np.rint(ref.color[idx] + cmap.astype(np.float64) - 128.0), 0, 255).astype(np.uint8)
     if reach >= 0:
         cov = covered_cells(seen, grid, reach)
         keep = (model_cells < 0) | ~cov[np.maximum(model_cells, 0)]

@@ -85,3 +85,24 @@ def test_decompress_writes_ply_and_rejects_a_corrupt_stream(tmp_path: Path, capt
         capture_output=True, text=True, check=False,
     )  # fmt: skip
     assert r.returncode != 0 and "Traceback" not in r.stderr and "bytes present" in r.stderr
+
+
+def test_fill_empty_keeps_seen_cells_and_smooths_the_rest() -> None:
+    from protocol.mapcodec import codec
+    from services.compress import fill_empty
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:48, 0:64]
+    color = np.stack([2 * xx + 40, 3 * yy + 20, 0 * xx + 90], axis=2).astype(np.uint8)
+    seen = rng.random((48, 64)) < 0.35
+    seen[:, 40:] = False  # a wide empty band too
+    sparse = np.where(seen[..., None], color, 128).astype(np.uint8)
+    filled = fill_empty(sparse, seen)
+    np.testing.assert_array_equal(filled[seen], color[seen])
+    # The gaps take their neighbourhood's colour: close to the smooth ramp they sit in.
+    gaps = ~seen
+    gaps[:, 40:] = False
+    assert np.median(np.abs(filled[gaps].astype(int) - color[gaps].astype(int))) <= 4
+    jpeg = codec("jpeg444")
+    assert len(jpeg.encode(filled)) < 0.8 * len(jpeg.encode(sparse))
+    np.testing.assert_array_equal(fill_empty(color, np.ones((48, 64), bool)), color)
