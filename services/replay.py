@@ -212,6 +212,7 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
         )
         t0 = time.monotonic()
         tick = 0
+        next_report = t0 + 10.0
         # Steps count on from the wall clock's milliseconds, so a restarted replay's steps are newer.
         step_base = time.time_ns() // 1_000_000
         while not runner.should_stop():
@@ -248,6 +249,12 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
             published += 1
             tick += 1
             summary.maybe_write(state())
+            if t_last >= next_report:
+                st = state()
+                log.info(
+                    "%d steps, %s fps, %s MB/s, %d late", published, st["achieved_fps"], st["mb_s"], late
+                )
+                next_report = t_last + 10.0
     finally:
         for p in pubs:
             p.undeclare()
