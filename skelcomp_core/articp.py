@@ -18,14 +18,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import partial
-from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.icp import ICPConfig, limit_twist, multi_icp
-from skelcomp_core.nckdtree import ClusterConfig, NCKDTree, PlainKDTree, cell_coordinates
+from skelcomp_core.nckdtree import ClusterConfig, NCKDTree, NeighbourCache, PlainKDTree, cell_coordinates
 from skelcomp_core.segment import LinkShapes, second_moments, segment
 from skelcomp_core.skeleton import Skeleton
 
@@ -44,18 +43,25 @@ class TrackerConfig:
     max_link_points: int = 100_000  # and never more (bounds the ICP cost of big links)
     icp: ICPConfig = field(
         default_factory=lambda: ICPConfig(
-            max_iterations=20, max_corr_dist_m=0.08, trim_fraction=0.1, min_pairs=12, convergence_m=1e-4
+            max_iterations=20, max_corr_dist_m=0.08, trim_fraction=0.1, min_pairs=12, convergence_m=3e-4
         )
     )
     clusters: ClusterConfig = field(default_factory=ClusterConfig)
     clustered_kdtree: bool = True  # ablation: False uses one plain k-d tree
-    candidates: int = 4  # nearest neighbours examined for the first one in an allowed cluster
+    candidates: int = 8  # nearest neighbours examined for the first one in an allowed cluster
+    cache_margin_m: float = 0.02  # candidates are cached this much beyond the matching distance
     articulation: bool = True  # ablation: False fits every link as a free rigid body
     global_fitting: bool = True  # ablation: False skips Sec. 3.4
-    global_threshold: float = 0.35  # relative second-moment error above which a link is in S-
+    global_threshold: float = 0.5  # relative second-moment error above which a link is in S-
     global_rounds: int = 2
     min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
     segment_max_dist_m: float = 0.12
+    model_shell_m: float = 0.025  # limbs keep model points within this of their cylinder surface
+    carried: tuple[str, ...] = ("l_hand", "r_hand")  # not fitted: they ride rigidly on their parent
+    # (link, largest angle between its axis and its parent's): elbows and knees cannot fold flat.
+    bend_limits_deg: tuple[tuple[str, float], ...] = (
+        ("l_forearm", 150.0), ("r_forearm", 150.0), ("l_shin", 150.0), ("r_shin", 150.0),
+    )  # fmt: skip
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
     claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
     claim_m: float = 0.015  # shell half-width around a fitted link's cylinder
@@ -116,6 +122,7 @@ def build_model(
     max_link_points: int = 100_000,
     segment_max_dist_m: float = 0.12,
     seed: int = 0,
+    shell_m: float = np.inf,
 ) -> Model:
     """Segment a first cloud onto links at poses T0 and keep `fraction` of each link's points (at
     least min_link_points, at most max_link_points), in link coordinates. The cloud needs normals."""
@@ -124,8 +131,12 @@ def build_model(
     rng = np.random.default_rng(seed)
     pts_all = cloud.points_world.astype(np.float64)
     nrm_all = cloud.normals_world.astype(np.float64)
-    labels, _ = segment(pts_all, T0, shapes, nrm_all, segment_max_dist_m)
+    labels, dist = segment(pts_all, T0, shapes, nrm_all, segment_max_dist_m)
     L = len(T0)
+    # A limb's points far off its cylinder surface are ambiguous (a forearm folded against the
+    # chest, the chest behind an arm): a tracking model does better without them.
+    thin = shapes.radii_m < 0.1
+    labels = np.where((labels >= 0) & (dist > shell_m) & thin[np.maximum(labels, 0)], -1, labels)
     # Keep the same share of every link, but at least min_link_points: a uniform draw would leave a
     # hand with a dozen points.
     keep_parts = []
@@ -143,6 +154,29 @@ def build_model(
     counts = np.bincount(lab, minlength=L).astype(np.int64)
     share = np.bincount(labels[labels >= 0], minlength=L) / max(1, len(labels))
     return Model(lab.astype(np.int64), p_link, n_link, col, moments, counts, share.astype(np.float64))
+
+
+def _align(a: F64, b: F64) -> F64:
+    """The smallest rotation taking unit vector a onto unit vector b."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1.0 + 1e-9:  # opposite: a half-turn about any axis normal to a
+        n = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        n /= np.linalg.norm(n)
+        out: F64 = 2.0 * np.outer(n, n) - np.eye(3)
+        return out
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    R: F64 = np.eye(3) + K + K @ K / (1.0 + c)
+    return R
+
+
+def _slerp_dir(a: F64, b: F64, f: float) -> F64:
+    """The unit vector a fraction f of the way from unit a to unit b along the great circle."""
+    w = float(np.arccos(np.clip(a @ b, -1.0, 1.0)))
+    if w < 1e-9:
+        return a.copy()
+    out: F64 = (np.sin((1 - f) * w) * a + np.sin(f * w) * b) / np.sin(w)
+    return out / float(np.linalg.norm(out))
 
 
 def _invert(T: F64) -> F64:
@@ -203,6 +237,12 @@ class Tracker:
                 self.twist_gain[i] = 1.0
         self.model = self._build_model(first_cloud, T0)
         self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
+        # Links too small to fit reliably ride on their parent at their start relative pose.
+        limits = dict(self.cfg.bend_limits_deg)
+        self._bend_limit = np.array(
+            [np.radians(limits.get(lk.name, 180.0)) if lk.parent >= 0 else np.pi for lk in skeleton.links]
+        )
+        self._carried = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.carried}
         self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._centroid: F64 | None = None
@@ -244,6 +284,7 @@ class Tracker:
             c.max_link_points,
             c.segment_max_dist_m,
             c.seed,
+            c.model_shell_m,
         )
 
     # -- per frame ------------------------------------------------------------------------------
@@ -300,7 +341,7 @@ class Tracker:
         """
         m = self.model
         c = self.cfg
-        wanted = set(links)
+        wanted = set(links) - self._carried
         for level in self.levels:
             lv = np.array([i for i in level if i in wanted and self._rows[i].size], dtype=np.int64)
             if lv.size == 0:
@@ -308,7 +349,7 @@ class Tracker:
             idx = np.flatnonzero(available)
             if idx.size < c.icp.min_pairs:
                 continue
-            tree = self._searcher(q, qn, colors, idx)
+            tree = self._tree(q, qn, colors, idx)
             rows = np.concatenate([self._rows[i] for i in lv])
             grp = np.repeat(np.arange(lv.size), [self._rows[i].size for i in lv])
             R0, t0 = T[lv, :3, :3], T[lv, :3, 3]
@@ -316,19 +357,13 @@ class Tracker:
             # Bind the normals and colours at the start pose: each point searches the same cells in
             # every iteration, which keeps ICP monotone (Theorem 3.1).
             nrm = np.einsum("nij,nj->ni", R0[grp], m.normals_link[rows])
-            col = m.colors[rows]
-            cells = cell_coordinates(nrm, col, c.clusters)
+            cells = cell_coordinates(nrm, m.colors[rows], c.clusters)
 
             def find(
-                x: F64,
-                sel: npt.NDArray[np.bool_],
-                d: float,
-                nrm: F64 = nrm,
-                col: U8 = col,
-                tree: Searcher = tree,
-                cells: I64 = cells,
+                x: F64, sel: npt.NDArray[np.bool_], cache: NeighbourCache, idx: I64 = idx
             ) -> tuple[F64, I64]:
-                return tree.query(x, nrm[sel], col[sel], d, cells[sel])
+                d, j = cache.query(x, np.flatnonzero(sel))
+                return d, np.where(j >= 0, idx[np.maximum(j, 0)], -1)
 
             is_root = self.parents[lv] < 0
             articulated = ~is_root & c.articulation
@@ -336,11 +371,13 @@ class Tracker:
             if is_root.any() and c.coarse_corr_dist_m > c.icp.max_corr_dist_m:
                 # Roots first match far (whole-body jumps), then refine at the normal distance.
                 coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
-                r0 = multi_icp(src, grp, q, partial(find, d=c.coarse_corr_dist_m), coarse, t0, articulated)
+                far = self._cache(tree, c.coarse_corr_dist_m, src, cells)
+                r0 = multi_icp(src, grp, q, partial(find, cache=far), coarse, t0, articulated)
                 ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
                 dT[ok0] = r0.T[ok0]
                 src = np.einsum("nij,nj->ni", dT[grp, :3, :3], src) + dT[grp, :3, 3]
-            res = multi_icp(src, grp, q, partial(find, d=c.icp.max_corr_dist_m), c.icp, t0, articulated)
+            near = self._cache(tree, c.icp.max_corr_dist_m, src, cells)
+            res = multi_icp(src, grp, q, partial(find, cache=near), c.icp, t0, articulated)
             for k, i in enumerate(lv):
                 iterations[i] += res.iterations[k]
                 errors[i] = res.error_m[k]
@@ -357,18 +394,40 @@ class Tracker:
                     step[:3, 3] = moved_piv - R @ piv
                 # Apply the link's update to its whole subtree before the children are fitted.
                 T[self.subtree[i]] = step @ T[self.subtree[i]]
+                if self._bend_limit[i] < np.pi:
+                    self._limit_bend(T, int(i))
             if c.claim:
                 for i in lv:
                     avail = np.flatnonzero(available)
                     available[avail[self._on_surface(q[avail], T, int(i))]] = False
 
-    def _reseed(self, T: F64, links: list[int]) -> None:
-        """Put each non-root link back at its start rotation relative to its parent (joint kept)."""
+    def _limit_bend(self, T: F64, i: int) -> None:
+        """Keep link i's axis within its bend limit of its parent's axis (an elbow or a knee cannot
+        fold flat): past it, turn the subtree about the joint back onto the limit."""
+        a, b = T[i, :3, 2], T[self.parents[i], :3, 2]
+        bend = float(np.arccos(np.clip(a @ b, -1.0, 1.0)))
+        if bend <= self._bend_limit[i]:
+            return
+        frac = (bend - self._bend_limit[i]) / bend
+        target = _slerp_dir(a, b, frac)
+        R = _align(a, target)
+        c = T[i, :3, 3].copy()
+        for k in self.subtree[i]:
+            T[k, :3, :3] = R @ T[k, :3, :3]
+            T[k, :3, 3] = c + R @ (T[k, :3, 3] - c)
+
+    def _reseed(self, T: F64, links: list[int], mode: str) -> None:
+        """Restart each non-root link of `links` about its joint: "rest" puts it back at its start
+        rotation relative to its parent, "extended" turns its axis onto its parent's (a straight
+        elbow or knee), by the smallest rotation."""
         for i in self.order:
             p = self.parents[i]
             if i not in links or p < 0:
                 continue
-            R = T[p, :3, :3] @ self.rel_rest[i] @ T[i, :3, :3].T
+            if mode == "rest":
+                R = T[p, :3, :3] @ self.rel_rest[i] @ T[i, :3, :3].T
+            else:
+                R = _align(T[i, :3, 2], T[p, :3, 2])
             c = T[i, :3, 3].copy()
             for k in self.subtree[i]:
                 T[k, :3, :3] = R @ T[k, :3, :3]
@@ -385,13 +444,18 @@ class Tracker:
         )
         return out
 
-    def _searcher(self, q: F64, qn: F64 | None, colors: U8, idx: I64) -> Searcher:
+    def _tree(self, q: F64, qn: F64 | None, colors: U8, idx: I64) -> NCKDTree | PlainKDTree:
+        """A k-d tree over the points idx of Q: (n, c)-clustered, or plain for the ablation."""
         if self.cfg.clustered_kdtree and qn is not None:
             if self._frame_cells is None or len(self._frame_cells) != len(q):
                 self._frame_cells = cell_coordinates(qn, colors, self.cfg.clusters)
-            tree = NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters, cells=self._frame_cells[idx])
-            return _Subset(tree, idx, self.cfg.candidates)
-        return _Subset(PlainKDTree(q[idx]), idx)
+            return NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters, cells=self._frame_cells[idx])
+        return PlainKDTree(q[idx])
+
+    def _cache(self, tree: NCKDTree | PlainKDTree, max_d: float, src: F64, cells: I64) -> NeighbourCache:
+        cache = NeighbourCache(tree, self.cfg.candidates, max_d, self.cfg.cache_margin_m)
+        cache.bind(src, cells if isinstance(tree, NCKDTree) else None)
+        return cache
 
     def _global_errors(self, T: F64, q: F64, labels: I64) -> F64:
         """(L,) relative second-moment difference |mu(P_l) - mu(Q_l)| / |mu(P_l)| (Eq. 4)."""
@@ -446,7 +510,9 @@ class Tracker:
         gerr = self._global_errors(T, q, labels)
         if self.cfg.global_fitting:
             for _ in range(self.cfg.global_rounds):
-                bad = [int(i) for i in np.flatnonzero(gerr > self.cfg.global_threshold)]
+                bad = [
+                    int(i) for i in np.flatnonzero(gerr > self.cfg.global_threshold) if i not in self._carried
+                ]
                 if not bad:
                     break
                 # Q-: the points that the passing links do not explain.
@@ -456,12 +522,12 @@ class Tracker:
                 # Two restarts for S-: from where ICP left it, and re-seeded at its start pose
                 # relative to its parent (a limb that flipped onto a wrong local minimum).
                 best: tuple[float, F64, I64, F64, F64, I64] | None = None
-                for reseed in (False, True):
+                for reseed in ("", "rest", "extended"):
                     if reseed and best is not None and np.all(best[3][bad] <= self.cfg.global_threshold):
-                        break  # refitting from where ICP left them already fixed them
+                        break  # an earlier start already fixed them
                     T_try = T.copy()
                     if reseed:
-                        self._reseed(T_try, bad)
+                        self._reseed(T_try, bad, reseed)
                     it2 = np.zeros(L, np.int64)
                     err2 = errors.copy()
                     self._fit_links(T_try, bad, q, qn, cloud.colors, qmask.copy(), it2, err2)
@@ -499,28 +565,3 @@ class Tracker:
             T, self.points_of(T), bool(missing_clusters), missing, iterations, errors, gerr,
             tuple(dict.fromkeys(refitted)), len(cloud), timings, labels,
         )  # fmt: skip
-
-
-class Searcher(Protocol):
-    def query(
-        self, points: F64, normals: F64, colors: U8, max_dist_m: float, cells: I64 | None = None
-    ) -> tuple[F64, I64]: ...
-
-
-class _Subset:
-    """A tree over a subset of Q whose answers index the whole of Q."""
-
-    def __init__(self, tree: NCKDTree | PlainKDTree, idx: I64, candidates: int = 8) -> None:
-        self.tree, self.idx, self.candidates = tree, idx, candidates
-
-    def query(
-        self, points: F64, normals: F64, colors: U8, max_dist_m: float, cells: I64 | None = None
-    ) -> tuple[F64, I64]:
-        if isinstance(self.tree, NCKDTree):
-            d, j = self.tree.query(
-                points, normals, colors, max_dist_m, self.candidates, exact=False, query_cells=cells
-            )
-        else:
-            d, j = self.tree.query(points, normals, colors, max_dist_m)
-        out = np.where(j >= 0, self.idx[np.maximum(j, 0)], -1)
-        return d, out

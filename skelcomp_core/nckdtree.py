@@ -278,6 +278,12 @@ class PlainKDTree:
         idx[miss] = -1
         return dist, idx
 
+    def candidates(
+        self, points: F64, k: int, bound_m: float, query_cells: IntArray | None = None
+    ) -> Candidates:
+        """The k nearest target points within bound_m of each query point, all of them allowed."""
+        return _candidates(self._tree, len(self.points), points, k, bound_m, None)
+
 
 class NCKDTree:
     """(n, c)-clustered k-d tree over target points (Lien & Bajcsy Sec. 3.3, Fig. 3)."""
@@ -393,6 +399,16 @@ class NCKDTree:
         idx[miss] = -1
         return dist, idx
 
+    def candidates(
+        self, points: F64, k: int, bound_m: float, query_cells: IntArray | None = None
+    ) -> Candidates:
+        """The k nearest target points within bound_m of each query point, and which of them lie in
+        a cell neighbouring the query's (`query_cells`: (M, 4) cell coordinates of the queries)."""
+        if query_cells is None:
+            raise ValueError("NCKDTree.candidates needs the query points' cells")
+        allowed = (compatibility_table(self.cfg), _flat_cell_id(query_cells, self.cfg), self._flat)
+        return _candidates(self._all, len(self.points), points, k, bound_m, allowed)
+
     def query_cells(
         self, points: F64, normals: F64, colors: U8, max_dist_m: float = np.inf
     ) -> tuple[F64, IntArray]:
@@ -429,4 +445,107 @@ class NCKDTree:
         miss = ~(dist <= max_dist_m)
         dist[miss] = np.inf
         idx[miss] = -1
+        return dist, idx
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """k nearest target points of M query points: distances (M, k) (inf past the bound), indices
+    (M, k) into the targets (-1 past the bound) and whether each may be matched (M, k)."""
+
+    dist: F64
+    idx: IntArray
+    ok: npt.NDArray[np.bool_]
+
+
+def _candidates(
+    tree: Any,
+    n: int,
+    points: F64,
+    k: int,
+    bound_m: float,
+    allowed: tuple[npt.NDArray[np.bool_], IntArray, IntArray] | None,
+) -> Candidates:
+    m = len(points)
+    if m == 0 or tree is None or n == 0:
+        return Candidates(np.full((m, k), np.inf), np.full((m, k), -1, np.int64), np.zeros((m, k), bool))
+    kk = min(k, n)
+    d, j = tree.query(points, k=kk, distance_upper_bound=_upper_bound(bound_m))
+    d = np.asarray(d, dtype=np.float64).reshape(m, kk)
+    j = np.asarray(j, dtype=np.int64).reshape(m, kk)
+    if kk < k:  # fewer targets than k: pad with misses
+        d = np.hstack([d, np.full((m, k - kk), np.inf)])
+        j = np.hstack([j, np.full((m, k - kk), n, np.int64)])
+    valid = j < n
+    j = np.where(valid, j, -1)
+    ok = valid.copy()
+    if allowed is not None:
+        table, qflat, tflat = allowed
+        ok &= table[qflat[:, None], tflat[np.maximum(j, 0)]]
+    return Candidates(d, j, ok)
+
+
+class NeighbourCache:
+    """Nearest allowed target of query points that move a little between calls (ICP iterations).
+
+    `bind` asks the tree once for each point's k nearest candidates within max_dist_m + margin_m of
+    where it is now, and keeps the allowed ones. `query` then answers from that cache wherever that
+    is provably the tree's answer: a target outside the cache lies at least r_k - |x - x0| from the
+    point's new position x (x0 where it was bound, r_k its k-th candidate's distance from x0, or the
+    search bound when fewer were found), so the best cached candidate is the nearest allowed one
+    whenever it is closer than that, and "nothing within max_dist_m" is certain when max_dist_m is.
+    Rows that fail the test are bound again where they are now. The answer is the nearest allowed
+    target among the k nearest, the same rule as `NCKDTree.query(..., exact=False)` with k
+    candidates, at the cost of a gather per call instead of a tree search.
+    """
+
+    def __init__(self, tree: NCKDTree | PlainKDTree, k: int, max_dist_m: float, margin_m: float) -> None:
+        if k < 1 or max_dist_m <= 0 or margin_m < 0:
+            raise ValueError("need k >= 1, max_dist_m > 0 and margin_m >= 0")
+        self.tree, self.k, self.max_dist_m, self.margin_m = tree, k, max_dist_m, margin_m
+        self.targets = tree.points
+        self.rebinds = 0  # rows bound again because they moved too far (for diagnostics)
+
+    def bind(self, points: F64, query_cells: IntArray | None = None) -> None:
+        """Cache candidates for (N, 3) query points at their current positions."""
+        self._cells = query_cells
+        self._anchor = np.array(points, dtype=np.float64)
+        self._cand = np.full((len(points), self.k), -1, np.int64)
+        self._reach = np.zeros(len(points))
+        self._bind_rows(np.arange(len(points)), self._anchor)
+
+    def _bind_rows(self, rows: IntArray, x: F64) -> None:
+        bound = self.max_dist_m + self.margin_m
+        cells = None if self._cells is None else self._cells[rows]
+        c = self.tree.candidates(x, self.k, bound, cells)
+        self._anchor[rows] = x
+        self._cand[rows] = np.where(c.ok, c.idx, -1)
+        # Everything within `reach` of the anchor is among the candidates.
+        self._reach[rows] = np.where(np.isfinite(c.dist[:, -1]), c.dist[:, -1], bound)
+
+    def query(self, points: F64, rows: IntArray) -> tuple[F64, IntArray]:
+        """Nearest allowed target of each (M, 3) point, the cached query points `rows` moved there.
+        Returns dist (M,) metres and index (M,) into the targets; inf / -1 past max_dist_m."""
+        x = np.asarray(points, dtype=np.float64)
+        dist, idx = self._from_cache(x, rows)
+        moved = np.sqrt(np.sum((x - self._anchor[rows]) ** 2, axis=1))
+        unsure = np.flatnonzero((moved > 0) & (np.minimum(dist, self.max_dist_m) > self._reach[rows] - moved))
+        if unsure.size:
+            self.rebinds += unsure.size
+            self._bind_rows(rows[unsure], x[unsure])
+            dist[unsure], idx[unsure] = self._from_cache(x[unsure], rows[unsure])
+        miss = ~(dist <= self.max_dist_m)
+        dist[miss] = np.inf
+        idx[miss] = -1
+        return dist, idx
+
+    def _from_cache(self, x: F64, rows: IntArray) -> tuple[F64, IntArray]:
+        cand = self._cand[rows]
+        has = cand >= 0
+        diff = self.targets[np.maximum(cand, 0)] - x[:, None, :]
+        d2 = np.where(has, np.einsum("mki,mki->mk", diff, diff), np.inf)
+        best = np.argmin(d2, axis=1)
+        r = np.arange(len(x))
+        dist = np.sqrt(d2[r, best])
+        idx = np.where(np.isfinite(dist), cand[r, best], -1)
         return dist, idx

@@ -141,3 +141,29 @@ def test_config_rejects_nonsense() -> None:
         TrackerConfig(model_fraction=0.0)
     with pytest.raises(ValueError, match="candidates"):
         TrackerConfig(candidates=0)
+
+
+def test_carried_links_ride_rigidly_and_bends_stay_within_limits(walk) -> None:  # type: ignore[no-untyped-def]
+    """Carried links (the hands by default) keep their start pose relative to their parent; a bend
+    limit keeps a link's axis within that angle of its parent's axis, whatever the data say."""
+    rng = np.random.default_rng(7)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    names = [lk.name for lk in skel.links]
+    limit = 5.0
+    cfg = TrackerConfig(bend_limits_deg=(("l_shin", limit), ("r_shin", limit)))
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
+    T0 = tracker.poses
+    for f in range(1, walk.motion.frame_count):
+        T = tracker.track(_cloud(walk, f, 0.25, rng)).T_world_link
+        for name in cfg.carried:
+            i = names.index(name)
+            p = skel.links[i].parent
+            np.testing.assert_allclose(np.linalg.inv(T[p]) @ T[i], np.linalg.inv(T0[p]) @ T0[i], atol=1e-6)
+        for name in ("l_shin", "r_shin"):
+            i = names.index(name)
+            bend = np.degrees(np.arccos(np.clip(T[i, :3, 2] @ T[skel.links[i].parent, :3, 2], -1, 1)))
+            assert bend <= limit + 1e-6, (f, name, bend)
+    # The walk really bends the knees further than the limit, so the limit acted.
+    i = names.index("l_shin")
+    rest = np.degrees(np.arccos(np.clip(T0[i, :3, 2] @ T0[skel.links[i].parent, :3, 2], -1, 1)))
+    assert rest > limit

@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from skelcomp_core.nckdtree import (
     ClusterConfig,
     NCKDTree,
+    NeighbourCache,
     PlainKDTree,
     estimate_normals,
     rgb_to_hs,
@@ -230,3 +231,34 @@ def test_fast_query_with_one_candidate_equals_exact_cell_search() -> None:
     found = i_inexact >= 0
     np.testing.assert_array_equal(i_inexact[found], i_ref[found])
     assert found.sum() < (i_ref >= 0).sum()
+
+
+@pytest.mark.parametrize("clustered", [True, False])
+def test_neighbour_cache_equals_tree_query_as_points_move(clustered: bool) -> None:
+    """The cache answers exactly what a fresh k-candidate query would, while the query points drift
+    step by step (as in ICP) until most have left their cached neighbourhood."""
+    cfg = ClusterConfig()
+    rng = np.random.default_rng(9)
+    tp, tn, tc = _random_cloud(rng, 3000, cfg)
+    qp, qn, qc = _random_cloud(rng, 300, cfg)
+    qp = qp * 0.5  # inside the target cloud, so most queries have neighbours
+    tree: NCKDTree | PlainKDTree = NCKDTree(tp, tn, tc, cfg) if clustered else PlainKDTree(tp)
+    k, max_d = 6, 0.15
+    qcells = NCKDTree(qp, qn, qc, cfg).cells if clustered else None
+    cache = NeighbourCache(tree, k, max_d, margin_m=0.02)
+    cache.bind(qp, qcells)
+    x = qp.copy()
+    drift = rng.normal(scale=0.01, size=qp.shape)
+    for step in range(12):
+        rows = np.flatnonzero(rng.random(len(x)) < 0.8)  # some rows stop iterating, as in ICP
+        x[rows] += drift[rows]
+        d, j = cache.query(x[rows], rows)
+        if clustered:
+            assert isinstance(tree, NCKDTree)
+            ref_d, ref_j = tree.query(x[rows], qn[rows], qc[rows], max_d, k, exact=False)
+        else:
+            ref_d, ref_j = tree.query(x[rows], max_dist_m=max_d)
+        np.testing.assert_array_equal(j, ref_j, err_msg=f"step {step}")
+        np.testing.assert_allclose(d, ref_d, rtol=1e-12)
+    assert cache.rebinds > 0  # the drift really forced re-binding
+    assert cache.rebinds < 12 * len(x)  # and the cache really answered most queries
