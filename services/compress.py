@@ -81,27 +81,21 @@ def shared_model(packet: ModelPacket) -> SkeletonModel:
     return SkeletonModel.create(skel, packet.point_link, packet.points_link, packet.colors)
 
 
-def fill_empty(color: np.ndarray, seen: np.ndarray, sizes: tuple[int, ...] = (3, 7, 15)) -> np.ndarray:
-    """(H, W, 3) uint8 with the cells not `seen` set to the mean of the seen cells in a box around
-    them, the box widening (`sizes`) until every cell is filled (the rest: 128). The decoder never
+def fill_empty(color: np.ndarray, seen: np.ndarray, box: int = 5) -> np.ndarray:
+    """(H, W, 3) uint8 with the cells not `seen` set to the mean of the seen cells in the `box` x
+    `box` cells around them (where there are none: the mean of all seen cells). The decoder never
     reads those cells; a smooth image codes smaller and rings less into the seen cells (measured on
-    the default capture, JPEG q 90 4:4:4: 40 KB at RMSE 6.0 per frame, against 53 KB at 8.2 with
+    the default capture, JPEG q 90 4:4:4: 40 KB at RMSE 6.2 per frame, against 54 KB at 8.1 with
     the empty cells left flat)."""
-    if seen.all():
+    if seen.all() or not seen.any():
         return color
-    known = seen[..., None]
-    out = np.where(known, color, 0).astype(np.float32)
-    for k in sizes:
-        # Colour weighted by "known" and "known" itself, one 4-channel box filter.
-        sm = cv2.blur(np.dstack([out, known.astype(np.float32)]), (k, k), borderType=cv2.BORDER_REPLICATE)
-        den = sm[..., 3:]
-        new = ~known & (den > 1e-6)
-        out = np.where(new, sm[..., :3] / np.maximum(den, 1e-6), out)
-        known = known | new
-        if known.all():
-            break
-    out = np.where(known, out, 128.0)
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    known = seen.astype(np.float32)
+    w = np.dstack([color.astype(np.float32) * known[..., None], known])
+    sm = cv2.blur(w, (box, box), borderType=cv2.BORDER_REPLICATE)  # colour x known, and known
+    den = sm[..., 3:]
+    fill = sm[..., :3] / np.maximum(den, 1e-6)
+    fill = np.where(den > 1e-6, fill, w[..., :3].sum(axis=(0, 1)) / known.sum())
+    return np.where(seen[..., None], color, np.clip(np.rint(fill), 0, 255).astype(np.uint8))
 
 
 def residual_maps(

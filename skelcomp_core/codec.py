@@ -24,7 +24,7 @@ from skelcomp_core.residuals import (
     ReferenceMaps,
     Residual,
     cell_of,
-    compute_residual,
+    compute_residuals,
     make_grid,
     reference_maps,
     resample_residual,
@@ -96,19 +96,36 @@ class GridSet:
 
 def segment_cylinders(points: F64 | F32, T_world_link: F64, shapes: LinkShapes, max_dist_m: float) -> I64:
     """:func:`skelcomp_core.segment.segment` without normals (each point to the nearest cylinder
-    surface; -1 beyond max_dist_m), in float32 arithmetic: about twice as fast, and a point whose
-    two nearest cylinders lie within float32 rounding of each other may go to either."""
+    surface; -1 beyond max_dist_m), in float32 arithmetic (a point whose two nearest cylinders lie
+    within float32 rounding of each other may go to either).
+
+    Faster: the points are sorted by height once, and each link only looks at the slab of heights
+    its cylinder, grown by its radius and max_dist_m, spans: a point outside it is farther than
+    max_dist_m from that cylinder, so it could only win there when it wins nowhere.
+    """
     p = np.asarray(points, dtype=np.float32)
+    order = np.argsort(p[:, 2], kind="stable")
+    ps = p[order]
+    zs = ps[:, 2]
     best = np.full(len(p), np.inf, np.float32)
-    labels = np.full(len(p), -1, np.int64)
+    lab = np.full(len(p), -1, np.int64)
     for i, T in enumerate(T_world_link):
-        pl = (p - T[:3, 3].astype(np.float32)) @ T[:3, :3].astype(np.float32)
+        z0 = T[2, 3]
+        z1 = z0 + T[2, 2] * shapes.lengths_m[i]
+        grow = shapes.radii_m[i] + max_dist_m
+        lo, hi = np.searchsorted(zs, [min(z0, z1) - grow, max(z0, z1) + grow])
+        if hi <= lo:
+            continue
+        pl = (ps[lo:hi] - T[:3, 3].astype(np.float32)) @ T[:3, :3].astype(np.float32)
         over = np.maximum(np.float32(0.0), np.maximum(-pl[:, 2], pl[:, 2] - np.float32(shapes.lengths_m[i])))
         d = np.hypot(np.hypot(pl[:, 0], pl[:, 1]) - np.float32(shapes.radii_m[i]), over)
-        win = d < best
-        best = np.where(win, d, best)
-        labels[win] = i
-    labels[~(best <= max_dist_m)] = -1
+        seg = best[lo:hi]
+        win = d < seg
+        seg[win] = d[win]
+        lab[lo:hi][win] = i
+    lab[~(best <= max_dist_m)] = -1
+    labels = np.empty_like(lab)
+    labels[order] = lab
     return labels
 
 
@@ -158,16 +175,19 @@ class Codec:
             labels = segment_cylinders(points_world, T_world_link, self.model.shapes, max_dist_m)
         order = np.argsort(labels, kind="stable")
         bounds = np.searchsorted(labels[order], np.arange(L + 1))
+        links, items = [], []
         for i in range(L):
             g = gs.links[i]
             if g is None:
                 continue
             rows = order[bounds[i] : bounds[i + 1]]
             T = T_world_link[i]
-            q_link = (q[rows] - T[:3, 3]) @ T[:3, :3]
-            out[i] = compute_residual(
-                g.ref, q_link, colors[rows], g.grid, self.depth_step_m, self.offsets, absolute_color=True
-            )
+            links.append(i)
+            items.append((g.ref, g.grid, (q[rows] - T[:3, 3]) @ T[:3, :3], colors[rows]))
+        for i, r in zip(
+            links, compute_residuals(items, self.depth_step_m, self.offsets, absolute_color=True), strict=True
+        ):
+            out[i] = r
         return out
 
     def reconstruct(

@@ -300,3 +300,78 @@ def resample_residual(
             pts = np.concatenate([pts, model_points_link[keep]])
             col = np.concatenate([col, model_colors[keep]])
     return pts, col
+
+
+def compute_residuals(
+    items: list[tuple[ReferenceMaps, LinkGrid, F64, U8]],
+    depth_step_m: float = 0.001,
+    offsets: bool = False,
+    absolute_color: bool = False,
+) -> list[Residual]:
+    """:func:`compute_residual` of several links at once, (ref, grid, link-frame points, colours)
+    each: the same result, with one set of per-cell sums over all links' cells (about 3x faster
+    than one call per link for the 15 links of a body)."""
+    if not items:
+        return []
+    sizes = np.array([len(p) for _, _, p, _ in items])
+    cells = np.array([g.cells for _, g, _, _ in items])
+    base = np.concatenate([[0], np.cumsum(cells)])
+    link = np.repeat(np.arange(len(items)), sizes)
+    p = np.concatenate([pts for _, _, pts, _ in items]) if sizes.sum() else np.zeros((0, 3))
+    col_in = np.concatenate([c for _, _, _, c in items]) if sizes.sum() else np.zeros((0, 3), np.uint8)
+    width = np.array([g.width for _, g, _, _ in items])[link]
+    height = np.array([g.height for _, g, _, _ in items])[link]
+    z_min = np.array([g.z_min_m for _, g, _, _ in items])[link]
+    z_max = np.array([g.z_max_m for _, g, _, _ in items])[link]
+    # As _locate, per point with its own link's grid.
+    theta = np.arctan2(p[:, 1], p[:, 0])
+    uc = (theta + np.pi) / (2 * np.pi) * width
+    fc = np.floor(uc)
+    colm = fc.astype(np.int64) % width
+    z = p[:, 2]
+    uz = (z - z_min) / np.maximum(z_max - z_min, 1e-9) * height
+    row = np.clip(np.floor(uz).astype(np.int64), 0, height - 1)
+    ok = (z >= z_min - 0.02) & (z <= z_max + 0.02)
+    c = (base[link] + row * width + colm)[ok]
+    total = int(base[-1])
+    count = np.bincount(c, minlength=total)
+    seen = count > 0
+    inv = 1.0 / np.maximum(count, 1)
+
+    def mean(w: F64) -> F64:
+        out: F64 = np.bincount(c, weights=w, minlength=total) * inv
+        return out
+
+    radial = mean(np.hypot(p[ok, 0], p[ok, 1]))
+    cv = col_in[ok].astype(np.float64)
+    col = np.stack([mean(cv[:, k]) for k in range(3)], axis=1)
+    ref_r = np.concatenate([r.radial_m for r, _, _, _ in items])
+    d = np.full(total, NO_DATA, np.int16)
+    d[seen] = np.clip(np.rint((radial[seen] - ref_r[seen]) / depth_step_m), -32767, 32767).astype(np.int16)
+    cres = np.full((total, 3), 128, np.uint8)
+    if absolute_color:
+        cres[seen] = np.clip(np.rint(col[seen]), 0, 255).astype(np.uint8)
+    else:
+        ref_c = np.concatenate([r.color for r, _, _, _ in items])
+        cres[seen] = np.clip(np.rint(col[seen] - ref_c[seen]) + 128, 0, 255).astype(np.uint8)
+    packed: U8 | None = None
+    if offsets:
+        n = OFFSET_LEVELS
+        qu = np.clip(np.floor(mean((uc - fc)[ok]) * n), 0, n - 1).astype(np.uint8)
+        qz = np.clip(np.floor(mean(np.clip(uz - row, 0.0, 1.0)[ok]) * n), 0, n - 1).astype(np.uint8)
+        packed = ((qu << 4) | qz).astype(np.uint8)
+        packed[~seen] = OFFSET_NONE
+    out = []
+    for j, (_, g, _, _) in enumerate(items):
+        a, b = int(base[j]), int(base[j + 1])
+        off = None if packed is None else packed[a:b].reshape(g.height, g.width)
+        out.append(
+            Residual(
+                d[a:b].reshape(g.height, g.width),
+                cres[a:b].reshape(g.height, g.width, 3),
+                depth_step_m,
+                off,
+                absolute_color,
+            )
+        )
+    return out

@@ -11,6 +11,7 @@ from skelcomp_core.residuals import (
     apply_residual,
     cell_of,
     compute_residual,
+    compute_residuals,
     covered_cells,
     make_grid,
     reference_maps,
@@ -187,3 +188,26 @@ def test_sparse_map_codec_round_trip_size_and_rejects() -> None:
             c.decode(bad, shape, "<i2")
     with pytest.raises(InvalidField, match="2-D integer"):
         c.encode(np.zeros((4, 4, 3), np.uint8))
+
+
+def test_batched_residuals_equal_one_call_per_link() -> None:
+    rng = np.random.default_rng(5)
+    items = []
+    for k, (n, R, L) in enumerate([(900, 0.05, 0.3), (300, 0.03, 0.2), (1200, 0.12, 0.5)]):
+        model = _cylinder(n, R, L, rng)
+        g = make_grid(n, R, 0.0, L, 60.0 + 20 * k)
+        assert g is not None
+        ref = reference_maps(model, rng.integers(0, 255, (n, 3)).astype(np.uint8), g)
+        frame = _cylinder(2 * n, R, L + 0.06, rng, bump=0.01)  # some points past the end
+        col = rng.integers(0, 255, (2 * n, 3)).astype(np.uint8)
+        items.append((ref, g, frame, col))
+    for absolute in (False, True):
+        got = compute_residuals(items, 0.002, offsets=True, absolute_color=absolute)
+        for (ref, g, frame, col), r in zip(items, got, strict=True):
+            want = compute_residual(ref, frame, col, g, 0.002, offsets=True, absolute_color=absolute)
+            np.testing.assert_array_equal(r.depth, want.depth)
+            np.testing.assert_array_equal(r.color, want.color)
+            assert r.offset is not None and want.offset is not None
+            np.testing.assert_array_equal(r.offset, want.offset)
+            assert r.absolute_color == absolute and np.any(r.depth == NO_DATA)
+    assert compute_residuals([]) == []
