@@ -246,7 +246,7 @@ class Tracker:
         self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._centroid: F64 | None = None
-        self._frame_cells: I64 | None = None
+        self._frame_tree: NCKDTree | PlainKDTree | None = None
         self.frames = 0
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -346,10 +346,9 @@ class Tracker:
             lv = np.array([i for i in level if i in wanted and self._rows[i].size], dtype=np.int64)
             if lv.size == 0:
                 continue
-            idx = np.flatnonzero(available)
-            if idx.size < c.icp.min_pairs:
+            if np.count_nonzero(available) < c.icp.min_pairs:
                 continue
-            tree = self._tree(q, qn, colors, idx)
+            tree = self._tree(q, qn, colors)
             rows = np.concatenate([self._rows[i] for i in lv])
             grp = np.repeat(np.arange(lv.size), [self._rows[i].size for i in lv])
             R0, t0 = T[lv, :3, :3], T[lv, :3, 3]
@@ -359,11 +358,8 @@ class Tracker:
             nrm = np.einsum("nij,nj->ni", R0[grp], m.normals_link[rows])
             cells = cell_coordinates(nrm, m.colors[rows], c.clusters)
 
-            def find(
-                x: F64, sel: npt.NDArray[np.bool_], cache: NeighbourCache, idx: I64 = idx
-            ) -> tuple[F64, I64]:
-                d, j = cache.query(x, np.flatnonzero(sel))
-                return d, np.where(j >= 0, idx[np.maximum(j, 0)], -1)
+            def find(x: F64, sel: npt.NDArray[np.bool_], cache: NeighbourCache) -> tuple[F64, I64]:
+                return cache.query(x, np.flatnonzero(sel))
 
             is_root = self.parents[lv] < 0
             articulated = ~is_root & c.articulation
@@ -371,12 +367,12 @@ class Tracker:
             if is_root.any() and c.coarse_corr_dist_m > c.icp.max_corr_dist_m:
                 # Roots first match far (whole-body jumps), then refine at the normal distance.
                 coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
-                far = self._cache(tree, c.coarse_corr_dist_m, src, cells)
+                far = self._cache(tree, c.coarse_corr_dist_m, src, cells, available)
                 r0 = multi_icp(src, grp, q, partial(find, cache=far), coarse, t0, articulated)
                 ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
                 dT[ok0] = r0.T[ok0]
                 src = np.einsum("nij,nj->ni", dT[grp, :3, :3], src) + dT[grp, :3, 3]
-            near = self._cache(tree, c.icp.max_corr_dist_m, src, cells)
+            near = self._cache(tree, c.icp.max_corr_dist_m, src, cells, available)
             res = multi_icp(src, grp, q, partial(find, cache=near), c.icp, t0, articulated)
             for k, i in enumerate(lv):
                 iterations[i] += res.iterations[k]
@@ -444,17 +440,26 @@ class Tracker:
         )
         return out
 
-    def _tree(self, q: F64, qn: F64 | None, colors: U8, idx: I64) -> NCKDTree | PlainKDTree:
-        """A k-d tree over the points idx of Q: (n, c)-clustered, or plain for the ablation."""
-        if self.cfg.clustered_kdtree and qn is not None:
-            if self._frame_cells is None or len(self._frame_cells) != len(q):
-                self._frame_cells = cell_coordinates(qn, colors, self.cfg.clusters)
-            return NCKDTree(q[idx], qn[idx], colors[idx], self.cfg.clusters, cells=self._frame_cells[idx])
-        return PlainKDTree(q[idx])
+    def _tree(self, q: F64, qn: F64 | None, colors: U8) -> NCKDTree | PlainKDTree:
+        """This frame's k-d tree over Q, built once: (n, c)-clustered, or plain for the ablation."""
+        if self._frame_tree is None:
+            if self.cfg.clustered_kdtree and qn is not None:
+                self._frame_tree = NCKDTree(q, qn, colors, self.cfg.clusters)
+            else:
+                self._frame_tree = PlainKDTree(q)
+        return self._frame_tree
 
-    def _cache(self, tree: NCKDTree | PlainKDTree, max_d: float, src: F64, cells: I64) -> NeighbourCache:
+    def _cache(
+        self,
+        tree: NCKDTree | PlainKDTree,
+        max_d: float,
+        src: F64,
+        cells: I64,
+        available: npt.NDArray[np.bool_],
+    ) -> NeighbourCache:
+        """Candidates of the model points `src` among the still available points of Q."""
         cache = NeighbourCache(tree, self.cfg.candidates, max_d, self.cfg.cache_margin_m)
-        cache.bind(src, cells if isinstance(tree, NCKDTree) else None)
+        cache.bind(src, cells if isinstance(tree, NCKDTree) else None, available)
         return cache
 
     def _global_errors(self, T: F64, q: F64, labels: I64) -> F64:
@@ -499,7 +504,7 @@ class Tracker:
             )  # fmt: skip
         q = cloud.points_world.astype(np.float64)
         qn = None if cloud.normals_world is None else cloud.normals_world.astype(np.float64)
-        self._frame_cells = None  # Q's clusters, binned once per frame on first use
+        self._frame_tree = None  # Q's tree, built on first use
         t1 = self._now()
         timings["prepare_ms"] = 1e3 * (t1 - t0)
         self._fit_links(T, list(range(L)), q, qn, cloud.colors, np.ones(len(q), bool), iterations, errors)

@@ -279,10 +279,16 @@ class PlainKDTree:
         return dist, idx
 
     def candidates(
-        self, points: F64, k: int, bound_m: float, query_cells: IntArray | None = None
+        self,
+        points: F64,
+        k: int,
+        bound_m: float,
+        query_cells: IntArray | None = None,
+        targets: npt.NDArray[np.bool_] | None = None,
     ) -> Candidates:
-        """The k nearest target points within bound_m of each query point, all of them allowed."""
-        return _candidates(self._tree, len(self.points), points, k, bound_m, None)
+        """The k nearest target points within bound_m of each query point; those among `targets`
+        (default: all) are allowed."""
+        return _candidates(self._tree, len(self.points), points, k, bound_m, None, targets)
 
 
 class NCKDTree:
@@ -313,17 +319,8 @@ class NCKDTree:
             if cells is None
             else np.asarray(cells, dtype=np.int64)
         )
-        flat = _flat_cell_id(self.cells, self.cfg)
-        self._flat: IntArray = flat
-        uniq, first, inv = np.unique(flat, return_index=True, return_inverse=True)
-        # Original indices grouped by cell: a stable sort keeps each group in ascending index order.
-        order = np.argsort(inv, kind="stable")
-        bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
-        self._cell_ids: IntArray = uniq.astype(np.int64)
-        self._cell_coords: IntArray = self.cells[first]  # (C, 4), one row per non-empty cell
-        self._members: list[IntArray] = [
-            order[bounds[c] : bounds[c + 1]].astype(np.int64) for c in range(len(uniq))
-        ]
+        self._flat: IntArray = _flat_cell_id(self.cells, self.cfg)
+        self._groups: tuple[IntArray, list[IntArray]] | None = None  # built on first exact query
         self._trees_cache: list[Any] | None = None  # per-cell trees, built on first exact query
         # One tree over all points serves the fast path of `query`: k nearest candidates, filtered by
         # cell; only points whose k candidates are all in forbidden cells fall back to the per-cell
@@ -337,6 +334,25 @@ class NCKDTree:
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+    def _cell_groups(self) -> tuple[IntArray, list[IntArray]]:
+        """(C, 4) coordinates of the non-empty cells and each one's member indices (ascending)."""
+        if self._groups is None:
+            uniq, first, inv = np.unique(self._flat, return_index=True, return_inverse=True)
+            # Original indices grouped by cell: a stable sort keeps each group in ascending order.
+            order = np.argsort(inv, kind="stable")
+            bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
+            members = [order[bounds[c] : bounds[c + 1]].astype(np.int64) for c in range(len(uniq))]
+            self._groups = (self.cells[first], members)
+        return self._groups
+
+    @property
+    def _members(self) -> list[IntArray]:
+        return self._cell_groups()[1]
+
+    @property
+    def _cell_coords(self) -> IntArray:
+        return self._cell_groups()[0]
 
     @property
     def _trees(self) -> list[Any]:
@@ -400,14 +416,20 @@ class NCKDTree:
         return dist, idx
 
     def candidates(
-        self, points: F64, k: int, bound_m: float, query_cells: IntArray | None = None
+        self,
+        points: F64,
+        k: int,
+        bound_m: float,
+        query_cells: IntArray | None = None,
+        targets: npt.NDArray[np.bool_] | None = None,
     ) -> Candidates:
-        """The k nearest target points within bound_m of each query point, and which of them lie in
-        a cell neighbouring the query's (`query_cells`: (M, 4) cell coordinates of the queries)."""
+        """The k nearest target points within bound_m of each query point, and which of them may be
+        matched: in a cell neighbouring the query's (`query_cells`: (M, 4) cell coordinates of the
+        queries) and among `targets` (default: all)."""
         if query_cells is None:
             raise ValueError("NCKDTree.candidates needs the query points' cells")
         allowed = (compatibility_table(self.cfg), _flat_cell_id(query_cells, self.cfg), self._flat)
-        return _candidates(self._all, len(self.points), points, k, bound_m, allowed)
+        return _candidates(self._all, len(self.points), points, k, bound_m, allowed, targets)
 
     def query_cells(
         self, points: F64, normals: F64, colors: U8, max_dist_m: float = np.inf
@@ -465,6 +487,7 @@ def _candidates(
     k: int,
     bound_m: float,
     allowed: tuple[npt.NDArray[np.bool_], IntArray, IntArray] | None,
+    targets: npt.NDArray[np.bool_] | None = None,
 ) -> Candidates:
     m = len(points)
     if m == 0 or tree is None or n == 0:
@@ -482,6 +505,8 @@ def _candidates(
     if allowed is not None:
         table, qflat, tflat = allowed
         ok &= table[qflat[:, None], tflat[np.maximum(j, 0)]]
+    if targets is not None:
+        ok &= targets[np.maximum(j, 0)]
     return Candidates(d, j, ok)
 
 
@@ -506,9 +531,13 @@ class NeighbourCache:
         self.targets = tree.points
         self.rebinds = 0  # rows bound again because they moved too far (for diagnostics)
 
-    def bind(self, points: F64, query_cells: IntArray | None = None) -> None:
-        """Cache candidates for (N, 3) query points at their current positions."""
+    def bind(
+        self, points: F64, query_cells: IntArray | None = None, targets: npt.NDArray[np.bool_] | None = None
+    ) -> None:
+        """Cache candidates for (N, 3) query points at their current positions; only the tree's
+        points in `targets` (default: all) may be matched."""
         self._cells = query_cells
+        self._targets = targets
         self._anchor = np.array(points, dtype=np.float64)
         self._cand = np.full((len(points), self.k), -1, np.int64)
         self._reach = np.zeros(len(points))
@@ -517,7 +546,7 @@ class NeighbourCache:
     def _bind_rows(self, rows: IntArray, x: F64) -> None:
         bound = self.max_dist_m + self.margin_m
         cells = None if self._cells is None else self._cells[rows]
-        c = self.tree.candidates(x, self.k, bound, cells)
+        c = self.tree.candidates(x, self.k, bound, cells, self._targets)
         self._anchor[rows] = x
         self._cand[rows] = np.where(c.ok, c.idx, -1)
         # Everything within `reach` of the anchor is among the candidates.
@@ -529,7 +558,12 @@ class NeighbourCache:
         x = np.asarray(points, dtype=np.float64)
         dist, idx = self._from_cache(x, rows)
         moved = np.sqrt(np.sum((x - self._anchor[rows]) ** 2, axis=1))
-        unsure = np.flatnonzero((moved > 0) & (np.minimum(dist, self.max_dist_m) > self._reach[rows] - moved))
+        if self.exact:
+            unsure = np.flatnonzero(
+                (moved > 0) & (np.minimum(dist, self.max_dist_m) > self._reach[rows] - moved)
+            )
+        else:
+            unsure = np.flatnonzero(moved > self.margin_m)
         if unsure.size:
             self.rebinds += unsure.size
             self._bind_rows(rows[unsure], x[unsure])
