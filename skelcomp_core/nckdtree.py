@@ -558,12 +558,7 @@ class NeighbourCache:
         x = np.asarray(points, dtype=np.float64)
         dist, idx = self._from_cache(x, rows)
         moved = np.sqrt(np.sum((x - self._anchor[rows]) ** 2, axis=1))
-        if self.exact:
-            unsure = np.flatnonzero(
-                (moved > 0) & (np.minimum(dist, self.max_dist_m) > self._reach[rows] - moved)
-            )
-        else:
-            unsure = np.flatnonzero(moved > self.margin_m)
+        unsure = np.flatnonzero((moved > 0) & (np.minimum(dist, self.max_dist_m) > self._reach[rows] - moved))
         if unsure.size:
             self.rebinds += unsure.size
             self._bind_rows(rows[unsure], x[unsure])
