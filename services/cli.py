@@ -368,7 +368,8 @@ def _add_compress(sub: argparse._SubParsersAction[_Parser]) -> None:
         help="compress a capture into a .skc stream file (motion + residual maps)",
         description=(
             "Track the capture and write a model packet, then one packet per frame with the link "
-            "poses and, at residual level X > 0, per-link depth (PNG) and colour (JPEG) residual maps."
+            "poses and, at residual level X > 0, per-link residual maps: depth and cell offsets "
+            "(lossless zsparse) and colour (JPEG 4:4:4)."
         ),
     )
     p.add_argument("capture", type=Path, help="capture directory")
@@ -377,7 +378,9 @@ def _add_compress(sub: argparse._SubParsersAction[_Parser]) -> None:
         "--residuals", type=_level, default=100.0, help="residual level in percent, 0-100 (default 100)"
     )
     p.add_argument("--frames", type=_positive_int, default=None, help="compress only the first N frames")
-    p.add_argument("--color-codec", choices=["jpeg", "png", "raw"], default="jpeg", help="colour map codec")
+    p.add_argument(
+        "--color-codec", choices=["jpeg444", "jpeg", "png", "raw"], default="jpeg444", help="colour map codec"
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_compress)
 
