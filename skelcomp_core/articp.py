@@ -53,7 +53,8 @@ class TrackerConfig:
     articulation: bool = True  # ablation: False fits every link as a free rigid body
     global_fitting: bool = True  # ablation: False skips Sec. 3.4
     global_threshold: float = 0.5  # relative second-moment error above which a link is in S-
-    global_rounds: int = 2
+    global_rounds: int = 1
+    max_refit_backoff: int = 8  # frames a link whose refits keep failing waits, at most, between tries
     min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
     segment_max_dist_m: float = 0.12
     model_shell_m: float = 0.025  # limbs keep model points within this of their cylinder surface
@@ -66,7 +67,7 @@ class TrackerConfig:
     claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
     claim_m: float = 0.015  # shell half-width around a fitted link's cylinder
     prediction: str = "centroid"  # "hold" | "centroid" | "velocity" (see Tracker.predict)
-    coarse_corr_dist_m: float = 0.2  # the root's first ICP pass matches this far, then refines
+    coarse_corr_dist_m: float = 0.0  # > max_corr_dist_m: roots first match this far (whole-body jumps)
     min_points: int = 300  # fewer input points: hold the pose and flag the frame degraded
     seed: int = 0
 
@@ -247,6 +248,8 @@ class Tracker:
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._centroid: F64 | None = None
         self._frame_tree: NCKDTree | PlainKDTree | None = None
+        self._refit_wait = np.zeros(L, np.int64)  # frames until a failing link may be refitted again
+        self._refit_backoff = np.ones(L, np.int64)
         self.frames = 0
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -513,19 +516,21 @@ class Tracker:
         refitted: list[str] = []
         labels, _ = segment(q, T, self.shapes, qn, self.cfg.segment_max_dist_m)
         gerr = self._global_errors(T, q, labels)
+        self._refit_wait -= 1
         if self.cfg.global_fitting:
             for _ in range(self.cfg.global_rounds):
-                bad = [
-                    int(i) for i in np.flatnonzero(gerr > self.cfg.global_threshold) if i not in self._carried
-                ]
+                # A link whose refits keep failing is retried after 1, 2, 4, ... frames, not every
+                # frame: a hopeless refit costs as much as a useful one.
+                failing = np.flatnonzero(gerr > self.cfg.global_threshold)
+                bad = [int(i) for i in failing if i not in self._carried and self._refit_wait[i] <= 0]
                 if not bad:
                     break
                 # Q-: the points that the passing links do not explain.
                 qmask = ~np.isin(labels, [i for i in range(L) if i not in bad])
                 if qmask.sum() < self.cfg.icp.min_pairs:
                     break
-                # Two restarts for S-: from where ICP left it, and re-seeded at its start pose
-                # relative to its parent (a limb that flipped onto a wrong local minimum).
+                # Restarts for S-: from where ICP left it, re-seeded at its start pose relative to
+                # its parent, and straightened (a limb that flipped onto a wrong local minimum).
                 best: tuple[float, F64, I64, F64, F64, I64] | None = None
                 for reseed in ("", "rest", "extended"):
                     if reseed and best is not None and np.all(best[3][bad] <= self.cfg.global_threshold):
@@ -543,7 +548,12 @@ class Tracker:
                         best = (score, T_try, labels2, gerr2, err2, it2)
                 assert best is not None
                 if best[0] >= float(np.sum(np.minimum(gerr, 10.0))):
+                    self._refit_wait[bad] = self._refit_backoff[bad]
+                    self._refit_backoff[bad] = np.minimum(
+                        2 * self._refit_backoff[bad], self.cfg.max_refit_backoff
+                    )
                     break  # no improvement: keep the first fit
+                self._refit_backoff[bad] = 1
                 _, T, labels, gerr, errors, it2 = best
                 iterations += it2
                 refitted.extend(self.skeleton.links[i].name for i in bad)
