@@ -571,8 +571,10 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             colors = [frames[n].color_rgb if n in frames else None for n in names]
             capture_time_s = next(iter(frames.values())).capture_time_s
             cloud = fuser.fuse(depths, colors, cfg.input_stride, normals=True)
+            # The residual grids are sampled from a denser fuse than the tracker reads (+2 dB).
+            dense_i = fuser.fuse(depths, colors, enc.cfg.residual_stride) if enc.level > 0 else None
             t1 = time.perf_counter()
-            fp, res, residual_ms = enc.encode(cloud, seq, capture_time_s, miss)
+            fp, res, residual_ms = enc.encode(cloud, seq, capture_time_s, miss, residual_cloud=dense_i)
             t2 = time.perf_counter()
             data = encode(fp)
             t3 = time.perf_counter()

@@ -2,7 +2,9 @@
 
 Each cluster's depth + colour of a time step goes out as one :class:`protocol.CaptureFrame` on
 ``ti/<site>/capture/<cluster>``, with congestion control DROP (a slow receiver loses frames, the
-cameras never stall).  Time steps are paced against the monotonic clock: step n is due at
+cameras never stall), except capture frame 0, which encoders build their model from: it is sent
+with BLOCK, so a burst of load cannot leave an encoder waiting a whole loop for it.  Time steps
+are paced against the monotonic clock: step n is due at
 ``t0 + n / fps``; when the replay is a whole period or more late it skips the missed steps (counted
 as ``late_frames``) instead of falling behind, so the capture's motion stays in real time.
 
@@ -238,7 +240,17 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
                     name, frame, step_base + published, stamp, images.depth_mm[k], images.color_rgb[k]
                 )
                 data = encode(msg)
-                pub.put(data, attachment=capture_tag(msg))
+                if frame == 0:
+                    # Frame 0 is what encoders build their model from: never drop it under load.
+                    session.put(
+                        topics.capture(cfg.site, name),
+                        data,
+                        attachment=capture_tag(msg),
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        express=True,
+                    )
+                else:
+                    pub.put(data, attachment=capture_tag(msg))
                 bytes_out += len(data)
             put_ms.append(1e3 * (time.perf_counter() - t_pub))
             if len(put_ms) > 1000:
