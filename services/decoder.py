@@ -22,6 +22,7 @@ import collections
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -121,6 +122,15 @@ def _cmd(a: argparse.Namespace) -> int:
     return run(cfg, setup_logging("decoder", a.log_level))
 
 
+def _require_free_port(flag: str, port: int) -> None:
+    """A taken viewer port is bad input (exit 2), not a crash the site should retry."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise ServiceError(f"{flag} {port}: 127.0.0.1:{port} is not free ({exc.strerror})") from None
+
+
 def _die_with_parent() -> None:
     """In the viewer child: SIGTERM when the decoder dies, even by SIGKILL (Linux prctl)."""
     if sys.platform.startswith("linux"):
@@ -172,6 +182,8 @@ class RerunSink:
             # the real rerun binary (not the Python wrapper, which orphans it on SIGTERM) serves.
             import rerun_cli
 
+            for flag, port in (("--grpc-port", grpc_port), ("--web-port", web_port)):
+                _require_free_port(flag, port)
             exe = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
             args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port)]
             args += ["--web-viewer-port", str(web_port), "--server-memory-limit", "1GB"]

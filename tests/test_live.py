@@ -425,6 +425,24 @@ def test_router_on_a_busy_port_is_a_clear_error() -> None:
     assert r.returncode == 2 and "cannot start the router" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_decoder_on_a_busy_viewer_port_is_a_clear_error() -> None:
+    """A taken --web-port is bad input (exit 2: a site stops rather than restarting it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        args = ["decoder", "--watch", "A", "--connect", ep(free_port()), "--rerun", "serve"]
+        r = subprocess.run(
+            [sys.executable, "-m", "services.cli", *args, "--web-port", str(port), "--duration", "5"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={**os.environ, "CI": "true"},
+        )
+    assert r.returncode == 2 and f"--web-port {port}" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_a_service_waiting_for_its_router_still_stops_on_sigterm(site: Site) -> None:
     dec = site.start("decoder", "decoder", "--watch", "A", "--connect", ep(free_port()), "--rerun", "none")
     site.wait("the decoder to wait for its router", lambda: "waiting for the router" in dec.log.read_text())
