@@ -442,16 +442,51 @@ def _add_evaluate(sub: argparse._SubParsersAction[_Parser]) -> None:
     p.add_argument("--stride", type=_positive_int, default=2, help="pixel stride of the reference cloud (2)")
     p.add_argument("--plot", type=Path, default=None, help="write a rate-distortion PNG here")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument(
+        "--methods",
+        type=_methods,
+        default=None,
+        help="comma-separated subset, e.g. skelcomp-100,h264 (default: all eight)",
+    )
+    p.add_argument(
+        "--h264-crf",
+        type=_crf,
+        default=13,
+        help="CRF of the h264 peer's colour streams, 0 (best) .. 51 (default 13; depth stays lossless)",
+    )
     p.set_defaults(func=_cmd_evaluate)
 
 
+def _methods(s: str) -> tuple[str, ...]:
+    from services.evaluate import METHODS
+
+    names = tuple(x.strip() for x in s.split(",") if x.strip())
+    unknown = [m for m in names if m not in METHODS]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown method(s) {', '.join(unknown) or s!r}; known: {', '.join(METHODS)}"
+        )
+    return names
+
+
+def _crf(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..51, got {s!r}") from None
+    if not 0 <= v <= 51:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..51, got {v}")
+    return v
+
+
 def _cmd_evaluate(a: argparse.Namespace) -> int:
-    from services.evaluate import evaluate, format_table, plot_rd
+    from services.evaluate import METHODS, evaluate, format_table, plot_rd
 
     cap = Capture(a.capture)
     if a.plot is not None and not a.plot.parent.is_dir():
         raise CaptureError(f"--plot: directory {a.plot.parent} does not exist")
-    s = evaluate(cap, frames=a.frames, stride=a.stride, progress=True)
+    methods = a.methods if a.methods is not None else METHODS
+    s = evaluate(cap, frames=a.frames, stride=a.stride, methods=methods, progress=True, h264_crf=a.h264_crf)
     if a.plot is not None:
         plot_rd(s, a.plot)
     print(json.dumps(s) if a.json else format_table(s))

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from protocol import FramePacket, ModelPacket, decode, encode
 from services.compress import CompressConfig, StreamDecoder, StreamEncoder
-from services.peers import PEERS, Decoded, make_peer
+from services.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
 from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.metrics import d1_psnr, psnr, ring_views, splat, y_psnr
 
@@ -94,6 +94,7 @@ def evaluate(
     stride: int = 2,
     methods: tuple[str, ...] = METHODS,
     progress: bool = False,
+    h264_crf: int = H264_COLOR_CRF,
 ) -> dict[str, Any]:
     """Run every method over the first ``frames`` frames; returns the summary (see module doc)."""
     unknown = [m for m in methods if m not in METHODS]
@@ -121,7 +122,7 @@ def evaluate(
             decoders[lv] = StreamDecoder()
             decoders[lv].set_model(model)
             series[f"skelcomp-{int(lv)}"].fixed_bytes = len(model_bytes)
-    peers = {name: make_peer(name, capture.fuser, stride) for name in peer_names}
+    peers = {name: make_peer(name, capture.fuser, stride, h264_crf) for name in peer_names}
     track_ms: list[float] = []
     ref_points: list[int] = []
 

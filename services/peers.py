@@ -288,11 +288,12 @@ class H264Peer(_MapPeer):
 
     name = "h264"
 
-    def __init__(self, fuser: Fuser, stride: int) -> None:
+    def __init__(self, fuser: Fuser, stride: int, crf: int = H264_COLOR_CRF) -> None:
         super().__init__(fuser, stride)
-        self._enc_color = [
-            _h264_encoder(w, h, "yuv420p", {"crf": str(H264_COLOR_CRF)}) for h, w in self.shapes
-        ]
+        if not 0 <= crf <= 51:
+            raise ValueError(f"h264 CRF must be in 0..51, got {crf}")
+        self.crf = crf
+        self._enc_color = [_h264_encoder(w, h, "yuv420p", {"crf": str(crf)}) for h, w in self.shapes]
         self._enc_depth = [_h264_encoder(w, h, "yuv444p", {"qp": "0"}) for h, w in self.shapes]
         self._dec = [av.CodecContext.create("h264", "r") for _ in range(2 * len(self.shapes))]
         self._pts = 0
@@ -361,9 +362,9 @@ class DracoPeer:
 PEERS = {"yang": YangPeer, "rvl-jpeg": RvlPeer, "h264": H264Peer, "draco": DracoPeer}
 
 
-def make_peer(name: str, fuser: Fuser, stride: int) -> Peer:
+def make_peer(name: str, fuser: Fuser, stride: int, h264_crf: int = H264_COLOR_CRF) -> Peer:
     """A fresh peer codec (fresh stream state) by name; KeyError names the known ones."""
     if name not in PEERS:
         raise KeyError(f"unknown peer {name!r}; known: {', '.join(PEERS)}")
-    peer: Peer = PEERS[name](fuser, stride)
+    peer: Peer = H264Peer(fuser, stride, h264_crf) if name == "h264" else PEERS[name](fuser, stride)
     return peer

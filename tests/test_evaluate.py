@@ -76,6 +76,8 @@ def test_evaluate_json_schema_numbers_and_plot(tmp_path: Path, capture_30) -> No
         (["--frames", "two"], "--frames"),
         (["--stride", "-1"], "--stride"),
         (["--bogus"], "unrecognized"),
+        (["--methods", "skelcomp-100,mpeg2"], "--methods"),
+        (["--h264-crf", "52"], "--h264-crf"),
     ],
 )
 def test_bad_flags_exit_2_with_one_line(tmp_path: Path, args: list[str], needle: str) -> None:

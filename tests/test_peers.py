@@ -180,3 +180,22 @@ def test_draco_geometry_within_its_quantization_step(capture_30) -> None:  # typ
     d, _ = cKDTree(out.points_world).query(ref.points_world)
     assert float(d.max()) <= step * np.sqrt(3) / 2 * 1.01
     assert len(payloads[0]) < len(ref) * 6  # well under the 15 bytes of float32 xyz + rgb
+
+
+def test_h264_crf_trades_colour_bytes_for_quality_depth_stays_exact(capture_30) -> None:  # type: ignore[no-untyped-def]
+    _, cap = capture_30
+    f = cap.frame(0)
+    sizes, quality = {}, {}
+    for crf in (13, 40):
+        peer = H264Peer(cap.fuser, 2, crf=crf)
+        payloads = peer.encode(f.depth_mm, f.color_rgb)
+        depths, colors = peer.decode_maps(payloads)
+        assert all(np.array_equal(d, r) for d, r in zip(depths, f.depth_mm, strict=True))
+        sizes[crf] = sum(len(p) for p in payloads[1::2])
+        mse = np.mean(
+            [np.mean((c.astype(np.float64) - r) ** 2) for c, r in zip(colors, f.color_rgb, strict=True)]
+        )
+        quality[crf] = 10 * np.log10(255**2 / mse)
+    assert sizes[40] < sizes[13] / 2 and quality[40] < quality[13]
+    with pytest.raises(ValueError, match="CRF"):
+        H264Peer(cap.fuser, 2, crf=52)
