@@ -307,6 +307,8 @@ def multi_icp(
     err = np.full(k, np.inf)
     converged = np.zeros(k, bool)
     running = np.bincount(g_all, minlength=k) > 0
+    eye3 = np.eye(3)
+    R_full, t_full = np.tile(eye3, (k, 1, 1)), np.zeros((k, 3))  # this iteration's updates, all groups
     while running.any():
         rows = running[g_all]
         g = g_all[rows]
@@ -338,7 +340,8 @@ def multi_icp(
         a = art[ui]
         cp[a] = piv[ui][a]
         cq[a] = piv[ui][a]
-        H = np.einsum("mu,mi,mj->uij", onehot, p - onehot @ cp, q - onehot @ cq)
+        pc, qc = p - onehot @ cp, q - onehot @ cq
+        H = (onehot.T @ (pc[:, :, None] * qc[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
         R = _rotations(H)
         t = cq - np.einsum("uij,uj->ui", R, cp)
         R_prev[ui], t_prev[ui] = R_acc[ui], t_acc[ui]
@@ -346,8 +349,8 @@ def multi_icp(
         t_acc[ui] = np.einsum("uij,uj->ui", R, t_acc[ui]) + t
         updates[ui] += 1
         # Convergence: how far the update moved each group's paired points (RMS).
-        R_full = np.tile(np.eye(3), (k, 1, 1))
-        t_full = np.zeros((k, 3))
+        R_full[:] = eye3
+        t_full[:] = 0.0
         R_full[ui], t_full[ui] = R, t
         shift = np.einsum("mij,mj->mi", R_full[gs], p) + t_full[gs] - p
         step = np.sqrt(np.bincount(gs, weights=np.sum(shift**2, axis=1), minlength=k) / np.maximum(n_g, 1))
