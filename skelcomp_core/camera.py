@@ -141,9 +141,9 @@ class PixelRays:
         if d.shape != self.x_over_z.shape:
             raise ValueError(f"depth image is {d.shape}, calibration says {self.x_over_z.shape}")
         if stride > 1:
-            sub = np.zeros(d.shape, dtype=bool)
-            sub[::stride, ::stride] = True
-            flat = np.flatnonzero((d != 0) & sub)
+            # Only the kept rows and columns are looked at; their flat indices, in ascending order.
+            r, c = np.nonzero(d[::stride, ::stride])
+            flat = (r * stride) * d.shape[1] + c * stride
         else:
             flat = np.flatnonzero(d)
         z = d.reshape(-1)[flat].astype(np.float32) * np.float32(1e-3)
