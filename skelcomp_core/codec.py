@@ -104,7 +104,7 @@ def segment_cylinders(points: F64 | F32, T_world_link: F64, shapes: LinkShapes, 
     max_dist_m from that cylinder, so it could only win there when it wins nowhere.
     """
     p = np.asarray(points, dtype=np.float32)
-    order = np.argsort(p[:, 2], kind="stable")
+    order = np.argsort(p[:, 2])  # any order of equal heights gives the same labels
     ps = p[order]
     zs = ps[:, 2]
     best = np.full(len(p), np.inf, np.float32)
@@ -173,7 +173,7 @@ class Codec:
         q = np.asarray(points_world, dtype=np.float64)
         if labels is None or len(labels) != len(q):
             labels = segment_cylinders(points_world, T_world_link, self.model.shapes, max_dist_m)
-        order = np.argsort(labels, kind="stable")
+        order = np.argsort(labels.astype(np.int16), kind="stable")  # 16-bit keys: a radix sort
         bounds = np.searchsorted(labels[order], np.arange(L + 1))
         links, items = [], []
         for i in range(L):
