@@ -140,12 +140,16 @@ class PixelRays:
         d = depth_mm
         if d.shape != self.x_over_z.shape:
             raise ValueError(f"depth image is {d.shape}, calibration says {self.x_over_z.shape}")
+        # (A boolean mask first: np.flatnonzero of the mask is several times faster than of the
+        # uint16 image itself.)
         if stride > 1:
             # Only the kept rows and columns are looked at; their flat indices, in ascending order.
-            r, c = np.nonzero(d[::stride, ::stride])
+            sub = d[::stride, ::stride] != 0
+            k = np.flatnonzero(sub)
+            r, c = np.divmod(k, sub.shape[1])
             flat = (r * stride) * d.shape[1] + c * stride
         else:
-            flat = np.flatnonzero(d)
+            flat = np.flatnonzero(d != 0)
         z = d.reshape(-1)[flat].astype(np.float32) * np.float32(1e-3)
         pts = np.empty((flat.size, 3), dtype=np.float32)
         pts[:, 0] = self.x_over_z.reshape(-1)[flat] * z
