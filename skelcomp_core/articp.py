@@ -400,6 +400,13 @@ class Tracker:
                     avail = np.flatnonzero(available)
                     available[avail[self._on_surface(q[avail], T, int(i))]] = False
 
+    def _turn_subtree(self, T: F64, i: int, R: F64) -> None:
+        """Rotate link i and everything below it by R about link i's joint, in place."""
+        sub = self.subtree[i]
+        c = T[i, :3, 3].copy()
+        T[sub, :3, 3] = c + (T[sub, :3, 3] - c) @ R.T
+        T[sub, :3, :3] = R @ T[sub, :3, :3]
+
     def _limit_bend(self, T: F64, i: int) -> None:
         """Keep link i's axis within its bend limit of its parent's axis (an elbow or a knee cannot
         fold flat): past it, turn the subtree about the joint back onto the limit."""
@@ -410,10 +417,7 @@ class Tracker:
         frac = (bend - self._bend_limit[i]) / bend
         target = _slerp_dir(a, b, frac)
         R = _align(a, target)
-        c = T[i, :3, 3].copy()
-        for k in self.subtree[i]:
-            T[k, :3, :3] = R @ T[k, :3, :3]
-            T[k, :3, 3] = c + R @ (T[k, :3, 3] - c)
+        self._turn_subtree(T, i, R)
 
     def _reseed(self, T: F64, links: list[int], mode: str) -> None:
         """Restart each non-root link of `links` about its joint: "rest" puts it back at its start
@@ -427,10 +431,7 @@ class Tracker:
                 R = T[p, :3, :3] @ self.rel_rest[i] @ T[i, :3, :3].T
             else:
                 R = _align(T[i, :3, 2], T[p, :3, 2])
-            c = T[i, :3, 3].copy()
-            for k in self.subtree[i]:
-                T[k, :3, :3] = R @ T[k, :3, :3]
-                T[k, :3, 3] = c + R @ (T[k, :3, 3] - c)
+            self._turn_subtree(T, i, R)
 
     def _on_surface(self, pts: F64, T: F64, i: int) -> npt.NDArray[np.bool_]:
         """Which points link i explains: on its cylinder shell, away from the joint ends it shares."""
