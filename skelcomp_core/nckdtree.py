@@ -383,27 +383,20 @@ class NCKDTree:
         or count as unmatched otherwise (what a real-time tracker wants: a point whose nearest
         candidates all face elsewhere or have another colour is an outlier anyway).
         """
-        q, m, ub, dist, idx = _query_prelude(points, normals, max_dist_m)
+        q, m, _, dist, idx = _query_prelude(points, normals, max_dist_m)
         if m == 0 or self._all is None:
             return dist, idx
-        n = len(self.points)
-        k = max(1, min(candidates, n))
         qcells = (
             cell_coordinates(normals, _as_colors(colors, m), self.cfg) if query_cells is None else query_cells
         )
-        d, j = self._all.query(q, k=k, distance_upper_bound=ub)
-        d = np.asarray(d, dtype=np.float64).reshape(m, k)
-        j = np.asarray(j, dtype=np.int64).reshape(m, k)
-        valid = j < n
-        table = compatibility_table(self.cfg)
-        ok = valid & table[_flat_cell_id(qcells, self.cfg)[:, None], self._flat[np.where(valid, j, 0)]]
-        first = np.argmax(ok, axis=1)
-        has = ok[np.arange(m), first]
+        c = self.candidates(q, max(1, candidates), max_dist_m, qcells)
+        first = np.argmax(c.ok, axis=1)
+        has = c.ok[np.arange(m), first]
         rows = np.flatnonzero(has)
-        dist[rows] = d[rows, first[rows]]
-        idx[rows] = j[rows, first[rows]]
+        dist[rows] = c.dist[rows, first[rows]]
+        idx[rows] = c.idx[rows, first[rows]]
         # No allowed candidate, yet all k were in range: an allowed point may lie further out.
-        unresolved = np.flatnonzero(~has & valid[:, -1])
+        unresolved = np.flatnonzero(~has & (c.idx[:, -1] >= 0))
         if unresolved.size and exact:
             du, iu = self.query_cells(
                 q[unresolved], np.asarray(normals)[unresolved], _as_colors(colors, m)[unresolved], max_dist_m
