@@ -156,12 +156,12 @@ def _enc_array(arr: NDArray[Any]) -> dict[str, Any]:
     return {"dtype": arr.dtype.str, "shape": list(arr.shape), "codec": codec, "data": data}
 
 
-def _enc_link(link: LinkSpec) -> dict[str, Any]:
+def _enc_link(link: LinkSpec, array: Callable[[NDArray[Any]], dict[str, Any]] = _enc_array) -> dict[str, Any]:
     return {
         "name": link.name,
         "parent": link.parent,
-        "joint_m": _enc_array(link.joint_m),
-        "axis": _enc_array(link.axis),
+        "joint_m": array(link.joint_m),
+        "axis": array(link.axis),
         "length_m": link.length_m,
         "radius_m": link.radius_m,
     }
@@ -229,17 +229,6 @@ def _enc_raw(arr: NDArray[Any]) -> dict[str, Any]:
     return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.data.cast("B")}
 
 
-def _enc_raw_link(link: LinkSpec) -> dict[str, Any]:
-    return {
-        "name": link.name,
-        "parent": link.parent,
-        "joint_m": _enc_raw(link.joint_m),
-        "axis": _enc_raw(link.axis),
-        "length_m": link.length_m,
-        "radius_m": link.radius_m,
-    }
-
-
 def _enc_capture_frame(msg: CaptureFrame) -> dict[str, Any]:
     return {
         "cluster": msg.cluster,
@@ -270,7 +259,7 @@ def _enc_rig(msg: RigInfo) -> dict[str, Any]:
         "fps": msg.fps,
         "frame_count": msg.frame_count,
         "cameras": cams,
-        "skeleton": [_enc_raw_link(link) for link in msg.skeleton],
+        "skeleton": [_enc_link(link, _enc_raw) for link in msg.skeleton],
         "skeleton_frame": msg.skeleton_frame,
     }
 
