@@ -210,7 +210,9 @@ def test_site_supervises_and_stops_all_children_on_sigterm(tiny_data: Path, tmp_
             "the encoder's restart",
         )
         assert all(p in _procs() for p, n in names.items() if n != "encoder")
-        time.sleep(1.0)
+        # The restarted encoder has its signal handlers once it logs (the Runner comes first).
+        restarted_log = wd / "encoder.1.log"
+        _wait(lambda: restarted_log.exists() and restarted_log.stat().st_size > 0, 30, "encoder run 2")
         site.send_signal(signal.SIGTERM)
         out, err = site.communicate(timeout=60)
     finally:
