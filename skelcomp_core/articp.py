@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.camera import FusedCloud
-from skelcomp_core.icp import ICPConfig, limit_twist, multi_icp
+from skelcomp_core.icp import ICPConfig, align, limit_twist, multi_icp
 from skelcomp_core.nckdtree import ClusterConfig, NCKDTree, NeighbourCache, PlainKDTree, cell_coordinates
 from skelcomp_core.segment import LinkShapes, second_moments, segment
 from skelcomp_core.skeleton import Skeleton
@@ -155,20 +155,6 @@ def build_model(
     counts = np.bincount(lab, minlength=L).astype(np.int64)
     share = np.bincount(labels[labels >= 0], minlength=L) / max(1, len(labels))
     return Model(lab.astype(np.int64), p_link, n_link, col, moments, counts, share.astype(np.float64))
-
-
-def _align(a: F64, b: F64) -> F64:
-    """The smallest rotation taking unit vector a onto unit vector b."""
-    v = np.cross(a, b)
-    c = float(a @ b)
-    if c < -1.0 + 1e-9:  # opposite: a half-turn about any axis normal to a
-        n = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        n /= np.linalg.norm(n)
-        out: F64 = 2.0 * np.outer(n, n) - np.eye(3)
-        return out
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    R: F64 = np.eye(3) + K + K @ K / (1.0 + c)
-    return R
 
 
 def _slerp_dir(a: F64, b: F64, f: float) -> F64:
@@ -361,8 +347,8 @@ class Tracker:
             nrm = np.einsum("nij,nj->ni", R0[grp], m.normals_link[rows])
             cells = cell_coordinates(nrm, m.colors[rows], c.clusters)
 
-            def find(x: F64, sel: npt.NDArray[np.bool_], cache: NeighbourCache) -> tuple[F64, I64]:
-                return cache.query(x, np.flatnonzero(sel))
+            def find(x: F64, rows: I64 | None, cache: NeighbourCache) -> tuple[F64, I64]:
+                return cache.query(x, rows)
 
             is_root = self.parents[lv] < 0
             articulated = ~is_root & c.articulation
@@ -416,7 +402,7 @@ class Tracker:
             return
         frac = (bend - self._bend_limit[i]) / bend
         target = _slerp_dir(a, b, frac)
-        R = _align(a, target)
+        R = align(a, target)
         self._turn_subtree(T, i, R)
 
     def _reseed(self, T: F64, links: list[int], mode: str) -> None:
@@ -430,7 +416,7 @@ class Tracker:
             if mode == "rest":
                 R = T[p, :3, :3] @ self.rel_rest[i] @ T[i, :3, :3].T
             else:
-                R = _align(T[i, :3, 2], T[p, :3, 2])
+                R = align(T[i, :3, 2], T[p, :3, 2])
             self._turn_subtree(T, i, R)
 
     def _on_surface(self, pts: F64, T: F64, i: int) -> npt.NDArray[np.bool_]:

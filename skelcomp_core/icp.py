@@ -210,31 +210,44 @@ def icp(
     )
 
 
+def align(a: F64, b: F64) -> F64:
+    """The smallest rotation taking unit vector a onto unit vector b (about their common normal)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1.0 + 1e-9:  # opposite: a half-turn about any axis normal to a
+        n = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        n /= np.linalg.norm(n)
+        out: F64 = 2.0 * np.outer(n, n) - np.eye(3)
+        return out
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    R: F64 = np.eye(3) + K + K @ K / (1.0 + c)
+    return R
+
+
 def limit_twist(R: F64, axis: F64, gain: float) -> F64:
     """Scale the twist of rotation R about the unit `axis` by `gain`, keeping its swing.
 
-    Swing-twist decomposition R = R_swing R_twist (R_twist about `axis`). A cylinder's points do not
+    Swing-twist decomposition R = R_swing R_twist (R_twist about `axis`, R_swing about an axis normal
+    to it): R_swing is the smallest rotation taking `axis` to R `axis`. A cylinder's points do not
     observe its spin, so an ICP update's twist of a limb is noise; gain 0 drops it, 1 keeps it.
     """
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
     a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    v = q[:3]
-    proj = float(v @ a)
-    qt = np.array([*(proj * a), q[3]])
-    nt = float(np.linalg.norm(qt))
-    if nt < 1e-12:
+    Ra = R @ a
+    if Ra @ a < -1.0 + 1e-9:
         return R  # a half-turn swing: the twist is undefined, leave R alone
-    qt /= nt
-    twist = Rotation.from_quat(qt)
-    swing = Rotation.from_quat(q) * twist.inv()
-    angle = 2.0 * np.arctan2(float(qt[:3] @ a), qt[3])
-    out: F64 = (swing * Rotation.from_rotvec(a * angle * gain)).as_matrix()
+    swing = align(a, Ra)
+    if gain == 0.0:
+        return swing
+    twist = swing.T @ R  # a rotation about a
+    # Its angle: sin from the skew part projected on a, cos from the trace.
+    w = np.array([twist[2, 1] - twist[1, 2], twist[0, 2] - twist[2, 0], twist[1, 0] - twist[0, 1]])
+    angle = gain * np.arctan2(0.5 * float(w @ a), 0.5 * (float(np.trace(twist)) - 1.0))
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    out: F64 = swing @ (np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K))
     return out
 
 
-GroupCorrespondenceFn = Callable[[F64, npt.NDArray[np.bool_]], tuple[F64, IntArray]]
+GroupCorrespondenceFn = Callable[[F64, IntArray | None], tuple[F64, IntArray]]
 
 
 @dataclass(frozen=True)
@@ -252,14 +265,16 @@ def _group_inliers(dist: F64, idx: IntArray, group: IntArray, k: int, cfg: ICPCo
     if cfg.trim_fraction == 0 or ok.size == 0:
         return ok.astype(np.int64)
     g = group[ok]
-    order = np.lexsort((dist[ok], g))  # by group, then by distance
+    # By group, then by distance, in one sort: a kept distance maps into [2g, 2g + 1].
+    order = np.argsort(2.0 * g + dist[ok] / cfg.max_corr_dist_m, kind="stable")
+    counts = np.bincount(g, minlength=k)
+    starts = np.cumsum(counts) - counts
     g_sorted = g[order]
-    counts = np.bincount(g_sorted, minlength=k)
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
     rank = np.arange(order.size) - starts[g_sorted]
-    keep = rank < np.ceil((1.0 - cfg.trim_fraction) * counts[g_sorted])
-    out: IntArray = np.sort(ok[order[keep]]).astype(np.int64)
-    return out
+    keep = rank < np.ceil((1.0 - cfg.trim_fraction) * counts)[g_sorted]
+    mask = np.zeros(dist.size, bool)
+    mask[ok[order[keep]]] = True
+    return np.flatnonzero(mask)
 
 
 def _rotations(H: F64) -> F64:
@@ -286,9 +301,10 @@ def multi_icp(
     """Independent ICP problems solved side by side: one correspondence call per iteration for all.
 
     source: (N, 3) float64 points, target frame, metres; group: (N,) int64 in [0, K), which problem
-    each point belongs to. find_correspondences(moved (M, 3), rows (N,) bool) -> (dist (M,), idx
-    (M,)) for the source rows still iterating. pivots: (K, 3) joint positions; a group with
-    articulated[k] rotates about pivots[k] (kabsch_about), the others are free rigid bodies (kabsch).
+    each point belongs to. find_correspondences(moved (M, 3), rows) -> (dist (M,), idx (M,)) for the
+    source rows still iterating: `rows` (M,) indices into source, or None for all of them, in order.
+    pivots: (K, 3) joint positions; a group with articulated[k] rotates about pivots[k]
+    (kabsch_about), the others are free rigid bodies (kabsch).
 
     Each group follows exactly the steps of `icp` (same inliers, trimming, convergence test and
     fall-back when it loses its pairs); a group stops once it converges or runs out of iterations,
@@ -307,25 +323,28 @@ def multi_icp(
     err = np.full(k, np.inf)
     converged = np.zeros(k, bool)
     running = np.bincount(g_all, minlength=k) > 0
-    eye3 = np.eye(3)
-    R_full, t_full = np.tile(eye3, (k, 1, 1)), np.zeros((k, 3))  # this iteration's updates, all groups
-    while running.any():
-        rows = running[g_all]
-        g = g_all[rows]
-        moved = np.einsum("nij,nj->ni", R_acc[g], src[rows]) + t_acc[g]
+    rows: IntArray | None = None  # the source rows of the running groups (None: all)
+    g, src_r = g_all, src
+    if not running.all():
+        rows = np.flatnonzero(running[g_all])
+        g, src_r = g_all[rows], src[rows]
+    n_running = int(running.sum())
+    while n_running:
+        moved = np.einsum("nij,nj->ni", R_acc[g], src_r) + t_acc[g]
         dist, idx = find_correspondences(moved, rows)
         sel = _group_inliers(np.asarray(dist, np.float64), np.asarray(idx, np.int64), g, k, cfg)
         gs = g[sel]
         n_g = np.bincount(gs, minlength=k)
         lost = running & (n_g < cfg.min_pairs)
-        # A group that lost its pairs falls back to the transform that still had them.
-        back = lost & (updates > 0)
-        R_acc[back], t_acc[back] = R_prev[back], t_prev[back]
-        updates[back] -= 1
-        converged[lost] = False
-        running &= ~lost
+        if lost.any():
+            # A group that lost its pairs falls back to the transform that still had them.
+            back = lost & (updates > 0)
+            R_acc[back], t_acc[back] = R_prev[back], t_prev[back]
+            updates[back] -= 1
+            converged[lost] = False
+            running &= ~lost
         p, q = moved[sel], target[idx[sel]]
-        d2 = np.sum((p - q) ** 2, axis=1)
+        d2 = np.einsum("mi,mi->m", p - q, p - q)
         e = np.sqrt(np.bincount(gs, weights=d2, minlength=k) / np.maximum(n_g, 1))
         err[running] = e[running]
         pairs[running] = n_g[running]
@@ -349,12 +368,16 @@ def multi_icp(
         t_acc[ui] = np.einsum("uij,uj->ui", R, t_acc[ui]) + t
         updates[ui] += 1
         # Convergence: how far the update moved each group's paired points (RMS).
-        R_full[:] = eye3
-        t_full[:] = 0.0
-        R_full[ui], t_full[ui] = R, t
-        shift = np.einsum("mij,mj->mi", R_full[gs], p) + t_full[gs] - p
-        step = np.sqrt(np.bincount(gs, weights=np.sum(shift**2, axis=1), minlength=k) / np.maximum(n_g, 1))
-        converged[ui] = step[ui] < cfg.convergence_m
+        col = np.flatnonzero(onehot.any(axis=1))  # pairs of the groups just updated
+        slot = np.searchsorted(ui, gs[col])
+        shift = np.einsum("mij,mj->mi", R[slot], p[col]) + t[slot] - p[col]
+        moved2 = np.einsum("mi,mi->m", shift, shift)
+        step = np.sqrt(np.bincount(slot, weights=moved2, minlength=ui.size) / cnt)
+        converged[ui] = step < cfg.convergence_m
+        if ui.size != n_running:  # a group stopped: query only the rows still running
+            n_running = ui.size
+            rows = np.flatnonzero(running[g_all])
+            g, src_r = g_all[rows], src[rows]
     T = np.tile(np.eye(4), (k, 1, 1))
     T[:, :3, :3] = R_acc
     T[:, :3, 3] = t_acc

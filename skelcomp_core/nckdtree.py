@@ -503,6 +503,9 @@ def _candidates(
     return Candidates(d, j, ok)
 
 
+_FAR = 1e3  # metres: where a missing cache candidate is put
+
+
 class NeighbourCache:
     """Nearest allowed target of query points that move a little between calls (ICP iterations).
 
@@ -531,43 +534,54 @@ class NeighbourCache:
         points in `targets` (default: all) may be matched."""
         self._cells = query_cells
         self._targets = targets
+        n = len(points)
         self._anchor = np.array(points, dtype=np.float64)
-        self._cand = np.full((len(points), self.k), -1, np.int64)
-        self._reach = np.zeros(len(points))
-        self._bind_rows(np.arange(len(points)), self._anchor)
+        self._cand = np.full((n, self.k), -1, np.int64)
+        # The candidates' coordinates, gathered once: a query is then one distance computation.
+        # A missing candidate sits far away (_FAR), so it is never the nearest within max_dist_m.
+        self._cand_xyz = np.full((n, self.k, 3), _FAR)
+        self._reach = np.zeros(n)
+        self._bind_rows(np.arange(n), self._anchor)
 
     def _bind_rows(self, rows: IntArray, x: F64) -> None:
         bound = self.max_dist_m + self.margin_m
         cells = None if self._cells is None else self._cells[rows]
         c = self.tree.candidates(x, self.k, bound, cells, self._targets)
+        cand = np.where(c.ok, c.idx, -1)
         self._anchor[rows] = x
-        self._cand[rows] = np.where(c.ok, c.idx, -1)
+        self._cand[rows] = cand
+        self._cand_xyz[rows] = np.where(c.ok[:, :, None], self.targets[np.maximum(cand, 0)], _FAR)
         # Everything within `reach` of the anchor is among the candidates.
         self._reach[rows] = np.where(np.isfinite(c.dist[:, -1]), c.dist[:, -1], bound)
 
-    def query(self, points: F64, rows: IntArray) -> tuple[F64, IntArray]:
-        """Nearest allowed target of each (M, 3) point, the cached query points `rows` moved there.
-        Returns dist (M,) metres and index (M,) into the targets; inf / -1 past max_dist_m."""
+    def query(self, points: F64, rows: IntArray | None = None) -> tuple[F64, IntArray]:
+        """Nearest allowed target of each (M, 3) point, the cached query points `rows` (default: all,
+        in order) moved there. Returns dist (M,) metres and index (M,) into the targets; inf / -1 past
+        max_dist_m."""
         x = np.asarray(points, dtype=np.float64)
+        if rows is None:
+            anchor, reach = self._anchor, self._reach
+        else:
+            anchor, reach = self._anchor[rows], self._reach[rows]
         dist, idx = self._from_cache(x, rows)
-        moved = np.sqrt(np.sum((x - self._anchor[rows]) ** 2, axis=1))
-        unsure = np.flatnonzero((moved > 0) & (np.minimum(dist, self.max_dist_m) > self._reach[rows] - moved))
+        moved = np.sqrt(np.einsum("mi,mi->m", x - anchor, x - anchor))
+        unsure = np.flatnonzero((moved > 0) & (np.minimum(dist, self.max_dist_m) > reach - moved))
         if unsure.size:
             self.rebinds += unsure.size
-            self._bind_rows(rows[unsure], x[unsure])
-            dist[unsure], idx[unsure] = self._from_cache(x[unsure], rows[unsure])
+            moved_rows = unsure if rows is None else rows[unsure]
+            self._bind_rows(moved_rows, x[unsure])
+            dist[unsure], idx[unsure] = self._from_cache(x[unsure], moved_rows)
         miss = ~(dist <= self.max_dist_m)
         dist[miss] = np.inf
         idx[miss] = -1
         return dist, idx
 
-    def _from_cache(self, x: F64, rows: IntArray) -> tuple[F64, IntArray]:
-        cand = self._cand[rows]
-        has = cand >= 0
-        diff = self.targets[np.maximum(cand, 0)] - x[:, None, :]
-        d2 = np.where(has, np.einsum("mki,mki->mk", diff, diff), np.inf)
-        best = np.argmin(d2, axis=1)
-        r = np.arange(len(x))
-        dist = np.sqrt(d2[r, best])
-        idx = np.where(np.isfinite(dist), cand[r, best], -1)
+    def _from_cache(self, x: F64, rows: IntArray | None) -> tuple[F64, IntArray]:
+        cxyz = self._cand_xyz if rows is None else self._cand_xyz[rows]
+        cand = self._cand if rows is None else self._cand[rows]
+        diff = cxyz - x[:, None, :]
+        d2 = np.einsum("mki,mki->mk", diff, diff)
+        best = np.argmin(d2, axis=1)[:, None]
+        dist = np.sqrt(np.take_along_axis(d2, best, axis=1)[:, 0])
+        idx = np.take_along_axis(cand, best, axis=1)[:, 0]
         return dist, idx

@@ -187,7 +187,7 @@ def test_multi_icp_matches_separate_icp_runs() -> None:
     source = np.concatenate(sources)
     group = np.repeat(np.arange(3), [len(s) for s in sources])
 
-    def find(x: F64, rows: npt.NDArray[np.bool_]) -> tuple[F64, npt.NDArray[np.int64]]:
+    def find(x: F64, rows: npt.NDArray[np.int64] | None) -> tuple[F64, npt.NDArray[np.int64]]:
         return tree.query(x, max_dist_m=cfg.max_corr_dist_m)
 
     res = multi_icp(source, group, target, find, cfg, pivots, articulated)
@@ -201,3 +201,32 @@ def test_multi_icp_matches_separate_icp_runs() -> None:
     # The articulated groups kept their joints fixed.
     for k in (1, 2):
         np.testing.assert_allclose(transform_points(res.T[k], pivots[k][None])[0], pivots[k], atol=1e-9)
+
+
+def _swing_twist_reference(R: F64, axis: F64, gain: float) -> F64:
+    """Swing-twist by quaternions (scipy): the textbook decomposition limit_twist must match."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(R).as_quat()
+    a = axis / np.linalg.norm(axis)
+    qt = np.array([*((q[:3] @ a) * a), q[3]])
+    qt /= np.linalg.norm(qt) * (1.0 if qt[3] >= 0 else -1.0)  # the twist angle in [-pi, pi]
+    twist = Rotation.from_quat(qt)
+    swing = Rotation.from_quat(q) * twist.inv()
+    angle = 2.0 * np.arctan2(float(qt[:3] @ a), qt[3])
+    out: F64 = (swing * Rotation.from_rotvec(a * angle * gain)).as_matrix()
+    return out
+
+
+@pytest.mark.parametrize("gain", [0.0, 0.5, 1.0])
+def test_limit_twist_matches_the_quaternion_swing_twist(gain: float) -> None:
+    from skelcomp_core.icp import limit_twist
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        axis = rng.normal(size=3)
+        R = _rot(rng.normal(size=3), float(rng.uniform(-150, 150)))
+        out = limit_twist(R, axis, gain)
+        np.testing.assert_allclose(out, _swing_twist_reference(R, axis, gain), atol=1e-9)
+        a = axis / np.linalg.norm(axis)
+        np.testing.assert_allclose(out @ a, R @ a, atol=1e-9)  # the swing is kept whatever the gain
