@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.camera import FusedCloud
-from skelcomp_core.icp import ICPConfig, align, limit_twist, multi_icp
+from skelcomp_core.icp import ICPConfig, MultiICPResult, align, limit_twist, multi_icp
 from skelcomp_core.nckdtree import ClusterConfig, NCKDTree, NeighbourCache, PlainKDTree, cell_coordinates
 from skelcomp_core.segment import LinkShapes, second_moments, segment
 from skelcomp_core.skeleton import Skeleton
@@ -54,6 +54,7 @@ class TrackerConfig:
     global_fitting: bool = True  # ablation: False skips Sec. 3.4
     global_threshold: float = 0.5  # relative second-moment error above which a link is in S-
     global_rounds: int = 1
+    no_refit: tuple[str, ...] = ()  # links global fitting never refits (their own ICP fit stands)
     max_refit_backoff: int = 8  # frames a link whose refits keep failing waits, at most, between tries
     min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
     segment_max_dist_m: float = 0.12
@@ -63,6 +64,10 @@ class TrackerConfig:
     bend_limits_deg: tuple[tuple[str, float], ...] = (
         ("l_forearm", 150.0), ("r_forearm", 150.0), ("l_shin", 150.0), ("r_shin", 150.0),
     )  # fmt: skip
+    # Links also fitted from their straightened pose every frame; the better fit wins (_better).
+    hypotheses: tuple[str, ...] = ("l_forearm", "r_forearm")
+    hypothesis_min_deg: float = 30.0  # only when bent more than this off the parent's axis
+    hypothesis_gain: float = 1.15  # more pairs by this factor win outright
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
     claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
     claim_m: float = 0.015  # shell half-width around a fitted link's cylinder
@@ -230,6 +235,10 @@ class Tracker:
             [np.radians(limits.get(lk.name, 180.0)) if lk.parent >= 0 else np.pi for lk in skeleton.links]
         )
         self._carried = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.carried}
+        self._hyp = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.hypotheses}
+        self._fixed = self._carried | {
+            i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.no_refit
+        }
         self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._centroid: F64 | None = None
@@ -338,9 +347,13 @@ class Tracker:
             if np.count_nonzero(available) < c.icp.min_pairs:
                 continue
             tree = self._tree(q, qn, colors)
-            rows = np.concatenate([self._rows[i] for i in lv])
-            grp = np.repeat(np.arange(lv.size), [self._rows[i].size for i in lv])
-            R0, t0 = T[lv, :3, :3], T[lv, :3, 3]
+            # One ICP problem per link from its predicted pose, plus, for the links that may have
+            # swung past a local minimum (a forearm flung open), one from the straightened pose.
+            gl, pre = self._hypotheses(T, lv)
+            Ts = pre @ T[gl]
+            rows = np.concatenate([self._rows[i] for i in gl])
+            grp = np.repeat(np.arange(gl.size), [self._rows[i].size for i in gl])
+            R0, t0 = Ts[:, :3, :3], Ts[:, :3, 3]
             src = np.einsum("nij,nj->ni", R0[grp], m.points_link[rows]) + t0[grp]
             # Bind the normals and colours at the start pose: each point searches the same cells in
             # every iteration, which keeps ICP monotone (Theorem 3.1).
@@ -350,9 +363,9 @@ class Tracker:
             def find(x: F64, rows: I64 | None, cache: NeighbourCache) -> tuple[F64, I64]:
                 return cache.query(x, rows)
 
-            is_root = self.parents[lv] < 0
+            is_root = self.parents[gl] < 0
             articulated = ~is_root & c.articulation
-            dT = np.tile(np.eye(4), (lv.size, 1, 1))
+            dT = np.tile(np.eye(4), (gl.size, 1, 1))
             if is_root.any() and c.coarse_corr_dist_m > c.icp.max_corr_dist_m:
                 # Roots first match far (whole-body jumps), then refine at the normal distance.
                 coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
@@ -363,13 +376,19 @@ class Tracker:
                 src = np.einsum("nij,nj->ni", dT[grp, :3, :3], src) + dT[grp, :3, 3]
             near = self._cache(tree, c.icp.max_corr_dist_m, src, cells, available)
             res = multi_icp(src, grp, q, partial(find, cache=near), c.icp, t0, articulated)
-            for k, i in enumerate(lv):
-                iterations[i] += res.iterations[k]
+            fit = res.pairs >= c.icp.min_pairs
+            fit &= np.all(np.isfinite(res.T.reshape(gl.size, -1)), axis=1)
+            chosen = {int(i): k for k, i in enumerate(lv)}
+            for k in range(lv.size, gl.size):
+                i = int(gl[k])
+                b = chosen[i]
+                if fit[k] and (not fit[b] or self._better(res, k, b)):
+                    chosen[i] = k
+            for i in lv:
+                k = chosen[int(i)]
+                iterations[i] += res.iterations[gl == i].sum()
                 errors[i] = res.error_m[k]
-                if res.pairs[k] < c.icp.min_pairs or not np.all(np.isfinite(res.T[k])):
-                    step = dT[k]
-                else:
-                    step = res.T[k] @ dT[k]
+                step = (res.T[k] @ dT[k] if fit[k] else dT[k]) @ pre[k]
                 if self.twist_gain[i] < 1.0:
                     R = limit_twist(step[:3, :3], T[i, :3, 2], self.twist_gain[i])
                     piv = T[i, :3, 3]
@@ -385,6 +404,34 @@ class Tracker:
                 for i in lv:
                     avail = np.flatnonzero(available)
                     available[avail[self._on_surface(q[avail], T, int(i))]] = False
+
+    def _hypotheses(self, T: F64, lv: I64) -> tuple[I64, F64]:
+        """The ICP problems of one level: (link of each problem, (G, 4, 4) world transform taking the
+        link from T to that problem's start). First one per link at T; then, for each link named in
+        `hypotheses` bent more than `hypothesis_min_deg` off its parent's axis, one straightened."""
+        links = [int(i) for i in lv]
+        pre = [np.eye(4) for _ in links]
+        for i in lv:
+            p = self.parents[i]
+            if i not in self._hyp or p < 0:
+                continue
+            a, b = T[i, :3, 2], T[p, :3, 2]
+            if float(a @ b) > np.cos(np.radians(self.cfg.hypothesis_min_deg)):
+                continue
+            R = align(a, b)
+            c = T[i, :3, 3]
+            P = np.eye(4)
+            P[:3, :3] = R
+            P[:3, 3] = c - R @ c
+            links.append(int(i))
+            pre.append(P)
+        return np.array(links, dtype=np.int64), np.stack(pre)
+
+    def _better(self, res: MultiICPResult, k: int, b: int) -> bool:
+        """Does ICP problem k explain its link's points better than problem b: clearly more pairs,
+        or as many at a lower error."""
+        pk, pb = float(res.pairs[k]), float(res.pairs[b])
+        return pk > self.cfg.hypothesis_gain * pb or (pk >= pb and res.error_m[k] < res.error_m[b])
 
     def _turn_subtree(self, T: F64, i: int, R: F64) -> None:
         """Rotate link i and everything below it by R about link i's joint, in place."""
@@ -509,7 +556,7 @@ class Tracker:
                 # A link whose refits keep failing is retried after 1, 2, 4, ... frames, not every
                 # frame: a hopeless refit costs as much as a useful one.
                 failing = np.flatnonzero(gerr > self.cfg.global_threshold)
-                bad = [int(i) for i in failing if i not in self._carried and self._refit_wait[i] <= 0]
+                bad = [int(i) for i in failing if i not in self._fixed and self._refit_wait[i] <= 0]
                 if not bad:
                     break
                 # Q-: the points that the passing links do not explain.

@@ -167,3 +167,50 @@ def test_carried_links_ride_rigidly_and_bends_stay_within_limits(walk) -> None: 
     i = names.index("l_shin")
     rest = np.degrees(np.arccos(np.clip(T0[i, :3, 2] @ T0[skel.links[i].parent, :3, 2], -1, 1)))
     assert rest > limit
+
+
+def _bent_arm_cloud(scene, deg: float, rng: np.random.Generator) -> tuple[FusedCloud, np.ndarray]:  # type: ignore[no-untyped-def]
+    """Frame 0 of the clip with the right elbow bent `deg` further, 25% of the points kept; and the
+    true right wrist."""
+    from scipy.spatial.transform import Rotation
+
+    body = scene.body
+    rot, jp = scene.motion.rotations[0].copy(), scene.motion.joints[0].copy()
+    e, w = body.joint("RightForeArm"), body.joint("RightHand")
+    sub = [e]
+    for j in range(len(body.parents)):
+        if body.parents[j] in sub:
+            sub.append(j)
+    d = (jp[w] - jp[e]) / np.linalg.norm(jp[w] - jp[e])
+    axis = np.cross(d, [1.0, 0.0, 0.0])
+    R = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
+    rot[sub] = R @ rot[sub]
+    jp[sub] = jp[e] + (jp[sub] - jp[e]) @ R.T
+    v = skin(body, rot, jp)
+    n = vertex_normals(v, body.faces)
+    col = (255 * albedo(body.region, body.rest_vertices)).astype(np.uint8)
+    k = rng.random(len(v)) < 0.25
+    return FusedCloud(
+        v[k].astype(np.float32), col[k], np.zeros(k.sum(), np.uint8), n[k].astype(np.float32)
+    ), jp[w]
+
+
+@pytest.mark.parametrize("hypotheses", [("l_forearm", "r_forearm"), ()])
+def test_a_forearm_flung_open_is_caught_by_the_straightened_start(walk, hypotheses) -> None:  # type: ignore[no-untyped-def]
+    """The elbow folds 100 degrees over five frames (ICP follows), then snaps straight in one frame:
+    too far for ICP from the folded pose; the straightened hypothesis, fitted side by side, wins."""
+    rng = np.random.default_rng(11)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    cfg = TrackerConfig(hypotheses=hypotheses, global_fitting=False)
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
+    wrist = tracker.point_names.index("RightHand")
+    for deg in (20, 40, 60, 80, 100):
+        cloud, truth = _bent_arm_cloud(walk, deg, rng)
+        res = tracker.track(cloud)
+        assert np.linalg.norm(res.points_m[wrist] - truth) < 0.05, deg  # it followed the fold
+    cloud, truth = _bent_arm_cloud(walk, 0, rng)
+    err = float(np.linalg.norm(tracker.track(cloud).points_m[wrist] - truth))
+    if hypotheses:
+        assert err < 0.04
+    else:
+        assert err > 0.10  # the same snap without the hypothesis: stuck folded
