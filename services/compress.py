@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -148,6 +148,53 @@ def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]
     return out
 
 
+class FramePacker:
+    """Frame packets from fitted poses: the residual half of the encoder.
+
+    It needs only the model packet (the codec is rebuilt from exactly what the decoder gets), so the
+    live encoder can run it in a worker process beside the tracker.
+    """
+
+    def __init__(self, model: ModelPacket, cfg: CompressConfig) -> None:
+        self.cfg = cfg
+        self.epoch = model.epoch
+        self.codec = Codec(shared_model(model), offsets=bool(cfg.offset_codec))
+
+    def pack(
+        self,
+        T_world_link: np.ndarray,
+        seq: int,
+        capture_time_s: float,
+        level: float,
+        degraded: bool = False,
+        residual_points: np.ndarray | None = None,
+        residual_colors: np.ndarray | None = None,
+        labels: np.ndarray | None = None,
+    ) -> tuple[FramePacket, float]:
+        """The packet of one frame at `level`, with residual grids sampled from the (N, 3) world
+        points and (N, 3) uint8 colours given (their link labels when already segmented under these
+        poses); returns (packet, ms)."""
+        t0 = time.perf_counter()
+        # The poses exactly as the decoder will see them (quantized on the wire), so that the residuals
+        # are taken against the same moved model the decoder rebuilds.
+        poses = snap_poses("poses", T_world_link)
+        maps: tuple[ResidualMap, ...] = ()
+        if level > 0 and residual_points is not None and residual_colors is not None:
+            T = poses.astype(np.float64)
+            r = self.codec.residuals(T, residual_points, residual_colors, level, labels)
+            maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec, self.cfg.offset_codec)
+        fp = FramePacket(
+            epoch=self.epoch,
+            seq=seq,
+            capture_time_s=capture_time_s,
+            poses=poses,
+            residual_level=level,
+            flags=int(FrameFlags.DEGRADED) if degraded else 0,
+            residuals=maps,
+        )
+        return fp, 1e3 * (time.perf_counter() - t0)
+
+
 class StreamEncoder:
     """One site's encoder state: the tracker, the shared model and its codec.
 
@@ -167,7 +214,6 @@ class StreamEncoder:
         epoch: int = 1,
     ) -> None:
         self.cfg = cfg
-        self.epoch = epoch
         self.level = cfg.level
         self.tracker = Tracker(skeleton, dense, cfg.tracker)
         # The decoder re-animates a denser model than the tracker needs: the whole first frame at the
@@ -176,7 +222,16 @@ class StreamEncoder:
         self.model = model_packet(
             skeleton, display, epoch=epoch, site=cfg.site, fps=fps, raw_bytes=raw_bytes_per_frame
         )
-        self.codec = Codec(shared_model(self.model), offsets=bool(cfg.offset_codec))
+        self.packer = FramePacker(self.model, cfg)
+
+    @property
+    def epoch(self) -> int:
+        return self.model.epoch
+
+    def set_epoch(self, epoch: int) -> None:
+        """Renumber the stream (a restarted encoder whose model differs from the last one sent)."""
+        self.model = replace(self.model, epoch=epoch)
+        self.packer.epoch = epoch
 
     def encode(
         self,
@@ -211,29 +266,14 @@ class StreamEncoder:
         segmented onto the fitted skeleton here (counted in the ms).
         """
         level = self.level if level is None else level
-        t0 = time.perf_counter()
-        # The poses exactly as the decoder will see them (quantized on the wire), so that the residuals
-        # are taken against the same moved model the decoder rebuilds.
-        poses = snap_poses("poses", res.T_world_link)
-        maps: tuple[ResidualMap, ...] = ()
-        if level > 0:
-            if residual_cloud is None:
-                # The tracker already segmented this cloud under its final poses: reuse it.
-                src, labels = cloud, res.labels
-            else:
-                src, labels = residual_cloud, None
-            r = self.codec.residuals(poses.astype(np.float64), src.points_world, src.colors, level, labels)
-            maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec, self.cfg.offset_codec)
-        fp = FramePacket(
-            epoch=self.epoch,
-            seq=seq,
-            capture_time_s=capture_time_s,
-            poses=poses,
-            residual_level=level,
-            flags=int(FrameFlags.DEGRADED) if res.degraded else 0,
-            residuals=maps,
+        if residual_cloud is None:
+            # The tracker already segmented this cloud under its final poses: reuse it.
+            src, labels = cloud, res.labels
+        else:
+            src, labels = residual_cloud, None
+        return self.packer.pack(
+            res.T_world_link, seq, capture_time_s, level, res.degraded, src.points_world, src.colors, labels
         )
-        return fp, 1e3 * (time.perf_counter() - t0)
 
 
 class StreamDecoder:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import logging
 import struct
 import sys
@@ -51,6 +50,7 @@ from protocol import (
     parse_capture_tag,
 )
 from services import topics
+from services.packer import Packed, PackJob, PackWorker
 from services.runtime import (
     DEFAULT_ROUTER,
     Runner,
@@ -81,6 +81,7 @@ class EncoderConfig:
     model_stride: int = 2
     stats_period_s: float = 1.0
     shm: bool = True
+    pipeline: bool = True  # pack frames in a worker process while the next one is tracked
     duration_s: float = 0.0
     summary: Path | None = None
 
@@ -112,6 +113,12 @@ def add_parser(sub: Any) -> None:
     p.add_argument(
         "--stats-period", type=_positive_float, default=1.0, help="seconds between stats messages (1)"
     )
+    p.add_argument(
+        "--no-pipeline",
+        action="store_true",
+        help="pack each frame (residual grids, map codecs) in this process after tracking it, instead "
+        "of in a worker process while the next frame is tracked (uses one core instead of two)",
+    )
     add_common(p)
     p.set_defaults(func=_cmd)
 
@@ -127,6 +134,7 @@ def _cmd(a: argparse.Namespace) -> int:
         model_stride=a.model_stride,
         stats_period_s=a.stats_period,
         shm=not a.no_shm,
+        pipeline=not a.no_pipeline,
         duration_s=a.duration,
         summary=a.summary,
     )
@@ -371,6 +379,24 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     )
     token = session.liveliness().declare_token(topics.alive(cfg.site, "encoder"))
 
+    # Packed frames come back from the worker on its reader thread: published there at once, then
+    # handed to the main thread for the books.
+    done: collections.deque[tuple[Packed, float, float, float, float]] = collections.deque()
+    failed: collections.deque[tuple[int, str]] = collections.deque()
+
+    def on_packed(p: Packed) -> None:
+        t = time.perf_counter()
+        frame_pub.put(p.data)
+        t2 = time.perf_counter()
+        done.append((p, 1e3 * (t2 - t), t2, time.monotonic(), time.time()))
+        wake.set()
+
+    def on_pack_error(seq_: int, why: str) -> None:
+        failed.append((seq_, why))
+        wake.set()
+
+    worker = PackWorker(on_packed, on_pack_error, log) if cfg.pipeline else None
+
     epoch = int(time.time() * 1000) % U32
     level = cfg.residuals
     live = True
@@ -383,6 +409,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     missing: dict[str, int] = {}
     stats = _Stats()
     stats_seq = 0
+    frames_failed = 0
     next_stats = time.monotonic() + cfg.stats_period_s
     raw_bytes = 0
     assembler: StepAssembler | None = None
@@ -406,6 +433,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "missing_cluster_counts": dict(missing),
             "messages_received": received[0],
             "rejected": rejected + (assembler.rejected if assembler else 0),
+            "frames_failed": frames_failed,
+            "pipeline": worker is not None and worker.alive,
             "stale_messages": assembler.stale if assembler else 0,
             "fps": round((frames_encoded - 1) / span, 3) if frames_encoded > 1 and span > 0 else None,
             "bytes_per_frame_median": med_bytes,
@@ -438,7 +467,9 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "frames_encoded": float(frames_encoded),
             "steps_dropped": float(s["steps_dropped"]),
             "steps_incomplete": float(steps_incomplete),
-            "queue_depth": float(len(box[0]) + (assembler.queued() if assembler else 0)),
+            "queue_depth": float(
+                len(box[0]) + (assembler.queued() if assembler else 0) + (worker.in_flight if worker else 0)
+            ),
             "residual_level": float(level),
             "live": 1.0 if live else 0.0,
             "epoch": float(epoch),
@@ -454,6 +485,36 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                 vals[k] = float(v)
         stats_pub.put(encode(StatsMessage(cfg.site, stats_seq, vals)))
         stats_seq += 1
+
+    def record(size: int, t_done: float, capture_time_s: float, **ms: float) -> None:
+        nonlocal frames_encoded, t_first, t_last
+        frames_encoded += 1
+        t_last = t_done
+        if frames_encoded == 1:
+            t_first = t_last
+        stats.add(size, latency_ms=1e3 * (time.time() - capture_time_s), **ms)
+
+    def drain() -> None:
+        """Book the frames the worker packed (and published) since the last call."""
+        nonlocal frames_failed
+        while done:
+            p, publish_ms, t_perf, t_done, wall = done.popleft()
+            j = p.job
+            record(
+                len(p.data),
+                t_done,
+                j.capture_time_s + (time.time() - wall),  # latency as of the publish
+                fuse_ms=j.fuse_ms,
+                track_ms=j.track_ms,
+                residual_ms=p.residual_ms,
+                pack_ms=p.pack_ms,
+                publish_ms=publish_ms,
+                step_ms=1e3 * (t_perf - j.t_start),
+            )
+        while failed:
+            seq_, why = failed.popleft()
+            frames_failed += 1
+            log.warning("frame %d was not packed (%d so far): %s", seq_, frames_failed, why)
 
     try:
         rig = _fetch_rig(session, cfg.site, runner, log)
@@ -482,6 +543,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         while not runner.should_stop():
             wake.wait(0.05)
             wake.clear()
+            drain()
             now = time.monotonic()
             while prio[1] or box[0]:
                 part = _part(*(prio[1] or box[0]).popleft())
@@ -552,9 +614,10 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                 same = bool(model_bytes) and encode(new.model) == model_bytes[0]
                 if model_bytes and not same:
                     epoch = (epoch + 1) % U32
-                    new.epoch = epoch
-                    new.model = dataclasses.replace(new.model, epoch=epoch)
+                    new.set_epoch(epoch)
                 enc = new
+                if worker is not None:
+                    worker.set_model(enc.model, ccfg)
                 init_s.append(time.perf_counter() - t_init)
                 if not same:
                     seq = 0
@@ -574,37 +637,39 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             # The residual grids are sampled from a denser fuse than the tracker reads (+2 dB).
             dense_i = fuser.fuse(depths, colors, enc.cfg.residual_stride) if enc.level > 0 else None
             t1 = time.perf_counter()
-            fp, res, residual_ms = enc.encode(cloud, seq, capture_time_s, miss, residual_cloud=dense_i)
+            res = enc.tracker.track(cloud, miss)
             t2 = time.perf_counter()
-            data = encode(fp)
-            t3 = time.perf_counter()
-            frame_pub.put(data)
-            log.debug(
-                "published frame %d (step %d, capture frame %d), %d bytes",
-                seq,
-                step.step,
-                step.frame,
-                len(data),
-            )
-            t4 = time.perf_counter()
+            src, labels = (cloud, res.labels) if dense_i is None else (dense_i, None)
+            job = PackJob(
+                seq, res.T_world_link, capture_time_s, enc.level, res.degraded, src.points_world,
+                src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0,
+            )  # fmt: skip
+            if worker is None or not worker.alive or not worker.submit(job):
+                fp, residual_ms = enc.pack(cloud, res, seq, capture_time_s, residual_cloud=dense_i)
+                t3 = time.perf_counter()
+                data = encode(fp)
+                t4 = time.perf_counter()
+                frame_pub.put(data)
+                t5 = time.perf_counter()
+                record(
+                    len(data),
+                    time.monotonic(),
+                    capture_time_s,
+                    fuse_ms=job.fuse_ms,
+                    track_ms=job.track_ms,
+                    residual_ms=residual_ms,
+                    pack_ms=1e3 * (t4 - t3),
+                    publish_ms=1e3 * (t5 - t4),
+                    step_ms=1e3 * (t5 - t0),
+                )
+            log.debug("frame %d (step %d, capture frame %d) tracked", seq, step.step, step.frame)
             seq = (seq + 1) % U32
-            frames_encoded += 1
-            t_last = time.monotonic()
-            if frames_encoded == 1:
-                t_first = t_last
-            stats.add(
-                len(data),
-                fuse_ms=1e3 * (t1 - t0),
-                track_ms=1e3 * (t2 - t1) - residual_ms,
-                residual_ms=residual_ms,
-                pack_ms=1e3 * (t3 - t2),
-                publish_ms=1e3 * (t4 - t3),
-                step_ms=1e3 * (t4 - t0),
-                latency_ms=1e3 * (time.time() - capture_time_s),
-            )
             if res.degraded:
                 log.debug("frame %d degraded: %s", step.frame, res.reason)
     finally:
+        if worker is not None:
+            worker.close()  # publishes the frames it still holds
+        drain()
         for ent in (sub, ctl_sub, model_q, model_pub, frame_pub, stats_pub):
             ent.undeclare()
     return _finish(cfg, summary, state, log, session, token, frames_encoded)
