@@ -410,6 +410,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     stats = _Stats()
     stats_seq = 0
     frames_failed = 0
+    packed_by_worker = 0
     next_stats = time.monotonic() + cfg.stats_period_s
     raw_bytes = 0
     assembler: StepAssembler | None = None
@@ -434,7 +435,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "messages_received": received[0],
             "rejected": rejected + (assembler.rejected if assembler else 0),
             "frames_failed": frames_failed,
-            "pipeline": worker is not None and worker.alive,
+            "frames_packed_by_worker": packed_by_worker,
             "stale_messages": assembler.stale if assembler else 0,
             "fps": round((frames_encoded - 1) / span, 3) if frames_encoded > 1 and span > 0 else None,
             "bytes_per_frame_median": med_bytes,
@@ -496,9 +497,10 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
 
     def drain() -> None:
         """Book the frames the worker packed (and published) since the last call."""
-        nonlocal frames_failed
+        nonlocal frames_failed, packed_by_worker
         while done:
             p, publish_ms, t_perf, t_done, wall = done.popleft()
+            packed_by_worker += 1
             j = p.job
             record(
                 len(p.data),

@@ -68,6 +68,7 @@ class TrackerConfig:
     hypotheses: tuple[str, ...] = ("l_forearm", "r_forearm")
     hypothesis_min_deg: float = 30.0  # only when bent more than this off the parent's axis
     hypothesis_gain: float = 1.15  # more pairs by this factor win outright
+    canonical_twist: bool = True  # limbs get the spin of the smallest turn from their start (_untwist)
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
     claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
     claim_m: float = 0.015  # shell half-width around a fitted link's cylinder
@@ -328,8 +329,10 @@ class Tracker:
         available: npt.NDArray[np.bool_],
         iterations: I64,
         errors: F64,
+        restarts: tuple[str, ...] = (),
     ) -> None:
         """Hierarchical ICP over `links`, one tree depth at a time, updating T (and `available`).
+        Each non-root link is also fitted from each of `restarts` (see `_start`), side by side.
 
         The links of one depth are independent given their parents, so they are fitted side by side:
         one correspondence query per iteration for all of them, batched Kabsch (`multi_icp`). Each
@@ -349,7 +352,7 @@ class Tracker:
             tree = self._tree(q, qn, colors)
             # One ICP problem per link from its predicted pose, plus, for the links that may have
             # swung past a local minimum (a forearm flung open), one from the straightened pose.
-            gl, pre = self._hypotheses(T, lv)
+            gl, pre = self._hypotheses(T, lv, restarts)
             Ts = pre @ T[gl]
             rows = np.concatenate([self._rows[i] for i in gl])
             grp = np.repeat(np.arange(gl.size), [self._rows[i].size for i in gl])
@@ -400,38 +403,68 @@ class Tracker:
                 T[self.subtree[i]] = step @ T[self.subtree[i]]
                 if self._bend_limit[i] < np.pi:
                     self._limit_bend(T, int(i))
+                if self.twist_gain[i] == 0.0 and c.canonical_twist:
+                    self._untwist(T, int(i))
             if c.claim:
                 for i in lv:
                     avail = np.flatnonzero(available)
                     available[avail[self._on_surface(q[avail], T, int(i))]] = False
 
-    def _hypotheses(self, T: F64, lv: I64) -> tuple[I64, F64]:
+    def _hypotheses(self, T: F64, lv: I64, restarts: tuple[str, ...] = ()) -> tuple[I64, F64]:
         """The ICP problems of one level: (link of each problem, (G, 4, 4) world transform taking the
         link from T to that problem's start). First one per link at T; then, for each link named in
-        `hypotheses` bent more than `hypothesis_min_deg` off its parent's axis, one straightened."""
+        `hypotheses` bent more than `hypothesis_min_deg` off its parent's axis, one straightened;
+        then one per non-root link and start in `restarts`."""
         links = [int(i) for i in lv]
         pre = [np.eye(4) for _ in links]
         for i in lv:
             p = self.parents[i]
-            if i not in self._hyp or p < 0:
+            if p < 0:
                 continue
+            modes = list(restarts)
             a, b = T[i, :3, 2], T[p, :3, 2]
-            if float(a @ b) > np.cos(np.radians(self.cfg.hypothesis_min_deg)):
-                continue
-            R = align(a, b)
-            c = T[i, :3, 3]
-            P = np.eye(4)
-            P[:3, :3] = R
-            P[:3, 3] = c - R @ c
-            links.append(int(i))
-            pre.append(P)
+            if i in self._hyp and float(a @ b) < np.cos(np.radians(self.cfg.hypothesis_min_deg)):
+                modes.append("extended")
+            for mode in dict.fromkeys(modes):
+                links.append(int(i))
+                pre.append(self._start(T, int(i), mode))
         return np.array(links, dtype=np.int64), np.stack(pre)
+
+    def _start(self, T: F64, i: int, mode: str) -> F64:
+        """(4, 4) world transform restarting non-root link i about its joint, by the smallest
+        rotation: "rest" turns its axis back to where it was at the start relative to its parent,
+        "extended" onto its parent's axis (a straight elbow or knee)."""
+        p = self.parents[i]
+        if mode == "rest":
+            # The axis it had at the start relative to its parent; its spin stays (no ICP fixes a
+            # limb's spin, and a carried hand swings with it).
+            R = align(T[i, :3, 2], T[p, :3, :3] @ self.rel_rest[i][:, 2])
+        elif mode == "extended":
+            R = align(T[i, :3, 2], T[p, :3, 2])
+        else:
+            raise ValueError(f"unknown restart {mode!r}")
+        c = T[i, :3, 3]
+        P = np.eye(4)
+        P[:3, :3] = R
+        P[:3, 3] = c - R @ c
+        return P
 
     def _better(self, res: MultiICPResult, k: int, b: int) -> bool:
         """Does ICP problem k explain its link's points better than problem b: clearly more pairs,
         or as many at a lower error."""
         pk, pb = float(res.pairs[k]), float(res.pairs[b])
         return pk > self.cfg.hypothesis_gain * pb or (pk >= pb and res.error_m[k] < res.error_m[b])
+
+    def _untwist(self, T: F64, i: int) -> None:
+        """Give link i the spin about its axis that the smallest turn from its start pose relative
+        to its parent gives (its subtree turns with it). The points of a limb do not show its spin,
+        so it is never fitted (twist gain 0); without this, swing-only updates that go round a loop
+        leave a net spin behind, and a carried hand swings away a little more every time."""
+        p = self.parents[i]
+        Rp = T[p, :3, :3]
+        rel_axis = Rp.T @ T[i, :3, 2]
+        R_new = Rp @ align(self.rel_rest[i][:, 2], rel_axis) @ self.rel_rest[i]
+        self._turn_subtree(T, i, R_new @ T[i, :3, :3].T)
 
     def _turn_subtree(self, T: F64, i: int, R: F64) -> None:
         """Rotate link i and everything below it by R about link i's joint, in place."""
@@ -451,20 +484,6 @@ class Tracker:
         target = _slerp_dir(a, b, frac)
         R = align(a, target)
         self._turn_subtree(T, i, R)
-
-    def _reseed(self, T: F64, links: list[int], mode: str) -> None:
-        """Restart each non-root link of `links` about its joint: "rest" puts it back at its start
-        rotation relative to its parent, "extended" turns its axis onto its parent's (a straight
-        elbow or knee), by the smallest rotation."""
-        for i in self.order:
-            p = self.parents[i]
-            if i not in links or p < 0:
-                continue
-            if mode == "rest":
-                R = T[p, :3, :3] @ self.rel_rest[i] @ T[i, :3, :3].T
-            else:
-                R = align(T[i, :3, 2], T[p, :3, 2])
-            self._turn_subtree(T, i, R)
 
     def _on_surface(self, pts: F64, T: F64, i: int) -> npt.NDArray[np.bool_]:
         """Which points link i explains: on its cylinder shell, away from the joint ends it shares."""
@@ -563,24 +582,16 @@ class Tracker:
                 qmask = ~np.isin(labels, [i for i in range(L) if i not in bad])
                 if qmask.sum() < self.cfg.icp.min_pairs:
                     break
-                # Restarts for S-: from where ICP left it, re-seeded at its start pose relative to
-                # its parent, and straightened (a limb that flipped onto a wrong local minimum).
-                best: tuple[float, F64, I64, F64, F64, I64] | None = None
-                for reseed in ("", "rest", "extended"):
-                    if reseed and best is not None and np.all(best[3][bad] <= self.cfg.global_threshold):
-                        break  # an earlier start already fixed them
-                    T_try = T.copy()
-                    if reseed:
-                        self._reseed(T_try, bad, reseed)
-                    it2 = np.zeros(L, np.int64)
-                    err2 = errors.copy()
-                    self._fit_links(T_try, bad, q, qn, cloud.colors, qmask.copy(), it2, err2)
-                    labels2, _ = segment(q, T_try, self.shapes, qn, self.cfg.segment_max_dist_m)
-                    gerr2 = self._global_errors(T_try, q, labels2)
-                    score = float(np.sum(np.minimum(gerr2, 10.0)))
-                    if best is None or score < best[0]:
-                        best = (score, T_try, labels2, gerr2, err2, it2)
-                assert best is not None
+                # S- refitted from where ICP left it and, side by side, re-seeded at its start
+                # pose relative to its parent and straightened (a limb that flipped onto a wrong
+                # local minimum): the best fit of each link wins (`_better`).
+                T_try = T.copy()
+                it2 = np.zeros(L, np.int64)
+                err2 = errors.copy()
+                self._fit_links(T_try, bad, q, qn, cloud.colors, qmask, it2, err2, ("rest", "extended"))
+                labels2, _ = segment(q, T_try, self.shapes, qn, self.cfg.segment_max_dist_m)
+                gerr2 = self._global_errors(T_try, q, labels2)
+                best = (float(np.sum(np.minimum(gerr2, 10.0))), T_try, labels2, gerr2, err2, it2)
                 if best[0] >= float(np.sum(np.minimum(gerr, 10.0))):
                     self._refit_wait[bad] = self._refit_backoff[bad]
                     self._refit_backoff[bad] = np.minimum(

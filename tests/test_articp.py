@@ -214,3 +214,34 @@ def test_a_forearm_flung_open_is_caught_by_the_straightened_start(walk, hypothes
         assert err < 0.04
     else:
         assert err > 0.10  # the same snap without the hypothesis: stuck folded
+
+
+def test_a_limbs_spin_is_the_smallest_turn_from_its_start(walk) -> None:  # type: ignore[no-untyped-def]
+    """Limbs (twist gain 0) leave every frame with the spin of the smallest turn from their start
+    pose relative to their parent: swing-only updates cannot pile up a spin that swings a carried
+    hand away. Off by `canonical_twist=False`, the spin drifts."""
+    from skelcomp_core.icp import align
+
+    rng = np.random.default_rng(5)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    first = _cloud(walk, 0, 1.0, rng)
+    clouds = [_cloud(walk, f, 0.25, rng) for f in range(1, walk.motion.frame_count)]
+    limbs = [
+        i for i, lk in enumerate(skel.links) if lk.name.endswith(("upperarm", "forearm", "thigh", "shin"))
+    ]
+
+    def spin_gap(cfg: TrackerConfig) -> float:
+        tracker = Tracker(skel, first, cfg)
+        assert all(tracker.twist_gain[i] == 0.0 for i in limbs)
+        for c in clouds:
+            T = tracker.track(c).T_world_link
+        worst = 0.0
+        for i in limbs:
+            Rp, rest = T[skel.links[i].parent, :3, :3], tracker.rel_rest[i]
+            rel = Rp.T @ T[i, :3, :3]
+            want = align(rest[:, 2], rel[:, 2]) @ rest
+            worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(want.T @ rel) - 1) / 2, -1, 1)))))
+        return worst
+
+    assert spin_gap(TrackerConfig()) < 1e-3
+    assert spin_gap(TrackerConfig(canonical_twist=False)) > 0.5

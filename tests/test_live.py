@@ -219,6 +219,8 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     # Every step was either encoded or dropped for being stale; the model step is encoded first.
     assert n >= 2 and n + e["steps_dropped"] == FRAMES and e["steps_incomplete"] == 0
     assert e["rejected"] == 0 and len(e["epochs"]) == 1
+    # Packed in the worker process while the next step was tracked, and none lost on the way.
+    assert e["frames_packed_by_worker"] == n and e["frames_failed"] == 0
     site.wait(f"the decoder to rebuild all {n} frames", lambda: field(dec, "frames_decoded") == n)
     assert dec.stop() == 0
     d = dec.state()
