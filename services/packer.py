@@ -121,6 +121,7 @@ class PackWorker:
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()
         self._alive = True
+        self._closing = False
         self._reader = threading.Thread(target=self._read, name="packer-reader", daemon=True)
         self._reader.start()
 
@@ -154,6 +155,7 @@ class PackWorker:
         deadline = time.monotonic() + timeout_s
         while self.in_flight and self._alive and time.monotonic() < deadline:
             time.sleep(0.01)
+        self._closing = True
         self._send(("stop",))
         self._proc.join(max(0.5, deadline - time.monotonic()))
         if self._proc.is_alive():
@@ -176,7 +178,7 @@ class PackWorker:
         with self._lock:
             was, self._alive = self._alive, False
             lost, self._pending = self._pending, []
-        if was:
+        if was and why:
             self._log.error("%s; packing in the encoder process from now on", why)
         for job in lost:
             self._on_error(job.seq, "lost with the packing worker")
@@ -187,7 +189,9 @@ class PackWorker:
             try:
                 msg = self._conn.recv()
             except (EOFError, OSError):
-                if self._alive:
+                if self._closing:
+                    self._fail("")  # stopped by close(): anything still pending is lost
+                else:
                     self._fail(f"the packing worker exited (code {self._proc.exitcode})")
                 return
             with self._lock:
