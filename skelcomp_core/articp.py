@@ -54,15 +54,19 @@ class TrackerConfig:
     global_fitting: bool = True  # ablation: False skips Sec. 3.4
     global_threshold: float = 0.5  # relative second-moment error above which a link is in S-
     global_rounds: int = 1
-    no_refit: tuple[str, ...] = ()  # links global fitting never refits (their own ICP fit stands)
+    # Links global fitting never refits (their own ICP fit stands): the hands, ~60 noisy points each,
+    # fail the moment test often and a refit seldom helps (measured: same e_t, 4x the refit time).
+    no_refit: tuple[str, ...] = ("l_hand", "r_hand")
     max_refit_backoff: int = 8  # frames a link whose refits keep failing waits, at most, between tries
     min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
     segment_max_dist_m: float = 0.12
     model_shell_m: float = 0.025  # limbs keep model points within this of their cylinder surface
-    carried: tuple[str, ...] = ("l_hand", "r_hand")  # not fitted: they ride rigidly on their parent
-    # (link, largest angle between its axis and its parent's): elbows and knees cannot fold flat.
+    carried: tuple[str, ...] = ()  # links not fitted: they ride rigidly on their parent
+    # (link, largest angle between its axis and its parent's): elbows and knees cannot fold flat, and
+    # a wrist bends at most 45 degrees (a hand fitted to ~60 noisy points would otherwise flip).
     bend_limits_deg: tuple[tuple[str, float], ...] = (
         ("l_forearm", 150.0), ("r_forearm", 150.0), ("l_shin", 150.0), ("r_shin", 150.0),
+        ("l_hand", 45.0), ("r_hand", 45.0),
     )  # fmt: skip
     # Links also fitted from their straightened pose every frame; the better fit wins (_better).
     hypotheses: tuple[str, ...] = ("l_forearm", "r_forearm")

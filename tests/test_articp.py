@@ -144,13 +144,13 @@ def test_config_rejects_nonsense() -> None:
 
 
 def test_carried_links_ride_rigidly_and_bends_stay_within_limits(walk) -> None:  # type: ignore[no-untyped-def]
-    """Carried links (the hands by default) keep their start pose relative to their parent; a bend
-    limit keeps a link's axis within that angle of its parent's axis, whatever the data say."""
+    """Carried links keep their start pose relative to their parent; a bend limit keeps a link's
+    axis within that angle of its parent's axis, whatever the data say."""
     rng = np.random.default_rng(7)
     skel = initial_skeleton(walk.body, walk.motion, 0)
     names = [lk.name for lk in skel.links]
     limit = 5.0
-    cfg = TrackerConfig(bend_limits_deg=(("l_shin", limit), ("r_shin", limit)))
+    cfg = TrackerConfig(carried=("l_hand", "r_hand"), bend_limits_deg=(("l_shin", limit), ("r_shin", limit)))
     tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
     T0 = tracker.poses
     for f in range(1, walk.motion.frame_count):
