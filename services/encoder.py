@@ -7,8 +7,12 @@ worth; older ones fall off) and set an event.  The main thread does everything e
 2. take the *newest* closed time step (complete: every cluster reported; or incomplete: the step
    timeout passed, or a newer step has begun) and drop every older one (``steps_dropped``): latency
    beats completeness, and nothing ever queues behind a slow tracker;
-3. fuse it with the rig's calibration (learnt from the replay's ``ti/<site>/rig`` queryable), track
-   and encode it with :class:`services.compress.StreamEncoder`, publish the frame packet.
+3. fuse it with the rig's calibration (learnt from the replay's ``ti/<site>/rig`` queryable) and
+   track it with :class:`services.compress.StreamEncoder`'s tracker;
+4. hand the tracked frame to the packing worker (:mod:`services.packer`, a child process: residual
+   grids, map codecs, packet bytes) and go on with the next step; the worker's reader thread
+   publishes each packet as it comes back. Without the worker (``--no-pipeline``, or after it
+   died) the frame is packed and published here.
 
 The model is built from the time step of the capture frame the rig's initial skeleton describes
 (frame 0): the tracker can only start from a pose it knows.  An encoder that starts late, or sees the
