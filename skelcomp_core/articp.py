@@ -7,10 +7,13 @@ cloud Q:
 1. predict every link pose from the previous two frames (constant velocity);
 2. cluster Q by normal and colour into an (n, c)-clustered k-d tree;
 3. hierarchical ICP, root first then breadth-first: each link's update is applied to its whole
-   subtree before its children are fitted, and a child rotates about its joint (articulation);
+   subtree before its children are fitted, and a child rotates about its joint (articulation). The
+   links of one depth are fitted side by side in one batched ICP, the forearms also from their
+   straightened pose (the better fit wins); limbs keep the spin of the smallest turn from their
+   start pose relative to their parent;
 4. global fitting: segment Q with the fitted skeleton, compare each link's second moments of P_l and
    Q_l (Eq. 4) and refit the links that fail (S-) against the points they should explain (Q-),
-   until every link passes or nothing improves.
+   from three starts side by side, keeping the refit if it lowers the global error.
 """
 
 from __future__ import annotations
