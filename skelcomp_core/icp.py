@@ -344,7 +344,8 @@ def multi_icp(
             converged[lost] = False
             running &= ~lost
         p, q = moved[sel], target[idx[sel]]
-        d2 = np.einsum("mi,mi->m", p - q, p - q)
+        pq = p - q
+        d2 = np.einsum("mi,mi->m", pq, pq)
         e = np.sqrt(np.bincount(gs, weights=d2, minlength=k) / np.maximum(n_g, 1))
         err[running] = e[running]
         pairs[running] = n_g[running]

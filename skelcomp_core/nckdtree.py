@@ -543,16 +543,19 @@ class NeighbourCache:
         self._reach = np.zeros(n)
         self._bind_rows(np.arange(n), self._anchor)
 
-    def _bind_rows(self, rows: IntArray, x: F64) -> None:
+    def _bind_rows(self, rows: IntArray, x: F64) -> tuple[F64, IntArray]:
+        """Bind `rows` at positions x (M, 3); returns their answers there, as `_from_cache` would."""
         bound = self.max_dist_m + self.margin_m
         cells = None if self._cells is None else self._cells[rows]
         c = self.tree.candidates(x, self.k, bound, cells, self._targets)
         cand = np.where(c.ok, c.idx, -1)
+        xyz = np.where(c.ok[:, :, None], self.targets[np.maximum(cand, 0)], _FAR)
         self._anchor[rows] = x
         self._cand[rows] = cand
-        self._cand_xyz[rows] = np.where(c.ok[:, :, None], self.targets[np.maximum(cand, 0)], _FAR)
+        self._cand_xyz[rows] = xyz
         # Everything within `reach` of the anchor is among the candidates.
         self._reach[rows] = np.where(np.isfinite(c.dist[:, -1]), c.dist[:, -1], bound)
+        return self._nearest(xyz, cand, x)
 
     def query(self, points: F64, rows: IntArray | None = None) -> tuple[F64, IntArray]:
         """Nearest allowed target of each (M, 3) point, the cached query points `rows` (default: all,
@@ -564,13 +567,13 @@ class NeighbourCache:
         else:
             anchor, reach = self._anchor[rows], self._reach[rows]
         dist, idx = self._from_cache(x, rows)
-        moved = np.sqrt(np.einsum("mi,mi->m", x - anchor, x - anchor))
+        off = x - anchor
+        moved = np.sqrt(np.einsum("mi,mi->m", off, off))
         unsure = np.flatnonzero((moved > 0) & (np.minimum(dist, self.max_dist_m) > reach - moved))
         if unsure.size:
             self.rebinds += unsure.size
             moved_rows = unsure if rows is None else rows[unsure]
-            self._bind_rows(moved_rows, x[unsure])
-            dist[unsure], idx[unsure] = self._from_cache(x[unsure], moved_rows)
+            dist[unsure], idx[unsure] = self._bind_rows(moved_rows, x[unsure])
         miss = ~(dist <= self.max_dist_m)
         dist[miss] = np.inf
         idx[miss] = -1
@@ -579,9 +582,15 @@ class NeighbourCache:
     def _from_cache(self, x: F64, rows: IntArray | None) -> tuple[F64, IntArray]:
         cxyz = self._cand_xyz if rows is None else self._cand_xyz[rows]
         cand = self._cand if rows is None else self._cand[rows]
+        return self._nearest(cxyz, cand, x)
+
+    @staticmethod
+    def _nearest(cxyz: F64, cand: IntArray, x: F64) -> tuple[F64, IntArray]:
+        """The nearest of each point's cached candidates (coordinates (M, k, 3), indices (M, k))."""
         diff = cxyz - x[:, None, :]
         d2 = np.einsum("mki,mki->mk", diff, diff)
-        best = np.argmin(d2, axis=1)[:, None]
-        dist = np.sqrt(np.take_along_axis(d2, best, axis=1)[:, 0])
-        idx = np.take_along_axis(cand, best, axis=1)[:, 0]
+        best = np.argmin(d2, axis=1)
+        r = np.arange(len(x))
+        dist: F64 = np.sqrt(d2[r, best])
+        idx: IntArray = cand[r, best]
         return dist, idx
