@@ -1,8 +1,9 @@
 """skelcomp wire protocol: the one place that turns messages into bytes and back.
 
-Version 2.  Public API::
+Version 3 (PROTOCOL_VERSION).  Public API::
 
     encode(msg) -> bytes            decode(data) -> Message          peek_kind(data) -> MessageKind | int
+    decode_as(data, FramePacket) -> FramePacket  (InvalidField for a valid packet of another kind)
     ModelPacket / LinkSpec          FramePacket / ResidualMap        ControlMessage   StatsMessage
     CaptureFrame / RigInfo / RigCamera   (the live capture side: one cluster's images, the rig)
     StreamWriter / StreamReader     (``.skc`` files, see protocol.stream)
@@ -14,7 +15,7 @@ Only numpy and msgpack are imported here (no skelcomp_core, no transport).
 
 from __future__ import annotations
 
-from .codec import CAPTURE_TAG_SIZE, capture_tag, decode, encode, parse_capture_tag, peek_kind
+from .codec import CAPTURE_TAG_SIZE, capture_tag, decode, decode_as, encode, parse_capture_tag, peek_kind
 from .errors import (
     BadMagic,
     InvalidField,
@@ -107,6 +108,7 @@ __all__ = [
     "UnsupportedVersion",
     "capture_tag",
     "decode",
+    "decode_as",
     "encode",
     "parse_capture_tag",
     "peek_kind",

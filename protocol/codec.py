@@ -36,7 +36,7 @@ from __future__ import annotations
 import struct
 import zlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
@@ -98,6 +98,7 @@ _MP_MAX_BIN = MAX_MAP_BYTES  # largest single blob (the biggest point array, 500
 _MP_MAX_ARRAY = 1024
 _MP_MAX_MAP = 256
 _MAX_NDIM = 3
+_M = TypeVar("_M", ModelPacket, FramePacket, ControlMessage, StatsMessage, CaptureFrame, RigInfo)
 _MAX_DIM = max(MAX_POINTS, MAX_MAP_BYTES)
 _ZLIB_LEVEL = 9  # arrays are small or sent once (the model), so the best ratio is affordable
 I8: np.dtype[np.int8] = np.dtype("|i1")
@@ -341,14 +342,8 @@ def _fields(obj: Any, where: str, keys: tuple[str, ...]) -> dict[str, Any]:
     return obj
 
 
-def _dec_array(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
-    """Decode an array map into a read-only view, checking dtype allow-list and byte length."""
-    d = _fields(obj, where, ("dtype", "shape", "codec", "data"))
-    dt, shape, codec, data = d["dtype"], d["shape"], d["codec"], d["data"]
-    if not isinstance(dt, str) or dt not in ALLOWED_ARRAY_DTYPES:
-        raise InvalidField(f"{where}.dtype: {dt!r} is not an allowed array dtype")
-    if dt != dtype.str:
-        raise InvalidField(f"{where}.dtype: {dt!r}, expected {dtype.str!r}")
+def _element_count(shape: Any, where: str) -> int:
+    """The element count of a wire shape: a list of at most _MAX_NDIM ints in [0, _MAX_DIM]."""
     if not isinstance(shape, list) or len(shape) > _MAX_NDIM:
         raise InvalidField(f"{where}.shape: expected a list of at most {_MAX_NDIM} ints")
     count = 1
@@ -358,6 +353,18 @@ def _dec_array(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
         if dim > _MAX_DIM:
             raise LimitExceeded(f"{where}.shape: dimension {dim} exceeds {_MAX_DIM}")
         count *= dim
+    return count
+
+
+def _dec_array(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
+    """Decode an array map into a read-only view, checking dtype allow-list and byte length."""
+    d = _fields(obj, where, ("dtype", "shape", "codec", "data"))
+    dt, shape, codec, data = d["dtype"], d["shape"], d["codec"], d["data"]
+    if not isinstance(dt, str) or dt not in ALLOWED_ARRAY_DTYPES:
+        raise InvalidField(f"{where}.dtype: {dt!r} is not an allowed array dtype")
+    if dt != dtype.str:
+        raise InvalidField(f"{where}.dtype: {dt!r}, expected {dtype.str!r}")
+    count = _element_count(shape, where)
     if not isinstance(data, bytes):
         raise InvalidField(f"{where}.data: expected bin, got {type(data).__name__}")
     # Python ints: no overflow, and the check happens before numpy touches the buffer.
@@ -499,15 +506,7 @@ def _dec_raw(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
     dt, shape, data = d["dtype"], d["shape"], d["data"]
     if dt != dtype.str:
         raise InvalidField(f"{where}.dtype: {dt!r}, expected {dtype.str!r}")
-    if not isinstance(shape, list) or len(shape) > _MAX_NDIM:
-        raise InvalidField(f"{where}.shape: expected a list of at most {_MAX_NDIM} ints")
-    count = 1
-    for dim in shape:
-        if not isinstance(dim, int) or isinstance(dim, bool) or dim < 0:
-            raise InvalidField(f"{where}.shape: {shape!r} must contain non-negative ints")
-        if dim > _MAX_DIM:
-            raise LimitExceeded(f"{where}.shape: dimension {dim} exceeds {_MAX_DIM}")
-        count *= dim
+    count = _element_count(shape, where)
     if not isinstance(data, bytes):
         raise InvalidField(f"{where}.data: expected bin, got {type(data).__name__}")
     if len(data) != count * dtype.itemsize:
@@ -564,6 +563,15 @@ _DECODERS: dict[MessageKind, Callable[[Any], Message]] = {
     MessageKind.CAPTURE_FRAME: _dec_capture_frame,
     MessageKind.RIG: _dec_rig,
 }
+
+
+def decode_as(data: bytes | bytearray | memoryview, kind: type[_M]) -> _M:
+    """:func:`decode`, then check the message is a ``kind``: :class:`InvalidField` if it is not (a
+    valid packet on the wrong topic)."""
+    msg = decode(data)
+    if not isinstance(msg, kind):
+        raise InvalidField(f"a {type(msg).__name__} where a {kind.__name__} was expected")
+    return msg
 
 
 def decode(data: bytes | bytearray | memoryview) -> Message:

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, decode
+from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, decode_as
 from services import topics
 from services.runtime import (
     DEFAULT_ROUTER,
@@ -362,12 +362,9 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
             while models_in:
                 data = models_in.popleft()
                 try:
-                    m = decode(data)
+                    m = decode_as(data, ModelPacket)
                 except ProtocolError as e:
                     reject("model", e)
-                    continue
-                if not isinstance(m, ModelPacket):
-                    reject("model", ValueError(f"a {type(m).__name__} on the model topic"))
                     continue
                 if m.epoch not in models:
                     models[m.epoch] = m
@@ -378,12 +375,9 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
             while frames_in:
                 data, _arrival = frames_in.popleft()
                 try:
-                    fp = decode(data)
+                    fp = decode_as(data, FramePacket)
                 except ProtocolError as e:
                     reject("frame", e)
-                    continue
-                if not isinstance(fp, FramePacket):
-                    reject("frame", ValueError(f"a {type(fp).__name__} on the frame topic"))
                     continue
                 if dec.epoch != fp.epoch:
                     model = models.get(fp.epoch)

@@ -50,6 +50,7 @@ from protocol import (
     RigInfo,
     StatsMessage,
     decode,
+    decode_as,
     encode,
     parse_capture_tag,
 )
@@ -713,11 +714,9 @@ def _part(key: str, tag: bytes | None, payload: Any) -> Part | ProtocolError:
         except ProtocolError:
             pass  # a foreign attachment: fall back to the packet itself
     try:
-        msg = decode(payload.to_bytes())
+        msg = decode_as(payload.to_bytes(), CaptureFrame)
     except ProtocolError as e:
         return e
-    if not isinstance(msg, CaptureFrame):
-        return InvalidField(f"a {type(msg).__name__} on a capture topic")
     if msg.cluster != cluster:
         return InvalidField(f"cluster {msg.cluster!r} published on the topic of {cluster!r}")
     return Part(cluster, msg.step, msg.frame, msg=msg)

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from protocol import FramePacket, ModelPacket, decode, encode
+from protocol import FramePacket, ModelPacket, decode_as, encode
 from services.compress import CompressConfig, StreamDecoder, StreamEncoder
 from services.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
 from skelcomp_core.capture import Capture, load_initial_skeleton
@@ -116,11 +116,8 @@ def evaluate(
         )
         model_bytes = encode(enc.model)
         for lv in levels:
-            model = decode(model_bytes)
-            if not isinstance(model, ModelPacket):
-                raise TypeError("the model packet did not decode to a ModelPacket")
             decoders[lv] = StreamDecoder()
-            decoders[lv].set_model(model)
+            decoders[lv].set_model(decode_as(model_bytes, ModelPacket))
             series[f"skelcomp-{int(lv)}"].fixed_bytes = len(model_bytes)
     peers = {name: make_peer(name, capture.fuser, stride, h264_crf) for name in peer_names}
     track_ms: list[float] = []
@@ -146,10 +143,7 @@ def evaluate(
                 fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv, residual_cloud=dense_i)
                 data = encode(fp)
                 t1 = time.perf_counter()
-                msg = decode(data)
-                if not isinstance(msg, FramePacket):
-                    raise TypeError("a frame packet did not decode to a FramePacket")
-                pts, col = decoders[lv].decode(msg)
+                pts, col = decoders[lv].decode(decode_as(data, FramePacket))
                 t2 = time.perf_counter()
                 s.bytes.append(len(data))
                 s.encode_ms.append(1e3 * (t1 - t0) + (fuse_ms if lv > 0 else 0.0))

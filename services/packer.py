@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol import ModelPacket, ProtocolError, decode, encode
+from protocol import ModelPacket, decode_as, encode
 
 
 @dataclass(frozen=True)
@@ -75,10 +75,7 @@ def _serve(conn: Connection) -> None:
             return
         try:
             if kind == "model":
-                model = decode(msg[1])
-                if not isinstance(model, ModelPacket):
-                    raise ProtocolError(f"expected a model packet, got {type(model).__name__}")
-                packer = FramePacker(model, msg[2])
+                packer = FramePacker(decode_as(msg[1], ModelPacket), msg[2])
                 continue
             job: PackJob = msg[1]
             if packer is None:

@@ -44,6 +44,7 @@ from protocol import (
     UnknownKind,
     UnsupportedVersion,
     decode,
+    decode_as,
     encode,
     peek_kind,
 )
@@ -619,3 +620,13 @@ def test_stream_bad_record_names_index() -> None:
     buf.write(struct.pack("<I", len(bad)) + bad)
     with pytest.raises(Truncated, match="record 1"):
         list(StreamReader(io.BytesIO(buf.getvalue())))
+
+
+def test_decode_as_returns_the_kind_asked_for_and_rejects_another() -> None:
+    data = encode(ControlMessage(command="set_live", value=False, site="a"))
+    msg = decode_as(data, ControlMessage)
+    assert isinstance(msg, ControlMessage) and msg.value is False
+    with pytest.raises(InvalidField, match="ControlMessage where a FramePacket was expected"):
+        decode_as(data, FramePacket)
+    with pytest.raises(Truncated):  # the decode errors pass through unchanged
+        decode_as(data[:5], ControlMessage)
