@@ -116,6 +116,7 @@ class PackWorker:
         self._slots = threading.Semaphore(max_in_flight)
         self._pending: list[PackJob] = []  # submitted, not back yet (oldest first)
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)  # a pending frame came back, or we died
         self._send_lock = threading.Lock()
         self._alive = True
         self._closing = False
@@ -150,8 +151,8 @@ class PackWorker:
     def close(self, timeout_s: float = 10.0) -> None:
         """Wait for the pending frames (up to timeout_s), then stop the worker."""
         deadline = time.monotonic() + timeout_s
-        while self.in_flight and self._alive and time.monotonic() < deadline:
-            time.sleep(0.01)
+        with self._changed:
+            self._changed.wait_for(lambda: not self._pending or not self._alive, timeout_s)
         self._closing = True
         self._send(("stop",))
         self._proc.join(max(0.5, deadline - time.monotonic()))
@@ -172,9 +173,10 @@ class PackWorker:
             return False
 
     def _fail(self, why: str) -> None:
-        with self._lock:
+        with self._changed:
             was, self._alive = self._alive, False
             lost, self._pending = self._pending, []
+            self._changed.notify_all()
         if was and why:
             self._log.error("%s; packing in the encoder process from now on", why)
         for job in lost:
@@ -191,8 +193,9 @@ class PackWorker:
                 else:
                     self._fail(f"the packing worker exited (code {self._proc.exitcode})")
                 return
-            with self._lock:
+            with self._changed:
                 job = self._pending.pop(0) if self._pending else None
+                self._changed.notify_all()
             if job is None:
                 continue
             self._slots.release()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from typing import Any
 
 import pytest
@@ -109,11 +108,8 @@ def test_a_killed_worker_reports_what_it_held_and_refuses_more(encoder_and_jobs)
     try:
         w.set_model(enc.model, cfg)
         w._proc.kill()  # the worker dies (OOM killer, a bug): nothing may hang or vanish silently
-        w._proc.join(10)
-        deadline = time.monotonic() + 10
-        while w.alive and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert not w.alive
+        w._reader.join(10)  # the reader sees the pipe close, reports and ends
+        assert not w._reader.is_alive() and not w.alive
         assert not w.submit(jobs[0][0])  # the encoder then packs in its own process
     finally:
         w.close()
