@@ -5,7 +5,7 @@ worth; older ones fall off) and set an event.  The main thread does everything e
 
 1. decode the queued :class:`protocol.CaptureFrame` s into a :class:`StepAssembler`;
 2. take the *newest* closed time step (complete: every cluster reported; or incomplete: the step
-   timeout passed, or a newer step has begun) and drop every older one (``steps_dropped``): latency
+   timeout passed, or a newer step is complete) and drop every older one (``steps_dropped``): latency
    beats completeness, and nothing ever queues behind a slow tracker;
 3. fuse it with the rig's calibration (learnt from the replay's ``ti/<site>/rig`` queryable) and
    track it with :class:`services.compress.StreamEncoder`'s tracker;
@@ -180,8 +180,10 @@ class StepAssembler:
     """Groups a site's cluster messages by time step; hands out the newest closed step, counts the rest.
 
     A step is closed when every cluster has reported, when ``timeout_s`` has passed since its first
-    cluster arrived, or when a newer step has begun.  ``take`` returns the newest closed step (or a
-    closed step of ``priority_frame``, the frame a (re)initialization needs, if one is pending) and
+    cluster arrived, or when a newer step is complete. (Not merely begun: the clusters publish on
+    separate keys, so under load a step's last cluster may arrive after the next step's first.)
+    ``take`` returns the newest closed step (or a closed step of ``priority_frame``, the frame a
+    (re)initialization needs, if one is pending) and
     forgets every older step: those count as ``dropped`` (including steps never seen at all, from the
     gaps of the publisher's step counter).  At most ``keep`` steps are held (plus any of the
     priority frame), so memory stays bounded however slow the consumer is.
@@ -216,18 +218,18 @@ class StepAssembler:
         st.parts[part.cluster] = part
         return True
 
-    def _closed(self, st: Step, now: float, newest: int) -> bool:
-        return (
-            len(st.parts) == len(self.clusters)
-            or now - st.first_arrival >= self.timeout_s
-            or st.step < newest
-        )
+    def _complete(self, st: Step) -> bool:
+        return len(st.parts) == len(self.clusters)
 
     def take(self, now: float, priority_frame: int | None = None) -> Step | None:
         if not self.pending:
             return None
-        newest = max(self.pending)
-        closed = [s for s in self.pending.values() if self._closed(s, now, newest)]
+        newest_complete = max((s.step for s in self.pending.values() if self._complete(s)), default=-1)
+        closed = [
+            s
+            for s in self.pending.values()
+            if self._complete(s) or now - s.first_arrival >= self.timeout_s or s.step < newest_complete
+        ]
         if not closed:
             return None
         pick = max(closed, key=lambda s: s.step)

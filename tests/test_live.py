@@ -190,9 +190,12 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     pa, pb = free_port(), free_port()
     ra = site.start("router-a", "router", "--listen", ep(pa), "--site", "A")
     rb = site.start("router-b", "router", "--listen", ep(pb), "--connect", ep(pa), "--site", "B")
+    # A generous step timeout: every step must close complete even when a loaded machine delays
+    # the replay between two clusters of a step (the missing-cluster test covers the timeout).
     enc = site.start(
-        "encoder", "encoder", "--site", "A", "--connect", ep(pa), "--residuals", "0", *ENCODER_ARGS
-    )
+        "encoder", "encoder", "--site", "A", "--connect", ep(pa), "--residuals", "0",
+        "--step-timeout-ms", "500", *ENCODER_ARGS,
+    )  # fmt: skip
     rrd = tmp_path / "b-watches-a.rrd"
     dec = site.start(
         "decoder", "decoder", "--watch", "A", "--site", "B", "--connect", ep(pb), "--rerun", f"save:{rrd}"
@@ -383,8 +386,12 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
         assert s.stop() == 0, s.tail()
     e = enc.state()
     assert e is not None
-    assert set(e["missing_cluster_counts"]) == {DROPPED}
-    assert e["steps_incomplete"] == e["missing_cluster_counts"][DROPPED]
+    # Every step after the drop misses DROPPED. With a 40 ms step timeout, another cluster that is
+    # merely late (a busy machine) is counted too, rightly, but only now and then.
+    missing = e["missing_cluster_counts"]
+    others = sum(n for c, n in missing.items() if c != DROPPED)
+    assert missing[DROPPED] >= 3 and others < missing[DROPPED]
+    assert missing[DROPPED] <= e["steps_incomplete"] <= missing[DROPPED] + others
     # Incomplete steps are encoded with the clusters that did report: the frame count keeps growing.
     assert e["frames_encoded"] >= e0 + 3
 

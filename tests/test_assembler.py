@@ -1,0 +1,46 @@
+"""The encoder's time-step assembly: which step is taken, what is counted."""
+
+from __future__ import annotations
+
+from services.encoder import Part, StepAssembler
+
+CLUSTERS = ["c00", "c01", "c02"]
+
+
+def _add(a: StepAssembler, step: int, clusters: list[str], now: float) -> None:
+    for c in clusters:
+        assert a.add(Part(c, step, step), now)
+
+
+def test_a_step_waits_for_its_straggler_while_the_next_one_begins() -> None:
+    """Clusters publish on separate keys: step 1's last cluster may come after step 2's first.
+    Step 1 is not closed by that, only by its last cluster or its timeout."""
+    a = StepAssembler(CLUSTERS, timeout_s=0.06)
+    _add(a, 1, ["c00", "c01"], now=0.0)
+    _add(a, 2, ["c00"], now=0.01)
+    assert a.take(now=0.02) is None
+    _add(a, 1, ["c02"], now=0.03)
+    st = a.take(now=0.03)
+    assert st is not None and st.step == 1 and set(st.parts) == set(CLUSTERS)
+    assert a.dropped == 0
+
+
+def test_a_complete_newer_step_supersedes_an_incomplete_older_one() -> None:
+    a = StepAssembler(CLUSTERS, timeout_s=0.06)
+    _add(a, 0, CLUSTERS, now=0.0)
+    assert a.take(now=0.0) is not None
+    _add(a, 1, ["c00", "c01"], now=0.07)
+    _add(a, 2, CLUSTERS, now=0.08)
+    st = a.take(now=0.09)
+    assert st is not None and st.step == 2 and len(st.parts) == 3
+    assert a.dropped == 1 and a.pending == {}
+    assert not a.add(Part("c02", 1, 1), now=0.03) and a.stale == 1  # the straggler, too late
+
+
+def test_the_timeout_closes_a_step_a_cluster_never_reached() -> None:
+    a = StepAssembler(CLUSTERS, timeout_s=0.06)
+    _add(a, 1, ["c00", "c02"], now=0.0)
+    assert a.take(now=0.05) is None
+    st = a.take(now=0.06)
+    assert st is not None and st.step == 1 and set(st.parts) == {"c00", "c02"}
+    assert not a.add(Part("c09", 2, 2), now=0.07) and a.rejected == 1  # not a cluster of this rig
