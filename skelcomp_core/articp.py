@@ -8,8 +8,9 @@ cloud Q:
 2. cluster Q by normal and colour into an (n, c)-clustered k-d tree;
 3. hierarchical ICP, root first then breadth-first: each link's update is applied to its whole
    subtree before its children are fitted, and a child rotates about its joint (articulation). The
-   links of one depth are fitted side by side in one batched ICP, the forearms also from their
-   straightened pose (the better fit wins); limbs keep the spin of the smallest turn from their
+   links of one depth are fitted side by side in one batched ICP (point-to-plane steps blended with
+   point-to-point ones), the forearms also from their straightened pose (the better fit wins; a
+   start clearly behind its rival stops early); limbs keep the spin of the smallest turn from their
    start pose relative to their parent;
 4. global fitting: segment Q with the fitted skeleton, compare each link's second moments of P_l and
    Q_l (Eq. 4) and refit the links that fail (S-) against the points they should explain (Q-),
@@ -46,7 +47,13 @@ class TrackerConfig:
     max_link_points: int = 100_000  # and never more (bounds the ICP cost of big links)
     icp: ICPConfig = field(
         default_factory=lambda: ICPConfig(
-            max_iterations=20, max_corr_dist_m=0.08, trim_fraction=0.1, min_pairs=12, convergence_m=3e-4
+            max_iterations=20,
+            max_corr_dist_m=0.08,
+            trim_fraction=0.1,
+            min_pairs=12,
+            convergence_m=7e-4,
+            point_to_plane=True,
+            point_weight=0.3,
         )
     )
     clusters: ClusterConfig = field(default_factory=ClusterConfig)
@@ -75,6 +82,11 @@ class TrackerConfig:
     hypotheses: tuple[str, ...] = ("l_forearm", "r_forearm")
     hypothesis_min_deg: float = 30.0  # only when bent more than this off the parent's axis
     hypothesis_gain: float = 1.15  # more pairs by this factor win outright
+    # After this many updates, a start with fewer pairs than its rival's / gain stops (it would lose).
+    hypothesis_patience: int = 4
+    # (link, cap) below icp.max_iterations: a hand's ~60 noisy points jitter about its fit long after
+    # it stopped improving (measured: 5 updates give the same e_t as 20, and 10% fewer queries).
+    link_max_iterations: tuple[tuple[str, int], ...] = (("l_hand", 5), ("r_hand", 5))
     canonical_twist: bool = True  # limbs get the spin of the smallest turn from their start (_untwist)
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
     claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
@@ -95,6 +107,8 @@ class TrackerConfig:
             raise ValueError("need 1 <= min_link_points <= max_link_points")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+        if self.hypothesis_patience < 1 or any(cap < 1 for _, cap in self.link_max_iterations):
+            raise ValueError("hypothesis_patience and every link_max_iterations cap must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -179,6 +193,17 @@ def _slerp_dir(a: F64, b: F64, f: float) -> F64:
     return out / float(np.linalg.norm(out))
 
 
+def _give_up(
+    updates: I64, pairs: I64, err: F64, rival: I64, cap: I64, patience: int, gain: float
+) -> npt.NDArray[np.bool_]:
+    """multi_icp's give_up for one level: a group past its iteration cap, or an extra start
+    (rival[k] >= 0: the group of the same link's first start) that after `patience` updates has
+    fewer pairs than its rival by the factor `gain` (it would lose `Tracker._better`)."""
+    behind = (rival >= 0) & (updates >= patience) & (pairs * gain < pairs[np.maximum(rival, 0)])
+    out: npt.NDArray[np.bool_] = behind | (updates >= cap)
+    return out
+
+
 def _invert(T: F64) -> F64:
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
@@ -239,11 +264,24 @@ class Tracker:
         self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
         # Links too small to fit reliably ride on their parent at their start relative pose.
         limits = dict(self.cfg.bend_limits_deg)
+        caps = dict(self.cfg.link_max_iterations)
+        known = {lk.name for lk in skeleton.links}
+        named_links = {
+            "carried": self.cfg.carried, "no_refit": self.cfg.no_refit, "hypotheses": self.cfg.hypotheses,
+            "bend_limits_deg": tuple(limits), "link_max_iterations": tuple(caps),
+        }  # fmt: skip
+        for what, named in named_links.items():
+            unknown = sorted(set(named) - known)
+            if unknown:
+                raise ValueError(f"TrackerConfig.{what} names links the skeleton lacks: {', '.join(unknown)}")
         self._bend_limit = np.array(
             [np.radians(limits.get(lk.name, 180.0)) if lk.parent >= 0 else np.pi for lk in skeleton.links]
         )
         self._carried = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.carried}
         self._hyp = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.hypotheses}
+        self._max_updates = np.array(
+            [caps.get(lk.name, self.cfg.icp.max_iterations) for lk in skeleton.links]
+        )
         self._fixed = self._carried | {
             i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.no_refit
         }
@@ -380,12 +418,19 @@ class Tracker:
                 # Roots first match far (whole-body jumps), then refine at the normal distance.
                 coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
                 far = self._cache(tree, c.coarse_corr_dist_m, src, cells, available)
-                r0 = multi_icp(src, grp, q, partial(find, cache=far), coarse, t0, articulated)
+                r0 = multi_icp(src, grp, q, partial(find, cache=far), coarse, t0, articulated, qn)
                 ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
                 dT[ok0] = r0.T[ok0]
                 src = np.einsum("nij,nj->ni", dT[grp, :3, :3], src) + dT[grp, :3, 3]
             near = self._cache(tree, c.icp.max_corr_dist_m, src, cells, available)
-            res = multi_icp(src, grp, q, partial(find, cache=near), c.icp, t0, articulated)
+            # Each extra start races its link's first one: clearly behind after a few updates, it
+            # stops (it would lose `_better` anyway) instead of holding up the whole level.
+            rival = np.array([-1] * lv.size + [int(np.flatnonzero(lv == i)[0]) for i in gl[lv.size :]])
+            cap = self._max_updates[gl]
+            give_up = partial(
+                _give_up, rival=rival, cap=cap, patience=c.hypothesis_patience, gain=c.hypothesis_gain
+            )
+            res = multi_icp(src, grp, q, partial(find, cache=near), c.icp, t0, articulated, qn, give_up)
             fit = res.pairs >= c.icp.min_pairs
             fit &= np.all(np.isfinite(res.T.reshape(gl.size, -1)), axis=1)
             chosen = {int(i): k for k, i in enumerate(lv)}

@@ -4,6 +4,10 @@ Building block of ARTICP (Lien & Bajcsy Sec. 3.2): each link is registered to th
 the articulation constraint replaces both centroids of the Kabsch problem (Eq. 2) by the joint
 position, so the link rotates about its joint and stays attached.
 
+`multi_icp`, the tracker's batched ICP, can instead take Gauss-Newton steps on the point-to-plane
+error (the target's normals) blended with the point-to-point one, still about the joint
+(`ICPConfig.point_to_plane`): on noisy limbs it stops sooner with the limb axis closer to the truth.
+
 Correspondences come from a caller-supplied function (an NCKDTree or a PlainKDTree query bound to the
 link's fixed normals/colours), so ICP itself knows nothing about clustering. Binding the source's
 *original* normals/colours keeps each point's search cells fixed across iterations, which is what
@@ -12,6 +16,7 @@ Theorem 3.1 needs for monotone convergence.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -93,6 +98,10 @@ class ICPConfig:
     trim_fraction: float = 0.1  # drop this worst fraction of the remaining pairs each iteration
     min_pairs: int = 10  # fewer inlier pairs than this: give up
     convergence_m: float = 1e-4  # stop when an update moves the paired points by less than this (RMS, m)
+    # multi_icp with target normals only: Gauss-Newton steps on the point-to-plane error plus
+    # point_weight times the point-to-point error (_plane_steps) instead of Kabsch steps.
+    point_to_plane: bool = False
+    point_weight: float = 0.1
 
     def __post_init__(self) -> None:
         if self.max_iterations < 0:
@@ -105,6 +114,10 @@ class ICPConfig:
             raise ValueError(f"min_pairs must be >= 3 to fix a rotation, got {self.min_pairs}")
         if self.convergence_m < 0:
             raise ValueError(f"convergence_m must be >= 0, got {self.convergence_m}")
+        if not self.point_weight > 0:
+            raise ValueError(
+                f"point_weight must be > 0 (it fixes what the planes leave free), got {self.point_weight}"
+            )
 
 
 @dataclass(frozen=True)
@@ -289,6 +302,97 @@ def _rotations(H: F64) -> F64:
     return R
 
 
+def _skew(v: F64) -> F64:
+    """(M, 3, 3) cross-product matrices: _skew(v)[m] @ x == cross(v[m], x)."""
+    out = np.zeros((len(v), 9))
+    out[:, [5, 6, 1]] = -v
+    out[:, [7, 2, 3]] = v
+    skew: F64 = out.reshape(-1, 3, 3)
+    return skew
+
+
+def _rodrigues(w: F64) -> F64:
+    """(U, 3, 3) rotations by the rotation vectors w (U, 3) (axis times angle, radians)."""
+    angle = np.sqrt(np.einsum("ui,ui->u", w, w))
+    a = w / np.maximum(angle, 1e-300)[:, None]
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    R: F64 = c * np.eye(3) + s * _skew(a) + (1.0 - c) * (a[:, :, None] * a[:, None, :])
+    return R
+
+
+_NEXT, _PREV = [1, 2, 0], [2, 0, 1]
+
+
+def _plane_steps(
+    p: F64,
+    q: F64,
+    n: F64,
+    slot: IntArray,
+    centre: F64,
+    articulated: npt.NDArray[np.bool_],
+    point_weight: float,
+) -> tuple[F64, F64, F64]:
+    """One Gauss-Newton step per group on sum ((p' - q) . n)^2 + point_weight |p' - q|^2.
+
+    p, q, n: (M, 3) paired source points, their targets and the targets' unit normals; slot (M,) the
+    group in [0, U) each pair feeds; centre (U, 3) the point each group turns about (its joint when
+    articulated, else its pairs' centroid). p' = R (p - c) + c + v with R = exp(w): articulated groups
+    solve for w (3) alone, the others for w and v (6). The plane term lets a surface slide onto its
+    target, which point-to-point steps resist; the point term pins what the planes leave free (a
+    cylinder's spin and its slide along its axis). Returns R (U, 3, 3), t (U, 3): the update
+    p -> R p + t, and step (U,): how far it moves each group's pairs (RMS, metres).
+    """
+    m = len(p)
+    d = p - centre[slot]
+    r = p - q
+    # Plane rows u . x + r . n with u = (d x n, n); point rows (-[d]x, I) x + r. Their normal
+    # equations need, per group, the sums of u u^T and u (r . n) and the point moments: all of them
+    # are entries of Z^T Z over the group's pairs, Z = (u, d, d x r, r, r . n, 1).
+    z = np.empty((m, 17))
+    z[:, 0:3] = d[:, _NEXT] * n[:, _PREV] - d[:, _PREV] * n[:, _NEXT]  # d x n
+    z[:, 3:6] = n
+    z[:, 6:9] = d
+    z[:, 9:12] = d[:, _NEXT] * r[:, _PREV] - d[:, _PREV] * r[:, _NEXT]  # d x r
+    z[:, 12:15] = r
+    z[:, 15] = np.einsum("mi,mi->m", r, n)
+    z[:, 16] = 1.0
+    if np.any(slot[1:] < slot[:-1]):
+        order = np.argsort(slot, kind="stable")
+        z, slot = z[order], slot[order]
+    # One small product per group (pairs sorted by group) beats a batched or one-hot one.
+    bounds = np.searchsorted(slot, np.arange(len(centre) + 1))
+    G = np.stack([z[a:b].T @ z[a:b] for a, b in itertools.pairwise(bounds)])  # (U, 17, 17)
+    A = G[:, :6, :6].copy()
+    b = G[:, :6, 15].copy()
+    dd, sd, cnt = G[:, 6:9, 6:9], G[:, 6:9, 16], G[:, 16, 16]
+    lam = point_weight
+    A[:, :3, :3] += lam * (np.trace(dd, axis1=1, axis2=2)[:, None, None] * np.eye(3) - dd)
+    K = lam * _skew(sd)
+    A[:, :3, 3:] += K
+    A[:, 3:, :3] -= K
+    A[:, 3:, 3:] += lam * cnt[:, None, None] * np.eye(3)
+    b[:, :3] += lam * G[:, 9:12, 16]
+    b[:, 3:] += lam * G[:, 12:15, 16]
+    # An articulated group keeps its joint: v = 0.
+    A[articulated, 3:, :] = 0.0
+    A[articulated, :, 3:] = 0.0
+    A[articulated, 3:, 3:] = np.eye(3)
+    b[articulated, 3:] = 0.0
+    x = np.asarray(-np.linalg.solve(A, b[:, :, None])[:, :, 0], dtype=np.float64)
+    R = _rodrigues(x[:, :3])
+    v = x[:, 3:]
+    t = centre + v - np.einsum("uij,uj->ui", R, centre)
+    # How far the update moves the pairs (RMS), from the moments: p' - p = (R - I) d + v.
+    M = R - np.eye(3)
+    moved2 = (
+        np.einsum("uji,ujk,uki->u", M, M, dd)
+        + 2.0 * np.einsum("ui,uij,uj->u", v, M, sd)
+        + cnt * np.einsum("ui,ui->u", v, v)
+    )
+    step = np.sqrt(np.maximum(moved2, 0.0) / cnt)
+    return R, t, step
+
+
 def multi_icp(
     source: F64,
     group: IntArray,
@@ -297,6 +401,8 @@ def multi_icp(
     cfg: ICPConfig,
     pivots: F64,
     articulated: npt.NDArray[np.bool_],
+    target_normals: F64 | None = None,
+    give_up: Callable[[IntArray, IntArray, F64], npt.NDArray[np.bool_]] | None = None,
 ) -> MultiICPResult:
     """Independent ICP problems solved side by side: one correspondence call per iteration for all.
 
@@ -304,17 +410,22 @@ def multi_icp(
     each point belongs to. find_correspondences(moved (M, 3), rows) -> (dist (M,), idx (M,)) for the
     source rows still iterating: `rows` (M,) indices into source, or None for all of them, in order.
     pivots: (K, 3) joint positions; a group with articulated[k] rotates about pivots[k]
-    (kabsch_about), the others are free rigid bodies (kabsch).
+    (kabsch_about), the others are free rigid bodies (kabsch). target_normals: (T, 3) unit normals
+    of the target points; with cfg.point_to_plane the updates are Gauss-Newton steps on the
+    point-to-plane error blended with the point-to-point one (_plane_steps) instead of Kabsch steps.
+    give_up(updates (K,), pairs (K,), error_m (K,)) -> (K,) bool: groups to stop now, as they are
+    (a rival start that is clearly losing); called after every evaluation.
 
     Each group follows exactly the steps of `icp` (same inliers, trimming, convergence test and
-    fall-back when it loses its pairs); a group stops once it converges or runs out of iterations,
-    and only the groups still running are queried. Kabsch and the SVDs are batched over groups.
+    fall-back when it loses its pairs); a group stops once it converges, runs out of iterations or
+    gives up, and only the groups still running are queried. The updates are batched over groups.
     """
     k = len(pivots)
     src = np.asarray(source, dtype=np.float64)
     g_all = np.asarray(group, dtype=np.int64)
     piv = np.asarray(pivots, dtype=np.float64)
     art = np.asarray(articulated, dtype=bool)
+    nrm = None if target_normals is None or not cfg.point_to_plane else np.asarray(target_normals, np.float64)
     R_acc = np.tile(np.eye(3), (k, 1, 1))
     t_acc = np.zeros((k, 3))
     R_prev, t_prev = R_acc.copy(), t_acc.copy()
@@ -350,30 +461,35 @@ def multi_icp(
         err[running] = e[running]
         pairs[running] = n_g[running]
         running &= ~(converged | (updates >= cfg.max_iterations))
+        if give_up is not None:
+            running &= ~give_up(updates, pairs, err)
         if not running.any():
             break
         ui = np.flatnonzero(running)
         onehot = (gs[:, None] == ui[None, :]).astype(np.float64)  # (M, U): pairs feeding each group
         cnt = n_g[ui].astype(np.float64)
         cp = (onehot.T @ p) / cnt[:, None]
-        cq = (onehot.T @ q) / cnt[:, None]
         a = art[ui]
         cp[a] = piv[ui][a]
-        cq[a] = piv[ui][a]
-        pc, qc = p - onehot @ cp, q - onehot @ cq
-        H = (onehot.T @ (pc[:, :, None] * qc[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
-        R = _rotations(H)
-        t = cq - np.einsum("uij,uj->ui", R, cp)
+        col = np.flatnonzero(onehot.any(axis=1))  # pairs of the groups being updated
+        slot = np.searchsorted(ui, gs[col])
+        if nrm is not None:
+            R, t, step = _plane_steps(p[col], q[col], nrm[idx[sel[col]]], slot, cp, a, cfg.point_weight)
+        else:
+            cq = (onehot.T @ q) / cnt[:, None]
+            cq[a] = piv[ui][a]
+            pc, qc = p - onehot @ cp, q - onehot @ cq
+            H = (onehot.T @ (pc[:, :, None] * qc[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
+            R = _rotations(H)
+            t = cq - np.einsum("uij,uj->ui", R, cp)
+            # Convergence: how far the update moves each group's paired points (RMS).
+            shift = np.einsum("mij,mj->mi", R[slot], p[col]) + t[slot] - p[col]
+            moved2 = np.einsum("mi,mi->m", shift, shift)
+            step = np.sqrt(np.bincount(slot, weights=moved2, minlength=ui.size) / cnt)
         R_prev[ui], t_prev[ui] = R_acc[ui], t_acc[ui]
         R_acc[ui] = R @ R_acc[ui]
         t_acc[ui] = np.einsum("uij,uj->ui", R, t_acc[ui]) + t
         updates[ui] += 1
-        # Convergence: how far the update moved each group's paired points (RMS).
-        col = np.flatnonzero(onehot.any(axis=1))  # pairs of the groups just updated
-        slot = np.searchsorted(ui, gs[col])
-        shift = np.einsum("mij,mj->mi", R[slot], p[col]) + t[slot] - p[col]
-        moved2 = np.einsum("mi,mi->m", shift, shift)
-        step = np.sqrt(np.bincount(slot, weights=moved2, minlength=ui.size) / cnt)
         converged[ui] = step < cfg.convergence_m
         if ui.size != n_running:  # a group stopped: query only the rows still running
             n_running = ui.size

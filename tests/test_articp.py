@@ -141,6 +141,32 @@ def test_config_rejects_nonsense() -> None:
         TrackerConfig(model_fraction=0.0)
     with pytest.raises(ValueError, match="candidates"):
         TrackerConfig(candidates=0)
+    with pytest.raises(ValueError, match="link_max_iterations"):
+        TrackerConfig(link_max_iterations=(("l_hand", 0),))
+
+
+def test_config_naming_a_link_the_skeleton_lacks_is_rejected(walk) -> None:  # type: ignore[no-untyped-def]
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    cloud = _cloud(walk, 0, 1.0, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="hypotheses names links the skeleton lacks: l_forarm"):
+        Tracker(skel, cloud, TrackerConfig(hypotheses=("l_forarm",)))
+    with pytest.raises(ValueError, match="link_max_iterations"):
+        Tracker(skel, cloud, TrackerConfig(link_max_iterations=(("tail", 3),)))
+
+
+def test_iteration_caps_hold_and_uncapped_links_iterate_longer(walk) -> None:  # type: ignore[no-untyped-def]
+    """The hands stop at their cap (5 updates a frame; global fitting never refits them); the
+    other links are not capped by it."""
+    rng = np.random.default_rng(0)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig())
+    names = [lk.name for lk in skel.links]
+    hands = [names.index("l_hand"), names.index("r_hand")]
+    its = np.array(
+        [tracker.track(_cloud(walk, f, 0.5, rng)).iterations for f in range(1, walk.motion.frame_count)]
+    )
+    assert its[:, hands].max() <= 5
+    assert its[:, [i for i in range(len(names)) if i not in hands]].max() > 5
 
 
 def test_carried_links_ride_rigidly_and_bends_stay_within_limits(walk) -> None:  # type: ignore[no-untyped-def]

@@ -230,3 +230,116 @@ def test_limit_twist_matches_the_quaternion_swing_twist(gain: float) -> None:
         np.testing.assert_allclose(out, _swing_twist_reference(R, axis, gain), atol=1e-9)
         a = axis / np.linalg.norm(axis)
         np.testing.assert_allclose(out @ a, R @ a, atol=1e-9)  # the swing is kept whatever the gain
+
+
+def test_plane_steps_match_a_least_squares_gauss_newton_step() -> None:
+    """One _plane_steps update is the least-squares solution of the linearised blended error,
+    stacked row by row (plane row + sqrt(w) point rows), for a free and an articulated group."""
+    from scipy.spatial.transform import Rotation
+
+    from skelcomp_core.icp import _plane_steps
+
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(60, 3))
+    q = p + 0.05 * rng.normal(size=p.shape)
+    n = rng.normal(size=p.shape)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    slot = np.repeat([0, 1], 30)
+    centre = np.array([p[:30].mean(axis=0), [0.3, 0.1, 0.2]])
+    articulated = np.array([False, True])
+    w = 0.3
+    R, t, step = _plane_steps(p, q, n, slot, centre, articulated, w)
+    for k in range(2):
+        d, r, nk = p[slot == k] - centre[k], (p - q)[slot == k], n[slot == k]
+        rows, e = [], []
+        for di, ri, ni in zip(d, r, nk, strict=True):
+            rows.append(np.r_[np.cross(di, ni), ni])
+            e.append(ri @ ni)
+            skew = np.array([[0, -di[2], di[1]], [di[2], 0, -di[0]], [-di[1], di[0], 0]])
+            rows.extend(np.sqrt(w) * np.hstack([-skew, np.eye(3)]))
+            e.extend(np.sqrt(w) * ri)
+        J, ev = np.array(rows), np.array(e)
+        x = -np.linalg.lstsq(J[:, :3] if articulated[k] else J, ev, rcond=None)[0]
+        v = np.zeros(3) if articulated[k] else x[3:]
+        Rk = Rotation.from_rotvec(x[:3]).as_matrix()
+        np.testing.assert_allclose(R[k], Rk, atol=1e-12)
+        np.testing.assert_allclose(t[k], centre[k] + v - Rk @ centre[k], atol=1e-12)
+        moved = p[slot == k] @ R[k].T + t[k] - p[slot == k]
+        assert step[k] == pytest.approx(np.sqrt(np.mean(np.sum(moved**2, axis=1))), rel=1e-9)
+
+
+@pytest.mark.parametrize("seed", [5, 6, 7])
+def test_point_to_plane_finds_the_axis_better_in_fewer_steps(seed: int) -> None:
+    """Noisy partial cylinders, nearest-neighbour pairs, the tracker's loose stop (1 mm): point-to-
+    plane steps stop sooner and leave the limb axis closer to the truth (within 0.5 degrees) than
+    Kabsch steps; both place the limb within 1 cm (a cylinder may slide along itself), and the
+    articulated group keeps its joint fixed."""
+    rng = np.random.default_rng(seed)
+    offsets = [np.zeros(3), np.array([0.5, 0.0, 0.0])]
+    motions = [_rot([1, 0, 0.3], 8), _rot([0, 1, 0.2], -10)]
+    shift = np.array([0.015, -0.01, 0.0])
+    sources, targets, normals = [], [], []
+    for k, (off, R) in enumerate(zip(offsets, motions, strict=True)):
+        dense = _cylinder(rng, 3000)
+        nrm = dense * np.array([1.0, 1.0, 0.0])
+        nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+        moved = dense @ R.T + off + (shift if k == 0 else 0.0)
+        targets.append(moved + rng.normal(scale=0.002, size=moved.shape))
+        normals.append(nrm @ R.T)
+        sources.append(_cylinder(rng, 300) + off)
+    target, target_n = np.concatenate(targets), np.concatenate(normals)
+    tree = PlainKDTree(target)
+    source = np.concatenate(sources)
+    group = np.repeat([0, 1], 300)
+    pivots = np.stack(offsets)
+    articulated = np.array([False, True])
+
+    def find(x: F64, rows: npt.NDArray[np.int64] | None) -> tuple[F64, npt.NDArray[np.int64]]:
+        return tree.query(x, max_dist_m=0.08)
+
+    base = ICPConfig(max_iterations=60, max_corr_dist_m=0.08, trim_fraction=0.1, convergence_m=1e-3)
+    point = multi_icp(source, group, target, find, base, pivots, articulated, target_n)  # normals unused
+    plane_cfg = ICPConfig(**{**base.__dict__, "point_to_plane": True, "point_weight": 0.3})
+    plane = multi_icp(source, group, target, find, plane_cfg, pivots, articulated, target_n)
+    z = np.array([0.0, 0.0, 1.0])
+    axis_err = {"point": 0.0, "plane": 0.0}
+    for k in range(2):
+        true_axis = motions[k] @ z
+        true_mid = ((sources[k] - offsets[k]) @ motions[k].T + offsets[k]).mean(axis=0) + (
+            shift if k == 0 else 0
+        )
+        for name, res in (("point", point), ("plane", plane)):
+            axis = res.T[k][:3, :3] @ z
+            err = float(np.degrees(np.arccos(np.clip(axis @ true_axis, -1, 1))))
+            axis_err[name] += err
+            assert name == "point" or err < 0.5
+            assert np.linalg.norm(transform_points(res.T[k], sources[k]).mean(axis=0) - true_mid) < 0.01
+    assert axis_err["plane"] < axis_err["point"]
+    assert plane.iterations.sum() < point.iterations.sum()
+    np.testing.assert_allclose(transform_points(plane.T[1], pivots[1][None])[0], pivots[1], atol=1e-9)
+
+
+def test_give_up_stops_a_group_where_it_is() -> None:
+    """A group that give_up names stops at once: its update count is where it gave up, and the
+    other groups run on unaffected (same result as without it)."""
+    rng = np.random.default_rng(9)
+    cfg = ICPConfig(max_iterations=30, max_corr_dist_m=0.08, trim_fraction=0.1, convergence_m=1e-6)
+    links = [_cylinder(rng, 300), _cylinder(rng, 300) + np.array([0.5, 0.0, 0.0])]
+    target = np.concatenate([(s - s.mean(0)) @ _rot([1, 0, 0], 12).T + s.mean(0) for s in links])
+    tree = PlainKDTree(target)
+    source = np.concatenate(links)
+    group = np.repeat([0, 1], 300)
+    pivots = np.stack([s.mean(0) for s in links])
+    free = np.array([False, False])
+
+    def find(x: F64, rows: npt.NDArray[np.int64] | None) -> tuple[F64, npt.NDArray[np.int64]]:
+        return tree.query(x, max_dist_m=cfg.max_corr_dist_m)
+
+    full = multi_icp(source, group, target, find, cfg, pivots, free)
+    assert full.iterations.min() > 3
+    cut = multi_icp(
+        source, group, target, find, cfg, pivots, free, give_up=lambda u, p, e: (u >= 3) & (np.arange(2) == 1)
+    )
+    assert cut.iterations[1] == 3 and not cut.converged[1]
+    np.testing.assert_allclose(cut.T[0], full.T[0], atol=1e-12)
+    assert cut.iterations[0] == full.iterations[0]
