@@ -16,6 +16,7 @@ Theorem 3.1 needs for monotone convergence.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -323,6 +324,49 @@ def _rodrigues(w: F64) -> F64:
 _NEXT, _PREV = [1, 2, 0], [2, 0, 1]
 
 
+@functools.lru_cache(maxsize=8)
+def _normal_map(point_weight: float) -> tuple[F64, F64, F64]:
+    """The linear maps from a group's Z^T Z (14 x 14, flattened; Z as in _plane_steps) to its normal
+    equations (A (6 x 6) and b (6), flattened together): (free map, articulated map, articulated
+    constant). An articulated group's v is pinned to 0 (its rows and columns of A are the identity)."""
+    w = point_weight
+
+    def at(i: int, j: int) -> int:
+        return 14 * i + j
+
+    M = np.zeros((196, 42))
+    for i in range(6):  # the plane term: sum u u^T and sum u (r . n)
+        for j in range(6):
+            M[at(i, j), 6 * i + j] = 1.0
+        M[at(i, 12), 36 + i] = 1.0
+    for i in range(3):  # the point term, A: [[|d|^2 I - d d^T, [d]x], [-[d]x, I]] summed
+        for j in range(3):
+            M[at(6 + i, 6 + j), 6 * i + j] -= w
+        for k in range(3):
+            M[at(6 + k, 6 + k), 6 * i + i] += w
+        M[at(13, 13), 6 * (3 + i) + 3 + i] += w
+    for (i, j), (k, sign) in {(0, 1): (2, -1), (0, 2): (1, 1), (1, 0): (2, 1), (1, 2): (0, -1),
+                              (2, 0): (1, -1), (2, 1): (0, 1)}.items():  # fmt: skip
+        # [sum d]x at (i, j) is sign * sum d_k; A's upper right block is [sum d]x, lower left minus it.
+        M[at(6 + k, 13), 6 * i + 3 + j] += w * sign
+        M[at(6 + k, 13), 6 * (3 + i) + j] -= w * sign
+    # b, point term: (sum d x r, sum r); (d x r)_i = d_{i+1} r_{i+2} - d_{i+2} r_{i+1}.
+    for i in range(3):
+        M[at(6 + _NEXT[i], 9 + _PREV[i]), 36 + i] += w
+        M[at(6 + _PREV[i], 9 + _NEXT[i]), 36 + i] -= w
+        M[at(9 + i, 13), 39 + i] += w
+    joint = M.copy()
+    const = np.zeros(42)
+    for i in range(6):
+        for j in range(6):
+            if i >= 3 or j >= 3:
+                joint[:, 6 * i + j] = 0.0
+        if i >= 3:
+            joint[:, 36 + i] = 0.0
+            const[6 * i + i] = 1.0
+    return M, joint, const
+
+
 def _plane_steps(
     p: F64,
     q: F64,
@@ -346,38 +390,25 @@ def _plane_steps(
     d = p - centre[slot]
     r = p - q
     # Plane rows u . x + r . n with u = (d x n, n); point rows (-[d]x, I) x + r. Their normal
-    # equations need, per group, the sums of u u^T and u (r . n) and the point moments: all of them
-    # are entries of Z^T Z over the group's pairs, Z = (u, d, d x r, r, r . n, 1).
-    z = np.empty((m, 17))
+    # equations are linear in the entries of Z^T Z over a group's pairs, Z = (u, d, r, r . n, 1):
+    # one small product per group (pairs sorted by group), then one fixed linear map (_normal_map).
+    z = np.empty((m, 14))
     z[:, 0:3] = d[:, _NEXT] * n[:, _PREV] - d[:, _PREV] * n[:, _NEXT]  # d x n
     z[:, 3:6] = n
     z[:, 6:9] = d
-    z[:, 9:12] = d[:, _NEXT] * r[:, _PREV] - d[:, _PREV] * r[:, _NEXT]  # d x r
-    z[:, 12:15] = r
-    z[:, 15] = np.einsum("mi,mi->m", r, n)
-    z[:, 16] = 1.0
+    z[:, 9:12] = r
+    z[:, 12] = np.einsum("mi,mi->m", r, n)
+    z[:, 13] = 1.0
     if np.any(slot[1:] < slot[:-1]):
         order = np.argsort(slot, kind="stable")
         z, slot = z[order], slot[order]
-    # One small product per group (pairs sorted by group) beats a batched or one-hot one.
     bounds = np.searchsorted(slot, np.arange(len(centre) + 1))
-    G = np.stack([z[a:b].T @ z[a:b] for a, b in itertools.pairwise(bounds)])  # (U, 17, 17)
-    A = G[:, :6, :6].copy()
-    b = G[:, :6, 15].copy()
-    dd, sd, cnt = G[:, 6:9, 6:9], G[:, 6:9, 16], G[:, 16, 16]
-    lam = point_weight
-    A[:, :3, :3] += lam * (np.trace(dd, axis1=1, axis2=2)[:, None, None] * np.eye(3) - dd)
-    K = lam * _skew(sd)
-    A[:, :3, 3:] += K
-    A[:, 3:, :3] -= K
-    A[:, 3:, 3:] += lam * cnt[:, None, None] * np.eye(3)
-    b[:, :3] += lam * G[:, 9:12, 16]
-    b[:, 3:] += lam * G[:, 12:15, 16]
-    # An articulated group keeps its joint: v = 0.
-    A[articulated, 3:, :] = 0.0
-    A[articulated, :, 3:] = 0.0
-    A[articulated, 3:, 3:] = np.eye(3)
-    b[articulated, 3:] = 0.0
+    G = np.stack([z[a:b].T @ z[a:b] for a, b in itertools.pairwise(bounds)])  # (U, 14, 14)
+    free_map, joint_map, joint_const = _normal_map(point_weight)
+    flat = G.reshape(len(G), -1)
+    Ab = np.where(articulated[:, None], flat @ joint_map + joint_const, flat @ free_map)
+    A, b = Ab[:, :36].reshape(-1, 6, 6), Ab[:, 36:]
+    dd, sd, cnt = G[:, 6:9, 6:9], G[:, 6:9, 13], G[:, 13, 13]
     x = np.asarray(-np.linalg.solve(A, b[:, :, None])[:, :, 0], dtype=np.float64)
     R = _rodrigues(x[:, :3])
     v = x[:, 3:]
