@@ -51,7 +51,7 @@ class TrackerConfig:
             max_corr_dist_m=0.08,
             trim_fraction=0.1,
             min_pairs=12,
-            convergence_m=7e-4,
+            convergence_m=5e-4,
             point_to_plane=True,
             point_weight=0.3,
         )
