@@ -518,12 +518,20 @@ class NeighbourCache:
     Rows that fail the test are bound again where they are now. The answer is the nearest allowed
     target among the k nearest, the same rule as `NCKDTree.query(..., exact=False)` with k
     candidates, at the cost of a gather per call instead of a tree search.
+
+    With refresh_m > 0 a row that fails the test is bound again only once it has moved more than
+    refresh_m from where it was bound; until then its answer is the nearest allowed one of the
+    candidates it was bound to (no longer always the tree's: a trimmed outlier whose allowed target
+    lies past its cached candidates no longer costs a tree search every iteration).
     """
 
-    def __init__(self, tree: NCKDTree | PlainKDTree, k: int, max_dist_m: float, margin_m: float) -> None:
-        if k < 1 or max_dist_m <= 0 or margin_m < 0:
-            raise ValueError("need k >= 1, max_dist_m > 0 and margin_m >= 0")
+    def __init__(
+        self, tree: NCKDTree | PlainKDTree, k: int, max_dist_m: float, margin_m: float, refresh_m: float = 0.0
+    ) -> None:
+        if k < 1 or max_dist_m <= 0 or margin_m < 0 or refresh_m < 0:
+            raise ValueError("need k >= 1, max_dist_m > 0, margin_m >= 0 and refresh_m >= 0")
         self.tree, self.k, self.max_dist_m, self.margin_m = tree, k, max_dist_m, margin_m
+        self.refresh_m = refresh_m
         self.targets = tree.points
         self.rebinds = 0  # rows bound again because they moved too far (for diagnostics)
 
@@ -569,7 +577,9 @@ class NeighbourCache:
         dist, idx = self._from_cache(x, rows)
         off = x - anchor
         moved = np.sqrt(np.einsum("mi,mi->m", off, off))
-        unsure = np.flatnonzero((moved > 0) & (np.minimum(dist, self.max_dist_m) > reach - moved))
+        unsure = np.flatnonzero(
+            (moved > self.refresh_m) & (np.minimum(dist, self.max_dist_m) > reach - moved)
+        )
         if unsure.size:
             self.rebinds += unsure.size
             moved_rows = unsure if rows is None else rows[unsure]

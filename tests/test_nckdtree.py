@@ -262,3 +262,37 @@ def test_neighbour_cache_equals_tree_query_as_points_move(clustered: bool) -> No
         np.testing.assert_allclose(d, ref_d, rtol=1e-12)
     assert cache.rebinds > 0  # the drift really forced re-binding
     assert cache.rebinds < 12 * len(x)  # and the cache really answered most queries
+
+
+def test_neighbour_cache_refresh_keeps_answers_until_points_move_far() -> None:
+    """With refresh_m, rows moved less than it are never searched again: each answer is a cached,
+    allowed target at the distance reported, and mostly the tree's own; once every row has moved
+    farther, the answers are exactly the tree's again."""
+    cfg = ClusterConfig()
+    rng = np.random.default_rng(4)
+    tp, tn, tc = _random_cloud(rng, 3000, cfg)
+    qp, qn, qc = _random_cloud(rng, 300, cfg)
+    qp = qp * 0.5
+    tree = NCKDTree(tp, tn, tc, cfg)
+    k, max_d = 6, 0.15
+    qcells = NCKDTree(qp, qn, qc, cfg).cells
+    cache = NeighbourCache(tree, k, max_d, margin_m=0.02, refresh_m=0.01)
+    cache.bind(qp, qcells)
+    unit = rng.normal(size=qp.shape)
+    unit /= np.linalg.norm(unit, axis=1)[:, None]
+    x = qp + 0.004 * unit  # within refresh_m
+    d, j = cache.query(x)
+    assert cache.rebinds == 0
+    hit = j >= 0
+    np.testing.assert_allclose(d[hit], np.linalg.norm(x[hit] - tp[j[hit]], axis=1), rtol=1e-12)
+    assert np.all(d[hit] <= max_d) and np.all(np.isinf(d[~hit]))
+    ref_d, ref_j = tree.query(x, qn, qc, max_d, k, exact=False)
+    assert np.mean(j == ref_j) > 0.9
+    x = qp + 0.03 * unit  # every row past refresh_m
+    d, j = cache.query(x)
+    ref_d, ref_j = tree.query(x, qn, qc, max_d, k, exact=False)
+    assert cache.rebinds > 0
+    np.testing.assert_array_equal(j, ref_j)
+    np.testing.assert_allclose(d, ref_d, rtol=1e-12)
+    with pytest.raises(ValueError, match="refresh_m"):
+        NeighbourCache(tree, k, max_d, margin_m=0.02, refresh_m=-1.0)
