@@ -265,7 +265,6 @@ class Tracker:
                 self.twist_gain[i] = 1.0
         self.model = self._build_model(first_cloud, T0)
         self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
-        # Links too small to fit reliably ride on their parent at their start relative pose.
         limits = dict(self.cfg.bend_limits_deg)
         caps = dict(self.cfg.link_max_iterations)
         known = {lk.name for lk in skeleton.links}
@@ -280,6 +279,7 @@ class Tracker:
         self._bend_limit = np.array(
             [np.radians(limits.get(lk.name, 180.0)) if lk.parent >= 0 else np.pi for lk in skeleton.links]
         )
+        # Links too small to fit reliably ride on their parent at their start relative pose.
         self._carried = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.carried}
         self._hyp = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.hypotheses}
         self._max_updates = np.array(
@@ -411,8 +411,8 @@ class Tracker:
             nrm = np.einsum("nij,nj->ni", R0[grp], m.normals_link[rows])
             cells = cell_coordinates(nrm, m.colors[rows], c.clusters)
 
-            def find(x: F64, rows: I64 | None, cache: NeighbourCache) -> tuple[F64, I64]:
-                return cache.query(x, rows)
+            def find(x: F64, running: I64 | None, cache: NeighbourCache) -> tuple[F64, I64]:
+                return cache.query(x, running)
 
             is_root = self.parents[gl] < 0
             articulated = ~is_root & c.articulation

@@ -224,6 +224,24 @@ def icp(
     )
 
 
+def _skew(v: F64) -> F64:
+    """(M, 3, 3) cross-product matrices: _skew(v)[m] @ x == cross(v[m], x)."""
+    out = np.zeros((len(v), 9))
+    out[:, [5, 6, 1]] = -v
+    out[:, [7, 2, 3]] = v
+    skew: F64 = out.reshape(-1, 3, 3)
+    return skew
+
+
+def _rodrigues(w: F64) -> F64:
+    """(U, 3, 3) rotations by the rotation vectors w (U, 3) (axis times angle, radians)."""
+    angle = np.sqrt(np.einsum("ui,ui->u", w, w))
+    a = w / np.maximum(angle, 1e-300)[:, None]
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    R: F64 = c * np.eye(3) + s * _skew(a) + (1.0 - c) * (a[:, :, None] * a[:, None, :])
+    return R
+
+
 def align(a: F64, b: F64) -> F64:
     """The smallest rotation taking unit vector a onto unit vector b (about their common normal)."""
     v = np.cross(a, b)
@@ -233,7 +251,7 @@ def align(a: F64, b: F64) -> F64:
         n /= np.linalg.norm(n)
         out: F64 = 2.0 * np.outer(n, n) - np.eye(3)
         return out
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    K = _skew(v[None])[0]
     R: F64 = np.eye(3) + K + K @ K / (1.0 + c)
     return R
 
@@ -256,8 +274,7 @@ def limit_twist(R: F64, axis: F64, gain: float) -> F64:
     # Its angle: sin from the skew part projected on a, cos from the trace.
     w = np.array([twist[2, 1] - twist[1, 2], twist[0, 2] - twist[2, 0], twist[1, 0] - twist[0, 1]])
     angle = gain * np.arctan2(0.5 * float(w @ a), 0.5 * (float(np.trace(twist)) - 1.0))
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    out: F64 = swing @ (np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K))
+    out: F64 = swing @ _rodrigues((angle * a)[None])[0]
     return out
 
 
@@ -300,24 +317,6 @@ def _rotations(H: F64) -> F64:
     d[d == 0] = 1.0
     V[:, :, 2] *= d[:, None]
     R: F64 = V @ Ut
-    return R
-
-
-def _skew(v: F64) -> F64:
-    """(M, 3, 3) cross-product matrices: _skew(v)[m] @ x == cross(v[m], x)."""
-    out = np.zeros((len(v), 9))
-    out[:, [5, 6, 1]] = -v
-    out[:, [7, 2, 3]] = v
-    skew: F64 = out.reshape(-1, 3, 3)
-    return skew
-
-
-def _rodrigues(w: F64) -> F64:
-    """(U, 3, 3) rotations by the rotation vectors w (U, 3) (axis times angle, radians)."""
-    angle = np.sqrt(np.einsum("ui,ui->u", w, w))
-    a = w / np.maximum(angle, 1e-300)[:, None]
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    R: F64 = c * np.eye(3) + s * _skew(a) + (1.0 - c) * (a[:, :, None] * a[:, None, :])
     return R
 
 
