@@ -370,39 +370,41 @@ def _plane_steps(
     p: F64,
     q: F64,
     n: F64,
-    slot: IntArray,
+    counts: IntArray,
     centre: F64,
     articulated: npt.NDArray[np.bool_],
     point_weight: float,
 ) -> tuple[F64, F64, F64]:
     """One Gauss-Newton step per group on sum ((p' - q) . n)^2 + point_weight |p' - q|^2.
 
-    p, q, n: (M, 3) paired source points, their targets and the targets' unit normals; slot (M,) the
-    group in [0, U) each pair feeds; centre (U, 3) the point each group turns about (its joint when
-    articulated, else its pairs' centroid). p' = R (p - c) + c + v with R = exp(w): articulated groups
-    solve for w (3) alone, the others for w and v (6). The plane term lets a surface slide onto its
-    target, which point-to-point steps resist; the point term pins what the planes leave free (a
-    cylinder's spin and its slide along its axis). Returns R (U, 3, 3), t (U, 3): the update
-    p -> R p + t, and step (U,): how far it moves each group's pairs (RMS, metres).
+    p, q, n: (M, 3) paired source points, their targets and the targets' unit normals, sorted by
+    group: the first counts[0] pairs feed group 0, the next counts[1] group 1, and so on (U groups);
+    centre (U, 3) the point each group turns about (its joint when articulated, else its pairs'
+    centroid). p' = R (p - c) + c + v with R = exp(w): articulated groups solve for w (3) alone, the
+    others for w and v (6). The plane term lets a surface slide onto its target, which
+    point-to-point steps resist; the point term pins what the planes leave free (a cylinder's spin
+    and its slide along its axis). Returns R (U, 3, 3), t (U, 3): the update p -> R p + t, and
+    step (U,): how far it moves each group's pairs (RMS, metres).
     """
     m = len(p)
-    d = p - centre[slot]
-    r = p - q
-    # Plane rows u . x + r . n with u = (d x n, n); point rows (-[d]x, I) x + r. Their normal
-    # equations are linear in the entries of Z^T Z over a group's pairs, Z = (u, d, r, r . n, 1):
-    # one small product per group (pairs sorted by group), then one fixed linear map (_normal_map).
-    z = np.empty((m, 14))
-    z[:, 0:3] = d[:, _NEXT] * n[:, _PREV] - d[:, _PREV] * n[:, _NEXT]  # d x n
-    z[:, 3:6] = n
-    z[:, 6:9] = d
-    z[:, 9:12] = r
-    z[:, 12] = np.einsum("mi,mi->m", r, n)
-    z[:, 13] = 1.0
-    if np.any(slot[1:] < slot[:-1]):
-        order = np.argsort(slot, kind="stable")
-        z, slot = z[order], slot[order]
-    bounds = np.searchsorted(slot, np.arange(len(centre) + 1))
-    G = np.stack([z[a:b].T @ z[a:b] for a, b in itertools.pairwise(bounds)])  # (U, 14, 14)
+    # Plane rows u . x + r . n with u = (d x n, n), d = p - c, r = p - q; point rows (-[d]x, I) x + r.
+    # Their normal equations are linear in the entries of Z^T Z over a group's pairs,
+    # Z = (u, d, r, r . n, 1): one small product per group, then one fixed linear map (_normal_map).
+    # Z is built transposed, (14, M): every row below is one contiguous vector operation.
+    z = np.empty((14, m))
+    z[3:6] = n.T
+    nt, dt, rt = z[3:6], z[6:9], z[9:12]
+    np.subtract(p.T, np.repeat(centre, counts, axis=0).T, out=dt)
+    np.subtract(p.T, q.T, out=rt)
+    for i in range(3):  # (d x n)_i = d_{i+1} n_{i+2} - d_{i+2} n_{i+1}
+        np.multiply(dt[_NEXT[i]], nt[_PREV[i]], out=z[i])
+        z[i] -= dt[_PREV[i]] * nt[_NEXT[i]]
+    np.multiply(rt[0], nt[0], out=z[12])
+    z[12] += rt[1] * nt[1]
+    z[12] += rt[2] * nt[2]
+    z[13] = 1.0
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    G = np.stack([z[:, a:b] @ z[:, a:b].T for a, b in itertools.pairwise(bounds)])  # (U, 14, 14)
     free_map, joint_map, joint_const = _normal_map(point_weight)
     flat = G.reshape(len(G), -1)
     Ab = np.where(articulated[:, None], flat @ joint_map + joint_const, flat @ free_map)
@@ -456,6 +458,19 @@ def multi_icp(
     piv = np.asarray(pivots, dtype=np.float64)
     art = np.asarray(articulated, dtype=bool)
     nrm = None if target_normals is None or not cfg.point_to_plane else np.asarray(target_normals, np.float64)
+    # Work on the source sorted by group (a stable sort, so each group keeps its order): every
+    # group's pairs are then one contiguous run. `find` still sees the caller's row numbers.
+    perm: IntArray | None = None
+    if np.any(g_all[1:] < g_all[:-1]):
+        perm = np.argsort(g_all, kind="stable")
+        src, g_all = src[perm], g_all[perm]
+
+    def find(moved: F64, rows: IntArray | None) -> tuple[F64, IntArray]:
+        if perm is not None:
+            rows = perm if rows is None else perm[rows]
+        d, i = find_correspondences(moved, rows)
+        return np.asarray(d, np.float64), np.asarray(i, np.int64)
+
     R_acc = np.tile(np.eye(3), (k, 1, 1))
     t_acc = np.zeros((k, 3))
     R_prev, t_prev = R_acc.copy(), t_acc.copy()
@@ -472,8 +487,8 @@ def multi_icp(
     n_running = int(running.sum())
     while n_running:
         moved = np.einsum("nij,nj->ni", R_acc[g], src_r) + t_acc[g]
-        dist, idx = find_correspondences(moved, rows)
-        sel = _group_inliers(np.asarray(dist, np.float64), np.asarray(idx, np.int64), g, k, cfg)
+        dist, idx = find(moved, rows)
+        sel = _group_inliers(dist, idx, g, k, cfg)  # ascending, so grouped like the source
         gs = g[sel]
         n_g = np.bincount(gs, minlength=k)
         lost = running & (n_g < cfg.min_pairs)
@@ -495,25 +510,27 @@ def multi_icp(
             running &= ~give_up(updates, pairs, err)
         if not running.any():
             break
-        ui = np.flatnonzero(running)
-        onehot = (gs[:, None] == ui[None, :]).astype(np.float64)  # (M, U): pairs feeding each group
-        cnt = n_g[ui].astype(np.float64)
-        cp = (onehot.T @ p) / cnt[:, None]
+        ui = np.flatnonzero(running)  # the groups updated now, each with >= min_pairs pairs
+        cnt = n_g[ui]
+        upd = running[gs]  # their pairs, still in group order
+        if not upd.all():
+            p, q, sel = p[upd], q[upd], sel[upd]
+        starts = np.cumsum(cnt) - cnt
+        cp = np.add.reduceat(p, starts, axis=0) / cnt[:, None]
         a = art[ui]
         cp[a] = piv[ui][a]
-        col = np.flatnonzero(onehot.any(axis=1))  # pairs of the groups being updated
-        slot = np.searchsorted(ui, gs[col])
         if nrm is not None:
-            R, t, step = _plane_steps(p[col], q[col], nrm[idx[sel[col]]], slot, cp, a, cfg.point_weight)
+            R, t, step = _plane_steps(p, q, nrm[idx[sel]], cnt, cp, a, cfg.point_weight)
         else:
-            cq = (onehot.T @ q) / cnt[:, None]
+            cq = np.add.reduceat(q, starts, axis=0) / cnt[:, None]
             cq[a] = piv[ui][a]
-            pc, qc = p - onehot @ cp, q - onehot @ cq
-            H = (onehot.T @ (pc[:, :, None] * qc[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
-            R = _rotations(H)
+            slot = np.repeat(np.arange(ui.size), cnt)
+            pc, qc = p - cp[slot], q - cq[slot]
+            H = np.add.reduceat((pc[:, :, None] * qc[:, None, :]).reshape(-1, 9), starts, axis=0)
+            R = _rotations(H.reshape(-1, 3, 3))
             t = cq - np.einsum("uij,uj->ui", R, cp)
             # Convergence: how far the update moves each group's paired points (RMS).
-            shift = np.einsum("mij,mj->mi", R[slot], p[col]) + t[slot] - p[col]
+            shift = np.einsum("mij,mj->mi", R[slot], p) + t[slot] - p
             moved2 = np.einsum("mi,mi->m", shift, shift)
             step = np.sqrt(np.bincount(slot, weights=moved2, minlength=ui.size) / cnt)
         R_prev[ui], t_prev[ui] = R_acc[ui], t_acc[ui]

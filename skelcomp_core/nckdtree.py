@@ -545,25 +545,31 @@ class NeighbourCache:
         n = len(points)
         self._anchor = np.array(points, dtype=np.float64)
         self._cand = np.full((n, self.k), -1, np.int64)
-        # The candidates' coordinates, gathered once: a query is then one distance computation.
-        # A missing candidate sits far away (_FAR), so it is never the nearest within max_dist_m.
-        self._cand_xyz = np.full((n, self.k, 3), _FAR)
+        # The candidates' coordinates relative to the anchor, gathered once, and their squared
+        # lengths: a query is then one product per candidate. A missing candidate sits far away
+        # (_FAR), so it is never the nearest within max_dist_m.
+        self._rel = np.full((n, self.k, 3), _FAR)
+        self._rel_sq = np.full((n, self.k), 3 * _FAR**2)
         self._reach = np.zeros(n)
         self._bind_rows(np.arange(n), self._anchor)
 
     def _bind_rows(self, rows: IntArray, x: F64) -> tuple[F64, IntArray]:
-        """Bind `rows` at positions x (M, 3); returns their answers there, as `_from_cache` would."""
+        """Bind `rows` at positions x (M, 3); returns their answers there, as `query` would."""
         bound = self.max_dist_m + self.margin_m
         cells = None if self._cells is None else self._cells[rows]
         c = self.tree.candidates(x, self.k, bound, cells, self._targets)
         cand = np.where(c.ok, c.idx, -1)
-        xyz = np.where(c.ok[:, :, None], self.targets[np.maximum(cand, 0)], _FAR)
+        rel = np.where(c.ok[:, :, None], self.targets[np.maximum(cand, 0)] - x[:, None, :], _FAR)
+        rel_sq = np.einsum("mki,mki->mk", rel, rel)
         self._anchor[rows] = x
         self._cand[rows] = cand
-        self._cand_xyz[rows] = xyz
+        self._rel[rows] = rel
+        self._rel_sq[rows] = rel_sq
         # Everything within `reach` of the anchor is among the candidates.
         self._reach[rows] = np.where(np.isfinite(c.dist[:, -1]), c.dist[:, -1], bound)
-        return self._nearest(xyz, cand, x)
+        best = np.argmin(rel_sq, axis=1)
+        r = np.arange(len(x))
+        return np.sqrt(rel_sq[r, best]), cand[r, best]
 
     def query(self, points: F64, rows: IntArray | None = None) -> tuple[F64, IntArray]:
         """Nearest allowed target of each (M, 3) point, the cached query points `rows` (default: all,
@@ -571,12 +577,20 @@ class NeighbourCache:
         max_dist_m."""
         x = np.asarray(points, dtype=np.float64)
         if rows is None:
-            anchor, reach = self._anchor, self._reach
+            anchor, reach, rel, rel_sq, cand = self._anchor, self._reach, self._rel, self._rel_sq, self._cand
         else:
             anchor, reach = self._anchor[rows], self._reach[rows]
-        dist, idx = self._from_cache(x, rows)
+            rel, rel_sq, cand = self._rel[rows], self._rel_sq[rows], self._cand[rows]
+        # |c - x|^2 = |c - x0|^2 - 2 (c - x0) . (x - x0) + |x - x0|^2, x0 the anchor: the last term is
+        # the same for every candidate of a point, so it only enters the winner's distance.
         off = x - anchor
-        moved = np.sqrt(np.einsum("mi,mi->m", off, off))
+        moved2 = np.einsum("mi,mi->m", off, off)
+        d2 = rel_sq - 2.0 * np.einsum("mki,mi->mk", rel, off)
+        best = np.argmin(d2, axis=1)
+        r = np.arange(len(x))
+        dist = np.sqrt(np.maximum(d2[r, best] + moved2, 0.0))
+        idx = cand[r, best]
+        moved = np.sqrt(moved2)
         unsure = np.flatnonzero(
             (moved > self.refresh_m) & (np.minimum(dist, self.max_dist_m) > reach - moved)
         )
@@ -587,20 +601,4 @@ class NeighbourCache:
         miss = ~(dist <= self.max_dist_m)
         dist[miss] = np.inf
         idx[miss] = -1
-        return dist, idx
-
-    def _from_cache(self, x: F64, rows: IntArray | None) -> tuple[F64, IntArray]:
-        cxyz = self._cand_xyz if rows is None else self._cand_xyz[rows]
-        cand = self._cand if rows is None else self._cand[rows]
-        return self._nearest(cxyz, cand, x)
-
-    @staticmethod
-    def _nearest(cxyz: F64, cand: IntArray, x: F64) -> tuple[F64, IntArray]:
-        """The nearest of each point's cached candidates (coordinates (M, k, 3), indices (M, k))."""
-        diff = cxyz - x[:, None, :]
-        d2 = np.einsum("mki,mki->mk", diff, diff)
-        best = np.argmin(d2, axis=1)
-        r = np.arange(len(x))
-        dist: F64 = np.sqrt(d2[r, best])
-        idx: IntArray = cand[r, best]
         return dist, idx

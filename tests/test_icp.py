@@ -248,7 +248,7 @@ def test_plane_steps_match_a_least_squares_gauss_newton_step() -> None:
     centre = np.array([p[:30].mean(axis=0), [0.3, 0.1, 0.2]])
     articulated = np.array([False, True])
     w = 0.3
-    R, t, step = _plane_steps(p, q, n, slot, centre, articulated, w)
+    R, t, step = _plane_steps(p, q, n, np.array([30, 30]), centre, articulated, w)
     for k in range(2):
         d, r, nk = p[slot == k] - centre[k], (p - q)[slot == k], n[slot == k]
         rows, e = [], []
