@@ -54,6 +54,10 @@ class TrackerConfig:
             convergence_m=5e-4,
             point_to_plane=True,
             point_weight=0.3,
+            # Measured on four 150-frame clips: 13-16% fewer updates, mean e_t within 0.0007 of
+            # plain steps on each. 1.5 saves 5% more but a fresh clip's forearm flip lasted longer
+            # (mean 0.031 -> 0.033); 1.8 lost an arm on a benchmark clip (max 0.056 -> 0.093).
+            relaxation=1.3,
         )
     )
     clusters: ClusterConfig = field(default_factory=ClusterConfig)
@@ -461,9 +465,12 @@ class Tracker:
                 if self.twist_gain[i] == 0.0 and c.canonical_twist:
                     self._untwist(T, int(i))
             if c.claim:
+                avail = np.flatnonzero(available)
+                qa = q[avail]
+                claimed = np.zeros(len(avail), bool)
                 for i in lv:
-                    avail = np.flatnonzero(available)
-                    available[avail[self._on_surface(q[avail], T, int(i))]] = False
+                    claimed |= self._on_surface(qa, T, int(i))
+                available[avail[claimed]] = False
 
     def _hypotheses(self, T: F64, lv: I64, restarts: tuple[str, ...] = ()) -> tuple[I64, F64]:
         """The ICP problems of one level: (link of each problem, (G, 4, 4) world transform taking the

@@ -103,6 +103,10 @@ class ICPConfig:
     # point_weight times the point-to-point error (_plane_steps) instead of Kabsch steps.
     point_to_plane: bool = False
     point_weight: float = 0.1
+    # multi_icp's plane steps only: each update is this multiple of the Gauss-Newton step
+    # (over-relaxation; 1 = plain Gauss-Newton). ICP with moving correspondences closes a steady
+    # share of the remaining gap per step; a group whose error rises falls back to 1 for good.
+    relaxation: float = 1.0
 
     def __post_init__(self) -> None:
         if self.max_iterations < 0:
@@ -119,6 +123,8 @@ class ICPConfig:
             raise ValueError(
                 f"point_weight must be > 0 (it fixes what the planes leave free), got {self.point_weight}"
             )
+        if not 1.0 <= self.relaxation < 2.0:
+            raise ValueError(f"relaxation must be in [1, 2), got {self.relaxation}")
 
 
 @dataclass(frozen=True)
@@ -242,17 +248,44 @@ def _rodrigues(w: F64) -> F64:
     return R
 
 
+def _axis_angle_matrix(x: float, y: float, z: float, s: float, c: float) -> F64:
+    """(3, 3) rotation about the unit axis (x, y, z) with sine s and cosine c of its angle."""
+    k = 1.0 - c
+    out: F64 = np.array(
+        [
+            [c + k * x * x, k * x * y - s * z, k * x * z + s * y],
+            [k * x * y + s * z, c + k * y * y, k * y * z - s * x],
+            [k * x * z - s * y, k * y * z + s * x, c + k * z * z],
+        ]
+    )
+    return out
+
+
+# align and limit_twist run on single 3-vectors several times per link and frame: in plain floats
+# they cost a few microseconds, against tens for np.cross and stacked-array helpers.
+
+
 def align(a: F64, b: F64) -> F64:
     """The smallest rotation taking unit vector a onto unit vector b (about their common normal)."""
-    v = np.cross(a, b)
-    c = float(a @ b)
+    ax, ay, az = (float(v) for v in a)
+    bx, by, bz = (float(v) for v in b)
+    c = ax * bx + ay * by + az * bz
     if c < -1.0 + 1e-9:  # opposite: a half-turn about any axis normal to a
-        n = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        n = np.cross(a, [1.0, 0.0, 0.0] if abs(ax) < 0.9 else [0.0, 1.0, 0.0])
         n /= np.linalg.norm(n)
-        out: F64 = 2.0 * np.outer(n, n) - np.eye(3)
-        return out
-    K = _skew(v[None])[0]
-    R: F64 = np.eye(3) + K + K @ K / (1.0 + c)
+        half: F64 = 2.0 * np.outer(n, n) - np.eye(3)
+        return half
+    # R = I + [v]x + [v]x^2 / (1 + c), v = a x b, and [v]x^2 = v v^T - |v|^2 I.
+    vx, vy, vz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    f = 1.0 / (1.0 + c)
+    vv = vx * vx + vy * vy + vz * vz
+    R: F64 = np.array(
+        [
+            [1.0 + f * (vx * vx - vv), f * vx * vy - vz, f * vx * vz + vy],
+            [f * vx * vy + vz, 1.0 + f * (vy * vy - vv), f * vy * vz - vx],
+            [f * vx * vz - vy, f * vy * vz + vx, 1.0 + f * (vz * vz - vv)],
+        ]
+    )
     return R
 
 
@@ -263,7 +296,8 @@ def limit_twist(R: F64, axis: F64, gain: float) -> F64:
     to it): R_swing is the smallest rotation taking `axis` to R `axis`. A cylinder's points do not
     observe its spin, so an ICP update's twist of a limb is noise; gain 0 drops it, 1 keeps it.
     """
-    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / float(np.sqrt(a @ a))
     Ra = R @ a
     if Ra @ a < -1.0 + 1e-9:
         return R  # a half-turn swing: the twist is undefined, leave R alone
@@ -274,7 +308,8 @@ def limit_twist(R: F64, axis: F64, gain: float) -> F64:
     # Its angle: sin from the skew part projected on a, cos from the trace.
     w = np.array([twist[2, 1] - twist[1, 2], twist[0, 2] - twist[2, 0], twist[1, 0] - twist[0, 1]])
     angle = gain * np.arctan2(0.5 * float(w @ a), 0.5 * (float(np.trace(twist)) - 1.0))
-    out: F64 = swing @ _rodrigues((angle * a)[None])[0]
+    x, y, z = (float(v) for v in a)
+    out: F64 = swing @ _axis_angle_matrix(x, y, z, float(np.sin(angle)), float(np.cos(angle)))
     return out
 
 
@@ -374,6 +409,7 @@ def _plane_steps(
     centre: F64,
     articulated: npt.NDArray[np.bool_],
     point_weight: float,
+    gain: F64 | None = None,
 ) -> tuple[F64, F64, F64]:
     """One Gauss-Newton step per group on sum ((p' - q) . n)^2 + point_weight |p' - q|^2.
 
@@ -383,8 +419,9 @@ def _plane_steps(
     centroid). p' = R (p - c) + c + v with R = exp(w): articulated groups solve for w (3) alone, the
     others for w and v (6). The plane term lets a surface slide onto its target, which
     point-to-point steps resist; the point term pins what the planes leave free (a cylinder's spin
-    and its slide along its axis). Returns R (U, 3, 3), t (U, 3): the update p -> R p + t, and
-    step (U,): how far it moves each group's pairs (RMS, metres).
+    and its slide along its axis). `gain` (U,) scales each group's step (default 1). Returns
+    R (U, 3, 3), t (U, 3): the update p -> R p + t, and step (U,): how far it moves each group's
+    pairs (RMS, metres).
     """
     m = len(p)
     # Plane rows u . x + r . n with u = (d x n, n), d = p - c, r = p - q; point rows (-[d]x, I) x + r.
@@ -411,6 +448,8 @@ def _plane_steps(
     A, b = Ab[:, :36].reshape(-1, 6, 6), Ab[:, 36:]
     dd, sd, cnt = G[:, 6:9, 6:9], G[:, 6:9, 13], G[:, 13, 13]
     x = np.asarray(-np.linalg.solve(A, b[:, :, None])[:, :, 0], dtype=np.float64)
+    if gain is not None:
+        x *= gain[:, None]
     R = _rodrigues(x[:, :3])
     v = x[:, 3:]
     t = centre + v - np.einsum("uij,uj->ui", R, centre)
@@ -478,6 +517,7 @@ def multi_icp(
     pairs = np.zeros(k, np.int64)
     err = np.full(k, np.inf)
     converged = np.zeros(k, bool)
+    gain = np.full(k, cfg.relaxation)
     running = np.bincount(g_all, minlength=k) > 0
     rows: IntArray | None = None  # the source rows of the running groups (None: all)
     g, src_r = g_all, src
@@ -503,6 +543,7 @@ def multi_icp(
         pq = p - q
         d2 = np.einsum("mi,mi->m", pq, pq)
         e = np.sqrt(np.bincount(gs, weights=d2, minlength=k) / np.maximum(n_g, 1))
+        gain[running & (e > err)] = 1.0  # an over-relaxed step made it worse: plain steps from now
         err[running] = e[running]
         pairs[running] = n_g[running]
         running &= ~(converged | (updates >= cfg.max_iterations))
@@ -520,7 +561,9 @@ def multi_icp(
         a = art[ui]
         cp[a] = piv[ui][a]
         if nrm is not None:
-            R, t, step = _plane_steps(p, q, nrm[idx[sel]], cnt, cp, a, cfg.point_weight)
+            g_u = gain[ui]
+            R, t, step = _plane_steps(p, q, nrm[idx[sel]], cnt, cp, a, cfg.point_weight, g_u)
+            step /= g_u  # the convergence test reads the Gauss-Newton step
         else:
             cq = np.add.reduceat(q, starts, axis=0) / cnt[:, None]
             cq[a] = piv[ui][a]

@@ -1,11 +1,22 @@
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import numpy as np
 import numpy.typing as npt
 import pytest
 
 from skelcomp_core.camera import transform_points
-from skelcomp_core.icp import ICPConfig, icp, kabsch, kabsch_about, multi_icp, rigid_transform
+from skelcomp_core.icp import (
+    GroupCorrespondenceFn,
+    ICPConfig,
+    MultiICPResult,
+    icp,
+    kabsch,
+    kabsch_about,
+    multi_icp,
+    rigid_transform,
+)
 from skelcomp_core.nckdtree import NCKDTree, PlainKDTree, estimate_normals
 
 F64 = npt.NDArray[np.float64]
@@ -268,17 +279,28 @@ def test_plane_steps_match_a_least_squares_gauss_newton_step() -> None:
         assert step[k] == pytest.approx(np.sqrt(np.mean(np.sum(moved**2, axis=1))), rel=1e-9)
 
 
-@pytest.mark.parametrize("seed", [5, 6, 7])
-def test_point_to_plane_finds_the_axis_better_in_fewer_steps(seed: int) -> None:
-    """Noisy partial cylinders, nearest-neighbour pairs, the tracker's loose stop (1 mm): point-to-
-    plane steps stop sooner and leave the limb axis closer to the truth (within 0.5 degrees) than
-    Kabsch steps; both place the limb within 1 cm (a cylinder may slide along itself), and the
-    articulated group keeps its joint fixed."""
+@dataclass(frozen=True)
+class _TwoLimbs:
+    """Two noisy partial cylinders moved from their model poses, with nearest-neighbour pairs: a
+    free limb (group 0) and one articulated about its joint (group 1)."""
+
+    source: F64
+    group: npt.NDArray[np.int64]
+    target: F64
+    target_n: F64
+    pivots: F64
+    articulated: npt.NDArray[np.bool_]
+    find: GroupCorrespondenceFn
+    true_axes: F64  # (2, 3)
+    true_mids: F64  # (2, 3) where each limb's model points should end up, on average
+
+
+def _two_limbs(seed: int) -> _TwoLimbs:
     rng = np.random.default_rng(seed)
     offsets = [np.zeros(3), np.array([0.5, 0.0, 0.0])]
     motions = [_rot([1, 0, 0.3], 8), _rot([0, 1, 0.2], -10)]
     shift = np.array([0.015, -0.01, 0.0])
-    sources, targets, normals = [], [], []
+    sources, targets, normals, mids = [], [], [], []
     for k, (off, R) in enumerate(zip(offsets, motions, strict=True)):
         dense = _cylinder(rng, 3000)
         nrm = dense * np.array([1.0, 1.0, 0.0])
@@ -287,36 +309,94 @@ def test_point_to_plane_finds_the_axis_better_in_fewer_steps(seed: int) -> None:
         targets.append(moved + rng.normal(scale=0.002, size=moved.shape))
         normals.append(nrm @ R.T)
         sources.append(_cylinder(rng, 300) + off)
-    target, target_n = np.concatenate(targets), np.concatenate(normals)
+        mids.append((sources[k] - off) @ R.T + off + (shift if k == 0 else 0.0))
+    target = np.concatenate(targets)
     tree = PlainKDTree(target)
-    source = np.concatenate(sources)
-    group = np.repeat([0, 1], 300)
-    pivots = np.stack(offsets)
-    articulated = np.array([False, True])
 
     def find(x: F64, rows: npt.NDArray[np.int64] | None) -> tuple[F64, npt.NDArray[np.int64]]:
         return tree.query(x, max_dist_m=0.08)
 
-    base = ICPConfig(max_iterations=60, max_corr_dist_m=0.08, trim_fraction=0.1, convergence_m=1e-3)
-    point = multi_icp(source, group, target, find, base, pivots, articulated, target_n)  # normals unused
-    plane_cfg = ICPConfig(**{**base.__dict__, "point_to_plane": True, "point_weight": 0.3})
-    plane = multi_icp(source, group, target, find, plane_cfg, pivots, articulated, target_n)
     z = np.array([0.0, 0.0, 1.0])
+    return _TwoLimbs(
+        np.concatenate(sources), np.repeat([0, 1], 300), target, np.concatenate(normals), np.stack(offsets),
+        np.array([False, True]), find, np.stack([R @ z for R in motions]),
+        np.stack([m.mean(axis=0) for m in mids]),
+    )  # fmt: skip
+
+
+def _axis_error_deg(limbs: _TwoLimbs, res: MultiICPResult, k: int) -> float:
+    axis = res.T[k][:3, :3] @ np.array([0.0, 0.0, 1.0])
+    return float(np.degrees(np.arccos(np.clip(axis @ limbs.true_axes[k], -1, 1))))
+
+
+def _placed(limbs: _TwoLimbs, res: MultiICPResult, k: int) -> float:
+    """How far limb k's model points land from where they should, on average (metres)."""
+    src = limbs.source[limbs.group == k]
+    return float(np.linalg.norm(transform_points(res.T[k], src).mean(axis=0) - limbs.true_mids[k]))
+
+
+_BASE = ICPConfig(max_iterations=60, max_corr_dist_m=0.08, trim_fraction=0.1, convergence_m=1e-3)
+_PLANE = replace(_BASE, point_to_plane=True, point_weight=0.3)
+
+
+def _run(limbs: _TwoLimbs, cfg: ICPConfig) -> MultiICPResult:
+    return multi_icp(
+        limbs.source,
+        limbs.group,
+        limbs.target,
+        limbs.find,
+        cfg,
+        limbs.pivots,
+        limbs.articulated,
+        limbs.target_n,
+    )
+
+
+@pytest.mark.parametrize("seed", [5, 6, 7])
+def test_point_to_plane_finds_the_axis_better_in_fewer_steps(seed: int) -> None:
+    """Noisy partial cylinders, nearest-neighbour pairs, the tracker's loose stop (1 mm): point-to-
+    plane steps stop sooner and leave the limb axis closer to the truth (within 0.5 degrees) than
+    Kabsch steps; both place the limb within 1 cm (a cylinder may slide along itself), and the
+    articulated group keeps its joint fixed."""
+    limbs = _two_limbs(seed)
+    point = _run(limbs, _BASE)  # normals unused
+    plane = _run(limbs, _PLANE)
     axis_err = {"point": 0.0, "plane": 0.0}
     for k in range(2):
-        true_axis = motions[k] @ z
-        true_mid = ((sources[k] - offsets[k]) @ motions[k].T + offsets[k]).mean(axis=0) + (
-            shift if k == 0 else 0
-        )
         for name, res in (("point", point), ("plane", plane)):
-            axis = res.T[k][:3, :3] @ z
-            err = float(np.degrees(np.arccos(np.clip(axis @ true_axis, -1, 1))))
+            err = _axis_error_deg(limbs, res, k)
             axis_err[name] += err
             assert name == "point" or err < 0.5
-            assert np.linalg.norm(transform_points(res.T[k], sources[k]).mean(axis=0) - true_mid) < 0.01
+            assert _placed(limbs, res, k) < 0.01
     assert axis_err["plane"] < axis_err["point"]
     assert plane.iterations.sum() < point.iterations.sum()
-    np.testing.assert_allclose(transform_points(plane.T[1], pivots[1][None])[0], pivots[1], atol=1e-9)
+    np.testing.assert_allclose(
+        transform_points(plane.T[1], limbs.pivots[1][None])[0], limbs.pivots[1], atol=1e-9
+    )
+
+
+@pytest.mark.parametrize("seed", [5, 6, 7])
+def test_over_relaxed_plane_steps_get_there_in_fewer_updates(seed: int) -> None:
+    """Steps of 1.3x the Gauss-Newton step (the tracker's setting) stop after fewer updates than
+    plain ones, with the axes within 0.5 degrees and the limbs within 1 cm, the joint fixed."""
+    limbs = _two_limbs(seed)
+    plain = _run(limbs, _PLANE)
+    relaxed = _run(limbs, replace(_PLANE, relaxation=1.3))
+    assert relaxed.converged.all() and plain.converged.all()
+    assert relaxed.iterations.sum() < plain.iterations.sum()
+    for k in range(2):
+        assert _axis_error_deg(limbs, relaxed, k) < 0.5
+        assert _placed(limbs, relaxed, k) < 0.01
+    np.testing.assert_allclose(
+        transform_points(relaxed.T[1], limbs.pivots[1][None])[0], limbs.pivots[1], atol=1e-9
+    )
+
+
+def test_relaxation_is_checked() -> None:
+    with pytest.raises(ValueError, match="relaxation"):
+        ICPConfig(relaxation=2.0)
+    with pytest.raises(ValueError, match="relaxation"):
+        ICPConfig(relaxation=0.9)
 
 
 def test_give_up_stops_a_group_where_it_is() -> None:
