@@ -326,21 +326,26 @@ class MultiICPResult:
 
 
 def _group_inliers(dist: F64, idx: IntArray, group: IntArray, k: int, cfg: ICPConfig) -> IntArray:
-    """Per group: matched pairs within max_corr_dist_m, the best (1 - trim) part of each group."""
+    """Per group: matched pairs within max_corr_dist_m, the best (1 - trim) part of each group.
+
+    `group` must be sorted (each group one contiguous run, as multi_icp keeps it). Returns ascending
+    indices. A group keeps its pairs up to its ceil((1 - trim) n)-th smallest distance: one partial
+    sort per group instead of one full sort of all pairs (ties at that distance are all kept).
+    """
     ok = np.flatnonzero((idx >= 0) & (dist <= cfg.max_corr_dist_m))
     if cfg.trim_fraction == 0 or ok.size == 0:
         return ok.astype(np.int64)
     g = group[ok]
-    # By group, then by distance, in one sort: a kept distance maps into [2g, 2g + 1].
-    order = np.argsort(2.0 * g + dist[ok] / cfg.max_corr_dist_m, kind="stable")
+    d = dist[ok]
     counts = np.bincount(g, minlength=k)
-    starts = np.cumsum(counts) - counts
-    g_sorted = g[order]
-    rank = np.arange(order.size) - starts[g_sorted]
-    keep = rank < np.ceil((1.0 - cfg.trim_fraction) * counts)[g_sorted]
-    mask = np.zeros(dist.size, bool)
-    mask[ok[order[keep]]] = True
-    return np.flatnonzero(mask)
+    keep = np.ceil((1.0 - cfg.trim_fraction) * counts).astype(np.int64)
+    ends = np.cumsum(counts)
+    limit = np.full(k, np.inf)
+    for u in np.flatnonzero(keep < counts):
+        run = d[ends[u] - counts[u] : ends[u]]
+        limit[u] = np.partition(run, keep[u] - 1)[keep[u] - 1]
+    out: IntArray = ok[d <= limit[g]]
+    return out
 
 
 def _rotations(H: F64) -> F64:

@@ -542,34 +542,37 @@ class NeighbourCache:
         points in `targets` (default: all) may be matched."""
         self._cells = query_cells
         self._targets = targets
-        n = len(points)
-        self._anchor = np.array(points, dtype=np.float64)
-        self._cand = np.full((n, self.k), -1, np.int64)
-        # The candidates' coordinates relative to the anchor, gathered once, and their squared
-        # lengths: a query is then one product per candidate. A missing candidate sits far away
-        # (_FAR), so it is never the nearest within max_dist_m.
-        self._rel = np.full((n, self.k, 3), _FAR)
-        self._rel_sq = np.full((n, self.k), 3 * _FAR**2)
-        self._reach = np.zeros(n)
-        self._bind_rows(np.arange(n), self._anchor)
+        x = np.array(points, dtype=np.float64)
+        self._anchor = x
+        (self._cand, self._rel, self._rel_sq, self._reach), _ = self._candidates_at(np.arange(len(x)), x)
 
-    def _bind_rows(self, rows: IntArray, x: F64) -> tuple[F64, IntArray]:
-        """Bind `rows` at positions x (M, 3); returns their answers there, as `query` would."""
+    def _candidates_at(
+        self, rows: IntArray, x: F64
+    ) -> tuple[tuple[IntArray, F64, F64, F64], tuple[F64, IntArray]]:
+        """The cache entries of `rows` bound at positions x (M, 3): candidate indices (M, k), their
+        coordinates relative to x (M, k, 3) and squared lengths (M, k), and the reach (M,) within
+        which every target is among them; and the rows' answers at x, as `query` gives them."""
         bound = self.max_dist_m + self.margin_m
         cells = None if self._cells is None else self._cells[rows]
         c = self.tree.candidates(x, self.k, bound, cells, self._targets)
         cand = np.where(c.ok, c.idx, -1)
+        # A missing candidate sits far away (_FAR): never the nearest within max_dist_m.
         rel = np.where(c.ok[:, :, None], self.targets[np.maximum(cand, 0)] - x[:, None, :], _FAR)
         rel_sq = np.einsum("mki,mki->mk", rel, rel)
+        reach = np.where(np.isfinite(c.dist[:, -1]), c.dist[:, -1], bound)
+        best = np.argmin(rel_sq, axis=1)
+        r = np.arange(len(x))
+        return (cand, rel, rel_sq, reach), (np.sqrt(rel_sq[r, best]), cand[r, best])
+
+    def _bind_rows(self, rows: IntArray, x: F64) -> tuple[F64, IntArray]:
+        """Bind `rows` again at positions x (M, 3); returns their answers there."""
+        (cand, rel, rel_sq, reach), answer = self._candidates_at(rows, x)
         self._anchor[rows] = x
         self._cand[rows] = cand
         self._rel[rows] = rel
         self._rel_sq[rows] = rel_sq
-        # Everything within `reach` of the anchor is among the candidates.
-        self._reach[rows] = np.where(np.isfinite(c.dist[:, -1]), c.dist[:, -1], bound)
-        best = np.argmin(rel_sq, axis=1)
-        r = np.arange(len(x))
-        return np.sqrt(rel_sq[r, best]), cand[r, best]
+        self._reach[rows] = reach
+        return answer
 
     def query(self, points: F64, rows: IntArray | None = None) -> tuple[F64, IntArray]:
         """Nearest allowed target of each (M, 3) point, the cached query points `rows` (default: all,

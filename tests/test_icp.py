@@ -423,3 +423,24 @@ def test_give_up_stops_a_group_where_it_is() -> None:
     assert cut.iterations[1] == 3 and not cut.converged[1]
     np.testing.assert_allclose(cut.T[0], full.T[0], atol=1e-12)
     assert cut.iterations[0] == full.iterations[0]
+
+
+def test_group_inliers_keep_each_groups_best_share() -> None:
+    """Per group, the pairs kept are exactly its best ceil(0.9 n) matched pairs within range, against
+    a per-group full sort (unmatched and out-of-range pairs never count)."""
+    from skelcomp_core.icp import _group_inliers
+
+    rng = np.random.default_rng(3)
+    counts = [0, 1, 7, 40, 333]
+    group = np.repeat(np.arange(len(counts)), counts)
+    dist = rng.uniform(0.0, 0.12, group.size)
+    idx = np.where(rng.random(group.size) < 0.1, -1, rng.integers(0, 50, group.size))
+    cfg = ICPConfig(max_corr_dist_m=0.1, trim_fraction=0.1)
+    kept = _group_inliers(dist, idx, group, len(counts), cfg)
+    assert np.all(np.diff(kept) > 0)
+    expected = []
+    for u in range(len(counts)):
+        ok = np.flatnonzero((group == u) & (idx >= 0) & (dist <= 0.1))
+        best = ok[np.argsort(dist[ok])][: int(np.ceil(0.9 * ok.size))]
+        expected.extend(best.tolist())
+    np.testing.assert_array_equal(kept, np.sort(expected))
