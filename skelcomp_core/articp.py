@@ -88,7 +88,10 @@ class TrackerConfig:
     # Links also fitted from their straightened pose every frame; the better fit wins (_better).
     hypotheses: tuple[str, ...] = ("l_forearm", "r_forearm")
     hypothesis_min_deg: float = 30.0  # only when bent more than this off the parent's axis
-    hypothesis_gain: float = 1.15  # more pairs by this factor win outright
+    hypothesis_gain: float = 1.15  # more pairs by this factor win outright...
+    # ...unless their RMS error is larger by more than this factor (a start that swung onto another
+    # body part collects more pairs, farther off: a fresh 01_01 clip's right forearm flipped so).
+    hypothesis_max_error_ratio: float = 1.25
     # After this many updates, a start with fewer pairs than its rival's / gain stops (it would lose).
     hypothesis_patience: int = 4
     # (link, cap) below icp.max_iterations: a hand's ~60 noisy points jitter about its fit long after
@@ -512,10 +515,12 @@ class Tracker:
         return P
 
     def _better(self, res: MultiICPResult, k: int, b: int) -> bool:
-        """Does ICP problem k explain its link's points better than problem b: clearly more pairs,
-        or as many at a lower error."""
+        """Does ICP problem k explain its link's points better than problem b: clearly more pairs at
+        a not much larger error, or as many at a lower error."""
         pk, pb = float(res.pairs[k]), float(res.pairs[b])
-        return pk > self.cfg.hypothesis_gain * pb or (pk >= pb and res.error_m[k] < res.error_m[b])
+        ek, eb = float(res.error_m[k]), float(res.error_m[b])
+        more = pk > self.cfg.hypothesis_gain * pb and ek <= self.cfg.hypothesis_max_error_ratio * eb
+        return more or (pk >= pb and ek < eb)
 
     def _untwist(self, T: F64, i: int) -> None:
         """Give link i the spin about its axis that the smallest turn from its start pose relative

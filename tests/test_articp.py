@@ -271,3 +271,25 @@ def test_a_limbs_spin_is_the_smallest_turn_from_its_start(walk) -> None:  # type
 
     assert spin_gap(TrackerConfig()) < 1e-3
     assert spin_gap(TrackerConfig(canonical_twist=False)) > 0.5
+
+
+def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
+    """_better: clearly more pairs win outright only at an error at most 1.25x the rival's (a fresh
+    01_01 clip's forearm start swung onto another body part: 61 pairs at 31 mm beat 51 at 20 mm)."""
+    from types import SimpleNamespace
+
+    from skelcomp_core.icp import MultiICPResult
+
+    def res(pairs: list[int], err_mm: list[float]) -> MultiICPResult:
+        k = len(pairs)
+        return MultiICPResult(
+            np.tile(np.eye(4), (k, 1, 1)), np.array(err_mm) / 1e3, np.ones(k, np.int64),
+            np.array(pairs), np.ones(k, bool),
+        )  # fmt: skip
+
+    me = SimpleNamespace(cfg=TrackerConfig())
+    better = Tracker._better
+    assert not better(me, res([51, 61], [19.6, 31.0]), 1, 0)  # the clip's frame 136
+    assert better(me, res([51, 61], [19.6, 24.0]), 1, 0)  # more pairs, error within 1.25x
+    assert better(me, res([51, 51], [19.6, 18.0]), 1, 0)  # as many, lower error
+    assert not better(me, res([51, 55], [19.6, 21.0]), 1, 0)  # not clearly more, higher error
