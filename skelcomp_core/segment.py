@@ -62,7 +62,8 @@ def segment(
 
     With normals, a link whose radial direction disagrees with the point's normal pays up to
     2 * normal_weight_m: a tie-break between two nearby limbs, not a veto. `allowed` (L,) restricts
-    the competition to some links. Returns labels (N,) and the winning distance (N,).
+    the competition to some links. Returns labels (N,) and the winning distance (N,) (for an
+    unlabelled point: beyond max_dist_m, possibly inf).
     """
     if len(points) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
@@ -70,24 +71,34 @@ def segment(
     best_cost = np.full(n, np.inf)
     best = np.full(n, np.inf)
     labels = np.zeros(n, np.int64)
-    # One link at a time on (N,) arrays: no (N, L, 3) temporaries, same result as cylinder_distance.
+    # A link only competes for the points inside its bounding ball grown by max_dist_m and the
+    # largest normal penalty: outside it, its cost exceeds that of any link within max_dist_m, so
+    # it could win only points that end up unlabelled anyway. Same labels, a fraction of the work.
+    slack = max_dist_m + (2.0 * normal_weight_m if normals is not None else 0.0)
+    # One link at a time on (n,) arrays: no (N, L, 3) temporaries, same result as cylinder_distance.
     for i, T in enumerate(T_world_link):
         if allowed is not None and not allowed[i]:
             continue
         R, t = T[:3, :3], T[:3, 3]
-        pl = (points - t) @ R
+        length, radius = shapes.lengths_m[i], shapes.radii_m[i]
+        off = points - (t + 0.5 * length * R[:, 2])  # from the middle of the axis
+        reach = float(np.hypot(0.5 * length, radius)) + slack
+        near = np.flatnonzero(np.einsum("ni,ni->n", off, off) <= reach * reach)
+        pl = off[near] @ R
+        pl[:, 2] += 0.5 * length
         radial = np.hypot(pl[:, 0], pl[:, 1])
-        over = np.maximum(0.0, np.maximum(-pl[:, 2], pl[:, 2] - shapes.lengths_m[i]))
-        d = np.hypot(radial - shapes.radii_m[i], over)
+        over = np.maximum(0.0, np.maximum(-pl[:, 2], pl[:, 2] - length))
+        d = np.hypot(radial - radius, over)
         cost = d
         if normals is not None:
-            nl = normals @ R[:, :2]  # the normal's radial components in the link frame
+            nl = normals[near] @ R[:, :2]  # the normal's radial components in the link frame
             agree = (pl[:, 0] * nl[:, 0] + pl[:, 1] * nl[:, 1]) / np.maximum(radial, 1e-9)
             cost = d + normal_weight_m * (1.0 - agree)
-        win = cost < best_cost
-        best_cost[win] = cost[win]
-        best[win] = d[win]
-        labels[win] = i
+        win = cost < best_cost[near]
+        won = near[win]
+        best_cost[won] = cost[win]
+        best[won] = d[win]
+        labels[won] = i
     labels[~(best <= max_dist_m)] = -1
     return labels, best
 

@@ -36,11 +36,12 @@ def _reference(points: F64, T: F64, shapes: LinkShapes, normals: F64 | None, max
     return labels, best
 
 
+@pytest.mark.parametrize("spread", [0.6, 1.5])  # 1.5: most points outside every link's ball
 @pytest.mark.parametrize("with_normals", [False, True])
-def test_segment_matches_the_point_by_point_definition(with_normals: bool) -> None:
+def test_segment_matches_the_point_by_point_definition(with_normals: bool, spread: float) -> None:
     rng = np.random.default_rng(4)
     T, shapes = _links(rng)
-    points = rng.uniform(-0.6, 0.6, size=(2000, 3))
+    points = rng.uniform(-spread, spread, size=(2000, 3))
     normals = rng.normal(size=points.shape) if with_normals else None
     if normals is not None:
         normals /= np.linalg.norm(normals, axis=1)[:, None]
