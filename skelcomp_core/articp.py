@@ -9,9 +9,9 @@ cloud Q:
 3. hierarchical ICP, root first then breadth-first: each link's update is applied to its whole
    subtree before its children are fitted, and a child rotates about its joint (articulation). The
    links of one depth are fitted side by side in one batched ICP (point-to-plane steps blended with
-   point-to-point ones), the forearms also from their straightened pose (the better fit wins; a
-   start clearly behind its rival stops early); limbs keep the spin of the smallest turn from their
-   start pose relative to their parent;
+   point-to-point ones), the forearms also from their straightened pose and from where they would
+   be had they kept swinging (the better fit wins; a start clearly behind its rival stops early);
+   limbs keep the spin of the smallest turn from their start pose relative to their parent;
 4. global fitting: segment Q with the fitted skeleton, compare each link's second moments of P_l and
    Q_l (Eq. 4) and refit the links that fail (S-) against the points they should explain (Q-),
    from three starts side by side, keeping the refit if it lowers the global error.
@@ -92,6 +92,8 @@ class TrackerConfig:
     # ...unless their RMS error is larger by more than this factor (a start that swung onto another
     # body part collects more pairs, farther off: a fresh 01_01 clip's right forearm flipped so).
     hypothesis_max_error_ratio: float = 1.25
+    hypothesis_swing: bool = True  # also start them where they would be had they kept swinging...
+    hypothesis_swing_min_deg: float = 4.0  # ...when they swung more than this since the last frame
     # After this many updates, a start with fewer pairs than its rival's / gain stops (it would lose).
     hypothesis_patience: int = 4
     # (link, cap) below icp.max_iterations: a hand's ~60 noisy points jitter about its fit long after
@@ -490,6 +492,8 @@ class Tracker:
             a, b = T[i, :3, 2], T[p, :3, 2]
             if i in self._hyp and float(a @ b) < np.cos(np.radians(self.cfg.hypothesis_min_deg)):
                 modes.append("extended")
+            if i in self._hyp and self.cfg.hypothesis_swing and self._swing_axis(int(i)) is not None:
+                modes.append("swing")
             for mode in dict.fromkeys(modes):
                 links.append(int(i))
                 pre.append(self._start(T, int(i), mode))
@@ -506,6 +510,11 @@ class Tracker:
             R = align(T[i, :3, 2], T[p, :3, :3] @ self.rel_rest[i][:, 2])
         elif mode == "extended":
             R = align(T[i, :3, 2], T[p, :3, 2])
+        elif mode == "swing":
+            # Its axis relative to its parent keeps turning as it did between the last two frames.
+            rel = self._swing_axis(i)
+            assert rel is not None
+            R = align(T[i, :3, 2], T[p, :3, :3] @ rel)
         else:
             raise ValueError(f"unknown restart {mode!r}")
         c = T[i, :3, 3]
@@ -513,6 +522,18 @@ class Tracker:
         P[:3, :3] = R
         P[:3, 3] = c - R @ c
         return P
+
+    def _swing_axis(self, i: int) -> F64 | None:
+        """Link i's axis in its parent's frame one frame ahead, if it kept swinging as between the
+        last two fits; None when it swung less than hypothesis_swing_min_deg."""
+        p = self.parents[i]
+        prev2, prev = self._poses
+        a1 = prev2[p, :3, :3].T @ prev2[i, :3, 2]
+        a2 = prev[p, :3, :3].T @ prev[i, :3, 2]
+        if float(a1 @ a2) > np.cos(np.radians(self.cfg.hypothesis_swing_min_deg)):
+            return None
+        out: F64 = align(a1, a2) @ a2
+        return out
 
     def _better(self, res: MultiICPResult, k: int, b: int) -> bool:
         """Does ICP problem k explain its link's points better than problem b: clearly more pairs at

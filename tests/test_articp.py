@@ -293,3 +293,23 @@ def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
     assert better(me, res([51, 61], [19.6, 24.0]), 1, 0)  # more pairs, error within 1.25x
     assert better(me, res([51, 51], [19.6, 18.0]), 1, 0)  # as many, lower error
     assert not better(me, res([51, 55], [19.6, 21.0]), 1, 0)  # not clearly more, higher error
+
+
+@pytest.mark.parametrize("swing", [True, False])
+def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool) -> None:  # type: ignore[no-untyped-def]
+    """The elbow folds 30 degrees a frame: ICP from the last pose falls behind and loses the forearm;
+    the start that keeps it swinging as between the last two frames (`hypothesis_swing`) follows."""
+    rng = np.random.default_rng(11)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    tracker = Tracker(
+        skel, _cloud(walk, 0, 1.0, rng), TrackerConfig(global_fitting=False, hypothesis_swing=swing)
+    )
+    wrist = tracker.point_names.index("RightHand")
+    errs = []
+    for deg in (0, 30, 60, 90, 120):
+        cloud, truth = _bent_arm_cloud(walk, deg, rng)
+        errs.append(float(np.linalg.norm(tracker.track(cloud).points_m[wrist] - truth)))
+    if swing:
+        assert max(errs) < 0.03, errs
+    else:
+        assert errs[-1] > 0.2, errs  # lost without it
