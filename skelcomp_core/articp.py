@@ -56,7 +56,8 @@ class TrackerConfig:
             point_weight=0.3,
             # Measured on four 150-frame clips: 13-16% fewer updates, mean e_t within 0.0007 of
             # plain steps on each. 1.5 saves 5% more but a fresh clip's forearm flip lasted longer
-            # (mean 0.031 -> 0.033); 1.8 lost an arm on a benchmark clip (max 0.056 -> 0.093).
+            # (mean 0.031 -> 0.033); 1.8 lost an arm on a benchmark clip (max 0.056 -> 0.093). On
+            # the sweep's ti clip 1.3 set off a forearm loss that the swing start now catches.
             relaxation=1.3,
         )
     )
@@ -299,6 +300,7 @@ class Tracker:
         }
         self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
         self._poses = [T0, T0]  # the last two fitted poses, newest last
+        self._swing: dict[int, F64] = {}  # this frame's swing starts (_swing_axis), by link
         self._centroid: F64 | None = None
         self._frame_tree: NCKDTree | PlainKDTree | None = None
         self._refit_wait = np.zeros(L, np.int64)  # frames until a failing link may be refitted again
@@ -492,7 +494,7 @@ class Tracker:
             a, b = T[i, :3, 2], T[p, :3, 2]
             if i in self._hyp and float(a @ b) < np.cos(np.radians(self.cfg.hypothesis_min_deg)):
                 modes.append("extended")
-            if i in self._hyp and self.cfg.hypothesis_swing and self._swing_axis(int(i)) is not None:
+            if int(i) in self._swing:
                 modes.append("swing")
             for mode in dict.fromkeys(modes):
                 links.append(int(i))
@@ -512,9 +514,7 @@ class Tracker:
             R = align(T[i, :3, 2], T[p, :3, 2])
         elif mode == "swing":
             # Its axis relative to its parent keeps turning as it did between the last two frames.
-            rel = self._swing_axis(i)
-            assert rel is not None
-            R = align(T[i, :3, 2], T[p, :3, :3] @ rel)
+            R = align(T[i, :3, 2], T[p, :3, :3] @ self._swing[i])
         else:
             raise ValueError(f"unknown restart {mode!r}")
         c = T[i, :3, 3]
@@ -638,6 +638,13 @@ class Tracker:
         L = len(self.skeleton)
         centroid = cloud.points_world.mean(axis=0).astype(np.float64) if len(cloud) else None
         T = self.predict(centroid)
+        # The forearms' swing starts depend only on the last two fits: found once per frame.
+        self._swing = {}
+        if self.cfg.hypothesis_swing:
+            for i in self._hyp:
+                axis = self._swing_axis(i)
+                if axis is not None:
+                    self._swing[i] = axis
         iterations = np.zeros(L, np.int64)
         errors = np.full(L, np.nan)
         if len(cloud) < self.cfg.min_points:
