@@ -27,6 +27,7 @@ from protocol import ControlMessage, FramePacket, ModelPacket, StatsMessage, dec
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 24
+CLUSTERS = 4
 DROPPED = "c01"
 
 
@@ -36,7 +37,9 @@ def live_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tests.conftest import require_cmu
 
     out = tmp_path_factory.mktemp("live") / "cap"
-    cfg = SynthConfig(motion=str(require_cmu()), out=out, frames=FRAMES, clusters=4, width=320, height=240)
+    cfg = SynthConfig(
+        motion=str(require_cmu()), out=out, frames=FRAMES, clusters=CLUSTERS, width=320, height=240
+    )
     synthesize(cfg, progress=False)
     return out
 
@@ -220,7 +223,12 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     assert e is not None and not e["running"]
     n = e["frames_encoded"]
     # Every step was either encoded or dropped for being stale; the model step is encoded first.
-    assert n >= 2 and n + e["steps_dropped"] == FRAMES and e["steps_incomplete"] == 0
+    assert n >= 2 and n + e["steps_dropped"] == FRAMES, e
+    # The replay publishes with congestion control DROP: a loaded machine may lose a capture
+    # message on the way (seen once in CI: the last step, which no newer complete step closes,
+    # then times out incomplete). A step may be encoded incomplete only for a message lost so.
+    lost = FRAMES * CLUSTERS - e["messages_received"]
+    assert lost >= 0 and e["steps_incomplete"] <= lost, e
     assert e["rejected"] == 0 and len(e["epochs"]) == 1
     # Packed in the worker process while the next step was tracked, and none lost on the way.
     assert e["frames_packed_by_worker"] == n and e["frames_failed"] == 0
