@@ -15,8 +15,10 @@ worth; older ones fall off) and set an event.  The main thread does everything e
    died) the frame is packed and published here.
 
 The model is built from the time step of the capture frame the rig's initial skeleton describes
-(frame 0): the tracker can only start from a pose it knows.  An encoder that starts late, or sees the
-replay loop back, (re)initializes at the next such step; until then it counts ``steps_waiting``.
+(frame 0): the tracker can only start from a pose it knows.  An encoder that starts late waits for
+the next such step, counting ``steps_waiting``. When the replay loops back, the tracker starts over
+from that pose at once (the model stays the one built from frame 0) on the newest step, whichever
+frame it is.
 Each encoder process uses a new epoch (milliseconds of the wall clock, mod 2^32), so a restarted
 encoder's frames never mix with a previous model; re-initializing on a loop keeps the epoch when the
 model is the same bytes.  The model is put on ``ti/<site>/skc/model`` and answered to queries there.
@@ -70,7 +72,7 @@ from services.runtime import (
 
 if TYPE_CHECKING:
     from services.compress import StreamEncoder
-    from skelcomp_core.camera import Camera
+    from skelcomp_core.camera import Camera, FusedCloud
     from skelcomp_core.skeleton import Skeleton
 
 U32 = 2**32
@@ -350,14 +352,15 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     controls: collections.deque[bytes] = collections.deque(maxlen=64)
     received = [0]
 
-    # The frame the model is built from (frame 0) must survive a burst that overflows the box, or a
-    # (re)start waits a whole loop of the capture: its messages get a box of their own.
-    prio: list[Any] = [None, collections.deque(maxlen=64)]  # [tag bytes of that frame, its box]
+    # The frame the model is built from must survive a burst that overflows the box, or a start
+    # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
+    # which frame that is, it is taken to be frame 0 (what the replay's rigs say).
+    prio: list[Any] = [struct.pack("<I", 0), collections.deque(maxlen=64)]  # [its tag's frame, box]
 
     def on_capture(sample: zenoh.Sample) -> None:
         att = sample.attachment
         tag = None if att is None else att.to_bytes()
-        q = prio[1] if tag is not None and prio[0] is not None and tag[12:] == prio[0] else box[0]
+        q = prio[1] if tag is not None and tag[12:] == prio[0] else box[0]
         q.append((str(sample.key_expr), tag, sample.payload))
         received[0] += 1
         wake.set()
@@ -411,7 +414,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     waiting_logged = False
     last_frame = -1
     seq = 0
-    frames_encoded = steps_incomplete = steps_waiting = steps_paused = rejected = 0
+    frames_encoded = steps_incomplete = steps_waiting = steps_paused = rejected = capture_loops = 0
     epochs: list[int] = []
     missing: dict[str, int] = {}
     stats = _Stats()
@@ -423,6 +426,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     assembler: StepAssembler | None = None
     t_first = t_last = 0.0
     init_s: list[float] = []
+    dense0: FusedCloud | None = None  # the model frame's fused cloud, from the last start
+    publisher_restarts = 0
 
     def state(final: bool = False) -> dict[str, Any]:
         span = t_last - t_first
@@ -438,6 +443,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "steps_incomplete": steps_incomplete,
             "steps_waiting": steps_waiting,
             "steps_paused": steps_paused,
+            "capture_loops": capture_loops,
             "missing_cluster_counts": dict(missing),
             "messages_received": received[0],
             "rejected": rejected + (assembler.rejected if assembler else 0),
@@ -538,7 +544,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         # Hold about three time steps of payloads: newest-only, and zenoh's shared-memory pool of the
         # publisher is not pinned by frames that will be dropped anyway.
         box[0] = collections.deque(box[0], maxlen=3 * len(names))
-        prio[1] = collections.deque(maxlen=2 * len(names))
+        prio[1] = collections.deque(prio[1], maxlen=2 * len(names))
         prio[0] = struct.pack("<I", rig.skeleton_frame)  # the frame field of a capture tag
         raw_bytes = sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras)
         log.info(
@@ -573,6 +579,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             summary.maybe_write(state())
 
             need_init = enc is None
+            restart = False  # the capture looped: start over from the model frame's pose
             step = assembler.take(now, rig.skeleton_frame)
             if step is None:
                 continue
@@ -582,22 +589,29 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                 log.warning("rejected a capture packet (%d so far): %s", rejected, e)
             if not frames:
                 continue
-            if step.frame == rig.skeleton_frame:
+            miss = tuple(n for n in names if n not in frames)
+            new_publisher, publisher_restarts = assembler.restarts != publisher_restarts, assembler.restarts
+            if enc is not None and new_publisher:
+                # Perhaps another capture: its model must come from its own model frame.
+                log.info("the replay restarted: waiting for frame %d", rig.skeleton_frame)
+                enc = None
                 need_init = True
             elif enc is not None and step.frame < last_frame:
+                capture_loops += 1
                 log.info(
-                    "the capture went back from frame %d to %d: waiting for frame %d",
+                    "the capture went back from frame %d to %d: tracking starts over from frame %d's pose",
                     last_frame,
                     step.frame,
                     rig.skeleton_frame,
                 )
-                enc = None
-                need_init = True
+                restart = True
+            if step.frame == rig.skeleton_frame and not miss:
+                need_init = True  # (re)built from this step: the same model bytes keep the epoch
             last_frame = step.frame
             if not live:
                 steps_paused += 1
                 continue
-            miss = tuple(n for n in names if n not in frames)
+            t_init = time.perf_counter()
             if need_init:
                 if step.frame != rig.skeleton_frame or miss:
                     steps_waiting += 1
@@ -607,18 +621,22 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                         )
                         waiting_logged = True
                     continue
-                t_init = time.perf_counter()
-                dense = fuser.fuse(
+                dense0 = fuser.fuse(
                     [frames[n].depth_mm for n in names],
                     [frames[n].color_rgb for n in names],
                     cfg.model_stride,
                     normals=True,
                 )
+            if need_init or restart:
+                # A loop back restarts from the model frame's cloud kept from the last start: the
+                # same model (so the same epoch) and a tracker at its pose, without waiting (up to a
+                # whole loop of the capture) for that frame's step to come round complete.
+                assert dense0 is not None
                 ccfg = CompressConfig(
                     level=level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
                 )
                 new = StreamEncoder(
-                    skel, dense, raw_bytes_per_frame=raw_bytes, fps=rig.fps, cfg=ccfg, epoch=epoch
+                    skel, dense0, raw_bytes_per_frame=raw_bytes, fps=rig.fps, cfg=ccfg, epoch=epoch
                 )
                 same = bool(model_bytes) and encode(new.model) == model_bytes[0]
                 if model_bytes and not same:

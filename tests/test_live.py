@@ -390,6 +390,11 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
     e0 = field(enc, "frames_encoded")
     site.wait("the encoder to keep encoding", lambda: field(enc, "frames_encoded") >= e0 + 3)
     site.wait("degraded frames at the decoder", lambda: field(dec, "frames_degraded") >= 2)
+    # The capture loops; its model frame never comes round complete again, so the tracker must start
+    # over from that frame's pose on whatever step is newest instead of waiting for it.
+    site.wait("the capture to loop twice", lambda: field(enc, "capture_loops") >= 2, 90)
+    e1 = field(enc, "frames_encoded")
+    site.wait("the encoder to encode after the loops", lambda: field(enc, "frames_encoded") >= e1 + 3)
     for s in (rep, enc, dec):
         assert s.stop() == 0, s.tail()
     e = enc.state()
@@ -401,7 +406,7 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
     assert missing[DROPPED] >= 3 and others < missing[DROPPED]
     assert missing[DROPPED] <= e["steps_incomplete"] <= missing[DROPPED] + others
     # Incomplete steps are encoded with the clusters that did report: the frame count keeps growing.
-    assert e["frames_encoded"] >= e0 + 3
+    assert e["frames_encoded"] >= e1 + 3 and len(e["epochs"]) == 1
 
 
 @pytest.mark.parametrize(
