@@ -189,11 +189,19 @@ class StepAssembler:
     forgets every older step: those count as ``dropped`` (including steps never seen at all, from the
     gaps of the publisher's step counter).  At most ``keep`` steps are held (plus any of the
     priority frame), so memory stays bounded however slow the consumer is.
+
+    A step of the priority frame times out only after ``priority_timeout_s`` (default the larger
+    of ``timeout_s`` and 2 s): the model can only be built from it complete, and a replay starved
+    of CPU may take longer than ``timeout_s`` to publish one step's clusters (seen in the two-site
+    demo: the model step closed incomplete, and the encoder waited a whole loop for the next one).
     """
 
-    def __init__(self, clusters: list[str], timeout_s: float, keep: int = 4) -> None:
+    def __init__(
+        self, clusters: list[str], timeout_s: float, keep: int = 4, priority_timeout_s: float | None = None
+    ) -> None:
         self.clusters = clusters
         self.timeout_s = timeout_s
+        self.priority_timeout_s = max(timeout_s, 2.0) if priority_timeout_s is None else priority_timeout_s
         self.keep = keep
         self.pending: dict[int, Step] = {}
         self.last_taken = -1
@@ -230,7 +238,10 @@ class StepAssembler:
         closed = [
             s
             for s in self.pending.values()
-            if self._complete(s) or now - s.first_arrival >= self.timeout_s or s.step < newest_complete
+            if self._complete(s)
+            or s.step < newest_complete
+            or now - s.first_arrival
+            >= (self.priority_timeout_s if s.frame == priority_frame else self.timeout_s)
         ]
         if not closed:
             return None

@@ -44,3 +44,28 @@ def test_the_timeout_closes_a_step_a_cluster_never_reached() -> None:
     st = a.take(now=0.06)
     assert st is not None and st.step == 1 and set(st.parts) == {"c00", "c02"}
     assert not a.add(Part("c09", 2, 2), now=0.07) and a.rejected == 1  # not a cluster of this rig
+
+
+def test_a_step_of_the_model_frame_waits_longer_for_its_clusters() -> None:
+    """The model is built only from a complete step of its frame: that step outlasts the normal
+    timeout (a starved replay publishing slowly), but not a newer complete step."""
+    a = StepAssembler(CLUSTERS, timeout_s=0.06, priority_timeout_s=1.0)
+    _add(a, 5, ["c00", "c01"], now=0.0)  # step 5 of frame 5, the model frame
+    assert a.take(now=0.5, priority_frame=5) is None
+    _add(a, 5, ["c02"], now=0.6)
+    st = a.take(now=0.6, priority_frame=5)
+    assert st is not None and st.step == 5 and set(st.parts) == set(CLUSTERS)
+    _add(a, 6, ["c00"], now=0.7)  # other frames keep the normal timeout
+    st = a.take(now=0.76, priority_frame=5)
+    assert st is not None and st.step == 6 and len(st.parts) == 1
+    _add(a, 7, ["c00"], now=0.8)  # the model frame again (frames 7 and 8 here), never completed
+    _add(a, 8, CLUSTERS, now=0.81)
+    st = a.take(now=0.82, priority_frame=7)
+    assert st is not None and st.step == 7 and len(st.parts) == 1  # closed by the newer complete step
+    st = a.take(now=0.82, priority_frame=7)
+    assert st is not None and st.step == 8
+    _add(a, 9, ["c00"], now=0.9)
+    assert a.take(now=1.8, priority_frame=9) is None
+    st = a.take(now=1.95, priority_frame=9)
+    assert st is not None and st.step == 9 and a.priority_timeout_s == 1.0
+    assert StepAssembler(CLUSTERS, timeout_s=0.06).priority_timeout_s == 2.0
