@@ -6,10 +6,11 @@
 #   machine B: SKELCOMP_SITE_A_ROUTER=tcp/<machine A>:7447 docker compose -f docker/compose.yaml \
 #                up captures router-b replay-b encoder-b decoder-b
 #
-# Shared memory: each Zenoh session makes a 16 MiB pool in /dev/shm and raw frames (about 230 MB/s
-# per site) travel through it. Docker's default /dev/shm is 64 MB, so every site's router owns a
-# larger one (shm_size) that the site's other containers join (ipc: service:router-x); Zenoh then
-# uses shared memory between them and plain TCP across sites.
+# Shared memory: each Zenoh session makes a 16 MiB pool in /dev/shm, the replay one of 8 time steps
+# of raw frames (118 MiB for the default rig, --shm-pool-mb), and raw frames (about 230 MB/s per
+# site) travel through it. Docker's default /dev/shm is 64 MB, so every site's router owns a larger
+# one (shm_size) that the site's other containers join (ipc: service:router-x); Zenoh then uses
+# shared memory between them and plain TCP across sites.
 
 x-skelcomp: &skelcomp
   image: skelcomp:latest

@@ -44,6 +44,11 @@ from services.runtime import (
 )
 from skelcomp_core.capture import Capture, load_initial_skeleton
 
+#: Time steps of raw frames the replay's shared-memory pool holds by default: the encoder keeps up
+#: to five (its newest three, two of the model frame) and the router's queues a few more. A full
+#: pool is not an error (zenoh then copies the messages through TCP), only slower.
+SHM_POOL_STEPS = 8
+
 
 @dataclass(frozen=True)
 class ReplayConfig:
@@ -57,6 +62,7 @@ class ReplayConfig:
     drop_after: int = 0  # ... after this many published time steps
     wait_s: float = 10.0  # wait this long for a subscriber before starting (0 = do not wait)
     shm: bool = True
+    shm_pool_mb: int | None = None  # the shared-memory pool; None: SHM_POOL_STEPS time steps' worth
     duration_s: float = 0.0
     summary: Path | None = None
 
@@ -89,6 +95,16 @@ def add_parser(sub: Any) -> None:
         metavar="SECONDS",
         help="wait up to SECONDS for a subscriber before the first frame (default 10; 0 = start at once)",
     )
+    p.add_argument(
+        "--shm-pool-mb",
+        type=_positive_int,
+        default=None,
+        metavar="MB",
+        help=(
+            f"shared-memory pool for the frames, MiB (default: {SHM_POOL_STEPS} time steps of the capture, "
+            "at least 16; /dev/shm must hold it). Below a few time steps frames are copied through TCP"
+        ),
+    )
     add_common(p)
     p.set_defaults(func=_cmd)
 
@@ -110,6 +126,7 @@ def _cmd(a: argparse.Namespace) -> int:
         drop_after=a.after,
         wait_s=a.wait,
         shm=not a.no_shm,
+        shm_pool_mb=a.shm_pool_mb,
         duration_s=a.duration,
         summary=a.summary,
     )
@@ -151,9 +168,12 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
 
-    session = open_session(
-        topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
-    )
+    raw = cap.raw_bytes_per_frame()
+    pool_mb = cfg.shm_pool_mb or max(16, -(-SHM_POOL_STEPS * raw // (1 << 20)))
+    if cfg.shm:
+        log.info("shared-memory pool of %d MiB (%.1f time steps)", pool_mb, (pool_mb << 20) / max(raw, 1))
+    zcfg = topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm, shm_pool_bytes=pool_mb << 20)
+    session = open_session(zcfg, runner, log, ", ".join(cfg.connect))
     if session is None:  # stopped while waiting for the router
         summary.write(
             {"service": "replay", "running": False, "site": cfg.site, "frames_published": 0}
@@ -174,7 +194,6 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
         )
         for n in names
     ]
-    raw = cap.raw_bytes_per_frame()
     published = late = 0
     bytes_out = 0
     t_first = t_last = 0.0

@@ -96,7 +96,11 @@ RETRY: dict[str, Any] = {"period_init_ms": 200, "period_max_ms": 1000, "period_i
 
 
 def zenoh_config(
-    mode: str, listen: Sequence[str] = (), connect: Sequence[str] = (), shm: bool = True
+    mode: str,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    shm: bool = True,
+    shm_pool_bytes: int | None = None,
 ) -> zenoh.Config:
     """A deterministic zenoh config (see PLATFORM.md).
 
@@ -106,7 +110,9 @@ def zenoh_config(
     (``connect/timeout_ms: -1``), so services may start before their router; a router retries its
     ``connect`` endpoints (the other site's router) forever, which is the automatic reconnection of
     site links.  ``shm=False`` turns the shared-memory transport off (containers with a small
-    /dev/shm).
+    /dev/shm).  ``shm_pool_bytes`` sizes the session's pool for large messages (zenoh's default is
+    16 MiB: less than one time step of the default rig's raw frames, so without a larger pool they
+    are copied through the router's TCP links instead).
     """
     if mode not in ("router", "client", "peer"):
         raise ValueError(f"zenoh mode must be router, client or peer, got {mode!r}")
@@ -127,4 +133,8 @@ def zenoh_config(
         cfg.insert_json5("connect/exit_on_failure", "false")
     if not shm:
         cfg.insert_json5("transport/shared_memory/enabled", "false")
+    elif shm_pool_bytes is not None:
+        if shm_pool_bytes < 1 << 20:
+            raise ValueError(f"a shared-memory pool needs at least 1 MiB, got {shm_pool_bytes} bytes")
+        cfg.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(int(shm_pool_bytes)))
     return cfg
