@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -155,6 +156,39 @@ def rig_info(cap: Capture, site: str) -> RigInfo:
     return RigInfo(site, cap.fps, cap.frame_count, cams, links, 0)
 
 
+def _shm_free_bytes(path: str = "/dev/shm") -> int | None:
+    try:
+        st = os.statvfs(path)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+def shm_pool_mb(asked: int | None, step_bytes: int, free_bytes: int | None, log: logging.Logger) -> int:
+    """The replay's shared-memory pool in MiB: `asked`, or SHM_POOL_STEPS time steps (at least 16).
+
+    /dev/shm is a tmpfs: a mapping larger than its free space can kill the process (SIGBUS) when
+    the pages are touched, so an asked pool that does not fit in half of it is an error, and the
+    default is cut to half of what is free, with a warning (never below zenoh's own 16 MiB)."""
+    want = asked if asked is not None else max(16, -(-SHM_POOL_STEPS * step_bytes // (1 << 20)))
+    if free_bytes is None or want << 20 <= free_bytes // 2:
+        return want
+    if asked is not None:
+        raise ServiceError(
+            f"--shm-pool-mb {asked}: /dev/shm has only {free_bytes >> 20} MiB free "
+            "(give the container a larger --shm-size, or ask for less)"
+        )
+    cut = max(16, (free_bytes // 2) >> 20)
+    log.warning(
+        "/dev/shm has %d MiB free: a shared-memory pool of %d MiB instead of %d (frames beyond it go "
+        "through TCP, slower; give the container a larger --shm-size)",
+        free_bytes >> 20,
+        cut,
+        want,
+    )
+    return cut
+
+
 def run(cfg: ReplayConfig, log: logging.Logger) -> int:
     cap = Capture(cfg.capture)
     names = cap.cluster_names
@@ -169,7 +203,7 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
     summary = SummaryFile(cfg.summary)
 
     raw = cap.raw_bytes_per_frame()
-    pool_mb = cfg.shm_pool_mb or max(16, -(-SHM_POOL_STEPS * raw // (1 << 20)))
+    pool_mb = shm_pool_mb(cfg.shm_pool_mb, raw, _shm_free_bytes(), log) if cfg.shm else 16
     if cfg.shm:
         log.info("shared-memory pool of %d MiB (%.1f time steps)", pool_mb, (pool_mb << 20) / max(raw, 1))
     zcfg = topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm, shm_pool_bytes=pool_mb << 20)
