@@ -12,7 +12,11 @@ as good as NTP between two.
 Rerun layout: ``world/points`` (Points3D, colours), ``world/skeleton`` (LineStrips3D, one strip per
 link from its joint to its end) on the ``frame`` sequence timeline (the decoder's running frame
 count, monotonic across epochs) and the ``capture_time`` timestamp timeline; scalar plots
-``plots/bytes``, ``plots/latency_ms``, ``plots/residual_level`` and ``plots/points``.
+``plots/bytes``, ``plots/latency_ms``, ``plots/residual_level`` and ``plots/points``, and
+``plots/psnr_db/d1`` and ``plots/psnr_db/y`` where known: about once a second the encoder's packing
+worker rebuilds a frame as a decoder does and measures it against the cloud it was packed from
+(D1 geometry and Y colour PSNR); the figures come on ``ti/<watched>/skc/stats`` naming that frame
+(epoch and sequence number), and are logged at that frame.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, decode_as
+from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, StatsMessage, decode_as
 from services import topics
 from services.runtime import (
     DEFAULT_ROUTER,
@@ -162,6 +166,7 @@ class RerunSink:
                     rrb.TimeSeriesView(origin="/plots/bytes", name="bytes per frame"),
                     rrb.TimeSeriesView(origin="/plots/residual_level", name="residual level (%)"),
                     rrb.TimeSeriesView(origin="/plots/points", name="points"),
+                    rrb.TimeSeriesView(origin="/plots/psnr_db", name="PSNR at the sender (dB)"),
                 ),
                 column_shares=[3, 1],
             ),
@@ -222,6 +227,15 @@ class RerunSink:
         rec.log("plots/latency_ms", rr.Scalars(latency_ms))
         rec.log("plots/residual_level", rr.Scalars(level))
         rec.log("plots/points", rr.Scalars(float(len(points))))
+
+    def log_quality(self, n: int, capture_time_s: float, d1_db: float, y_db: float) -> None:
+        if self.rec is None:
+            return
+        rr, rec = self.rr, self.rec
+        rec.set_time("frame", sequence=n)
+        rec.set_time("capture_time", timestamp=capture_time_s)
+        rec.log("plots/psnr_db/d1", rr.Scalars(d1_db))
+        rec.log("plots/psnr_db/y", rr.Scalars(y_db))
 
     def close(self) -> None:
         if self.rec is not None:
@@ -289,12 +303,18 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
         models_in.append(sample.payload.to_bytes())
         wake.set()
 
+    stats_in: collections.deque[bytes] = collections.deque(maxlen=16)
+
+    def on_stats(sample: zenoh.Sample) -> None:
+        stats_in.append(sample.payload.to_bytes())
+
     def on_reply(reply: zenoh.Reply) -> None:
         if reply.ok is not None:
             on_model(reply.ok)
 
     frame_sub = session.declare_subscriber(topics.frame(cfg.watch), on_frame)
     model_sub = session.declare_subscriber(topics.model(cfg.watch), on_model)
+    stats_sub = session.declare_subscriber(topics.stats(cfg.watch), on_stats)
     # Declared after the subscribers: whoever sees the token also sees (is routed to) them.
     token = session.liveliness().declare_token(topics.alive(cfg.site or cfg.watch, f"decoder-{cfg.watch}"))
     last_query = -1e9
@@ -316,6 +336,11 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
     points_last = 0
     t_first = t_last = 0.0
     raw_per_frame = 0
+    # (epoch, seq) -> (frame index, capture time) of the newest rebuilt frames, for the quality
+    # figures of the stats topic; figures of frames not rebuilt yet wait a little (`quality_wait`).
+    rebuilt: collections.OrderedDict[tuple[int, int], tuple[int, float]] = collections.OrderedDict()
+    quality_wait: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=8)
+    quality: dict[tuple[int, int], tuple[float, float]] = {}
 
     def state(final: bool = False) -> dict[str, Any]:
         span = t_last - t_first
@@ -345,6 +370,9 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
             "epoch_ids": list(epochs),
             "rejected": rejected,
             "queue_overflow": overflow[0],
+            "quality_frames": len(quality),
+            "d1_psnr_db_median": rounded(percentile([q[0] for q in quality.values()], 50)),
+            "y_psnr_db_median": rounded(percentile([q[1] for q in quality.values()], 50)),
         }
 
     def reject(what: str, e: Exception) -> None:
@@ -428,13 +456,37 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
                 t_last = time.monotonic()
                 if decoded == 1:
                     t_first = t_last
+                rebuilt[(fp.epoch, fp.seq)] = (decoded - 1, fp.capture_time_s)
+                if len(rebuilt) > 512:
+                    rebuilt.popitem(last=False)
                 if cfg.max_frames and decoded >= cfg.max_frames:
                     runner.stop.set()
                     break
+            while stats_in:
+                data = stats_in.popleft()
+                try:
+                    st = decode_as(data, StatsMessage)
+                except ProtocolError as e:
+                    reject("stats", e)
+                    continue
+                v = st.values
+                if {"quality_epoch", "quality_seq", "d1_psnr_db", "y_psnr_db"} <= v.keys():
+                    key = (int(v["quality_epoch"]), int(v["quality_seq"]))
+                    if key not in quality and len(quality) < 100_000:
+                        quality_wait.append((*key, v["d1_psnr_db"], v["y_psnr_db"]))
+            for _ in range(len(quality_wait)):
+                q_epoch, q_seq, d1, y = quality_wait.popleft()
+                where = rebuilt.get((q_epoch, q_seq))
+                if where is None:
+                    quality_wait.append((q_epoch, q_seq, d1, y))  # not rebuilt yet (or never: falls off)
+                elif (q_epoch, q_seq) not in quality:
+                    quality[(q_epoch, q_seq)] = (d1, y)
+                    sink.log_quality(where[0], where[1], d1, y)
             summary.maybe_write(state())
     finally:
         frame_sub.undeclare()
         model_sub.undeclare()
+        stats_sub.undeclare()
         token.undeclare()
         session.close()
         sink.close()

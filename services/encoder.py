@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import math
 import struct
 import sys
 import threading
@@ -176,6 +177,8 @@ class Step:
 
 #: A jump of the publisher's step counter larger than this is a restarted publisher, not drops.
 RESTART_GAP = 1000
+#: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
+QUALITY_PERIOD_S = 1.0
 
 
 class StepAssembler:
@@ -438,6 +441,9 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     t_first = t_last = 0.0
     init_s: list[float] = []
     dense0: FusedCloud | None = None  # the model frame's fused cloud, from the last start
+    # (epoch, seq, D1 PSNR dB, Y PSNR dB) of the frames the worker measured, newest last.
+    quality: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=2000)
+    next_quality = 0.0
     publisher_restarts = 0
 
     def state(final: bool = False) -> dict[str, Any]:
@@ -469,6 +475,9 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "epoch": epoch if epochs else None,
             "epochs": epochs,
             "init_s": [round(v, 3) for v in init_s],
+            "quality_frames": len(quality),
+            "d1_psnr_db_median": rounded(median([q[2] for q in quality])),
+            "y_psnr_db_median": rounded(median([q[3] for q in quality])),
         }
         for k in _Stats.KEYS:
             out[f"{k}_median"] = rounded(median(list(stats.ms[k])))
@@ -508,6 +517,10 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             v = s[f"{k}_median"]
             if v is not None:
                 vals[k] = float(v)
+        if quality:  # the newest measured frame: the decoder plots it at that frame
+            q_epoch, q_seq, d1, y = quality[-1]
+            vals |= {"quality_epoch": float(q_epoch), "quality_seq": float(q_seq)}
+            vals |= {"d1_psnr_db": d1, "y_psnr_db": y}
         stats_pub.put(encode(StatsMessage(cfg.site, stats_seq, vals)))
         stats_seq += 1
 
@@ -526,6 +539,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             p, publish_ms, t_perf, t_done, wall = done.popleft()
             packed_by_worker += 1
             j = p.job
+            if p.quality is not None and all(math.isfinite(v) for v in p.quality[1:]):
+                quality.append((p.quality[0], j.seq, p.quality[1], p.quality[2]))
             record(
                 len(p.data),
                 t_done,
@@ -678,9 +693,13 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             res = enc.tracker.track(cloud, miss)
             t2 = time.perf_counter()
             src, labels = (cloud, res.labels) if dense_i is None else (dense_i, None)
+            # About once a second the worker also measures the frame as the remote site rebuilds it.
+            want_quality = t0 >= next_quality
+            if want_quality:
+                next_quality = t0 + QUALITY_PERIOD_S
             job = PackJob(
                 seq, res.T_world_link, capture_time_s, enc.level, res.degraded, src.points_world,
-                src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0,
+                src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0, want_quality,
             )  # fmt: skip
             if worker is None or not worker.alive or not worker.submit(job):
                 fp, residual_ms = enc.pack(cloud, res, seq, capture_time_s, residual_cloud=dense_i)

@@ -43,6 +43,7 @@ class PackJob:
     fuse_ms: float
     track_ms: float
     t_start: float  # perf_counter() when the encoder began this frame
+    quality: bool = False  # also measure the rebuilt frame against `points` (see Packed.quality)
 
 
 @dataclass(frozen=True)
@@ -53,18 +54,23 @@ class Packed:
     data: bytes  # the encoded FramePacket
     residual_ms: float  # in the worker: residual grids, map codecs, packet
     pack_ms: float  # in the worker: encode() to bytes
+    # When the job asked: (epoch, D1 PSNR dB, Y PSNR dB) of the frame as a decoder rebuilds it from
+    # the packet, against the cloud it was packed from (peak: that cloud's bounding-box diagonal).
+    quality: tuple[int, float, float] | None = None
 
 
 def _serve(conn: Connection) -> None:
     """The worker process: ("model", model bytes, CompressConfig) and ("frame", PackJob) in,
     ("packet", ...) or ("error", seq, text) out, in order, until "stop" or the pipe closes."""
-    from services.compress import FramePacker
+    from services.compress import FramePacker, StreamDecoder
+    from skelcomp_core.metrics import d1_y_psnr
 
     # Ctrl-C and a site's SIGTERM reach the encoder's whole process group: the encoder stops us once
     # we have packed what we hold (or we see the pipe close if it died).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     packer: FramePacker | None = None
+    rebuild = StreamDecoder()  # what the remote site will make of each packet
     while True:
         try:
             msg = conn.recv()
@@ -75,7 +81,9 @@ def _serve(conn: Connection) -> None:
             return
         try:
             if kind == "model":
-                packer = FramePacker(decode_as(msg[1], ModelPacket), msg[2])
+                model = decode_as(msg[1], ModelPacket)
+                packer = FramePacker(model, msg[2])
+                rebuild.set_model(model)
                 continue
             job: PackJob = msg[1]
             if packer is None:
@@ -92,7 +100,14 @@ def _serve(conn: Connection) -> None:
             )
             t = time.perf_counter()
             data = encode(fp)
-            conn.send(("packet", job.seq, data, residual_ms, 1e3 * (time.perf_counter() - t)))
+            pack_ms = 1e3 * (time.perf_counter() - t)
+            quality = None
+            if job.quality and job.points is not None and job.colors is not None and len(job.points):
+                pts, cols = rebuild.decode(fp)
+                peak = float(np.linalg.norm(job.points.max(axis=0) - job.points.min(axis=0)))
+                if len(pts) and peak > 0:
+                    quality = (fp.epoch, *d1_y_psnr(job.points, job.colors, pts, cols, peak))
+            conn.send(("packet", job.seq, data, residual_ms, pack_ms, quality))
         except Exception as e:  # one bad job must not take the stage down; the encoder counts it
             conn.send(("error", msg[1].seq if kind == "frame" else -1, f"{type(e).__name__}: {e}"))
 
@@ -200,6 +215,6 @@ class PackWorker:
                 continue
             self._slots.release()
             if msg[0] == "packet":
-                self._on_packet(Packed(job, msg[2], msg[3], msg[4]))
+                self._on_packet(Packed(job, msg[2], msg[3], msg[4], msg[5]))
             else:
                 self._on_error(job.seq, msg[2])

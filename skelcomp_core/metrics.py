@@ -73,6 +73,24 @@ def y_psnr(a: npt.ArrayLike, ca: npt.ArrayLike, b: npt.ArrayLike, cb: npt.ArrayL
     return psnr(mse, 255.0)
 
 
+def d1_y_psnr(
+    a: npt.ArrayLike, ca: npt.ArrayLike, b: npt.ArrayLike, cb: npt.ArrayLike, peak_m: float
+) -> tuple[float, float]:
+    """(d1_psnr, y_psnr) of b against a from one nearest-neighbour search each way (the two
+    functions above search twice each)."""
+    from scipy.spatial import cKDTree
+
+    pa, pb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if len(pa) == 0 or len(pb) == 0:
+        raise ValueError("d1_y_psnr needs two non-empty clouds")
+    dab, ib = cKDTree(pb).query(pa)
+    dba, ia = cKDTree(pa).query(pb)
+    geo = max(float(np.mean(dab**2)), float(np.mean(dba**2)))
+    ya, yb = luma(ca), luma(cb)
+    col = max(float(np.mean((ya - yb[ib]) ** 2)), float(np.mean((yb - ya[ia]) ** 2)))
+    return psnr(geo, np.sqrt(3.0) * peak_m), psnr(col, 255.0)
+
+
 def ring_views(
     centre: npt.ArrayLike, views: int = 6, radius_m: float = 3.0, height_m: float = 0.0
 ) -> list[F64]:

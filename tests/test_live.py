@@ -216,6 +216,9 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
         site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == FRAMES)
         model = site.wait("an answer to a model query", lambda: query_model(probe, "A"))
         assert len(model.links) == 15
+        # About once a second the encoder's worker measures a rebuilt frame; the stats carry it to
+        # the decoder, which plots it at that frame.
+        site.wait("a quality figure at the decoder", lambda: field(dec, "quality_frames") >= 1)
     finally:
         probe.close()
     assert enc.stop() == 0
@@ -262,6 +265,20 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     assert strips == [15] * n
     summary = reader.store().summary()
     assert "/plots/latency_ms" in summary and "/plots/bytes" in summary
+    psnr = {
+        name: [
+            float(np.asarray(row).ravel()[0])
+            for chunk in reader.stream().filter(
+                content=f"/plots/psnr_db/{name}", components="Scalars:scalars"
+            )
+            for row in chunk.to_record_batch().column("Scalars:scalars")
+        ]
+        for name in ("d1", "y")
+    }
+    # Motion only: the model moved onto the frame, against the frame's own fused cloud.
+    assert len(psnr["d1"]) == len(psnr["y"]) == d["quality_frames"] >= 1
+    assert all(25.0 < v < 120.0 for v in psnr["d1"]) and all(8.0 < v < 60.0 for v in psnr["y"]), psnr
+    assert e["quality_frames"] >= d["quality_frames"] and e["d1_psnr_db_median"] is not None
 
 
 def rejected_by(dec: Service, enc: Service) -> bool:

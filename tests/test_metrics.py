@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from skelcomp_core.metrics import d1_psnr, render_psnr, y_psnr
+from skelcomp_core.metrics import d1_psnr, d1_y_psnr, render_psnr, y_psnr
 
 
 def test_quality_metrics_on_hand_made_cases() -> None:
@@ -20,3 +20,17 @@ def test_quality_metrics_on_hand_made_cases() -> None:
     # Luma off by 10 everywhere: PSNR = 20 log10(255 / 10).
     assert y_psnr(g, col, g, col + 10) == pytest.approx(20 * np.log10(255 / 10), abs=1e-6)
     assert render_psnr(g, col, shifted, col) < render_psnr(g, col, g + np.array([0.001, 0.0, 0.0]), col)
+
+
+def test_d1_and_y_from_one_search_equal_the_separate_ones() -> None:
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-1, 1, (500, 3))
+    b = a[:400] + rng.normal(0, 0.01, (400, 3))
+    ca = rng.integers(0, 256, (500, 3)).astype(np.uint8)
+    cb = np.clip(ca[:400].astype(int) + rng.integers(-20, 21, (400, 3)), 0, 255).astype(np.uint8)
+    d1, y = d1_y_psnr(a, ca, b, cb, 2.0)
+    assert d1 == pytest.approx(d1_psnr(a, b, 2.0), abs=1e-12)
+    assert y == pytest.approx(y_psnr(a, ca, b, cb), abs=1e-12)
+    assert 30.0 < d1 < 80.0 and 10.0 < y < 40.0
+    with pytest.raises(ValueError, match="non-empty"):
+        d1_y_psnr(a, ca, b[:0], cb[:0], 2.0)

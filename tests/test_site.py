@@ -156,6 +156,14 @@ def test_bad_flags_exit_2_with_one_line(args: list[str], needle: str) -> None:
     _assert_one_line_error(r, needle)
 
 
+def _decoded(summary: Path) -> int:
+    """frames_decoded of a decoder's summary file (0 while it is missing or half written)."""
+    try:
+        return int(json.loads(summary.read_text()).get("frames_decoded") or 0)
+    except (OSError, ValueError):
+        return 0
+
+
 def test_site_supervises_and_stops_all_children_on_sigterm(tiny_data: Path, tmp_path: Path) -> None:
     port = free_port()
     rrd, summary, wd = tmp_path / "a.rrd", tmp_path / "site.json", tmp_path / "wd"
@@ -195,8 +203,9 @@ def test_site_supervises_and_stops_all_children_on_sigterm(tiny_data: Path, tmp_
         # Each child leads its own process group, apart from the site's.
         assert all(pg == p for p, (_, pg, _) in kids.items())
         assert os.getpgid(site.pid) not in {pg for _, pg, _ in kids.values()}
-        # The stream flows: the decoder's recording grows.
-        _wait(lambda: rrd.exists() and rrd.stat().st_size > 50_000, 45, "the decoder to record frames")
+        # The stream flows: the decoder rebuilds frames (its summary says so; the .rrd alone is
+        # ~100 KB before the first frame, blueprint and all).
+        _wait(lambda: _decoded(wd / "decoder.0.json") > 0, 45, "the decoder to rebuild frames")
         # A child that dies is restarted, the others keep running.
         enc = next(p for p, n in names.items() if n == "encoder")
         os.kill(enc, signal.SIGKILL)
