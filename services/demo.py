@@ -31,6 +31,8 @@ VIEW_KEYS = (
     "latency_ms_p50",
     "latency_ms_p95",
     "frames_lost",
+    "d1_psnr_db_median",
+    "y_psnr_db_median",
 )
 
 

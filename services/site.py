@@ -383,4 +383,9 @@ def format_view(dec: dict[str, Any]) -> str:
         f"{f('mbit_s', '.2f')} Mbit/s, "
         f"ratio {f('ratio', '.0f')}:1, latency p50 {f('latency_ms_p50', '.0f')} ms "
         f"p95 {f('latency_ms_p95', '.0f')} ms, lost {f('frames_lost', 'd')}"
+        + (
+            f"; PSNR at the sender D1 {f('d1_psnr_db_median', '.1f')} dB, Y {f('y_psnr_db_median', '.1f')} dB"
+            if dec.get("d1_psnr_db_median") is not None
+            else ""
+        )
     )

@@ -285,6 +285,8 @@ def test_demo_json_two_sites(tiny_data: Path, tmp_path: Path) -> None:
         "latency_ms_p95",
         "frames_lost",
         "rrd",
+        "d1_psnr_db_median",
+        "y_psnr_db_median",
     }
     for s in sites:
         assert keys <= set(s), set(s)
@@ -329,3 +331,13 @@ def test_children_of_a_killed_site_exit_too(tiny_data: Path, tmp_path: Path) -> 
         site.wait()
     _wait(lambda: not (kids & set(_procs())), 30, "the orphaned children to exit")
     assert _leftovers(str(tmp_path), kids) == []
+
+
+def test_the_view_line_names_the_senders_psnr_only_when_known() -> None:
+    from services.site import format_view
+
+    view = {"frames_decoded": 9, "fps": 2.0, "mbit_s": 1.5, "ratio": 160.0, "frames_lost": 0}
+    view |= {"latency_ms_p50": 400.0, "latency_ms_p95": 600.0}
+    assert "PSNR" not in format_view(view)
+    line = format_view(view | {"d1_psnr_db_median": 54.56, "y_psnr_db_median": 24.11})
+    assert line.endswith("lost 0; PSNR at the sender D1 54.6 dB, Y 24.1 dB"), line
