@@ -445,6 +445,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     quality: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=2000)
     next_quality = 0.0
     publisher_restarts = 0
+    restart = False  # the capture looped: start over from the model frame's pose
 
     def state(final: bool = False) -> dict[str, Any]:
         span = t_last - t_first
@@ -605,7 +606,6 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             summary.maybe_write(state())
 
             need_init = enc is None
-            restart = False  # the capture looped: start over from the model frame's pose
             step = assembler.take(now, rig.skeleton_frame)
             if step is None:
                 continue
@@ -630,7 +630,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                     step.frame,
                     rig.skeleton_frame,
                 )
-                restart = True
+                restart = True  # kept until done (a paused encoder restarts once it is live again)
             if step.frame == rig.skeleton_frame and not miss:
                 need_init = True  # (re)built from this step: the same model bytes keep the epoch
             last_frame = step.frame
@@ -654,6 +654,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                     normals=True,
                 )
             if need_init or restart:
+                restart = False
                 # A loop back restarts from the model frame's cloud kept from the last start: the
                 # same model (so the same epoch) and a tracker at its pose, without waiting (up to a
                 # whole loop of the capture) for that frame's step to come round complete.
