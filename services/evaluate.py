@@ -30,7 +30,7 @@ from protocol import FramePacket, ModelPacket, decode_as, encode
 from services.compress import CompressConfig, StreamDecoder, StreamEncoder
 from services.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
 from skelcomp_core.capture import Capture, load_initial_skeleton
-from skelcomp_core.metrics import d1_psnr, psnr, ring_views, splat, y_psnr
+from skelcomp_core.metrics import d1_y_psnr, psnr, ring_views, splat
 
 LEVELS = (0.0, 25.0, 50.0, 100.0)
 METHODS = (*(f"skelcomp-{int(x)}" for x in LEVELS), *PEERS)
@@ -84,8 +84,9 @@ class _Reference:
         if len(out.points_world) == 0:
             raise ValueError(f"{s.name} decoded an empty cloud")
         s.render.append(self.render_psnr(out.points_world, out.colors))
-        s.d1.append(d1_psnr(self.points, out.points_world, self.peak_m))
-        s.y.append(y_psnr(self.points, self.colors, out.points_world, out.colors))
+        d1, y = d1_y_psnr(self.points, self.colors, out.points_world, out.colors, self.peak_m)
+        s.d1.append(d1)
+        s.y.append(y)
 
 
 def evaluate(

@@ -203,10 +203,12 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
     summary = SummaryFile(cfg.summary)
 
     raw = cap.raw_bytes_per_frame()
-    pool_mb = shm_pool_mb(cfg.shm_pool_mb, raw, _shm_free_bytes(), log) if cfg.shm else 16
+    pool_bytes = None
     if cfg.shm:
+        pool_mb = shm_pool_mb(cfg.shm_pool_mb, raw, _shm_free_bytes(), log)
         log.info("shared-memory pool of %d MiB (%.1f time steps)", pool_mb, (pool_mb << 20) / max(raw, 1))
-    zcfg = topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm, shm_pool_bytes=pool_mb << 20)
+        pool_bytes = pool_mb << 20
+    zcfg = topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm, shm_pool_bytes=pool_bytes)
     session = open_session(zcfg, runner, log, ", ".join(cfg.connect))
     if session is None:  # stopped while waiting for the router
         summary.write(

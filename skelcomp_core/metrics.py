@@ -6,6 +6,7 @@ import numpy as np
 import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
+IntArr = npt.NDArray[np.intp]
 
 
 def bounding_ball(points: npt.ArrayLike, iterations: int = 200) -> tuple[F64, float]:
@@ -44,51 +45,50 @@ def luma(colors: npt.ArrayLike) -> F64:
     return out
 
 
+def _nearest_both_ways(a: npt.ArrayLike, b: npt.ArrayLike, what: str) -> tuple[F64, IntArr, F64, IntArr]:
+    """Each point's nearest neighbour in the other cloud: (|a - nn_b(a)|, its index in b,
+    |b - nn_a(b)|, its index in a)."""
+    from scipy.spatial import cKDTree
+
+    pa, pb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if len(pa) == 0 or len(pb) == 0:
+        raise ValueError(f"{what} needs two non-empty clouds")
+    dab, ib = cKDTree(pb).query(pa)
+    dba, ia = cKDTree(pa).query(pb)
+    return dab, ib, dba, ia
+
+
+def _d1_mse(dab: F64, dba: F64) -> float:
+    return max(float(np.mean(dab**2)), float(np.mean(dba**2)))
+
+
+def _y_mse(ca: npt.ArrayLike, cb: npt.ArrayLike, ib: IntArr, ia: IntArr) -> float:
+    ya, yb = luma(ca), luma(cb)
+    return max(float(np.mean((ya - yb[ib]) ** 2)), float(np.mean((yb - ya[ia]) ** 2)))
+
+
 def d1_psnr(a: npt.ArrayLike, b: npt.ArrayLike, peak_m: float) -> float:
     """MPEG D1 (point-to-point) geometry PSNR, symmetric as pc_error computes it.
 
     MSE = max(mean_a |a - nn_b(a)|^2, mean_b |b - nn_a(b)|^2); PSNR = 10 log10(3 peak^2 / MSE).
     The peak is stated by the caller (skelcomp uses the input's bounding-box diagonal, metres).
     """
-    from scipy.spatial import cKDTree
-
-    pa, pb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if len(pa) == 0 or len(pb) == 0:
-        raise ValueError("d1_psnr needs two non-empty clouds")
-    dab, _ = cKDTree(pb).query(pa)
-    dba, _ = cKDTree(pa).query(pb)
-    mse = max(float(np.mean(dab**2)), float(np.mean(dba**2)))
-    return psnr(mse, np.sqrt(3.0) * peak_m)
+    dab, _, dba, _ = _nearest_both_ways(a, b, "d1_psnr")
+    return psnr(_d1_mse(dab, dba), np.sqrt(3.0) * peak_m)
 
 
 def y_psnr(a: npt.ArrayLike, ca: npt.ArrayLike, b: npt.ArrayLike, cb: npt.ArrayLike) -> float:
     """Colour PSNR on luma between two coloured clouds, nearest neighbours both ways (max MSE)."""
-    from scipy.spatial import cKDTree
-
-    pa, pb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    ya, yb = luma(ca), luma(cb)
-    _, ib = cKDTree(pb).query(pa)
-    _, ia = cKDTree(pa).query(pb)
-    mse = max(float(np.mean((ya - yb[ib]) ** 2)), float(np.mean((yb - ya[ia]) ** 2)))
-    return psnr(mse, 255.0)
+    _, ib, _, ia = _nearest_both_ways(a, b, "y_psnr")
+    return psnr(_y_mse(ca, cb, ib, ia), 255.0)
 
 
 def d1_y_psnr(
     a: npt.ArrayLike, ca: npt.ArrayLike, b: npt.ArrayLike, cb: npt.ArrayLike, peak_m: float
 ) -> tuple[float, float]:
-    """(d1_psnr, y_psnr) of b against a from one nearest-neighbour search each way (the two
-    functions above search twice each)."""
-    from scipy.spatial import cKDTree
-
-    pa, pb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if len(pa) == 0 or len(pb) == 0:
-        raise ValueError("d1_y_psnr needs two non-empty clouds")
-    dab, ib = cKDTree(pb).query(pa)
-    dba, ia = cKDTree(pa).query(pb)
-    geo = max(float(np.mean(dab**2)), float(np.mean(dba**2)))
-    ya, yb = luma(ca), luma(cb)
-    col = max(float(np.mean((ya - yb[ib]) ** 2)), float(np.mean((yb - ya[ia]) ** 2)))
-    return psnr(geo, np.sqrt(3.0) * peak_m), psnr(col, 255.0)
+    """(d1_psnr, y_psnr) of b against a from one nearest-neighbour search each way."""
+    dab, ib, dba, ia = _nearest_both_ways(a, b, "d1_y_psnr")
+    return psnr(_d1_mse(dab, dba), np.sqrt(3.0) * peak_m), psnr(_y_mse(ca, cb, ib, ia), 255.0)
 
 
 def ring_views(
