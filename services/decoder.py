@@ -32,9 +32,10 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import zenoh
@@ -52,6 +53,8 @@ from services.runtime import (
     rounded,
     setup_logging,
 )
+
+M = TypeVar("M", ModelPacket, FramePacket, StatsMessage)  # the messages the decoder reads
 
 
 @dataclass(frozen=True)
@@ -288,15 +291,15 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
         summary.write(_empty_summary(cfg, sink.path))
         return 0
     wake = threading.Event()
-    frames_in: collections.deque[tuple[bytes, float]] = collections.deque(maxlen=256)
+    frames_in: collections.deque[bytes] = collections.deque(maxlen=256)
     models_in: collections.deque[bytes] = collections.deque(maxlen=4)
     overflow = [0]
-    held: collections.deque[tuple[bytes, float]] = collections.deque(maxlen=32)
+    held: collections.deque[bytes] = collections.deque(maxlen=32)
 
     def on_frame(sample: zenoh.Sample) -> None:
         if len(frames_in) == frames_in.maxlen:
             overflow[0] += 1
-        frames_in.append((sample.payload.to_bytes(), time.monotonic()))
+        frames_in.append(sample.payload.to_bytes())
         wake.set()
 
     def on_model(sample: zenoh.Sample) -> None:
@@ -381,38 +384,37 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
         if rejected <= 10 or rejected % 100 == 0:
             log.warning("rejected a %s packet (%d so far): %s", what, rejected, e)
 
+    def drain(queue: collections.deque[bytes], cls: type[M], what: str) -> Iterator[tuple[bytes, M]]:
+        """Pop and decode the queued packets, oldest first; a corrupt one is rejected and skipped."""
+        while queue:
+            data = queue.popleft()
+            try:
+                msg = decode_as(data, cls)
+            except ProtocolError as e:
+                reject(what, e)
+                continue
+            yield data, msg
+
     try:
         query_model()
         log.info("watching %s (rerun: %s)", cfg.watch, cfg.rerun)
         while not runner.should_stop():
             wake.wait(0.2)
             wake.clear()
-            while models_in:
-                data = models_in.popleft()
-                try:
-                    m = decode_as(data, ModelPacket)
-                except ProtocolError as e:
-                    reject("model", e)
-                    continue
+            for data, m in drain(models_in, ModelPacket, "model"):
                 if m.epoch not in models:
                     models[m.epoch] = m
                     frames_in.extendleft(reversed(held))  # retry the held frames first, in order
                     held.clear()
                     model_bytes_total += len(data)
                     log.info("model of epoch %d: %d links, %d points", m.epoch, len(m.links), len(m.colors))
-            while frames_in:
-                data, _arrival = frames_in.popleft()
-                try:
-                    fp = decode_as(data, FramePacket)
-                except ProtocolError as e:
-                    reject("frame", e)
-                    continue
+            for data, fp in drain(frames_in, FramePacket, "frame"):
                 if dec.epoch != fp.epoch:
                     model = models.get(fp.epoch)
                     if model is None:  # hold it: the model may be a moment behind on another topic
                         if len(held) == held.maxlen:
                             no_model += 1
-                        held.append((data, _arrival))
+                        held.append(data)
                         query_model()
                         continue
                     dec.set_model(model)
@@ -462,13 +464,7 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
                 if cfg.max_frames and decoded >= cfg.max_frames:
                     runner.stop.set()
                     break
-            while stats_in:
-                data = stats_in.popleft()
-                try:
-                    st = decode_as(data, StatsMessage)
-                except ProtocolError as e:
-                    reject("stats", e)
-                    continue
+            for _, st in drain(stats_in, StatsMessage, "stats"):
                 v = st.values
                 if {"quality_epoch", "quality_seq", "d1_psnr_db", "y_psnr_db"} <= v.keys():
                     key = (int(v["quality_epoch"]), int(v["quality_seq"]))
