@@ -1,0 +1,112 @@
+"""numba, the one compiler of skelcomp's hot loops, and the warm-up that keeps compiling off live paths.
+
+Kernels are plain functions over arrays, decorated with `kernel` (``numba.njit(cache=True)``), in the
+module of the stage they speed up, beside the numpy function that stays their test's reference.
+
+Compiled code is cached on disk, so only a machine's first run compiles (`scripts/setup.sh` and the
+Docker build run ``skelcomp kernels`` to do it once). numba checks a cached kernel against its own
+source file only, not against the kernels it calls in other files, so an edited `voxelgrid.knn_into`
+would stay stale inside `levelicp`'s cached loop. The cache therefore lives in a directory named
+after a hash of every kernel module's source (and the numba and Python versions): any change
+starts a fresh one. It is ``$SKELCOMP_CACHE/kernels/<hash>`` (``~/.cache/skelcomp`` by default);
+this and the hash, which reads the kernel modules' own sources, are the core's only file access
+besides `capture`.
+
+A service calls `warm_up()` before it declares itself live: it loads (or compiles) every kernel with
+a tiny input, so no frame ever waits for LLVM. A missing numba, or a kernel that fails to compile,
+is one `KernelError` whose message names the cause in one line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar, cast
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+class KernelError(RuntimeError):
+    """numba is missing, or a compiled kernel could not be built or loaded."""
+
+
+# The modules with kernels; each has a `warm_up()` that calls all of its kernels once on tiny inputs.
+KERNEL_MODULES = (
+    "skelcomp_core.camera",
+    "skelcomp_core.voxelgrid",
+    "skelcomp_core.nckdtree",
+    "skelcomp_core.segment",
+    "skelcomp_core.levelicp",
+    "skelcomp_core.levelpose",
+)
+
+
+def cache_dir() -> Path:
+    """Where the compiled kernels of these exact sources are cached."""
+    h = hashlib.sha256(f"{sys.version}|{_numba_version()}".encode())
+    here = Path(__file__).resolve().parent
+    for name in sorted({*(m.rsplit(".", 1)[1] for m in KERNEL_MODULES), "jit"}):
+        h.update((here / f"{name}.py").read_bytes())
+    base = os.environ.get("SKELCOMP_CACHE") or str(Path.home() / ".cache" / "skelcomp")
+    return Path(base) / "kernels" / h.hexdigest()[:16]
+
+
+def _numba_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("numba")
+    except Exception:
+        return "none"
+
+
+os.environ["NUMBA_CACHE_DIR"] = str(cache_dir())
+_numba: Any = None
+_IMPORT_ERROR: str | None = None
+try:
+    import numba as _numba
+except ImportError as _e:  # exercised by a test that hides numba
+    _IMPORT_ERROR = f"numba is not installed ({_e}); install it with `pip install numba`"
+else:
+    _numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # numba may have been imported before us
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def kernel(fn: F) -> F:
+    """``numba.njit(cache=True, nogil=True)``: compiled on first call (or loaded from the cache)."""
+    if _numba is None:
+
+        def missing(*args: Any, **kwargs: Any) -> Any:
+            raise KernelError(_IMPORT_ERROR)
+
+        return cast(F, missing)
+    return cast(F, _numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
+
+
+def require() -> None:
+    """Raise KernelError if numba cannot be imported."""
+    if _IMPORT_ERROR is not None:
+        raise KernelError(_IMPORT_ERROR)
+
+
+def warm_up() -> None:
+    """Load (or, on a machine's first run, compile) every kernel.
+
+    Raises KernelError with the kernel module and the cause in one line.
+    """
+    require()
+    for name in KERNEL_MODULES:
+        try:
+            importlib.import_module(name).warm_up()
+        except KernelError:
+            raise
+        except Exception as e:  # numba's errors come from deep inside its pipeline: one line of them
+            raise KernelError(f"the compiled kernels of {name} failed to build: {_first_line(e)}") from None
