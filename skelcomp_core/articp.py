@@ -28,8 +28,27 @@ import numpy.typing as npt
 
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.icp import ICPConfig, MultiICPResult, align, limit_twist, multi_icp
-from skelcomp_core.nckdtree import ClusterConfig, NCKDTree, NeighbourCache, PlainKDTree, cell_coordinates
-from skelcomp_core.segment import LinkShapes, second_moments, segment
+from skelcomp_core.jit import require as require_kernels
+from skelcomp_core.levelicp import Rivals, Targets, fit_level, make_targets, place
+from skelcomp_core.levelpose import apply_level
+from skelcomp_core.nckdtree import (
+    ClusterConfig,
+    NCKDTree,
+    NeighbourCache,
+    PlainKDTree,
+    cell_coordinates,
+    cell_ids,
+    colour_cells,
+    compatibility_table,
+)
+from skelcomp_core.segment import (
+    LinkShapes,
+    claim,
+    link_moments,
+    second_moments,
+    segment,
+    segment_compiled,
+)
 from skelcomp_core.skeleton import Skeleton
 
 F64 = npt.NDArray[np.float64]
@@ -108,6 +127,9 @@ class TrackerConfig:
     coarse_corr_dist_m: float = 0.0  # > max_corr_dist_m: roots first match this far (whole-body jumps)
     min_points: int = 300  # fewer input points: hold the pose and flag the frame degraded
     seed: int = 0
+    # The compiled kernels (levelicp, segment_compiled, on_surface, link_moments); False runs the
+    # numpy reference they are tested against (the same fits, several times slower).
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.model_fraction <= 1.0:
@@ -247,7 +269,12 @@ class Tracker:
         self.depth = skeleton.depth()
         self.order = np.argsort(self.depth, kind="stable")  # breadth-first: parents before children
         self.subtree = [self._subtree(i) for i in range(L)]
+        self._sub_ptr = np.cumsum([0] + [len(t) for t in self.subtree]).astype(np.int64)
+        self._sub_idx = np.concatenate(self.subtree).astype(np.int64)
         self.children_of = [skeleton.children(i) for i in range(L)]
+        self._has_children = np.array([bool(ch) for ch in self.children_of])
+        if self.cfg.compiled:
+            require_kernels()
         T0 = np.stack([lk.frame() for lk in skeleton.links])
         # Each child's joint, fixed in its parent's frame: where the articulation pins it.
         self.joint_in_parent = np.zeros((L, 3))
@@ -275,6 +302,7 @@ class Tracker:
                 self.twist_gain[i] = 1.0
         self.model = self._build_model(first_cloud, T0)
         self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
+        self._colour_cells = colour_cells(self.model.colors, self.cfg.clusters) if self.cfg.compiled else None
         limits = dict(self.cfg.bend_limits_deg)
         caps = dict(self.cfg.link_max_iterations)
         known = {lk.name for lk in skeleton.links}
@@ -302,7 +330,8 @@ class Tracker:
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._swing: dict[int, F64] = {}  # this frame's swing starts (_swing_axis), by link
         self._centroid: F64 | None = None
-        self._frame_tree: NCKDTree | PlainKDTree | None = None
+        self._frame_tree: NCKDTree | PlainKDTree | Targets | None = None
+        self._qn: F64 | None = None  # this frame's normals
         self._refit_wait = np.zeros(L, np.int64)  # frames until a failing link may be refitted again
         self._refit_backoff = np.ones(L, np.int64)
         self.frames = 0
@@ -399,7 +428,6 @@ class Tracker:
         its surface, so a child fitted after its parent is not pulled onto the parent (a forearm
         folded against the upper arm, a hand resting on the chest).
         """
-        m = self.model
         c = self.cfg
         wanted = set(links) - self._carried
         for level in self.levels:
@@ -415,36 +443,20 @@ class Tracker:
             Ts = pre @ T[gl]
             rows = np.concatenate([self._rows[i] for i in gl])
             grp = np.repeat(np.arange(gl.size), [self._rows[i].size for i in gl])
-            R0, t0 = Ts[:, :3, :3], Ts[:, :3, 3]
-            src = np.einsum("nij,nj->ni", R0[grp], m.points_link[rows]) + t0[grp]
-            # Bind the normals and colours at the start pose: each point searches the same cells in
-            # every iteration, which keeps ICP monotone (Theorem 3.1).
-            nrm = np.einsum("nij,nj->ni", R0[grp], m.normals_link[rows])
-            cells = cell_coordinates(nrm, m.colors[rows], c.clusters)
-
-            def find(x: F64, running: I64 | None, cache: NeighbourCache) -> tuple[F64, I64]:
-                return cache.query(x, running)
-
             is_root = self.parents[gl] < 0
             articulated = ~is_root & c.articulation
             dT = np.tile(np.eye(4), (gl.size, 1, 1))
             if is_root.any() and c.coarse_corr_dist_m > c.icp.max_corr_dist_m:
                 # Roots first match far (whole-body jumps), then refine at the normal distance.
                 coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
-                far = self._cache(tree, c.coarse_corr_dist_m, src, cells, available)
-                r0 = multi_icp(src, grp, q, partial(find, cache=far), coarse, t0, articulated, qn)
+                r0 = self._level_icp(tree, rows, grp, Ts, available, articulated, coarse)
                 ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
                 dT[ok0] = r0.T[ok0]
-                src = np.einsum("nij,nj->ni", dT[grp, :3, :3], src) + dT[grp, :3, 3]
-            near = self._cache(tree, c.icp.max_corr_dist_m, src, cells, available)
             # Each extra start races its link's first one: clearly behind after a few updates, it
             # stops (it would lose `_better` anyway) instead of holding up the whole level.
             rival = np.array([-1] * lv.size + [int(np.flatnonzero(lv == i)[0]) for i in gl[lv.size :]])
-            cap = self._max_updates[gl]
-            give_up = partial(
-                _give_up, rival=rival, cap=cap, patience=c.hypothesis_patience, gain=c.hypothesis_gain
-            )
-            res = multi_icp(src, grp, q, partial(find, cache=near), c.icp, t0, articulated, qn, give_up)
+            rivals = Rivals(True, rival, self._max_updates[gl], c.hypothesis_patience, c.hypothesis_gain)
+            res = self._level_icp(tree, rows, grp, dT @ Ts, available, articulated, c.icp, rivals)
             fit = res.pairs >= c.icp.min_pairs
             fit &= np.all(np.isfinite(res.T.reshape(gl.size, -1)), axis=1)
             chosen = {int(i): k for k, i in enumerate(lv)}
@@ -453,31 +465,93 @@ class Tracker:
                 b = chosen[i]
                 if fit[k] and (not fit[b] or self._better(res, k, b)):
                     chosen[i] = k
-            for i in lv:
+            steps = np.empty((lv.size, 4, 4))
+            for n, i in enumerate(lv):
                 k = chosen[int(i)]
                 iterations[i] += res.iterations[gl == i].sum()
                 errors[i] = res.error_m[k]
-                step = (res.T[k] @ dT[k] if fit[k] else dT[k]) @ pre[k]
-                if self.twist_gain[i] < 1.0:
-                    R = limit_twist(step[:3, :3], T[i, :3, 2], self.twist_gain[i])
-                    piv = T[i, :3, 3]
-                    moved_piv = step[:3, :3] @ piv + step[:3, 3]
-                    step = np.eye(4)
-                    step[:3, :3] = R
-                    step[:3, 3] = moved_piv - R @ piv
-                # Apply the link's update to its whole subtree before the children are fitted.
-                T[self.subtree[i]] = step @ T[self.subtree[i]]
-                if self._bend_limit[i] < np.pi:
-                    self._limit_bend(T, int(i))
-                if self.twist_gain[i] == 0.0 and c.canonical_twist:
-                    self._untwist(T, int(i))
-            if c.claim:
+                steps[n] = (res.T[k] @ dT[k] if fit[k] else dT[k]) @ pre[k]
+            self._apply(T, lv, steps)
+            if c.claim and c.compiled:
+                available[:] = claim(
+                    q, available, T, self.shapes, lv, self.parents, self._has_children, c.claim_m
+                )
+            elif c.claim:
                 avail = np.flatnonzero(available)
-                qa = q[avail]
                 claimed = np.zeros(len(avail), bool)
                 for i in lv:
-                    claimed |= self._on_surface(qa, T, int(i))
+                    claimed |= self._on_surface(q[avail], T, int(i))
                 available[avail[claimed]] = False
+
+    def _apply(self, T: F64, lv: I64, steps: F64) -> None:
+        """Apply the world updates `steps` (n, 4, 4) of a level's links to T, in place: each link's
+        twist limited, its subtree moved, its bend limit and its canonical spin kept (compiled:
+        `levelpose.apply_level`; the numpy reference below, the same poses)."""
+        c = self.cfg
+        if c.compiled:
+            apply_level(
+                T, lv, steps, self.twist_gain, self._bend_limit, c.canonical_twist, self.parents,
+                self.rel_rest, self._sub_ptr, self._sub_idx,
+            )  # fmt: skip
+            return
+        for i, step in zip(lv, steps, strict=True):
+            if self.twist_gain[i] < 1.0:
+                R = limit_twist(step[:3, :3], T[i, :3, 2], self.twist_gain[i])
+                piv = T[i, :3, 3]
+                moved_piv = step[:3, :3] @ piv + step[:3, 3]
+                step = np.eye(4)
+                step[:3, :3] = R
+                step[:3, 3] = moved_piv - R @ piv
+            # Apply the link's update to its whole subtree before the children are fitted.
+            T[self.subtree[i]] = step @ T[self.subtree[i]]
+            if self._bend_limit[i] < np.pi:
+                self._limit_bend(T, int(i))
+            if self.twist_gain[i] == 0.0 and c.canonical_twist:
+                self._untwist(T, int(i))
+
+    def _level_icp(
+        self,
+        tree: NCKDTree | PlainKDTree | Targets,
+        rows: I64,
+        grp: I64,
+        T_start: F64,
+        available: npt.NDArray[np.bool_],
+        articulated: npt.NDArray[np.bool_],
+        icp: ICPConfig,
+        rivals: Rivals | None = None,
+    ) -> MultiICPResult:
+        """One tree depth's batched ICP of the model points `rows`, problem `grp` of each starting at
+        T_start[grp] (K, 4, 4), against this frame's Q: the compiled kernel (`levelicp`), or
+        `multi_icp` with a `NeighbourCache` (the reference; same fits). Each point's normal and
+        colour are bound at the start pose, so it searches the same cells in every iteration, which
+        keeps ICP monotone (Theorem 3.1); each problem turns about its joint (T_start's origin)."""
+        c, m = self.cfg, self.model
+        pivots = T_start[:, :3, 3]
+        if isinstance(tree, Targets):
+            assert self._colour_cells is not None
+            src, cells = place(
+                m.points_link, m.normals_link, self._colour_cells, rows, grp, T_start,
+                c.clusters if tree.use_cells else None,
+            )  # fmt: skip
+            res, _ = fit_level(
+                src, grp, cells, tree, available, icp, pivots, articulated, rivals,
+                c.candidates, c.cache_margin_m, c.cache_refresh_m,
+            )  # fmt: skip
+            return res
+        R0, t0 = T_start[:, :3, :3], T_start[:, :3, 3]
+        src = np.einsum("nij,nj->ni", R0[grp], m.points_link[rows]) + t0[grp]
+        cc = None
+        if isinstance(tree, NCKDTree):
+            nrm = np.einsum("nij,nj->ni", R0[grp], m.normals_link[rows])
+            cc = cell_coordinates(nrm, m.colors[rows], c.clusters)
+        cache = NeighbourCache(tree, c.candidates, icp.max_corr_dist_m, c.cache_margin_m, c.cache_refresh_m)
+        cache.bind(src, cc, available)
+        give_up = None
+        if rivals is not None:
+            give_up = partial(
+                _give_up, rival=rivals.rival, cap=rivals.cap, patience=rivals.patience, gain=rivals.gain
+            )
+        return multi_icp(src, grp, tree.points, cache.query, icp, pivots, articulated, self._qn, give_up)
 
     def _hypotheses(self, T: F64, lv: I64, restarts: tuple[str, ...] = ()) -> tuple[I64, F64]:
         """The ICP problems of one level: (link of each problem, (G, 4, 4) world transform taking the
@@ -584,46 +658,49 @@ class Tracker:
         )
         return out
 
-    def _tree(self, q: F64, qn: F64 | None, colors: U8) -> NCKDTree | PlainKDTree:
-        """This frame's k-d tree over Q, built once: (n, c)-clustered, or plain for the ablation."""
+    def _tree(self, q: F64, qn: F64 | None, colors: U8) -> NCKDTree | PlainKDTree | Targets:
+        """This frame's search structure over Q, built once: (n, c)-clustered, or plain for the
+        ablation; for the compiled kernels a voxel grid with the cells, else k-d trees."""
         if self._frame_tree is None:
-            if self.cfg.clustered_kdtree and qn is not None:
+            clustered = self.cfg.clustered_kdtree and qn is not None
+            if self.cfg.compiled:
+                cells = cell_ids(qn, colors, self.cfg.clusters) if clustered and qn is not None else None
+                table = compatibility_table(self.cfg.clusters) if clustered else None
+                self._frame_tree = make_targets(q, qn, cells, table)
+            elif clustered and qn is not None:
                 self._frame_tree = NCKDTree(q, qn, colors, self.cfg.clusters)
             else:
                 self._frame_tree = PlainKDTree(q)
         return self._frame_tree
 
-    def _cache(
-        self,
-        tree: NCKDTree | PlainKDTree,
-        max_d: float,
-        src: F64,
-        cells: I64,
-        available: npt.NDArray[np.bool_],
-    ) -> NeighbourCache:
-        """Candidates of the model points `src` among the still available points of Q."""
-        cache = NeighbourCache(
-            tree, self.cfg.candidates, max_d, self.cfg.cache_margin_m, self.cfg.cache_refresh_m
-        )
-        cache.bind(src, cells if isinstance(tree, NCKDTree) else None, available)
-        return cache
+    def _segment(self, q: F64, T: F64, qn: F64 | None) -> I64:
+        """Q segmented onto the links at poses T (global segmentation, Sec. 3.4)."""
+        fn = segment_compiled if self.cfg.compiled else segment
+        labels, _ = fn(q, T, self.shapes, qn, self.cfg.segment_max_dist_m)
+        return labels
 
     def _global_errors(self, T: F64, q: F64, labels: I64) -> F64:
         """(L,) relative second-moment difference |mu(P_l) - mu(Q_l)| / |mu(P_l)| (Eq. 4)."""
         L = len(self.skeleton)
         err = np.zeros(L)
+        if self.cfg.compiled:
+            moments, counts = link_moments(q, labels, T)
         for i in range(L):
-            qi = q[labels == i]
-            expected = self.model.counts[i]
-            if expected == 0:
+            if self.model.counts[i] == 0:
                 continue
-            if len(qi) < self.cfg.min_cover * self.model.share[i] * len(q):
+            if self.cfg.compiled:
+                n_i, mq = int(counts[i]), moments[i]
+            else:
+                qi = q[labels == i]
+                n_i = len(qi)
+            if n_i < self.cfg.min_cover * self.model.share[i] * len(q):
                 err[i] = np.inf  # the link lost its points: someone else explains them, or nobody
                 continue
-            Ti = _invert(T[i])
-            ql = qi @ Ti[:3, :3].T + Ti[:3, 3]
+            if not self.cfg.compiled:
+                Ti = _invert(T[i])
+                mq = second_moments(qi @ Ti[:3, :3].T + Ti[:3, 3])
             mp = self.model.moments[i]
-            err[i] = float(np.linalg.norm(second_moments(ql) - mp)) / max(float(np.linalg.norm(mp)), 1e-12)
+            err[i] = float(np.linalg.norm(mq - mp)) / max(float(np.linalg.norm(mp)), 1e-12)
         return err
 
     def track(self, cloud: FusedCloud, missing_clusters: tuple[str, ...] = ()) -> TrackResult:
@@ -658,13 +735,14 @@ class Tracker:
         q = cloud.points_world.astype(np.float64)
         qn = None if cloud.normals_world is None else cloud.normals_world.astype(np.float64)
         self._frame_tree = None  # Q's tree, built on first use
+        self._qn = qn
         t1 = self._now()
         timings["prepare_ms"] = 1e3 * (t1 - t0)
         self._fit_links(T, list(range(L)), q, qn, cloud.colors, np.ones(len(q), bool), iterations, errors)
         t2 = self._now()
         timings["icp_ms"] = 1e3 * (t2 - t1)
         refitted: list[str] = []
-        labels, _ = segment(q, T, self.shapes, qn, self.cfg.segment_max_dist_m)
+        labels = self._segment(q, T, qn)
         gerr = self._global_errors(T, q, labels)
         self._refit_wait -= 1
         if self.cfg.global_fitting:
@@ -686,7 +764,7 @@ class Tracker:
                 it2 = np.zeros(L, np.int64)
                 err2 = errors.copy()
                 self._fit_links(T_try, bad, q, qn, cloud.colors, qmask, it2, err2, ("rest", "extended"))
-                labels2, _ = segment(q, T_try, self.shapes, qn, self.cfg.segment_max_dist_m)
+                labels2 = self._segment(q, T_try, qn)
                 gerr2 = self._global_errors(T_try, q, labels2)
                 best = (float(np.sum(np.minimum(gerr2, 10.0))), T_try, labels2, gerr2, err2, it2)
                 if best[0] >= float(np.sum(np.minimum(gerr, 10.0))):

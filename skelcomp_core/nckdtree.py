@@ -34,6 +34,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
+from skelcomp_core.jit import kernel
+
 F64 = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 U8 = npt.NDArray[np.uint8]
@@ -191,7 +193,132 @@ def cell_coordinates(normals: F64, colors: U8, cfg: ClusterConfig) -> IntArray:
     return np.stack([lat_bin, lon_bin, hue_bin, sat_bin], axis=1).astype(np.int64)
 
 
-def _flat_cell_id(coords: IntArray, cfg: ClusterConfig) -> IntArray:
+def cell_ids(normals: F64, colors: U8, cfg: ClusterConfig) -> IntArray:
+    """(N,) int64 flat cell ids of points with (N, 3) non-zero normals and uint8 RGB colours: the
+    compiled `cell_coordinates` followed by `flat_cell_id`, in one pass (same ids, tested)."""
+    nrm = np.ascontiguousarray(normals, dtype=np.float64)
+    if nrm.ndim != 2 or nrm.shape[1] != 3:
+        raise ValueError(f"normals must be (N, 3), got shape {nrm.shape}")
+    col = np.ascontiguousarray(_as_colors(colors, nrm.shape[0]))
+    out, bad = _cell_ids(
+        nrm, colour_cells(col, cfg), cfg.normal_lat_bins, cfg.normal_lon_bins, colour_count(cfg),
+        normal_bounds(cfg),
+    )  # fmt: skip
+    if bad:
+        raise ValueError("normals must be finite and non-zero")
+    return out
+
+
+def colour_count(cfg: ClusterConfig) -> int:
+    """How many colour cells (hue x saturation) each normal cell has."""
+    return cfg.hue_bins * cfg.sat_bins
+
+
+def colour_cells(colors: U8, cfg: ClusterConfig) -> IntArray:
+    """(N,) the colour part hue * sat_bins + sat of the flat cell ids of (N, 3) uint8 RGB colours
+    (a flat id is normal_cell * colour_count + colour_cell). A model's colours never change, so
+    the tracker computes this once and only the normal part per pose."""
+    col = np.ascontiguousarray(_as_colors(colors, len(colors)))
+    return _colour_cells(col, cfg.hue_bins, cfg.sat_bins, cfg.min_saturation)
+
+
+@kernel
+def _colour_cells(col: U8, n_hue: int, n_sat: int, min_sat: float) -> IntArray:
+    n = col.shape[0]
+    out = np.empty(n, np.int64)
+    n_col = n_sat - 1
+    for i in range(n):
+        r, g, b = col[i, 0] / 255.0, col[i, 1] / 255.0, col[i, 2] / 255.0
+        cmax = max(r, g, b)
+        delta = cmax - min(r, g, b)
+        hue = 0.0
+        if delta > 0:
+            if cmax == r:
+                h = ((g - b) / delta) % 6.0
+            elif cmax == g:
+                h = (b - r) / delta + 2.0
+            else:
+                h = (r - g) / delta + 4.0
+            hue = h / 6.0
+            if hue >= 1.0:
+                hue = 0.0
+        sat = delta / cmax if cmax > 0 else 0.0
+        if sat < min_sat:
+            out[i] = 0
+        else:
+            sat_col = min(np.floor((sat - min_sat) / (1.0 - min_sat) * n_col), n_col - 1)
+            sat_bin = 1 + int(max(sat_col, 0.0))
+            out[i] = int(np.floor(hue * n_hue) % n_hue) * n_sat + sat_bin
+    return out
+
+
+@functools.cache
+def normal_bounds(cfg: ClusterConfig) -> F64:
+    """The bin edges `normal_cell` compares a unit normal with instead of taking its latitude and
+    longitude: (n_lat - 1) values of n_z at the latitude edges, then (n_lon - 1) cosines of the
+    longitude edges."""
+    k_lat = np.arange(1, cfg.normal_lat_bins)
+    k_lon = np.arange(1, cfg.normal_lon_bins)
+    lat = np.sin(-np.pi / 2 + np.pi * k_lat / cfg.normal_lat_bins)
+    lon = np.cos(-np.pi + 2 * np.pi * k_lon / cfg.normal_lon_bins)
+    edges = np.concatenate([lat, lon])
+    # sin and cos of multiples of pi/2 come out ~1e-16 off zero: snap them, so an axis-aligned normal
+    # bins as its exact angle does.
+    out: F64 = np.where(np.abs(edges) < 1e-12, 0.0, edges)
+    out.setflags(write=False)
+    return out
+
+
+@kernel
+def normal_cell(x: float, y: float, z: float, n_lat: int, n_lon: int, bounds: F64) -> int:
+    """lat * n_lon + lon of a normal (any non-zero length), as `cell_coordinates` bins it (its
+    latitude asin(n_z) and longitude atan2(n_y, n_x), by comparisons with `normal_bounds` instead of
+    the inverse functions); -1 for a zero or non-finite normal."""
+    length = np.sqrt(x * x + y * y + z * z)
+    if not 0 < length < np.inf:
+        return -1
+    # Compared unnormalized: z / length >= edge where z >= edge * length.
+    lat = 0
+    for k in range(n_lat - 1):
+        if bounds[k] * length <= z:
+            lat += 1
+    # The longitude edges phi_k = -pi + 2 pi k / n_lon: on the upper half (y >= 0, phi in [0, pi])
+    # phi >= phi_k where cos(phi) <= cos(phi_k) for the edges in [0, pi]; on the lower half (phi in
+    # (-pi, 0)) where cos(phi) >= cos(phi_k) for the edges in [-pi, 0]. cos(phi) = x / r.
+    r = np.sqrt(x * x + y * y)
+    if r == 0:
+        x, r = 1.0, 1.0  # atan2(0, 0) = 0
+    upper = y > 0 or (y == 0 and not np.signbit(y))
+    lon = 0
+    for k in range(1, n_lon):
+        edge_upper = 2 * k >= n_lon  # phi_k >= 0
+        ck = bounds[n_lat - 1 + k - 1] * r
+        if upper:
+            if not edge_upper or x <= ck:
+                lon += 1
+        elif not edge_upper and x >= ck:
+            lon += 1
+    if upper and x == -r:
+        lon = 0  # phi = pi exactly: floor gives n_lon, which wraps to 0
+    return lat * n_lon + lon % n_lon
+
+
+@kernel
+def _cell_ids(
+    nrm: F64, colour: IntArray, n_lat: int, n_lon: int, n_colour: int, bounds: F64
+) -> tuple[IntArray, bool]:
+    n = nrm.shape[0]
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        c = normal_cell(nrm[i, 0], nrm[i, 1], nrm[i, 2], n_lat, n_lon, bounds)
+        if c < 0:
+            return out, True
+        out[i] = c * n_colour + colour[i]
+    return out, False
+
+
+def flat_cell_id(coords: IntArray, cfg: ClusterConfig) -> IntArray:
+    """(N,) flat ids of (N, 4) (lat, lon, hue, sat) cell coordinates, in [0, cfg.n_cells)."""
     lat, lon, hue, sat = coords[:, 0], coords[:, 1], coords[:, 2], coords[:, 3]
     out: IntArray = ((lat * cfg.normal_lon_bins + lon) * cfg.hue_bins + hue) * cfg.sat_bins + sat
     return out
@@ -319,7 +446,7 @@ class NCKDTree:
             if cells is None
             else np.asarray(cells, dtype=np.int64)
         )
-        self._flat: IntArray = _flat_cell_id(self.cells, self.cfg)
+        self._flat: IntArray = flat_cell_id(self.cells, self.cfg)
         self._groups: tuple[IntArray, list[IntArray]] | None = None  # built on first exact query
         self._trees_cache: list[Any] | None = None  # per-cell trees, built on first exact query
         # One tree over all points serves the fast path of `query`: k nearest candidates, filtered by
@@ -421,7 +548,7 @@ class NCKDTree:
         queries) and among `targets` (default: all)."""
         if query_cells is None:
             raise ValueError("NCKDTree.candidates needs the query points' cells")
-        allowed = (compatibility_table(self.cfg), _flat_cell_id(query_cells, self.cfg), self._flat)
+        allowed = (compatibility_table(self.cfg), flat_cell_id(query_cells, self.cfg), self._flat)
         return _candidates(self._all, len(self.points), points, k, bound_m, allowed, targets)
 
     def query_cells(
@@ -438,7 +565,7 @@ class NCKDTree:
             return dist, idx
         qcells = cell_coordinates(normals, _as_colors(colors, m), self.cfg)
         quniq, qfirst, qinv = np.unique(
-            _flat_cell_id(qcells, self.cfg), return_index=True, return_inverse=True
+            flat_cell_id(qcells, self.cfg), return_index=True, return_inverse=True
         )
         order = np.argsort(qinv, kind="stable")
         bounds = np.searchsorted(qinv[order], np.arange(len(quniq) + 1))
@@ -605,3 +732,8 @@ class NeighbourCache:
         dist[miss] = np.inf
         idx[miss] = -1
         return dist, idx
+
+
+def warm_up() -> None:
+    """Compile (or load) this module's kernels on a tiny input."""
+    cell_ids(np.array([[0.0, 0.0, 1.0]]), np.array([[10, 200, 30]], np.uint8), ClusterConfig())

@@ -313,3 +313,27 @@ def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool
         assert max(errs) < 0.03, errs
     else:
         assert errs[-1] > 0.2, errs  # lost without it
+
+
+def test_compiled_tracker_fits_what_the_numpy_reference_fits(capture_30) -> None:  # type: ignore[no-untyped-def]
+    """On real noisy frames (the 10-cluster rig, ti noise) the compiled kernels give the numpy
+    tracker's poses, frame after frame, with the forearm starts and global fitting in play (a low
+    threshold, so that links are refitted)."""
+    from skelcomp_core.capture import load_initial_skeleton
+
+    _, cap = capture_30
+    skel = load_initial_skeleton(cap.path)
+    dense = cap.fuse(0, stride=2, normals=True)
+    cfg = replace(TrackerConfig(), global_threshold=0.15)
+    fast = Tracker(skel, dense, cfg)
+    ref = Tracker(skel, dense, replace(cfg, compiled=False))
+    refits = 0
+    for f in range(10):
+        cloud = cap.fuse(f, stride=4, normals=True)
+        a, b = fast.track(cloud), ref.track(cloud)
+        np.testing.assert_allclose(a.T_world_link, b.T_world_link, atol=1e-9, err_msg=f"frame {f}")
+        np.testing.assert_array_equal(a.iterations, b.iterations)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert a.refitted == b.refitted
+        refits += len(a.refitted)
+    assert refits > 0  # global fitting refitted links too

@@ -13,7 +13,12 @@ from skelcomp_core.nckdtree import (
     NCKDTree,
     NeighbourCache,
     PlainKDTree,
+    cell_coordinates,
+    cell_ids,
+    colour_cells,
+    colour_count,
     estimate_normals,
+    flat_cell_id,
     rgb_to_hs,
 )
 
@@ -296,3 +301,21 @@ def test_neighbour_cache_refresh_keeps_answers_until_points_move_far() -> None:
     np.testing.assert_allclose(d, ref_d, rtol=1e-12)
     with pytest.raises(ValueError, match="refresh_m"):
         NeighbourCache(tree, k, max_d, margin_m=0.02, refresh_m=-1.0)
+
+
+@pytest.mark.parametrize(
+    "cfg", [ClusterConfig(), ClusterConfig(normal_lat_bins=3, normal_lon_bins=5, hue_bins=7, sat_bins=3)]
+)
+def test_compiled_cell_ids_equal_cell_coordinates(cfg: ClusterConfig) -> None:
+    """The compiled ids bin by comparisons instead of asin/atan2: the same cells, axis-aligned and
+    unnormalized normals included; and the flat id is normal cell x colour cells + colour cell."""
+    rng = np.random.default_rng(2)
+    n = rng.normal(size=(50000, 3)) * rng.uniform(0.1, 3.0, (50000, 1))
+    n[:8] = [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [-1, -0.0, 0], [-2, 0.0, 0]]
+    c = rng.integers(0, 256, (50000, 3), dtype=np.uint8)
+    c[:100] = c[:100, :1]  # greys
+    ref = flat_cell_id(cell_coordinates(n, c, cfg), cfg)
+    np.testing.assert_array_equal(cell_ids(n, c, cfg), ref)
+    np.testing.assert_array_equal(ref % colour_count(cfg), colour_cells(c, cfg))
+    with pytest.raises(ValueError, match="non-zero"):
+        cell_ids(np.zeros((1, 3)), c[:1], cfg)

@@ -4,7 +4,15 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from skelcomp_core.segment import LinkShapes, cylinder_distance, second_moments, segment
+from skelcomp_core.segment import (
+    LinkShapes,
+    claim,
+    cylinder_distance,
+    link_moments,
+    second_moments,
+    segment,
+    segment_compiled,
+)
 
 F64 = npt.NDArray[np.float64]
 
@@ -67,3 +75,40 @@ def test_points_on_a_cylinder_go_to_it_and_moments_are_about_the_joint() -> None
     assert np.all(labels == 1) and best.max() < 1e-9
     np.testing.assert_allclose(second_moments(local), local.T @ local / 500)
     assert segment(np.zeros((0, 3)), T, shapes)[0].shape == (0,)
+
+
+@pytest.mark.parametrize("with_normals", [False, True])
+def test_compiled_segmentation_claims_and_moments_equal_numpy(with_normals: bool) -> None:
+    rng = np.random.default_rng(7)
+    T, shapes = _links(rng)
+    points = rng.uniform(-0.6, 0.6, size=(20000, 3))
+    normals = rng.normal(size=points.shape) if with_normals else None
+    if normals is not None:
+        normals /= np.linalg.norm(normals, axis=1)[:, None]
+    labels, best = segment(points, T, shapes, normals, max_dist_m=0.15)
+    labels_c, best_c = segment_compiled(points, T, shapes, normals, max_dist_m=0.15)
+    np.testing.assert_array_equal(labels_c, labels)
+    np.testing.assert_allclose(best_c[labels >= 0], best[labels >= 0], atol=1e-12)
+    # Moments of each link's points about its joint, in its frame.
+    S, counts = link_moments(points, labels, T)
+    for i in range(len(T)):
+        pl = (points[labels == i] - T[i, :3, 3]) @ T[i, :3, :3]
+        assert counts[i] == len(pl)
+        np.testing.assert_allclose(S[i], second_moments(pl), atol=1e-12)
+    # Claims: on any of the links' shells, away from the shared joint ends, among the available.
+    links, parents = np.array([1, 3, 4]), np.array([-1, 0, 0, 1, 1, 2])
+    has_children = np.array([True, True, False, False, False, False])
+    available = rng.random(len(points)) > 0.3
+    left = claim(points, available, T, shapes, links, parents, has_children, 0.02)
+    on = np.zeros(len(points), bool)
+    for i in links:
+        pl = (points - T[i, :3, 3]) @ T[i, :3, :3]
+        lo = 0.15 * shapes.lengths_m[i] if parents[i] >= 0 else -np.inf
+        hi = 0.85 * shapes.lengths_m[i] if has_children[i] else shapes.lengths_m[i]
+        on |= (
+            (np.abs(np.hypot(pl[:, 0], pl[:, 1]) - shapes.radii_m[i]) < 0.02)
+            & (pl[:, 2] > lo)
+            & (pl[:, 2] < hi)
+        )
+    np.testing.assert_array_equal(left, available & ~on)
+    assert (available & on).sum() > 5  # the test really claims some
