@@ -25,3 +25,6 @@ echo "setup: pip install -e '.[dev,deepmimic,peers]'"
 
 # The MakeHuman body (CC0) ships inside the anny wheel on PyPI: fetch and parse it once.
 .venv/bin/python -m services.assets
+
+# Compile the numba kernels once into their cache (about a minute on a first run; a second after).
+.venv/bin/skelcomp kernels

@@ -493,6 +493,37 @@ def _cmd_evaluate(a: argparse.Namespace) -> int:
     return 0
 
 
+def _add_kernels(sub: argparse._SubParsersAction[_Parser]) -> None:
+    p = sub.add_parser(
+        "kernels",
+        help="compile the numba kernels once (setup does it), or check they load",
+        description=(
+            "Compile skelcomp's numba kernels into the on-disk cache (about a minute, once per machine "
+            "and version of the kernels; scripts/setup.sh and the Docker build run it), or load them "
+            "from there (a second or two). Prints where the cache is and how long it took."
+        ),
+    )
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=_cmd_kernels)
+
+
+def _cmd_kernels(a: argparse.Namespace) -> int:
+    import time
+
+    from skelcomp_core import jit
+
+    cache = jit.cache_dir()
+    fresh = not cache.exists()
+    t0 = time.perf_counter()
+    jit.warm_up()
+    s = {"cache": str(cache), "compiled": fresh, "seconds": round(time.perf_counter() - t0, 2)}
+    if a.json:
+        print(json.dumps(s))
+    else:
+        print(f"kernels {'compiled' if fresh else 'loaded'} in {s['seconds']} s ({cache})")
+    return 0
+
+
 def _add_live(sub: argparse._SubParsersAction[_Parser]) -> None:
     """The live services of issue 5, one module each: router, replay, encoder, decoder."""
     from services import decoder, encoder, replay, router
@@ -512,6 +543,7 @@ COMMANDS: tuple[Callable[[argparse._SubParsersAction[_Parser]], None], ...] = (
     _add_captures,
     _add_demo,
     _add_live,
+    _add_kernels,
 )
 
 
@@ -532,12 +564,13 @@ def build_parser() -> _Parser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from services.synth import UserError
+    from skelcomp_core.jit import KernelError
 
     args = build_parser().parse_args(argv)
     try:
         rc: int = args.func(args)
         return rc
-    except (UserError, CaptureError, ValueError, OSError) as e:
+    except (UserError, CaptureError, KernelError, ValueError, OSError) as e:
         print(f"skelcomp {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from skelcomp_core.jit import kernel
+
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 
@@ -224,14 +226,17 @@ class FusedCloud:
 class Fuser:
     """Fuses the depth/color images of all clusters into one colored world-space cloud.
 
-    Rays are precomputed per cluster, so fusing a 10-cluster 640x480 frame is a handful of vectorized
-    multiplies per cluster.
+    Rays are precomputed per cluster. Each cluster's valid pixels are back-projected, coloured,
+    given normals and moved into the world frame in one compiled pass (`_fuse_cluster`); with
+    `compiled=False` the numpy reference (`PixelRays.backproject` / `normals`) does it, the same
+    points to float32 rounding.
     """
 
-    def __init__(self, cameras: list[Camera]) -> None:
+    def __init__(self, cameras: list[Camera], compiled: bool = True) -> None:
         if not cameras:
             raise ValueError("Fuser needs at least one camera")
         self.cameras = cameras
+        self.compiled = compiled
         self._rays = [PixelRays(c.intrinsics) for c in cameras]
         self._R = [c.T_world_camera[:3, :3].astype(np.float32) for c in cameras]
         self._t = [c.T_world_camera[:3, 3].astype(np.float32) for c in cameras]
@@ -250,6 +255,8 @@ class Fuser:
         """
         if len(depths_mm) != len(self.cameras) or len(colors_rgb) != len(self.cameras):
             raise ValueError(f"expected {len(self.cameras)} clusters, got {len(depths_mm)} depth images")
+        if stride < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
         pts_all: list[F32] = []
         col_all: list[npt.NDArray[np.uint8]] = []
         cid_all: list[npt.NDArray[np.uint8]] = []
@@ -257,12 +264,27 @@ class Fuser:
         for i, (d, c) in enumerate(zip(depths_mm, colors_rgb, strict=True)):
             if d is None or c is None:
                 continue
-            pts, flat = self._rays[i].backproject(d, stride)
-            pts_all.append(pts @ self._R[i].T + self._t[i])
-            col_all.append(c.reshape(-1, 3)[flat])
-            cid_all.append(np.full(flat.size, i, dtype=np.uint8))
+            rays = self._rays[i]
+            if d.shape != rays.x_over_z.shape or c.shape != (*d.shape, 3):
+                raise ValueError(
+                    f"cluster {self.cameras[i].name}: images {d.shape} / {c.shape}, calibration says "
+                    f"{rays.x_over_z.shape}"
+                )
+            if self.compiled:
+                pts, col, nrm = _fuse_cluster(
+                    np.asarray(d), np.asarray(c), rays.x_over_z, rays.y_over_z, self._R[i], self._t[i],
+                    stride, normals, max(1, stride // 2 + 1), np.float32(0.05),
+                )  # fmt: skip
+            else:
+                p_cam, flat = rays.backproject(d, stride)
+                pts = p_cam @ self._R[i].T + self._t[i]
+                col = c.reshape(-1, 3)[flat]
+                nrm = rays.normals(d, flat, step=max(1, stride // 2 + 1)) @ self._R[i].T if normals else pts[:0]
+            pts_all.append(pts)
+            col_all.append(col)
+            cid_all.append(np.full(len(pts), i, dtype=np.uint8))
             if normals:
-                nrm_all.append(self._rays[i].normals(d, flat, step=max(1, stride // 2 + 1)) @ self._R[i].T)
+                nrm_all.append(nrm)
         if not pts_all:
             empty = np.zeros((0, 3), np.float32)
             return FusedCloud(
@@ -274,3 +296,97 @@ class Fuser:
             np.concatenate(cid_all),
             np.concatenate(nrm_all).astype(np.float32, copy=False) if normals else None,
         )
+
+
+@kernel
+def _fuse_cluster(
+    depth: npt.NDArray[np.uint16],
+    color: npt.NDArray[np.uint8],
+    xoz: F32,
+    yoz: F32,
+    R: F32,
+    t: F32,
+    stride: int,
+    normals: bool,
+    step: int,
+    max_jump: np.float32,
+) -> tuple[F32, npt.NDArray[np.uint8], F32]:
+    """One cluster's valid pixels at `stride`, back-projected into the world (N, 3), their colours
+    and, with `normals`, their unit world normals facing the camera (PixelRays.normals: central
+    differences `step` pixels apart, one-sided next to a hole or a depth jump, else facing the
+    camera); all in float32 as the numpy reference computes them."""
+    h, w = depth.shape
+    n = 0
+    for v in range(0, h, stride):
+        for u in range(0, w, stride):
+            if depth[v, u] != 0:
+                n += 1
+    pts = np.empty((n, 3), np.float32)
+    col = np.empty((n, 3), np.uint8)
+    nrm = np.empty((n if normals else 0, 3), np.float32)
+    mm = np.float32(1e-3)
+    k = 0
+    for v in range(0, h, stride):
+        for u in range(0, w, stride):
+            if depth[v, u] == 0:
+                continue
+            z = np.float32(depth[v, u]) * mm
+            x, y = xoz[v, u] * z, yoz[v, u] * z
+            for j in range(3):
+                pts[k, j] = R[j, 0] * x + R[j, 1] * y + R[j, 2] * z + t[j]
+                col[k, j] = color[v, u, j]
+            if normals:
+                # Tangents along u and v from the neighbours `step` pixels away on either side.
+                ux, uy, uz = _tangent(depth, xoz, yoz, v, u, 0, step, x, y, z, max_jump)
+                vx, vy, vz = _tangent(depth, xoz, yoz, v, u, 1, step, x, y, z, max_jump)
+                nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+                norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+                if norm < 1e-12:
+                    nx, ny, nz = -x, -y, -z
+                    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+                norm = max(norm, np.float32(1e-12))
+                nx, ny, nz = nx / norm, ny / norm, nz / norm
+                if nx * x + ny * y + nz * z > 0:
+                    nx, ny, nz = -nx, -ny, -nz
+                for j in range(3):
+                    nrm[k, j] = R[j, 0] * nx + R[j, 1] * ny + R[j, 2] * nz
+            k += 1
+    return pts, col, nrm
+
+
+@kernel
+def _tangent(
+    depth: npt.NDArray[np.uint16], xoz: F32, yoz: F32, v: int, u: int, axis: int, step: int,
+    x: np.float32, y: np.float32, z: np.float32, max_jump: np.float32,
+) -> tuple[np.float32, np.float32, np.float32]:  # fmt: skip
+    """The surface tangent at pixel (v, u) along u (axis 0) or v (axis 1): the central difference of
+    the neighbours `step` pixels away, one-sided where one of them is empty or across a depth jump,
+    zero where both are."""
+    h, w = depth.shape
+    mm = np.float32(1e-3)
+    va, ua = (v, min(u + step, w - 1)) if axis == 0 else (min(v + step, h - 1), u)
+    vb, ub = (v, max(u - step, 0)) if axis == 0 else (max(v - step, 0), u)
+    za = np.float32(depth[va, ua]) * mm
+    zb = np.float32(depth[vb, ub]) * mm
+    ok_a = za > 0 and abs(za - z) < max_jump and (va != v or ua != u)
+    ok_b = zb > 0 and abs(zb - z) < max_jump and (vb != v or ub != u)
+    ax, ay = xoz[va, ua] * za, yoz[va, ua] * za
+    bx, by = xoz[vb, ub] * zb, yoz[vb, ub] * zb
+    if ok_a and ok_b:
+        return ax - bx, ay - by, za - zb
+    if ok_a:
+        return ax - x, ay - y, za - z
+    if ok_b:
+        return x - bx, y - by, z - zb
+    zero = np.float32(0.0)
+    return zero, zero, zero
+
+
+def warm_up() -> None:
+    """Compile (or load) this module's kernel on a tiny image, with and without normals."""
+    d = np.full((6, 8), 1000, np.uint16)
+    c = np.zeros((6, 8, 3), np.uint8)
+    intr = Intrinsics(5.0, 5.0, 4.0, 3.0, 8, 6)
+    fuser = Fuser([Camera("warm", intr, np.eye(4))])
+    for normals in (False, True):
+        fuser.fuse([d], [c], 2, normals)

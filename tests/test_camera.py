@@ -107,3 +107,37 @@ def test_normals_from_depth_of_a_tilted_plane() -> None:
     assert np.all(n @ n_true > np.cos(np.deg2rad(5.0)))
     assert np.median(n @ n_true) > np.cos(np.deg2rad(1.0))
     assert np.all(np.sum(n * pts, axis=1) < 0)  # towards the camera
+
+
+@pytest.mark.parametrize(("stride", "normals"), [(4, True), (2, False), (1, True), (3, True)])
+def test_compiled_fusion_equals_the_numpy_reference(stride: int, normals: bool) -> None:
+    """Noisy depth with holes and depth jumps (the one-sided and camera-facing normal cases): the
+    same points, colours and clusters, normals to float32 rounding; a missing cluster is skipped."""
+    cams = make_ring_rig(RigConfig(clusters=3, width=80, height=60))
+    rng = np.random.default_rng(stride)
+    depths: list[np.ndarray | None] = []
+    colors: list[np.ndarray | None] = []
+    for _ in cams:
+        d = (2500 + 300 * np.sin(np.arange(80) / 9.0)[None, :] + rng.normal(0, 8, (60, 80))).astype(np.uint16)
+        d[rng.random((60, 80)) < 0.2] = 0  # holes
+        d[20:40, 30:50] += 400  # a depth jump
+        depths.append(d)
+        colors.append(rng.integers(0, 256, (60, 80, 3), dtype=np.uint8))
+    depths[1], colors[1] = None, None
+    a = Fuser(cams).fuse(depths, colors, stride, normals)
+    b = Fuser(cams, compiled=False).fuse(depths, colors, stride, normals)
+    assert len(a) == len(b) > 0 and set(a.cluster.tolist()) == {0, 2}
+    np.testing.assert_allclose(a.points_world, b.points_world, atol=2e-6)
+    np.testing.assert_array_equal(a.colors, b.colors)
+    np.testing.assert_array_equal(a.cluster, b.cluster)
+    if normals:
+        assert a.normals_world is not None and b.normals_world is not None
+        np.testing.assert_allclose(a.normals_world, b.normals_world, atol=2e-6)
+    else:
+        assert a.normals_world is None
+
+
+def test_fusion_rejects_images_that_do_not_fit_the_calibration() -> None:
+    cams = make_ring_rig(RigConfig(clusters=1, width=32, height=24))
+    with pytest.raises(ValueError, match="calibration says"):
+        Fuser(cams).fuse([np.zeros((24, 30), np.uint16)], [np.zeros((24, 30, 3), np.uint8)])

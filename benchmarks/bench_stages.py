@@ -1,0 +1,99 @@
+"""The encoder's and decoder's per-frame stages besides tracking; prints one JSON object.
+
+    python benchmarks/bench_stages.py --capture data/captures/bench-01_01-300 [--frames 60]
+
+Per frame of the capture (default rig): fusion of all clusters at stride 4 with normals (the
+tracker's input) and at the residual stride (the residual grids' input), both with the compiled
+kernels and with the numpy reference; residual encoding at 100% (segmentation onto the fitted
+skeleton, grids, map codecs, packet bytes); and the decoder's rebuild of the packet. Medians in ms,
+each stage's variants interleaved frame by frame so they see the same load, plus the calibration
+loop `python -m timeit "sum(range(10**6))"` of the same moment. Never run by CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import timeit
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from protocol import decode, encode
+from services.compress import CompressConfig, StreamDecoder, StreamEncoder
+from skelcomp_core import jit
+from skelcomp_core.camera import Fuser
+from skelcomp_core.capture import Capture, CaptureError, load_initial_skeleton
+
+
+def calibration_ms() -> float:
+    """The calibration loop's best of 5, as `python -m timeit "sum(range(10**6))"` reports it."""
+    return 1e3 * min(timeit.repeat("sum(range(10**6))", number=10, repeat=5)) / 10
+
+
+def _ms(fn: Callable[[], Any]) -> tuple[float, Any]:
+    t0 = time.perf_counter()
+    out = fn()
+    return 1e3 * (time.perf_counter() - t0), out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--capture", type=Path, required=True, help="a synthesized capture")
+    ap.add_argument("--frames", type=int, default=60, help="frames to time (default 60)")
+    a = ap.parse_args()
+    try:
+        cap = Capture(a.capture)
+    except CaptureError as e:
+        sys.exit(f"bench_stages: {e}")
+    jit.warm_up()
+    cfg = CompressConfig(level=100.0)
+    calib_before = calibration_ms()
+    fast, ref = Fuser(cap.cameras), Fuser(cap.cameras, compiled=False)
+    dense0 = fast.fuse(list(cap.frame(0).depth_mm), list(cap.frame(0).color_rgb), cfg.model_stride, True)
+    enc = StreamEncoder(
+        load_initial_skeleton(cap.path), dense0, raw_bytes_per_frame=cap.raw_bytes_per_frame(), fps=cap.fps,
+        cfg=cfg,
+    )  # fmt: skip
+    dec = StreamDecoder()
+    dec.set_model(decode(encode(enc.model)))  # type: ignore[arg-type]
+    ms: dict[str, list[float]] = {
+        k: [] for k in ("fuse_input", "fuse_input_numpy", "fuse_residual", "fuse_residual_numpy", "residual_100",
+                        "decode_rebuild")
+    }  # fmt: skip
+    points = []
+    n = min(a.frames, cap.frame_count)
+    for i in range(1, n):
+        f = cap.frame(i)
+        d, c = list(f.depth_mm), list(f.color_rgb)
+        pair = [(fast, ""), (ref, "_numpy")] if i % 2 else [(ref, "_numpy"), (fast, "")]
+        for fuser, tag in pair:
+            t, cloud = _ms(lambda fuser=fuser: fuser.fuse(d, c, cfg.input_stride, normals=True))
+            ms["fuse_input" + tag].append(t)
+            t, dense = _ms(lambda fuser=fuser: fuser.fuse(d, c, cfg.residual_stride))
+            ms["fuse_residual" + tag].append(t)
+        res = enc.tracker.track(cloud)
+        t, (fp, _) = _ms(lambda: enc.pack(cloud, res, i, i / cap.fps, residual_cloud=dense))
+        ms["residual_100"].append(t + _ms(lambda fp=fp: encode(fp))[0])
+        packet = decode(encode(fp))
+        t, (pts, _) = _ms(lambda packet=packet: dec.decode(packet))  # type: ignore[arg-type]
+        ms["decode_rebuild"].append(t)
+        points.append(len(pts))
+    out = {
+        "capture": str(cap.path),
+        "frames": n - 1,
+        "calibration_ms": [round(calib_before, 1), round(calibration_ms(), 1)],
+        "median_ms": {k: round(float(np.median(v)), 2) for k, v in ms.items()},
+        "decoded_points_median": int(np.median(points)),
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
