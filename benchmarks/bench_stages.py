@@ -5,7 +5,8 @@
 Per frame of the capture (default rig): fusion of all clusters at stride 4 with normals (the
 tracker's input) and at the residual stride (the residual grids' input), both with the compiled
 kernels and with the numpy reference; residual encoding at 100% (segmentation onto the fitted
-skeleton, grids, map codecs, packet bytes); and the decoder's rebuild of the packet. Medians in ms,
+skeleton, grids, map codecs, packet bytes); and the decoder's rebuild of the packet (parsing the
+bytes, decoding the maps, rebuilding the points; `decode_message` is the parsing alone). Medians in ms,
 each stage's variants interleaved frame by frame so they see the same load, plus the calibration
 loop `python -m timeit "sum(range(10**6))"` of the same moment. Never run by CI.
 """
@@ -17,9 +18,7 @@ import json
 import sys
 import time
 import timeit
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -35,12 +34,6 @@ from skelcomp_core.capture import Capture, CaptureError, load_initial_skeleton
 def calibration_ms() -> float:
     """The calibration loop's best of 5, as `python -m timeit "sum(range(10**6))"` reports it."""
     return 1e3 * min(timeit.repeat("sum(range(10**6))", number=10, repeat=5)) / 10
-
-
-def _ms(fn: Callable[[], Any]) -> tuple[float, Any]:
-    t0 = time.perf_counter()
-    out = fn()
-    return 1e3 * (time.perf_counter() - t0), out
 
 
 def main() -> None:
@@ -63,27 +56,35 @@ def main() -> None:
     )  # fmt: skip
     dec = StreamDecoder()
     dec.set_model(decode(encode(enc.model)))  # type: ignore[arg-type]
-    ms: dict[str, list[float]] = {
-        k: [] for k in ("fuse_input", "fuse_input_numpy", "fuse_residual", "fuse_residual_numpy", "residual_100",
-                        "decode_rebuild")
-    }  # fmt: skip
+    stages = ("fuse_input", "fuse_input_numpy", "fuse_residual", "fuse_residual_numpy", "residual_100")
+    ms: dict[str, list[float]] = {k: [] for k in (*stages, "decode_rebuild", "decode_message")}
     points = []
     n = min(a.frames, cap.frame_count)
     for i in range(1, n):
         f = cap.frame(i)
-        d, c = list(f.depth_mm), list(f.color_rgb)
+        # In memory, as a live encoder holds a received time step (not pages of the capture file).
+        d, c = [np.array(x) for x in f.depth_mm], [np.array(x) for x in f.color_rgb]
         pair = [(fast, ""), (ref, "_numpy")] if i % 2 else [(ref, "_numpy"), (fast, "")]
         for fuser, tag in pair:
-            t, cloud = _ms(lambda fuser=fuser: fuser.fuse(d, c, cfg.input_stride, normals=True))
-            ms["fuse_input" + tag].append(t)
-            t, dense = _ms(lambda fuser=fuser: fuser.fuse(d, c, cfg.residual_stride))
-            ms["fuse_residual" + tag].append(t)
+            t0 = time.perf_counter()
+            cloud = fuser.fuse(d, c, cfg.input_stride, normals=True)
+            t1 = time.perf_counter()
+            dense = fuser.fuse(d, c, cfg.residual_stride)
+            t2 = time.perf_counter()
+            ms["fuse_input" + tag].append(1e3 * (t1 - t0))
+            ms["fuse_residual" + tag].append(1e3 * (t2 - t1))
         res = enc.tracker.track(cloud)
-        t, (fp, _) = _ms(lambda: enc.pack(cloud, res, i, i / cap.fps, residual_cloud=dense))
-        ms["residual_100"].append(t + _ms(lambda fp=fp: encode(fp))[0])
-        packet = decode(encode(fp))
-        t, (pts, _) = _ms(lambda packet=packet: dec.decode(packet))  # type: ignore[arg-type]
-        ms["decode_rebuild"].append(t)
+        t0 = time.perf_counter()
+        fp, _ = enc.pack(cloud, res, i, i / cap.fps, residual_cloud=dense)
+        data = encode(fp)
+        t1 = time.perf_counter()
+        packet = decode(data)
+        t2 = time.perf_counter()
+        pts, _ = dec.decode(packet)  # type: ignore[arg-type]
+        t3 = time.perf_counter()
+        ms["residual_100"].append(1e3 * (t1 - t0))
+        ms["decode_rebuild"].append(1e3 * (t3 - t1))
+        ms["decode_message"].append(1e3 * (t2 - t1))
         points.append(len(pts))
     out = {
         "capture": str(cap.path),

@@ -31,7 +31,7 @@ from skelcomp_core.articp import Model, Tracker, TrackerConfig, TrackResult, bui
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.codec import Codec, SkeletonModel
-from skelcomp_core.residuals import NO_DATA, Residual
+from skelcomp_core.residuals import NO_DATA, Residual, fill_unseen
 from skelcomp_core.skeleton import Link, Skeleton
 
 
@@ -83,7 +83,8 @@ def shared_model(packet: ModelPacket) -> SkeletonModel:
 
 def fill_empty(color: np.ndarray, seen: np.ndarray, box: int = 5) -> np.ndarray:
     """(H, W, 3) uint8 with the cells not `seen` set to the mean of the seen cells in the `box` x
-    `box` cells around them (where there are none: the mean of all seen cells). The decoder never
+    `box` cells around them (where there are none: the mean of all seen cells): the OpenCV reference
+    of the compiled `residuals.fill_unseen`, which the packer uses. The decoder never
     reads those cells; a smooth image codes smaller and rings less into the seen cells (measured on
     the default capture, JPEG q 90 4:4:4: 40 KB at RMSE 6.2 per frame, against 54 KB at 8.1 with
     the empty cells left flat)."""
@@ -109,7 +110,7 @@ def residual_maps(
             continue
         h, w = r.depth.shape
         out.append(ResidualMap(i, "depth", dc.name, h, w, "<i2", 1, r.depth_step_m, dc.encode(r.depth)))
-        col = fill_empty(r.color, r.depth != NO_DATA) if r.absolute_color else r.color
+        col = fill_unseen(r.color, r.depth != NO_DATA) if r.absolute_color else r.color
         out.append(ResidualMap(i, "color", cc.name, h, w, "|u1", 3, 1.0, cc.encode(col)))
         if oc is not None and r.offset is not None:
             out.append(ResidualMap(i, "offset", oc.name, h, w, "|u1", 1, 1.0, oc.encode(r.offset)))

@@ -279,7 +279,9 @@ class Fuser:
                 p_cam, flat = rays.backproject(d, stride)
                 pts = p_cam @ self._R[i].T + self._t[i]
                 col = c.reshape(-1, 3)[flat]
-                nrm = rays.normals(d, flat, step=max(1, stride // 2 + 1)) @ self._R[i].T if normals else pts[:0]
+                nrm = (
+                    rays.normals(d, flat, step=max(1, stride // 2 + 1)) @ self._R[i].T if normals else pts[:0]
+                )
             pts_all.append(pts)
             col_all.append(col)
             cid_all.append(np.full(len(pts), i, dtype=np.uint8))

@@ -14,17 +14,23 @@ cannot undo a tangential misregistration.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from skelcomp_core.jit import kernel
 from skelcomp_core.residuals import (
+    NO_DATA,
+    OFFSET_LEVELS,
+    GridTable,
     LinkGrid,
     ReferenceMaps,
     Residual,
     cell_of,
     compute_residuals,
+    frame_residuals,
     make_grid,
     reference_maps,
     resample_residual,
@@ -88,6 +94,10 @@ class GridSet:
                 continue
             ref = reference_maps(pts, model.colors[members], grid)
             self.links.append(_LinkGrids(grid, ref, members, cell_of(pts, grid)))
+        self.table = GridTable.create(
+            [None if g is None else g.grid for g in self.links],
+            [None if g is None else g.ref for g in self.links],
+        )
 
     def grid(self, link: int) -> LinkGrid | None:
         g = self.links[link]
@@ -133,17 +143,27 @@ class Codec:
     """Residual encoding and frame reconstruction over one shared model (both ends use one)."""
 
     def __init__(
-        self, model: SkeletonModel, depth_step_m: float = 0.001, offsets: bool = True, reach: int = -1
+        self,
+        model: SkeletonModel,
+        depth_step_m: float = 0.001,
+        offsets: bool = True,
+        reach: int = -1,
+        compiled: bool = True,
     ) -> None:
         """offsets: send where in its cell each cell's points lie (else the decoder uses the centre).
         reach: the decoder keeps model points in cells farther than `reach` cells from any cell the
         frame saw; -1 keeps none (measured best against the current frame: every stale point a grid
-        gap lets through costs render-PSNR)."""
+        gap lets through costs render-PSNR). compiled: the kernels `residuals.frame_residuals` and
+        `rebuild` (with offsets and reach -1); False, or another setting, runs the numpy reference."""
         self.model = model
         self.depth_step_m = depth_step_m
         self.offsets = offsets
         self.reach = reach
+        self.compiled = compiled
         self._grids: dict[float, GridSet] = {}
+        # The model's points link by link (each link's in their model order), for the rebuild.
+        self._by_link = np.argsort(model.link, kind="stable").astype(np.int64)
+        self._link_start = np.searchsorted(model.link[self._by_link], np.arange(len(model.skeleton) + 1))
 
     def grids(self, level: float) -> GridSet:
         if level not in self._grids:
@@ -170,8 +190,26 @@ class Codec:
         out: list[Residual | None] = [None] * L
         if level == 0.0 or len(points_world) == 0:
             return out
+        if labels is not None and len(labels) != len(points_world):
+            labels = None
+        if self.compiled and self.offsets:
+            shapes = self.model.shapes
+            depth, color, offset = frame_residuals(
+                points_world, colors, T_world_link, shapes.lengths_m, shapes.radii_m, gs.table, labels,
+                max_dist_m, self.depth_step_m,
+            )  # fmt: skip
+            for i, g in enumerate(gs.links):
+                if g is None:
+                    continue
+                a, b = int(gs.table.base[i]), int(gs.table.base[i + 1])
+                hw = (g.grid.height, g.grid.width)
+                out[i] = Residual(
+                    depth[a:b].reshape(hw), color[a:b].reshape(*hw, 3), self.depth_step_m,
+                    offset[a:b].reshape(hw), absolute_color=True,
+                )  # fmt: skip
+            return out
         q = np.asarray(points_world, dtype=np.float64)
-        if labels is None or len(labels) != len(q):
+        if labels is None:
             labels = segment_cylinders(points_world, T_world_link, self.model.shapes, max_dist_m)
         order = np.argsort(labels.astype(np.int16), kind="stable")  # 16-bit keys: a radix sort
         bounds = np.searchsorted(labels[order], np.arange(L + 1))
@@ -197,6 +235,8 @@ class Codec:
         its grid. (N, 3) float32 world points and (N, 3) uint8 colours."""
         gs = self.grids(level)
         m = self.model
+        if self.compiled and self.reach < 0:
+            return self._rebuild(gs, T_world_link, residuals)
         pts_all: list[F64] = []
         col_all: list[U8] = []
         for i in range(len(m.skeleton)):
@@ -214,3 +254,104 @@ class Codec:
             col_all.append(c)
         pts = np.concatenate(pts_all).astype(np.float32)
         return pts, np.concatenate(col_all)
+
+    def _rebuild(
+        self, gs: GridSet, T_world_link: F64, residuals: list[Residual | None] | None
+    ) -> tuple[F32, U8]:
+        """`reconstruct` with reach -1 in one compiled pass (`_rebuild`): the same points and colours."""
+        t = gs.table
+        L = len(self.model.skeleton)
+        use = np.zeros(L, bool)
+        depth = np.full(len(t.ref_radial_m), NO_DATA, np.int16)
+        color = np.zeros((len(t.ref_radial_m), 3), np.uint8)
+        offset = np.full(len(t.ref_radial_m), 255, np.uint8)
+        has_offsets = np.zeros(L, bool)
+        steps = np.zeros(L)
+        for i, g in enumerate(gs.links):
+            r = None if residuals is None else residuals[i]
+            if g is None or r is None:
+                continue
+            if not r.absolute_color:
+                raise ValueError("the compiled rebuild reads absolute colour maps (protocol version >= 3)")
+            a, b = int(t.base[i]), int(t.base[i + 1])
+            use[i] = True
+            depth[a:b] = r.depth.reshape(-1)
+            color[a:b] = r.color.reshape(-1, 3)
+            if r.offset is not None:
+                offset[a:b] = r.offset.reshape(-1)
+                has_offsets[i] = True
+            steps[i] = r.depth_step_m
+        m = self.model
+        return _rebuild(
+            m.points_link, m.colors, self._by_link, self._link_start.astype(np.int64),
+            np.ascontiguousarray(T_world_link, np.float64), use, t.height, t.width, t.z_min_m, t.z_max_m,
+            t.base, t.ref_radial_m, depth, color, offset, has_offsets, steps,
+        )  # fmt: skip
+
+
+@kernel
+def _rebuild(
+    pts: F64, cols: U8, by_link: I64, link_start: I64, T: F64, use: npt.NDArray[np.bool_], H: I64, W: I64,
+    zmin: F64, zmax: F64, base: I64, ref: F64, depth: npt.NDArray[np.int16], color: U8, offset: U8,
+    has_offsets: npt.NDArray[np.bool_], steps: F64,
+) -> tuple[F32, U8]:  # fmt: skip
+    """Model points of the links without residuals moved by their poses, and one point per seen cell
+    of the links with them (`residuals.resample_residual`), in the world; model points first in
+    link order as `Codec.reconstruct` concatenates them."""
+    L = T.shape[0]
+    n = 0
+    for i in range(L):
+        if not use[i]:
+            n += link_start[i + 1] - link_start[i]
+        else:
+            for c in range(base[i], base[i + 1]):
+                if depth[c] != NO_DATA:
+                    n += 1
+    out = np.empty((n, 3), np.float32)
+    out_c = np.empty((n, 3), np.uint8)
+    k = 0
+    top = OFFSET_LEVELS - 1
+    for i in range(L):
+        R = T[i]
+        if not use[i]:
+            for m in by_link[link_start[i] : link_start[i + 1]]:
+                x, y, z = pts[m, 0], pts[m, 1], pts[m, 2]
+                for j in range(3):
+                    out[k, j] = R[j, 0] * x + R[j, 1] * y + R[j, 2] * z + R[j, 3]
+                    out_c[k, j] = cols[m, j]
+                k += 1
+            continue
+        w, h = W[i], H[i]
+        for c in range(base[i], base[i + 1]):
+            if depth[c] == NO_DATA:
+                continue
+            row, col = divmod(c - base[i], w)
+            fu = fz = 0.5
+            if has_offsets[i]:
+                o = offset[c]
+                fu = (min(o >> 4, top) + 0.5) / OFFSET_LEVELS
+                fz = (min(o & 0x0F, top) + 0.5) / OFFSET_LEVELS
+            r = ref[c] + depth[c] * steps[i]
+            theta = (col + fu) / w * 2 * math.pi - math.pi
+            x, y = r * math.cos(theta), r * math.sin(theta)
+            z = zmin[i] + (row + fz) / h * (zmax[i] - zmin[i])
+            for j in range(3):
+                out[k, j] = R[j, 0] * x + R[j, 1] * y + R[j, 2] * z + R[j, 3]
+                out_c[k, j] = color[c, j]
+            k += 1
+    return out, out_c
+
+
+def warm_up() -> None:
+    """Compile (or load) this module's kernel on a two-link model, one link with residuals."""
+    from skelcomp_core.skeleton import Link
+
+    links = (Link("a", -1, np.zeros(3), np.array([0.0, 0, 1]), 0.3, 0.05),
+             Link("b", 0, np.array([0.0, 0, 0.3]), np.array([0.0, 0, 1]), 0.3, 0.05))  # fmt: skip
+    rng = np.random.default_rng(0)
+    model = SkeletonModel.create(Skeleton(links), np.repeat([0, 1], 20), rng.random((40, 3)) * 0.05,
+                                 np.zeros((40, 3), np.uint8))  # fmt: skip
+    codec = Codec(model)
+    T = np.tile(np.eye(4), (2, 1, 1))
+    res = codec.residuals(T, rng.random((30, 3)) * 0.05, np.zeros((30, 3), np.uint8), 50.0)
+    codec.reconstruct(T, [res[0], None], 50.0)

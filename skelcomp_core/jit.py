@@ -42,6 +42,8 @@ KERNEL_MODULES = (
     "skelcomp_core.segment",
     "skelcomp_core.levelicp",
     "skelcomp_core.levelpose",
+    "skelcomp_core.residuals",
+    "skelcomp_core.codec",
 )
 
 

@@ -17,10 +17,13 @@ new points: surface seen now that the first frame missed. Cells with no current 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
+from skelcomp_core.jit import kernel
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -375,3 +378,249 @@ def compute_residuals(
             )
         )
     return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Compiled: a whole frame's grids in one pass (encoder), and a whole frame rebuilt (decoder)
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GridTable:
+    """Every link's grid flattened for the kernels: link i's cells are base[i]:base[i + 1] (none
+    for a link without a grid), with `ref_radial` the reference radii of all of them."""
+
+    has: npt.NDArray[np.bool_]  # (L,)
+    height: I64  # (L,)
+    width: I64  # (L,)
+    z_min_m: F64  # (L,)
+    z_max_m: F64  # (L,)
+    base: I64  # (L + 1,)
+    ref_radial_m: F64  # (total cells,)
+
+    @staticmethod
+    def create(grids: list[LinkGrid | None], refs: list[ReferenceMaps | None]) -> GridTable:
+        has = np.array([g is not None for g in grids])
+        h = np.array([g.height if g else 0 for g in grids], np.int64)
+        w = np.array([g.width if g else 0 for g in grids], np.int64)
+        zmin = np.array([g.z_min_m if g else 0.0 for g in grids])
+        zmax = np.array([g.z_max_m if g else 0.0 for g in grids])
+        base = np.concatenate([[0], np.cumsum(h * w)]).astype(np.int64)
+        radial = [r.radial_m for r in refs if r is not None]
+        ref = np.concatenate(radial) if radial else np.zeros(0)
+        return GridTable(has, h, w, zmin, zmax, base, ref)
+
+
+def frame_residuals(
+    points_world: F32 | F64,
+    colors: U8,
+    T_world_link: F64,
+    lengths_m: F64,
+    radii_m: F64,
+    table: GridTable,
+    labels: I64 | None,
+    max_dist_m: float,
+    depth_step_m: float,
+) -> tuple[I16, U8, U8]:
+    """The residual maps of every link with a grid, in one pass over a frame's points: what
+    `codec.segment_cylinders` (when no `labels` say which link each point is on) and
+    `compute_residuals(..., offsets=True, absolute_color=True)` give (tested), over all cells of
+    `table`: depth codes (cells,) int16 with NO_DATA where nothing was seen, mean colours (cells, 3)
+    uint8 (128 where nothing was seen) and packed offsets (cells,) uint8 (OFFSET_NONE likewise)."""
+    p = np.ascontiguousarray(points_world, dtype=np.float64)
+    lab = np.zeros(0, np.int64) if labels is None else np.ascontiguousarray(labels, np.int64)
+    if labels is not None and len(lab) != len(p):
+        raise ValueError(f"{len(lab)} labels for {len(p)} points")
+    t = table
+    return _frame_residuals(
+        p, np.ascontiguousarray(colors, np.uint8), np.ascontiguousarray(T_world_link, np.float64),
+        lengths_m, radii_m, t.has, t.height, t.width, t.z_min_m, t.z_max_m, t.base, t.ref_radial_m,
+        lab, labels is not None, max_dist_m, depth_step_m,
+    )  # fmt: skip
+
+
+@kernel
+def _frame_residuals(
+    p: F64, colors: U8, T: F64, lengths: F64, radii: F64, has: npt.NDArray[np.bool_], H: I64, W: I64,
+    zmin: F64, zmax: F64, base: I64, ref: F64, labels: I64, use_labels: bool, max_d: float, step: float,
+) -> tuple[I16, U8, U8]:  # fmt: skip
+    L = T.shape[0]
+    total = base[L]
+    count = np.zeros(total, np.int64)
+    sums = np.zeros((total, 6))  # radius, r, g, b, azimuth and axial offset within the cell
+    if not use_labels:
+        vox, lo, size, dims = _link_voxels(p, T, lengths, radii, max_d)
+    for m in range(p.shape[0]):
+        x, y, z = p[m, 0], p[m, 1], p[m, 2]
+        if use_labels:
+            best = labels[m]
+        else:  # the nearest cylinder surface within max_d (codec.segment_cylinders)
+            best, best_d = -1, np.inf
+            ix = min(max(int((x - lo[0]) / size), 0), dims[0] - 1)
+            iy = min(max(int((y - lo[1]) / size), 0), dims[1] - 1)
+            iz = min(max(int((z - lo[2]) / size), 0), dims[2] - 1)
+            bits = vox[ix, iy, iz]
+            i = 0
+            while bits:
+                if bits & 1:
+                    R = T[i]
+                    ox, oy, oz = x - R[0, 3], y - R[1, 3], z - R[2, 3]
+                    lx = ox * R[0, 0] + oy * R[1, 0] + oz * R[2, 0]
+                    ly = ox * R[0, 1] + oy * R[1, 1] + oz * R[2, 1]
+                    lz = ox * R[0, 2] + oy * R[1, 2] + oz * R[2, 2]
+                    over = max(0.0, max(-lz, lz - lengths[i]))
+                    dr = math.sqrt(lx * lx + ly * ly) - radii[i]
+                    d = math.sqrt(dr * dr + over * over)
+                    if d < best_d:
+                        best, best_d = i, d
+                bits >>= 1
+                i += 1
+            if not best_d <= max_d:
+                best = -1
+        if best < 0 or not has[best]:
+            continue
+        R = T[best]
+        ox, oy, oz = x - R[0, 3], y - R[1, 3], z - R[2, 3]
+        lx = ox * R[0, 0] + oy * R[1, 0] + oz * R[2, 0]
+        ly = ox * R[0, 1] + oy * R[1, 1] + oz * R[2, 1]
+        lz = ox * R[0, 2] + oy * R[1, 2] + oz * R[2, 2]
+        if lz < zmin[best] - 0.02 or lz > zmax[best] + 0.02:
+            continue
+        w, h = W[best], H[best]
+        uc = (math.atan2(ly, lx) + math.pi) / (2 * math.pi) * w
+        fc = math.floor(uc)
+        col = int(fc) % w
+        uz = (lz - zmin[best]) / max(zmax[best] - zmin[best], 1e-9) * h
+        row = min(max(math.floor(uz), 0), h - 1)
+        c = base[best] + row * w + col
+        count[c] += 1
+        sums[c, 0] += math.sqrt(lx * lx + ly * ly)
+        sums[c, 1] += colors[m, 0]
+        sums[c, 2] += colors[m, 1]
+        sums[c, 3] += colors[m, 2]
+        sums[c, 4] += uc - fc
+        sums[c, 5] += min(max(uz - row, 0.0), 1.0)
+    depth = np.full(total, NO_DATA, np.int16)
+    color = np.full((total, 3), 128, np.uint8)
+    offset = np.full(total, OFFSET_NONE, np.uint8)
+    n_lv = OFFSET_LEVELS
+    for c in range(total):
+        if count[c] == 0:
+            continue
+        inv = 1.0 / count[c]
+        q = np.rint((sums[c, 0] * inv - ref[c]) / step)
+        depth[c] = np.int16(min(max(q, -32767.0), 32767.0))
+        for k in range(3):
+            color[c, k] = np.uint8(min(max(np.rint(sums[c, 1 + k] * inv), 0.0), 255.0))
+        qu = int(min(max(math.floor(sums[c, 4] * inv * n_lv), 0.0), n_lv - 1.0))
+        qz = int(min(max(math.floor(sums[c, 5] * inv * n_lv), 0.0), n_lv - 1.0))
+        offset[c] = np.uint8((qu << 4) | qz)
+    return depth, color, offset
+
+
+@kernel
+def _link_voxels(p: F64, T: F64, lengths: F64, radii: F64, max_d: float) -> tuple[I64, F64, float, I64]:
+    """Which links may lie within max_d of the points of each voxel: (nx, ny, nz) bit masks (bit i:
+    link i) over the points' bounding box, a link marked in every voxel its cylinder's box grown by
+    its radius and max_d touches (so every other link is farther than max_d). Voxels of about 8 cm
+    (fewer, larger ones for a cloud spread wide)."""
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for j in range(3):
+        lo[j], hi[j] = np.inf, -np.inf
+    for m in range(p.shape[0]):
+        for j in range(3):
+            lo[j] = min(lo[j], p[m, j])
+            hi[j] = max(hi[j], p[m, j])
+    size = 0.08
+    for j in range(3):
+        if not lo[j] <= hi[j]:
+            lo[j], hi[j] = 0.0, 0.0
+    while (hi[0] - lo[0]) * (hi[1] - lo[1]) * (hi[2] - lo[2]) / size**3 > 1e6:
+        size *= 2
+    dims = np.empty(3, np.int64)
+    for j in range(3):
+        dims[j] = int((hi[j] - lo[j]) / size) + 1
+    vox = np.zeros((dims[0], dims[1], dims[2]), np.int64)
+    for i in range(min(T.shape[0], 63)):
+        g = radii[i] + max_d
+        a = np.empty(3, np.int64)
+        b = np.empty(3, np.int64)
+        for j in range(3):
+            e0, e1 = T[i, j, 3], T[i, j, 3] + T[i, j, 2] * lengths[i]
+            a[j] = max(math.floor((min(e0, e1) - g - lo[j]) / size), 0)
+            b[j] = min(math.floor((max(e0, e1) + g - lo[j]) / size), dims[j] - 1)
+        for ix in range(a[0], b[0] + 1):
+            for iy in range(a[1], b[1] + 1):
+                for iz in range(a[2], b[2] + 1):
+                    vox[ix, iy, iz] |= 1 << i
+    return vox, lo, size, dims
+
+
+def fill_unseen(color: U8, seen: npt.NDArray[np.bool_], box: int = 5) -> U8:
+    """(H, W, 3) uint8 with each cell not `seen` set to the mean colour of the seen cells in the
+    `box` x `box` cells around it (image edges replicated), or of all seen cells where none is that
+    near: what a decoder never reads, made smooth so that an image codec spends few bytes on it and
+    rings little into the seen cells. (services.compress.fill_empty does it with OpenCV.)"""
+    if seen.all() or not seen.any():
+        return color
+    return _fill_unseen(np.ascontiguousarray(color), np.ascontiguousarray(seen), box)
+
+
+@kernel
+def _fill_unseen(color: U8, seen: npt.NDArray[np.bool_], box: int) -> U8:
+    h, w = seen.shape
+    out = color.copy()
+    r = box // 2
+    # The seen cells' colours and a count of 1 (others 0), box-summed along each row, then down
+    # each column (cells past the image edges repeat the edge cells, as a replicated border).
+    v = np.zeros((h, w, 4))
+    total = np.zeros(4)
+    for i in range(h):
+        for j in range(w):
+            if seen[i, j]:
+                for k in range(3):
+                    v[i, j, k] = color[i, j, k]
+                v[i, j, 3] = 1.0
+                for k in range(4):
+                    total[k] += v[i, j, k]
+    rows = np.zeros((h, w, 4))
+    for i in range(h):
+        for k in range(4):
+            acc = 0.0
+            for dj in range(-r, r + 1):
+                acc += v[i, min(max(dj, 0), w - 1), k]
+            rows[i, 0, k] = acc
+            for j in range(1, w):  # a running sum: one cell in, one out
+                acc += v[i, min(j + r, w - 1), k] - v[i, max(j - r - 1, 0), k]
+                rows[i, j, k] = acc
+    for i in range(h):
+        for j in range(w):
+            if seen[i, j]:
+                continue
+            a0 = a1 = a2 = n = 0.0
+            for di in range(-r, r + 1):
+                ii = min(max(i + di, 0), h - 1)
+                a0 += rows[ii, j, 0]
+                a1 += rows[ii, j, 1]
+                a2 += rows[ii, j, 2]
+                n += rows[ii, j, 3]
+            if n == 0:
+                a0, a1, a2, n = total[0], total[1], total[2], total[3]
+            out[i, j, 0] = np.uint8(min(max(np.rint(a0 / n), 0.0), 255.0))
+            out[i, j, 1] = np.uint8(min(max(np.rint(a1 / n), 0.0), 255.0))
+            out[i, j, 2] = np.uint8(min(max(np.rint(a2 / n), 0.0), 255.0))
+    return out
+
+
+def warm_up() -> None:
+    """Compile (or load) this module's kernels on a tiny grid."""
+    g = LinkGrid(2, 3, 0.0, 0.3, 0.05)
+    ref = ReferenceMaps(np.full(6, 0.05), np.full((6, 3), 128.0), np.ones(6, bool))
+    table = GridTable.create([g], [ref])
+    pts = np.array([[0.05, 0.0, 0.1], [0.0, 0.05, 0.2]])
+    T = np.eye(4)[None]
+    for labels in (None, np.zeros(2, np.int64)):
+        frame_residuals(pts, np.zeros((2, 3), np.uint8), T, np.array([0.3]), np.array([0.05]), table, labels,
+                        0.12, 0.001)  # fmt: skip
+    fill_unseen(np.zeros((2, 3, 3), np.uint8), np.array([[True, False, False], [False, False, True]]))

@@ -106,3 +106,57 @@ def test_fill_empty_keeps_seen_cells_and_smooths_the_rest() -> None:
     jpeg = codec("jpeg444")
     assert len(jpeg.encode(filled)) < 0.8 * len(jpeg.encode(sparse))
     np.testing.assert_array_equal(fill_empty(color, np.ones((48, 64), bool)), color)
+
+
+def test_compiled_residuals_and_rebuild_equal_the_numpy_codec(capture_30) -> None:  # type: ignore[no-untyped-def]
+    """On real frames: the compiled frame residuals (segmenting the dense cloud, or with the
+    tracker's labels) are the numpy codec's maps exactly, and so is the compiled rebuild."""
+    from services.compress import StreamEncoder
+    from skelcomp_core.capture import load_initial_skeleton
+
+    _, cap = capture_30
+    cfg = CompressConfig(level=100.0)
+    enc = StreamEncoder(
+        load_initial_skeleton(cap.path), cap.fuse(0, stride=2, normals=True), raw_bytes_per_frame=1,
+        fps=cap.fps, cfg=cfg,
+    )  # fmt: skip
+    model = shared_model(enc.model)
+    fast, ref = Codec(model), Codec(model, compiled=False)
+    seen = 0
+    for f in (1, 7):
+        cloud = cap.fuse(f, stride=4, normals=True)
+        res = enc.tracker.track(cloud)
+        dense = cap.fuse(f, stride=2)
+        for pts, col, labels in (
+            (dense.points_world, dense.colors, None),
+            (cloud.points_world, cloud.colors, res.labels),
+        ):
+            a = fast.residuals(res.T_world_link, pts, col, 100.0, labels)
+            b = ref.residuals(res.T_world_link, pts, col, 100.0, labels)
+            for ra, rb in zip(a, b, strict=True):
+                assert (ra is None) == (rb is None)
+                if ra is None or rb is None:
+                    continue
+                np.testing.assert_array_equal(ra.depth, rb.depth)
+                np.testing.assert_array_equal(ra.color, rb.color)
+                np.testing.assert_array_equal(ra.offset, rb.offset)
+                seen += int((ra.depth != NO_DATA).sum())
+            for r in (a, [None] * len(a)):
+                p1, c1 = fast.reconstruct(res.T_world_link, r, 100.0)
+                p2, c2 = ref.reconstruct(res.T_world_link, r, 100.0)
+                np.testing.assert_allclose(p1, p2, atol=1e-6)
+                np.testing.assert_array_equal(c1, c2)
+    assert seen > 10_000
+
+
+def test_compiled_fill_of_unseen_cells_matches_the_opencv_box_mean() -> None:
+    from services.compress import fill_empty
+    from skelcomp_core.residuals import fill_unseen
+
+    rng = np.random.default_rng(3)
+    color = rng.integers(0, 256, (40, 57, 3), dtype=np.uint8)
+    seen = rng.random((40, 57)) < 0.3
+    seen[:, 40:] = False  # a wide empty band: cells with no seen cell near them
+    a, b = fill_unseen(color, seen), fill_empty(color, seen)
+    np.testing.assert_array_equal(a[seen], color[seen])
+    assert np.abs(a.astype(int) - b).max() <= 1  # float32 box sums in OpenCV, float64 here
