@@ -1,6 +1,6 @@
 """skelcomp wire protocol: the one place that turns messages into bytes and back.
 
-Version 3 (PROTOCOL_VERSION).  Public API::
+Version 4 (PROTOCOL_VERSION).  Public API::
 
     encode(msg) -> bytes            decode(data) -> Message          peek_kind(data) -> MessageKind | int
     decode_as(data, FramePacket) -> FramePacket  (InvalidField for a valid packet of another kind)
@@ -27,6 +27,7 @@ from .errors import (
 )
 from .limits import (
     ALLOWED_ARRAY_DTYPES,
+    ATLAS_LINK,
     CONTROL_COMMANDS,
     HEADER_SIZE,
     MAGIC,
@@ -65,6 +66,7 @@ from .stream import StreamReader, StreamWriter
 
 __all__ = [
     "ALLOWED_ARRAY_DTYPES",
+    "ATLAS_LINK",
     "CAPTURE_TAG_SIZE",
     "CONTROL_COMMANDS",
     "HEADER_SIZE",

@@ -1,6 +1,6 @@
 """Packet encoding and decoding.
 
-Packet layout (protocol version 3)::
+Packet layout (protocol version 4)::
 
     offset  size  field
     0       4     magic     b"SKC\\0"
@@ -8,6 +8,13 @@ Packet layout (protocol version 3)::
     6       1     kind      u8, MessageKind
     7       1     reserved  u8, must be 0
     8       ...   body      one msgpack map (string keys = dataclass field names), nothing after it
+
+except a CaptureFrame (version 4), whose two images follow a short msgpack map instead of inside it,
+so that a sender writes them once and a receiver reads them where they are (no copy)::
+
+    8       4     meta_len  u32 little-endian
+    12      ...   meta      msgpack map: the fields, the images as {"dtype", "shape"} only
+    12+n    ...   depth_mm  the (H, W) depth image's bytes, then color_rgb's (H, W, 3), nothing after
 
 Arrays travel as ``{"dtype": "<i2", "shape": [M, 3], "codec": "raw" | "zlib", "data": <bin>}``:
 ``data`` is the C-order little-endian bytes, deflated (zlib) when that is smaller, which the encoder
@@ -230,15 +237,26 @@ def _enc_raw(arr: NDArray[Any]) -> dict[str, Any]:
     return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.data.cast("B")}
 
 
-def _enc_capture_frame(msg: CaptureFrame) -> dict[str, Any]:
-    return {
-        "cluster": msg.cluster,
-        "frame": msg.frame,
-        "step": msg.step,
-        "capture_time_s": msg.capture_time_s,
-        "depth_mm": _enc_raw(msg.depth_mm),
-        "color_rgb": _enc_raw(msg.color_rgb),
-    }
+_U32 = struct.Struct("<I")
+
+
+def _enc_capture_frame(msg: CaptureFrame) -> bytes:
+    """Version 4: meta_len, the msgpack map of the fields, then both images' bytes (one copy)."""
+    meta = msgpack.packb(
+        {
+            "cluster": msg.cluster,
+            "frame": msg.frame,
+            "step": msg.step,
+            "capture_time_s": msg.capture_time_s,
+            "depth_mm": {"dtype": msg.depth_mm.dtype.str, "shape": list(msg.depth_mm.shape)},
+            "color_rgb": {"dtype": msg.color_rgb.dtype.str, "shape": list(msg.color_rgb.shape)},
+        },
+        use_bin_type=True,
+    )
+    header = _HEADER.pack(MAGIC, PROTOCOL_VERSION, int(msg.kind), 0)
+    return b"".join(
+        (header, _U32.pack(len(meta)), meta, msg.depth_mm.data.cast("B"), msg.color_rgb.data.cast("B"))
+    )
 
 
 def _enc_rig(msg: RigInfo) -> dict[str, Any]:
@@ -284,9 +302,15 @@ def encode(msg: Message) -> bytes:
     elif isinstance(msg, StatsMessage):
         msg.validate()
         body = _enc_stats(msg)
-    elif isinstance(msg, CaptureFrame | RigInfo):
+    elif isinstance(msg, CaptureFrame):
         msg.validate()
-        body = _enc_capture_frame(msg) if isinstance(msg, CaptureFrame) else _enc_rig(msg)
+        packet = _enc_capture_frame(msg)
+        if len(packet) > MAX_PACKET_BYTES:
+            raise LimitExceeded(f"CaptureFrame: packet of {len(packet)} bytes exceeds {MAX_PACKET_BYTES}")
+        return packet
+    elif isinstance(msg, RigInfo):
+        msg.validate()
+        body = _enc_rig(msg)
     else:
         raise InvalidField(f"encode: expected a protocol message, got {type(msg).__name__}")
     payload: bytes = msgpack.packb(body, use_bin_type=True)
@@ -516,17 +540,42 @@ def _dec_raw(obj: Any, where: str, dtype: np.dtype[Any]) -> NDArray[Any]:
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
-def _dec_capture_frame(body: Any) -> CaptureFrame:
+def _dec_capture_packet(data: memoryview) -> CaptureFrame:
+    """Version 4's CaptureFrame: the meta map, then the images as read-only views of `data`."""
     w = "CaptureFrame"
-    d = _fields(body, w, ("cluster", "frame", "step", "capture_time_s", "depth_mm", "color_rgb"))
-    return CaptureFrame(
-        cluster=d["cluster"],
-        frame=d["frame"],
-        step=d["step"],
-        capture_time_s=d["capture_time_s"],
-        depth_mm=_dec_raw(d["depth_mm"], f"{w}.depth_mm", U16),
-        color_rgb=_dec_raw(d["color_rgb"], f"{w}.color_rgb", U8),
-    )
+    if len(data) < HEADER_SIZE + _U32.size:
+        raise Truncated(f"{w}: {len(data)} bytes hold no meta length")
+    (n,) = _U32.unpack_from(data, HEADER_SIZE)
+    start = HEADER_SIZE + _U32.size
+    if n > len(data) - start:
+        raise Truncated(f"{w}: a meta map of {n} bytes does not fit in {len(data) - start}")
+    d = _fields(_unpack_body(data[start : start + n]), w, _CAPTURE_KEYS)
+    offset = start + n
+    images = {}
+    for key, dtype in (("depth_mm", U16), ("color_rgb", U8)):
+        spec = _fields(d[key], f"{w}.{key}", ("dtype", "shape"))
+        if spec["dtype"] != dtype.str:
+            raise InvalidField(f"{w}.{key}.dtype: {spec['dtype']!r}, expected {dtype.str!r}")
+        count = _element_count(spec["shape"], f"{w}.{key}")
+        size = count * dtype.itemsize
+        if size > len(data) - offset:
+            raise Truncated(f"{w}.{key}: {size} bytes declared, {len(data) - offset} left in the packet")
+        images[key] = np.frombuffer(data, dtype=dtype, count=count, offset=offset).reshape(spec["shape"])
+        offset += size
+    if offset != len(data):
+        raise InvalidField(f"{w}: {len(data) - offset} trailing bytes after the images")
+    try:
+        return CaptureFrame(
+            cluster=d["cluster"], frame=d["frame"], step=d["step"], capture_time_s=d["capture_time_s"],
+            depth_mm=images["depth_mm"], color_rgb=images["color_rgb"],
+        )  # fmt: skip
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:  # defence in depth: never leak a raw error
+        raise InvalidField(f"{w}: invalid body ({type(exc).__name__}: {exc})") from None
+
+
+_CAPTURE_KEYS = ("cluster", "frame", "step", "capture_time_s", "depth_mm", "color_rgb")
 
 
 def _dec_rig(body: Any) -> RigInfo:
@@ -560,7 +609,6 @@ _DECODERS: dict[MessageKind, Callable[[Any], Message]] = {
     MessageKind.FRAME: _dec_frame,
     MessageKind.CONTROL: _dec_control,
     MessageKind.STATS: _dec_stats,
-    MessageKind.CAPTURE_FRAME: _dec_capture_frame,
     MessageKind.RIG: _dec_rig,
 }
 
@@ -587,6 +635,8 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
         mkind = MessageKind(kind)
     except ValueError:
         raise UnknownKind(f"packet: unknown message kind {kind}", kind=kind) from None
+    if mkind == MessageKind.CAPTURE_FRAME:
+        return _dec_capture_packet(memoryview(data))
     body = _unpack_body(memoryview(data)[HEADER_SIZE:])
     try:
         return _DECODERS[mkind](body)

@@ -1,4 +1,4 @@
-"""Explicit limits and constants of protocol version 3.
+"""Explicit limits and constants of protocol version 4.
 
 Limits exist so that a hostile or corrupted packet can never make a reader allocate unbounded memory:
 every count and size declared on the wire is checked against these *before* anything is allocated.
@@ -11,6 +11,7 @@ from typing import Final
 
 __all__ = [
     "ALLOWED_ARRAY_DTYPES",
+    "ATLAS_LINK",
     "AXIS_UNIT_TOL",
     "CONTROL_COMMANDS",
     "HEADER_SIZE",
@@ -39,7 +40,9 @@ __all__ = [
 #: Packet magic: the first 4 bytes of every packet.
 MAGIC: Final = b"SKC\0"
 #: Wire protocol version written in every header (u16 little-endian).
-PROTOCOL_VERSION: Final = 3  # 3: the residual map channel "offset"
+#: 3: the residual map channel "offset"; 4: a CaptureFrame's images travel after its msgpack body,
+#: and a residual map may hold every link's grid (ATLAS_LINK).
+PROTOCOL_VERSION: Final = 4
 #: magic (4) + version u16 (2) + kind u8 (1) + reserved u8 (1).
 HEADER_SIZE: Final = 8
 #: File magic of a ``.skc`` stream file.
@@ -50,6 +53,9 @@ U64_MAX: Final = 2**64 - 1
 
 MAX_PACKET_BYTES: Final = 64 * 1024 * 1024
 MAX_LINKS: Final = 64
+#: ResidualMap.link of a map holding every link's grid at once (an atlas, new in version 4), laid out
+#: as both ends derive it from the shared model (skelcomp_core.residuals.GridTable).
+ATLAS_LINK: Final = 255
 MAX_POINTS: Final = 500_000
 MAX_MAPS: Final = 256
 MAX_MAP_BYTES: Final = 16 * 1024 * 1024

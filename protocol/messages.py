@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from .errors import InvalidField, LimitExceeded
 from .limits import (
+    ATLAS_LINK,
     AXIS_UNIT_TOL,
     CONTROL_COMMANDS,
     MAX_CLUSTER_NAME_LEN,
@@ -425,7 +426,9 @@ class ResidualMap(_NumpyEq):
     """One encoded residual grid (depth, colour or cell offsets) attached to one link.
 
     Attributes:
-        link: index of the link (and of its pose in :attr:`FramePacket.poses`), 0..MAX_LINKS-1.
+        link: index of the link (and of its pose in :attr:`FramePacket.poses`), 0..MAX_LINKS-1; or
+            ATLAS_LINK: the grids of every link that has one in one map, laid out as both ends derive
+            it from the shared model (``skelcomp_core.residuals.GridTable``).
         channel: ``"depth"`` (exactly 1 channel), ``"color"`` or ``"offset"`` (1 channel of
             ``|u1``: where in its cell each cell's points lie, see ``skelcomp_core.residuals``).
         codec: codec name; ``"raw"``, ``"png"``, ``"jpeg"`` or any other printable-ASCII name of
@@ -462,7 +465,8 @@ class ResidualMap(_NumpyEq):
 
     def validate(self) -> None:
         """Raise :class:`InvalidField`/:class:`LimitExceeded` unless every field is valid."""
-        _check_int("ResidualMap.link", self.link, 0, MAX_LINKS - 1)
+        if self.link != ATLAS_LINK:
+            _check_int("ResidualMap.link", self.link, 0, MAX_LINKS - 1)
         if self.channel not in RESIDUAL_CHANNELS:
             raise InvalidField(f"ResidualMap.channel: {self.channel!r} not in {sorted(RESIDUAL_CHANNELS)}")
         _check_str("ResidualMap.codec", self.codec, MAX_CODEC_LEN, min_len=1)
@@ -576,7 +580,7 @@ class FramePacket(_NumpyEq):
                     f"FramePacket.residuals[{i}]: expected ResidualMap, got {type(rmap).__name__}"
                 )
             rmap.validate()
-            if rmap.link >= n:
+            if rmap.link >= n and rmap.link != ATLAS_LINK:
                 raise InvalidField(f"FramePacket.residuals[{i}].link: {rmap.link} >= number of poses {n}")
             key = (rmap.link, rmap.channel)
             if key in seen:

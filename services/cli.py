@@ -251,7 +251,11 @@ def _add_site(sub: argparse._SubParsersAction[_Parser]) -> None:
     )
     p.add_argument("--watch", required=True, type=_site_name, help="the site whose person to show")
     p.add_argument(
-        "--rerun", type=_rerun_target, default="none", help="save:PATH.rrd | connect:URL | serve | none"
+        "--rerun",
+        type=_rerun_target,
+        default="none",
+        help="save:PATH.rrd | connect:URL | serve[:PATH.rrd] (a web viewer on 127.0.0.1; with PATH a "
+        "recording too) | none",
     )
     p.add_argument("--residuals", type=_level, default=None, help="encoder residual level, percent")
     p.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds")
@@ -286,9 +290,11 @@ def _endpoint(s: str) -> str:
 
 def _rerun_target(s: str) -> str:
     kind, sep, rest = s.partition(":")
-    if (s in ("serve", "none")) or (sep and kind in ("save", "connect") and rest):
+    if (s in ("serve", "none")) or (sep and kind in ("save", "connect", "serve") and rest):
         return s
-    raise argparse.ArgumentTypeError(f"expected save:PATH.rrd, connect:URL, serve or none, got {s!r}")
+    raise argparse.ArgumentTypeError(
+        f"expected save:PATH.rrd, connect:URL, serve[:PATH.rrd] or none, got {s!r}"
+    )
 
 
 def _cmd_site(a: argparse.Namespace) -> int:
@@ -513,9 +519,10 @@ def _cmd_kernels(a: argparse.Namespace) -> int:
     from skelcomp_core import jit
 
     cache = jit.cache_dir()
-    fresh = not cache.exists()
+    before = set(cache.rglob("*.nbi")) if cache.exists() else set()
     t0 = time.perf_counter()
     jit.warm_up()
+    fresh = bool(set(cache.rglob("*.nbi")) - before)  # numba wrote an index for each kernel it compiled
     s = {"cache": str(cache), "compiled": fresh, "seconds": round(time.perf_counter() - t0, 2)}
     if a.json:
         print(json.dumps(s))

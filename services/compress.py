@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from protocol import (
+    ATLAS_LINK,
     FrameFlags,
     FramePacket,
     LinkSpec,
@@ -30,7 +31,7 @@ from protocol.quant import snap_poses
 from skelcomp_core.articp import Model, Tracker, TrackerConfig, TrackResult, build_model
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.capture import Capture, load_initial_skeleton
-from skelcomp_core.codec import Codec, SkeletonModel
+from skelcomp_core.codec import Atlas, Codec, SkeletonModel
 from skelcomp_core.residuals import NO_DATA, Residual, fill_unseen
 from skelcomp_core.skeleton import Link, Skeleton
 
@@ -102,6 +103,7 @@ def fill_empty(color: np.ndarray, seen: np.ndarray, box: int = 5) -> np.ndarray:
 def residual_maps(
     res: list[Residual | None], depth_codec: str, color_codec: str, offset_codec: str = "zsparse"
 ) -> tuple[ResidualMap, ...]:
+    """One depth, colour and offset map per link (the maps of protocol versions <= 3)."""
     out = []
     dc, cc = map_codec(depth_codec), map_codec(color_codec)
     oc = map_codec(offset_codec) if offset_codec else None
@@ -117,14 +119,61 @@ def residual_maps(
     return tuple(out)
 
 
-def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]:
+def atlas_maps(
+    atlas: Atlas, depth_codec: str, color_codec: str, offset_codec: str = "zsparse"
+) -> tuple[ResidualMap, ...]:
+    """Every link's maps as one depth, one colour and one offset map (ATLAS_LINK): three codec
+    calls a frame instead of three a link, and one deflate context over all links."""
+    dc, cc = map_codec(depth_codec), map_codec(color_codec)
+    h, w = atlas.depth.shape
+    col = fill_unseen(atlas.color, atlas.depth != NO_DATA)
+    out = [
+        ResidualMap(ATLAS_LINK, "depth", dc.name, h, w, "<i2", 1, atlas.depth_step_m, dc.encode(atlas.depth)),
+        ResidualMap(ATLAS_LINK, "color", cc.name, h, w, "|u1", 3, 1.0, cc.encode(col)),
+    ]
+    if offset_codec and atlas.offset is not None:
+        oc = map_codec(offset_codec)
+        out.append(ResidualMap(ATLAS_LINK, "offset", oc.name, h, w, "|u1", 1, 1.0, oc.encode(atlas.offset)))
+    return tuple(out)
+
+
+def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None] | Atlas | None:
+    """The packet's residual maps: an Atlas (version 4's one map per channel for all links), or
+    per link (None for links without maps); None for a packet without any."""
+    atlas = [rm for rm in packet.residuals if rm.link == ATLAS_LINK]
+    if atlas:
+        return _decode_atlas(atlas)
+    if not packet.residuals:
+        return None
+    return _decode_per_link(packet, n_links)
+
+
+def _decode_map(rm: ResidualMap) -> np.ndarray:
+    shape = (rm.height, rm.width) if rm.channels == 1 else (rm.height, rm.width, rm.channels)
+    return map_codec(rm.codec).decode(rm.data, shape, rm.dtype)
+
+
+def _decode_atlas(maps: list[ResidualMap]) -> Atlas:
+    by = {rm.channel: rm for rm in maps}
+    if "depth" not in by:
+        raise ValueError("an atlas of residual maps without its depth map")
+    depth = _decode_map(by["depth"]).astype(np.int16, copy=False)
+    color = _decode_map(by["color"]).astype(np.uint8, copy=False) if "color" in by else None
+    offset = _decode_map(by["offset"]).astype(np.uint8, copy=False) if "offset" in by else None
+    if color is None:
+        color = np.full((*depth.shape, 3), 128, np.uint8)
+    for name, g in (("color", color), ("offset", offset)):
+        if g is not None and g.shape[:2] != depth.shape:
+            raise ValueError(f"atlas: {name} map {g.shape[:2]} does not match its depth map {depth.shape}")
+    return Atlas(depth, color, offset, by["depth"].scale)
+
+
+def _decode_per_link(packet: FramePacket, n_links: int) -> list[Residual | None]:
     depth: dict[int, tuple[np.ndarray, float]] = {}
     color: dict[int, np.ndarray] = {}
     offset: dict[int, np.ndarray] = {}
     for rm in packet.residuals:
-        c = map_codec(rm.codec)
-        shape = (rm.height, rm.width) if rm.channels == 1 else (rm.height, rm.width, rm.channels)
-        grid = c.decode(rm.data, shape, rm.dtype)
+        grid = _decode_map(rm)
         if rm.channel == "depth":
             depth[rm.link] = (grid, rm.scale)
         elif rm.channel == "color":
@@ -138,7 +187,7 @@ def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]
         for name, g in (("color", col), ("offset", off)):
             if g is not None and g.shape[:2] != d.shape:
                 raise ValueError(f"link {i}: {name} map {g.shape[:2]} does not match its depth map {d.shape}")
-        # Protocol version 3: colour maps hold the cells' mean colours (not a difference to the model).
+        # Since protocol version 3 colour maps hold the cells' mean colours (not a difference).
         out[i] = Residual(
             d.astype(np.int16),
             col.astype(np.uint8),
@@ -182,8 +231,9 @@ class FramePacker:
         maps: tuple[ResidualMap, ...] = ()
         if level > 0 and residual_points is not None and residual_colors is not None:
             T = poses.astype(np.float64)
-            r = self.codec.residuals(T, residual_points, residual_colors, level, labels)
-            maps = residual_maps(r, self.cfg.depth_codec, self.cfg.color_codec, self.cfg.offset_codec)
+            atlas = self.codec.residual_atlas(T, residual_points, residual_colors, level, labels)
+            if atlas is not None:
+                maps = atlas_maps(atlas, self.cfg.depth_codec, self.cfg.color_codec, self.cfg.offset_codec)
         fp = FramePacket(
             epoch=self.epoch,
             seq=seq,
@@ -318,8 +368,13 @@ def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = Fals
     n = capture.frame_count if cfg.frames is None else min(cfg.frames, capture.frame_count)
     for i in tqdm(range(n), desc="compressing", unit="frame", disable=not progress, leave=False):
         frame = capture.frame(i)
-        cloud = capture.fuse(frame, stride=cfg.input_stride, normals=True)
-        dense_i = capture.fuse(frame, stride=cfg.residual_stride) if cfg.level > 0 else None
+        dense_i = None
+        if cfg.level > 0:
+            cloud, dense_i = capture.fuser.fuse_pair(
+                list(frame.depth_mm), list(frame.color_rgb), cfg.input_stride, cfg.residual_stride
+            )
+        else:
+            cloud = capture.fuse(frame, stride=cfg.input_stride, normals=True)
         fp, _, ms = enc.encode(cloud, i, i / capture.fps, residual_cloud=dense_i)
         yield fp, ms
 

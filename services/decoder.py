@@ -9,8 +9,9 @@ End-to-end latency is ``time.time()`` once a frame is rebuilt minus the frame's 
 which the replay stamps with the wall clock when it publishes that time step: exact on one machine,
 as good as NTP between two.
 
-Rerun layout: ``world/points`` (Points3D, colours), ``world/skeleton`` (LineStrips3D, one strip per
-link from its joint to its end) on the ``frame`` sequence timeline (the decoder's running frame
+Rerun layout: ``world/person``, one row per frame holding both the rebuilt cloud (Points3D, colours)
+and the skeleton (LineStrips3D, one strip per link from its joint to its end), on the ``frame``
+sequence timeline (the decoder's running frame
 count, monotonic across epochs) and the ``capture_time`` timestamp timeline; scalar plots
 ``plots/bytes``, ``plots/latency_ms``, ``plots/residual_level`` and ``plots/points``, and
 ``plots/psnr_db/d1`` and ``plots/psnr_db/y`` where known: about once a second the encoder's packing
@@ -36,6 +37,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
+from urllib.parse import quote
 
 import numpy as np
 import zenoh
@@ -69,6 +71,7 @@ class DecoderConfig:
     shm: bool = True
     duration_s: float = 0.0
     summary: Path | None = None
+    poses_out: Path | None = None  # write every decoded frame's capture time and poses here (.npz)
 
 
 def add_parser(sub: Any) -> None:
@@ -87,26 +90,44 @@ def add_parser(sub: Any) -> None:
         "--rerun",
         default="none",
         metavar="SINK",
-        help="save:PATH.rrd | connect:URL (e.g. rerun+http://127.0.0.1:9876/proxy) | serve | none",
+        help="save:PATH.rrd | connect:URL (e.g. rerun+http://127.0.0.1:9876/proxy) | serve[:PATH.rrd] "
+        "(a web viewer on 127.0.0.1, and with PATH a recording too) | none",
     )
     p.add_argument("--site", default=None, help="the watching site (names the liveliness token)")
     p.add_argument("--max-frames", type=_positive_int, default=None, help="stop after N decoded frames")
     p.add_argument("--web-port", type=_positive_int, default=9090, help="web viewer port for --rerun serve")
     p.add_argument("--grpc-port", type=_positive_int, default=9876, help="gRPC port for --rerun serve")
+    p.add_argument(
+        "--poses-out",
+        type=Path,
+        default=None,
+        metavar="NPZ",
+        help="on exit, write every decoded frame's epoch, sequence number, capture time and link poses "
+        "here (what a benchmark needs to score them against a capture's ground truth)",
+    )
     add_common(p)
     p.set_defaults(func=_cmd)
 
 
 def parse_sink(spec: str) -> tuple[str, str | None]:
-    """``save:PATH`` / ``connect:URL`` / ``connect`` / ``serve`` / ``none`` -> (kind, argument)."""
+    """``save:PATH`` / ``connect:URL`` / ``connect`` / ``serve`` / ``serve:PATH`` / ``none`` ->
+    (kind, argument)."""
     kind, sep, arg = spec.partition(":")
     if kind == "save" and arg:
         return kind, arg
-    if kind == "connect":
+    if kind in ("connect", "serve"):
         return kind, arg or None
-    if kind in ("serve", "none") and not sep:
+    if kind == "none" and not sep:
         return kind, None
-    raise ServiceError(f"--rerun {spec!r}: expected save:PATH.rrd, connect:URL, serve or none")
+    raise ServiceError(f"--rerun {spec!r}: expected save:PATH.rrd, connect:URL, serve[:PATH.rrd] or none")
+
+
+def viewer_url(web_port: int, grpc_port: int) -> str:
+    """The bundled web viewer's page, opened straight on the decoder's stream: the stream's URL
+    percent-encoded (a bare '+' in a query is a space) and no welcome screen (it fetches the
+    examples from the internet, and shows "Failed to load examples" until the stream arrives)."""
+    stream = quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+    return f"http://127.0.0.1:{web_port}/?url={stream}&hide_welcome_screen"
 
 
 def _cmd(a: argparse.Namespace) -> int:
@@ -125,6 +146,7 @@ def _cmd(a: argparse.Namespace) -> int:
         shm=not a.no_shm,
         duration_s=a.duration,
         summary=a.summary,
+        poses_out=a.poses_out,
     )
     return run(cfg, setup_logging("decoder", a.log_level))
 
@@ -151,7 +173,7 @@ class RerunSink:
 
     def __init__(self, spec: str, watch: str, web_port: int, grpc_port: int, log: logging.Logger) -> None:
         self.kind, arg = parse_sink(spec)
-        self.path: str | None = arg if self.kind == "save" else None
+        self.path: str | None = arg if self.kind in ("save", "serve") else None
         self.rec: Any = None
         self.server: subprocess.Popen[bytes] | None = None
         if self.kind == "none":
@@ -203,8 +225,12 @@ class RerunSink:
                 preexec_fn=_die_with_parent,
             )
             url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-            self.rec.connect_grpc(url, default_blueprint=bp)
-            log.info("watch live: http://127.0.0.1:%d/?url=%s", web_port, url)
+            if self.path is None:
+                self.rec.connect_grpc(url, default_blueprint=bp)
+            else:  # and a recording of it, as `save` writes
+                Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+                self.rec.set_sinks(rr.GrpcSink(url), rr.FileSink(self.path), default_blueprint=bp)
+            log.info("watch live: %s", viewer_url(web_port, grpc_port))
         self.rec.send_blueprint(bp)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
@@ -224,8 +250,13 @@ class RerunSink:
         rr, rec = self.rr, self.rec
         rec.set_time("frame", sequence=n)
         rec.set_time("capture_time", timestamp=capture_time_s)
-        rec.log("world/points", rr.Points3D(points, colors=colors, radii=0.004))
-        rec.log("world/skeleton", rr.LineStrips3D(strips, radii=0.01, colors=[255, 200, 0]))
+        # The cloud and its skeleton in one row of one entity: a viewer that lags behind the stream
+        # can only ever draw them together, never one frame's skeleton on another frame's cloud.
+        rec.log(
+            "world/person",
+            rr.Points3D(points, colors=colors, radii=0.004),
+            rr.LineStrips3D(strips, radii=0.01, colors=[255, 200, 0]),
+        )
         rec.log("plots/bytes", rr.Scalars(float(nbytes)))
         rec.log("plots/latency_ms", rr.Scalars(latency_ms))
         rec.log("plots/residual_level", rr.Scalars(level))
@@ -279,9 +310,12 @@ def _empty_summary(cfg: DecoderConfig, rrd: str | None) -> dict[str, Any]:
 
 def run(cfg: DecoderConfig, log: logging.Logger) -> int:
     from services.compress import StreamDecoder
+    from skelcomp_core import jit
 
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
+    jit.warm_up()  # the rebuild kernel, before the decoder shows up anywhere
+    kernels0 = jit.specializations()  # anything compiled after this was compiled on the live path
     sink = RerunSink(cfg.rerun, cfg.watch, cfg.web_port, cfg.grpc_port, log)
     session = open_session(
         topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
@@ -338,6 +372,7 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
     decode_ms: collections.deque[float] = collections.deque(maxlen=10_000)
     points_last = 0
     t_first = t_last = 0.0
+    received: list[tuple[int, int, float, np.ndarray]] = []  # for --poses-out
     raw_per_frame = 0
     # (epoch, seq) -> (frame index, capture time) of the newest rebuilt frames, for the quality
     # figures of the stats topic; figures of frames not rebuilt yet wait a little (`quality_wait`).
@@ -373,6 +408,7 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
             "epoch_ids": list(epochs),
             "rejected": rejected,
             "queue_overflow": overflow[0],
+            "kernels_compiled_live": jit.new_specializations(kernels0),
             "quality_frames": len(quality),
             "d1_psnr_db_median": rounded(percentile([q[0] for q in quality.values()], 50)),
             "y_psnr_db_median": rounded(percentile([q[1] for q in quality.values()], 50)),
@@ -438,6 +474,8 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
                     reject("frame", e)
                     continue
                 decode_ms.append(1e3 * (time.perf_counter() - t0))
+                if cfg.poses_out is not None and len(received) < 1_000_000:
+                    received.append((fp.epoch, fp.seq, fp.capture_time_s, fp.poses))
                 latency_ms = 1e3 * (time.time() - fp.capture_time_s)
                 latencies.append(latency_ms)
                 if fp.flags & FrameFlags.DEGRADED:
@@ -478,7 +516,7 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
                 elif (q_epoch, q_seq) not in quality:
                     quality[(q_epoch, q_seq)] = (d1, y)
                     sink.log_quality(where[0], where[1], d1, y)
-            summary.maybe_write(state())
+            summary.maybe_write(state)
     finally:
         frame_sub.undeclare()
         model_sub.undeclare()
@@ -488,6 +526,8 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
         sink.close()
     final = state(final=True)
     summary.write(final)
+    if cfg.poses_out is not None:
+        _write_poses(cfg.poses_out, received, log)
     print(
         f"decoder {cfg.watch}: {decoded} frames at {final['fps']} fps, {final['mbit_s']} Mbit/s, "
         f"ratio {final['ratio']}, latency p50 {final['latency_ms_p50']} / p95 {final['latency_ms_p95']} ms, "
@@ -495,3 +535,17 @@ def run(cfg: DecoderConfig, log: logging.Logger) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _write_poses(path: Path, received: list[tuple[int, int, float, np.ndarray]], log: logging.Logger) -> None:
+    """--poses-out: (N,) epoch, seq and capture time, and (N, L, 4, 4) float32 poses of each frame."""
+    try:
+        arrays = {
+            "epoch": np.array([r[0] for r in received], np.int64),
+            "seq": np.array([r[1] for r in received], np.int64),
+            "capture_time_s": np.array([r[2] for r in received], np.float64),
+            "poses": np.array([r[3] for r in received], np.float32).reshape(len(received), -1, 4, 4),
+        }
+        np.savez(path, **arrays)
+    except (OSError, ValueError) as e:  # ValueError: epochs of skeletons with different link counts
+        log.warning("cannot write --poses-out %s: %s", path, e)

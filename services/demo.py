@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
+from services.decoder import viewer_url
 from services.site import _die_with_parent, format_view, free_port, wait_for_port
 
 VIEW_KEYS = (
@@ -148,10 +149,6 @@ class StatusWatch:
 SERVE_PORTS = {"A": (9090, 9876), "B": (9091, 9877)}
 
 
-def viewer_url(web_port: int, grpc_port: int) -> str:
-    return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp://127.0.0.1:{grpc_port}/proxy"
-
-
 def rrd_path(cfg: DemoConfig, name: str, other: str) -> Path:
     return cfg.rerun_dir / f"site-{name}-watching-{other}.rrd"
 
@@ -183,7 +180,7 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
     t0 = time.monotonic()
     try:
         for name, other, capture, connect in plan:
-            rerun = f"save:{rrd_path(cfg, name, other)}" if cfg.rerun == "save" else "serve"
+            rerun = f"{cfg.rerun}:{rrd_path(cfg, name, other)}"  # serve saves the recording too
             argv = _site_argv(name, other, capture, ends[name], connect, rerun, cfg, wd)
             if cfg.rerun == "serve":
                 web, grpc = SERVE_PORTS[name]

@@ -17,8 +17,8 @@ worth; older ones fall off) and set an event.  The main thread does everything e
 The model is built from the time step of the capture frame the rig's initial skeleton describes
 (frame 0): the tracker can only start from a pose it knows.  An encoder that starts late waits for
 the next such step, counting ``steps_waiting``. When the replay loops back, the tracker starts over
-from that pose at once (the model stays the one built from frame 0) on the newest step, whichever
-frame it is.
+from that pose at that frame of the new loop (steps before it count as waiting; the model stays
+the one built from frame 0): no frame is ever tracked from a pose that belongs to another frame.
 Each encoder process uses a new epoch (milliseconds of the wall clock, mod 2^32), so a restarted
 encoder's frames never mix with a previous model; re-initializing on a loop keeps the epoch when the
 model is the same bytes.  The model is put on ``ti/<site>/skc/model`` and answered to queries there.
@@ -162,7 +162,7 @@ class Part:
     step: int
     frame: int
     msg: CaptureFrame | None = None
-    payload: Any = None  # zenoh.ZBytes, copied and decoded only if its step is taken
+    payload: bytes | None = None  # the packet, decoded only if its step is taken
 
 
 @dataclass
@@ -177,6 +177,10 @@ class Step:
 
 #: A jump of the publisher's step counter larger than this is a restarted publisher, not drops.
 RESTART_GAP = 1000
+#: More time steps than this since the last tracked one, and the tracker starts over at the model
+#: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
+#: followed, every 4th loses the person).
+MAX_TRACK_GAP = 4
 #: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
 QUALITY_PERIOD_S = 1.0
 
@@ -234,18 +238,33 @@ class StepAssembler:
     def _complete(self, st: Step) -> bool:
         return len(st.parts) == len(self.clusters)
 
-    def take(self, now: float, priority_frame: int | None = None) -> Step | None:
+    def take(
+        self,
+        now: float,
+        priority_frame: int | None = None,
+        wait_for_priority: bool = False,
+        patient: bool = True,
+    ) -> Step | None:
+        """The newest closed step, or (`priority_frame`) a closed step of that frame if there is one.
+        With `wait_for_priority`, a step of that frame still open holds back every newer one until
+        it closes (all its clusters, or its timeout): what a tracker that must start over at that
+        frame needs, instead of newer steps it cannot use. Steps of that frame time out after
+        priority_timeout_s if `patient` (a model needs them complete), else after timeout_s."""
         if not self.pending:
             return None
         newest_complete = max((s.step for s in self.pending.values() if self._complete(s)), default=-1)
+        prio_timeout = self.priority_timeout_s if patient else self.timeout_s
         closed = [
             s
             for s in self.pending.values()
             if self._complete(s)
             or s.step < newest_complete
-            or now - s.first_arrival
-            >= (self.priority_timeout_s if s.frame == priority_frame else self.timeout_s)
+            or now - s.first_arrival >= (prio_timeout if s.frame == priority_frame else self.timeout_s)
         ]
+        if wait_for_priority and any(
+            s.frame == priority_frame and s not in closed for s in self.pending.values()
+        ):
+            return None
         if not closed:
             return None
         pick = max(closed, key=lambda s: s.step)
@@ -263,6 +282,10 @@ class StepAssembler:
         self.last_taken = pick.step
         self.taken += 1
         return pick
+
+    def holds(self, frame: int) -> bool:
+        """Is a step of this capture frame pending?"""
+        return any(s.frame == frame for s in self.pending.values())
 
     def queued(self) -> int:
         return len(self.pending)
@@ -338,12 +361,19 @@ class _Stats:
 
 def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     from services.compress import CompressConfig, StreamEncoder
+    from skelcomp_core import jit
     from skelcomp_core.camera import Fuser
 
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
-    # The main thread runs pure-Python tracking for ~100+ ms at a time; a short switch interval lets
-    # the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
+    # The compiled kernels are loaded (or, on a machine's first run, compiled) before the encoder
+    # shows up anywhere: no frame waits for them.
+    t_warm = time.perf_counter()
+    jit.warm_up()
+    kernels0 = jit.specializations()  # anything compiled after this was compiled on the live path
+    log.info("kernels ready in %.1f s", time.perf_counter() - t_warm)
+    # The kernels release the GIL, but fusing and tracking still run Python between them; a short
+    # switch interval lets the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
     sys.setswitchinterval(0.001)
     session = open_session(
         topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
@@ -361,8 +391,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         )
         return 0
     wake = threading.Event()
-    # (key, capture tag, payload) of the newest messages; payloads are not copied until used.
-    box: list[collections.deque[tuple[str, bytes | None, Any]]] = [collections.deque(maxlen=64)]
+    # (key, capture tag, packet) of the newest messages.
+    box: list[collections.deque[tuple[str, bytes | None, bytes]]] = [collections.deque(maxlen=64)]
     controls: collections.deque[bytes] = collections.deque(maxlen=64)
     received = [0]
 
@@ -375,7 +405,9 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         att = sample.attachment
         tag = None if att is None else att.to_bytes()
         q = prio[1] if tag is not None and tag[12:] == prio[0] else box[0]
-        q.append((str(sample.key_expr), tag, sample.payload))
+        # Copied here (~0.2 ms a cluster): a payload of the replay's shared memory kept past its
+        # callback was seen to block the encoder's later to_bytes() for good (zenoh 1.10).
+        q.append((str(sample.key_expr), tag, sample.payload.to_bytes()))
         received[0] += 1
         wake.set()
 
@@ -389,7 +421,6 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         if model_bytes:
             q.reply(topics.model(cfg.site), model_bytes[0])
 
-    sub = session.declare_subscriber(topics.capture_all(cfg.site), on_capture)
     ctl_sub = session.declare_subscriber(topics.control(cfg.site), on_control)
     model_q = session.declare_queryable(topics.model(cfg.site), on_model_query)
     model_pub = session.declare_publisher(topics.model(cfg.site))
@@ -401,7 +432,6 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     stats_pub = session.declare_publisher(
         topics.stats(cfg.site), congestion_control=zenoh.CongestionControl.DROP
     )
-    token = session.liveliness().declare_token(topics.alive(cfg.site, "encoder"))
 
     # Packed frames come back from the worker on its reader thread: published there at once, then
     # handed to the main thread for the books.
@@ -420,6 +450,15 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         wake.set()
 
     worker = PackWorker(on_packed, on_pack_error, log) if cfg.pipeline else None
+    if worker is not None and not worker.wait_ready(60.0, runner.should_stop):
+        if not runner.should_stop():
+            log.warning("the packing worker did not start; packing in the encoder process")
+        worker.close(timeout_s=1.0)
+        worker = None
+    # Live only now, kernels loaded here and in the worker: the cameras' frames (a replay starts
+    # with frame 0 once someone subscribes), then the token.
+    sub = session.declare_subscriber(topics.capture_all(cfg.site), on_capture)
+    token = session.liveliness().declare_token(topics.alive(cfg.site, "encoder"))
 
     epoch = int(time.time() * 1000) % U32
     level = cfg.residuals
@@ -427,6 +466,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     enc: StreamEncoder | None = None
     waiting_logged = False
     last_frame = -1
+    last_tracked_step = 0  # the publisher's step number of the last tracked time step
+    gaps = 0  # restarts because too many steps passed since the last tracked one
     seq = 0
     frames_encoded = steps_incomplete = steps_waiting = steps_paused = rejected = capture_loops = 0
     epochs: list[int] = []
@@ -441,8 +482,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     t_first = t_last = 0.0
     init_s: list[float] = []
     dense0: FusedCloud | None = None  # the model frame's fused cloud, from the last start
-    # (epoch, seq, D1 PSNR dB, Y PSNR dB) of the frames the worker measured, newest last.
-    quality: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=2000)
+    # (epoch, seq, D1 PSNR dB, Y PSNR dB, capture loop) of the frames the worker measured, newest last.
+    quality: collections.deque[tuple[int, int, float, float, int]] = collections.deque(maxlen=2000)
     next_quality = 0.0
     publisher_restarts = 0
     restart = False  # the capture looped: start over from the model frame's pose
@@ -462,6 +503,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "steps_waiting": steps_waiting,
             "steps_paused": steps_paused,
             "capture_loops": capture_loops,
+            "gap_restarts": gaps,
             "missing_cluster_counts": dict(missing),
             "messages_received": received[0],
             "rejected": rejected + (assembler.rejected if assembler else 0),
@@ -479,6 +521,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "quality_frames": len(quality),
             "d1_psnr_db_median": rounded(median([q[2] for q in quality])),
             "y_psnr_db_median": rounded(median([q[3] for q in quality])),
+            "quality_by_loop": _by_loop(quality),
+            "kernels_compiled_live": jit.new_specializations(kernels0),
         }
         for k in _Stats.KEYS:
             out[f"{k}_median"] = rounded(median(list(stats.ms[k])))
@@ -519,7 +563,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             if v is not None:
                 vals[k] = float(v)
         if quality:  # the newest measured frame: the decoder plots it at that frame
-            q_epoch, q_seq, d1, y = quality[-1]
+            q_epoch, q_seq, d1, y, _ = quality[-1]
             vals |= {"quality_epoch": float(q_epoch), "quality_seq": float(q_seq)}
             vals |= {"d1_psnr_db": d1, "y_psnr_db": y}
         stats_pub.put(encode(StatsMessage(cfg.site, stats_seq, vals)))
@@ -541,7 +585,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             packed_by_worker += 1
             j = p.job
             if p.quality is not None and all(math.isfinite(v) for v in p.quality[1:]):
-                quality.append((p.quality[0], j.seq, p.quality[1], p.quality[2]))
+                quality.append((p.quality[0], j.seq, p.quality[1], p.quality[2], j.loop))
             record(
                 len(p.data),
                 t_done,
@@ -603,10 +647,20 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             if now >= next_stats:
                 publish_stats()
                 next_stats = now + cfg.stats_period_s
-            summary.maybe_write(state())
+            summary.maybe_write(state)
 
             need_init = enc is None
-            step = assembler.take(now, rig.skeleton_frame)
+            # The model frame's step is awaited (its clusters all in, or its timeout) whenever the
+            # tracker must start there: to build the model, after a loop, or as a loop begins.
+            loop_begins = (
+                enc is not None and last_frame > rig.skeleton_frame and assembler.holds(rig.skeleton_frame)
+            )
+            step = assembler.take(
+                now,
+                rig.skeleton_frame,
+                wait_for_priority=need_init or restart or loop_begins,
+                patient=need_init,
+            )
             if step is None:
                 continue
             frames, bad = _materialize(step, shapes)
@@ -625,14 +679,23 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             elif enc is not None and step.frame < last_frame:
                 capture_loops += 1
                 log.info(
-                    "the capture went back from frame %d to %d: tracking starts over from frame %d's pose",
+                    "the capture went back from frame %d to %d: tracking starts over at frame %d",
                     last_frame,
                     step.frame,
                     rig.skeleton_frame,
                 )
                 restart = True  # kept until done (a paused encoder restarts once it is live again)
-            if step.frame == rig.skeleton_frame and not miss:
-                need_init = True  # (re)built from this step: the same model bytes keep the epoch
+            elif enc is not None and not restart and step.step - last_tracked_step > MAX_TRACK_GAP:
+                # Too long since the last tracked step (a pause, a stalled machine, a slow start):
+                # its pose no longer belongs near this frame, so start over at the model frame.
+                gaps += 1
+                log.info(
+                    "%d steps since the last tracked one (> %d): tracking starts over at frame %d",
+                    step.step - last_tracked_step,
+                    MAX_TRACK_GAP,
+                    rig.skeleton_frame,
+                )
+                restart = True
             last_frame = step.frame
             if not live:
                 steps_paused += 1
@@ -653,11 +716,18 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                     cfg.model_stride,
                     normals=True,
                 )
-            if need_init or restart:
+            elif restart:
+                # After a loop the tracker starts over at the model frame, the one frame whose pose
+                # it knows: no other frame may be tracked from that pose (the assembler hands out
+                # that frame's step first; its clusters wait in a box of their own).
+                if step.frame != rig.skeleton_frame:
+                    steps_waiting += 1
+                    continue
+                assert enc is not None
+                enc.tracker.restart()
                 restart = False
-                # A loop back restarts from the model frame's cloud kept from the last start: the
-                # same model (so the same epoch) and a tracker at its pose, without waiting (up to a
-                # whole loop of the capture) for that frame's step to come round complete.
+            if need_init:
+                restart = False
                 assert dense0 is not None
                 ccfg = CompressConfig(
                     level=level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
@@ -670,9 +740,14 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                     epoch = (epoch + 1) % U32
                     new.set_epoch(epoch)
                 enc = new
+                t_built = time.perf_counter()
                 if worker is not None:
                     worker.set_model(enc.model, ccfg)
                 init_s.append(time.perf_counter() - t_init)
+                log.info(
+                    "model built in %.2f s (%.2f s of it the encoder, %.2f s handing it to the worker)",
+                    init_s[-1], t_built - t_init, time.perf_counter() - t_built,
+                )  # fmt: skip
                 if not same:
                     seq = 0
                     epochs.append(epoch)
@@ -687,11 +762,15 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             depths = [frames[n].depth_mm if n in frames else None for n in names]
             colors = [frames[n].color_rgb if n in frames else None for n in names]
             capture_time_s = next(iter(frames.values())).capture_time_s
-            cloud = fuser.fuse(depths, colors, cfg.input_stride, normals=True)
             # The residual grids are sampled from a denser fuse than the tracker reads (+2 dB).
-            dense_i = fuser.fuse(depths, colors, enc.cfg.residual_stride) if enc.level > 0 else None
+            dense_i = None
+            if enc.level > 0:
+                cloud, dense_i = fuser.fuse_pair(depths, colors, cfg.input_stride, enc.cfg.residual_stride)
+            else:
+                cloud = fuser.fuse(depths, colors, cfg.input_stride, normals=True)
             t1 = time.perf_counter()
             res = enc.tracker.track(cloud, miss)
+            last_tracked_step = step.step
             t2 = time.perf_counter()
             src, labels = (cloud, res.labels) if dense_i is None else (dense_i, None)
             # About once a second the worker also measures the frame as the remote site rebuilds it.
@@ -700,7 +779,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                 next_quality = t0 + QUALITY_PERIOD_S
             job = PackJob(
                 seq, res.T_world_link, capture_time_s, enc.level, res.degraded, src.points_world,
-                src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0, want_quality,
+                src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0, want_quality, capture_loops,
             )  # fmt: skip
             if worker is None or not worker.alive or not worker.submit(job):
                 fp, residual_ms = enc.pack(cloud, res, seq, capture_time_s, residual_cloud=dense_i)
@@ -755,7 +834,23 @@ def _finish(
     return 0
 
 
-def _part(key: str, tag: bytes | None, payload: Any) -> Part | ProtocolError:
+def _by_loop(quality: collections.deque[tuple[int, int, float, float, int]]) -> list[dict[str, Any]]:
+    """The measured frames' D1 PSNR per loop of the capture: frames, median and minimum (dB)."""
+    loops: dict[int, list[float]] = {}
+    for _, _, d1, _, loop in quality:
+        loops.setdefault(loop, []).append(d1)
+    return [
+        {
+            "loop": k,
+            "frames": len(v),
+            "d1_psnr_db_median": rounded(median(v)),
+            "d1_psnr_db_min": rounded(min(v)),
+        }
+        for k, v in sorted(loops.items())
+    ]
+
+
+def _part(key: str, tag: bytes | None, payload: bytes) -> Part | ProtocolError:
     """A queued message as an assembler part: from its capture tag if it has one (no copy), else decoded."""
     cluster = topics.cluster_of(key)
     if tag is not None:
@@ -765,7 +860,7 @@ def _part(key: str, tag: bytes | None, payload: Any) -> Part | ProtocolError:
         except ProtocolError:
             pass  # a foreign attachment: fall back to the packet itself
     try:
-        msg = decode_as(payload.to_bytes(), CaptureFrame)
+        msg = decode_as(payload, CaptureFrame)
     except ProtocolError as e:
         return e
     if msg.cluster != cluster:
@@ -783,7 +878,7 @@ def _materialize(
         msg = part.msg
         if msg is None:
             try:
-                m = decode(part.payload.to_bytes())
+                m = decode(part.payload or b"")
             except ProtocolError as e:
                 bad.append(e)
                 continue

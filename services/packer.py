@@ -44,6 +44,7 @@ class PackJob:
     track_ms: float
     t_start: float  # perf_counter() when the encoder began this frame
     quality: bool = False  # also measure the rebuilt frame against `points` (see Packed.quality)
+    loop: int = 0  # how many times the capture had looped back (for per-loop figures)
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,11 @@ def _serve(conn: Connection) -> None:
     """The worker process: ("model", model bytes, CompressConfig) and ("frame", PackJob) in,
     ("packet", ...) or ("error", seq, text) out, in order, until "stop" or the pipe closes."""
     from services.compress import FramePacker, StreamDecoder
+    from skelcomp_core import jit
     from skelcomp_core.metrics import d1_y_psnr
+
+    jit.warm_up()  # the residual kernels, before the first frame (loaded from their cache)
+    conn.send(("ready",))
 
     # Ctrl-C and a site's SIGTERM reach the encoder's whole process group: the encoder stops us once
     # we have packed what we hold (or we see the pipe close if it died).
@@ -134,6 +139,7 @@ class PackWorker:
         self._changed = threading.Condition(self._lock)  # a pending frame came back, or we died
         self._send_lock = threading.Lock()
         self._alive = True
+        self._ready = threading.Event()  # the worker has loaded its kernels
         self._closing = False
         self._reader = threading.Thread(target=self._read, name="packer-reader", daemon=True)
         self._reader.start()
@@ -141,6 +147,15 @@ class PackWorker:
     @property
     def alive(self) -> bool:
         return self._alive
+
+    def wait_ready(self, timeout_s: float, stop: Callable[[], bool] | None = None) -> bool:
+        """Wait until the worker has started and loaded its kernels (a few seconds on a busy
+        machine); False if it did not in time, died, or `stop()` turned true meanwhile."""
+        deadline = time.monotonic() + timeout_s
+        while self._alive and not self._ready.wait(0.1):
+            if time.monotonic() > deadline or (stop is not None and stop()):
+                return False
+        return self._alive and self._ready.is_set()
 
     @property
     def in_flight(self) -> int:
@@ -208,6 +223,9 @@ class PackWorker:
                 else:
                     self._fail(f"the packing worker exited (code {self._proc.exitcode})")
                 return
+            if msg[0] == "ready":
+                self._ready.set()
+                continue
             with self._changed:
                 job = self._pending.pop(0) if self._pending else None
                 self._changed.notify_all()

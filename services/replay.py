@@ -64,6 +64,7 @@ class ReplayConfig:
     wait_s: float = 10.0  # wait this long for a subscriber before starting (0 = do not wait)
     shm: bool = True
     shm_pool_mb: int | None = None  # the shared-memory pool; None: SHM_POOL_STEPS time steps' worth
+    steps_out: Path | None = None  # write (step, frame, capture time) of every published step here
     duration_s: float = 0.0
     summary: Path | None = None
 
@@ -106,6 +107,14 @@ def add_parser(sub: Any) -> None:
             "at least 16; /dev/shm must hold it). Below a few time steps frames are copied through TCP"
         ),
     )
+    p.add_argument(
+        "--steps-out",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="on exit, write every published time step's step number, capture frame and capture time "
+        "here (what a benchmark needs to score the decoded frames against the capture)",
+    )
     add_common(p)
     p.set_defaults(func=_cmd)
 
@@ -128,6 +137,7 @@ def _cmd(a: argparse.Namespace) -> int:
         wait_s=a.wait,
         shm=not a.no_shm,
         shm_pool_mb=a.shm_pool_mb,
+        steps_out=a.steps_out,
         duration_s=a.duration,
         summary=a.summary,
     )
@@ -234,6 +244,7 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
     bytes_out = 0
     t_first = t_last = 0.0
     put_ms: list[float] = []
+    steps_log: dict[str, list[float]] = {"step": [], "frame": [], "capture_time_s": []}
 
     def state(final: bool = False) -> dict[str, Any]:
         span = t_last - t_first
@@ -310,12 +321,15 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
             put_ms.append(1e3 * (time.perf_counter() - t_pub))
             if len(put_ms) > 1000:
                 del put_ms[:500]
+            if cfg.steps_out is not None and len(steps_log["step"]) < 10_000_000:
+                for k, v in (("step", step_base + published), ("frame", frame), ("capture_time_s", stamp)):
+                    steps_log[k].append(v)
             t_last = time.monotonic()
             if published == 0:
                 t_first = t_last
             published += 1
             tick += 1
-            summary.maybe_write(state())
+            summary.maybe_write(state)
             if t_last >= next_report:
                 st = state()
                 log.info(
@@ -330,6 +344,8 @@ def run(cfg: ReplayConfig, log: logging.Logger) -> int:
         session.close()
     final = state(final=True)
     summary.write(final)
+    if cfg.steps_out is not None:
+        SummaryFile(cfg.steps_out).write(steps_log)
     print(
         f"replay {cfg.site}: {published} time steps at {final['achieved_fps']} fps "
         f"(target {fps:g}), {final['mb_s']} MB/s, {late} late steps skipped",

@@ -100,7 +100,7 @@ def run(cfg: RouterConfig, log: logging.Logger) -> int:
                 linked = bool(now)
                 log.info("site link %s (%s)", "up" if linked else "down", ", ".join(sorted(now)) or "-")
             routers_seen |= now
-            summary.maybe_write(state())
+            summary.maybe_write(state)
     finally:
         if token is not None:
             token.undeclare()

@@ -11,7 +11,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -116,10 +116,11 @@ class SummaryFile:
         self.period_s = period_s
         self._last = -math.inf
 
-    def maybe_write(self, summary: dict[str, Any]) -> None:
+    def maybe_write(self, summary: Callable[[], dict[str, Any]]) -> None:
+        """Write `summary()` if a period has passed since the last write (only then is it built)."""
         now = time.monotonic()
         if now - self._last >= self.period_s:
-            self.write(summary)
+            self.write(summary())
 
     def write(self, summary: dict[str, Any]) -> None:
         self._last = time.monotonic()

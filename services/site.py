@@ -50,7 +50,7 @@ class SiteConfig:
     capture: Path
     listen: str  # tcp/HOST:PORT of this site's router
     watch: str  # the site whose stream this site's decoder shows
-    rerun: str = "none"  # save:PATH.rrd | connect:URL | serve | none
+    rerun: str = "none"  # save:PATH.rrd | connect:URL | serve[:PATH.rrd] | none
     connect: tuple[str, ...] = ()  # other sites' routers
     residuals: float | None = None  # encoder residual level, percent (None: the encoder's default)
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
@@ -140,8 +140,9 @@ class Child:
         run = len(self.runs)
         argv = list(self.argv)
         rrd = self.rrd_path(run)
-        if rrd is not None:
-            argv[argv.index("--rerun") + 1] = f"save:{rrd}"
+        if rrd is not None:  # save:PATH or serve:PATH, PATH renamed per restart
+            i = argv.index("--rerun") + 1
+            argv[i] = f"{argv[i].partition(':')[0]}:{rrd}"
         argv += ["--summary", str(self.summary_path(run))]
         cmd = [sys.executable, "-m", "services.cli", *argv]
         with self.log_path(run).open("wb") as log:
@@ -209,12 +210,13 @@ class Site:
         if c.residuals is not None:
             encoder += ["--residuals", f"{c.residuals:g}"]
         decoder = ["decoder", "--watch", c.watch, "--site", c.name, "--connect", local, "--rerun", c.rerun]
-        if c.rerun == "serve":
+        if c.rerun.partition(":")[0] == "serve":
             decoder += ["--web-port", str(c.web_port), "--grpc-port", str(c.grpc_port)]
         replay = ["replay", str(c.capture), "--site", c.name, "--connect", local, "--loop"]
         if c.replay_frames is not None:
             replay += ["--frames", str(c.replay_frames)]
-        rrd = Path(c.rerun[5:]) if c.rerun.startswith("save:") else None
+        kind, _, path = c.rerun.partition(":")
+        rrd = Path(path) if kind in ("save", "serve") and path else None
         argvs = {"router": router, "encoder": encoder, "decoder": decoder, "replay": replay}
         return {n: Child(n, argvs[n], self.workdir, rrd=rrd if n == "decoder" else None) for n in SERVICES}
 

@@ -327,12 +327,23 @@ class Tracker:
             i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.no_refit
         }
         self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
+        self._T0 = T0
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._swing: dict[int, F64] = {}  # this frame's swing starts (_swing_axis), by link
         self._centroid: F64 | None = None
         self._frame_tree: NCKDTree | PlainKDTree | Targets | None = None
         self._qn: F64 | None = None  # this frame's normals
         self._refit_wait = np.zeros(L, np.int64)  # frames until a failing link may be refitted again
+        self._refit_backoff = np.ones(L, np.int64)
+        self.frames = 0
+
+    def restart(self) -> None:
+        """Track on from the initial skeleton's pose, as after construction (the model stays): for
+        a stream that went back to the frame the skeleton describes, such as a replay's loop."""
+        L = len(self.skeleton)
+        self._poses = [self._T0, self._T0]
+        self._centroid = None
+        self._refit_wait = np.zeros(L, np.int64)
         self._refit_backoff = np.ones(L, np.int64)
         self.frames = 0
 

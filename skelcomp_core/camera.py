@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.jit import kernel
+from skelcomp_core.jit import kernel, readonly
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -253,14 +253,38 @@ class Fuser:
         `stride` keeps every stride-th pixel row and column; `normals` also estimates per-point
         normals from each depth image (see PixelRays.normals).
         """
+        return self._fuse(depths_mm, colors_rgb, stride, normals, 0)[0]
+
+    def fuse_pair(
+        self,
+        depths_mm: list[npt.NDArray[np.uint16] | None],
+        colors_rgb: list[npt.NDArray[np.uint8] | None],
+        stride: int,
+        dense_stride: int,
+    ) -> tuple[FusedCloud, FusedCloud]:
+        """`fuse(..., stride, normals=True)` and `fuse(..., dense_stride)` of the same images: what a
+        tracker and a residual encoder each read. In one pass over the images when dense_stride
+        divides stride."""
+        if self.compiled and dense_stride >= 1 and stride % dense_stride == 0:
+            cloud, dense = self._fuse(depths_mm, colors_rgb, stride, True, dense_stride)
+            assert dense is not None
+            return cloud, dense
+        return self.fuse(depths_mm, colors_rgb, stride, True), self.fuse(depths_mm, colors_rgb, dense_stride)
+
+    def _fuse(
+        self,
+        depths_mm: list[npt.NDArray[np.uint16] | None],
+        colors_rgb: list[npt.NDArray[np.uint8] | None],
+        stride: int,
+        normals: bool,
+        dense: int,
+    ) -> tuple[FusedCloud, FusedCloud | None]:
         if len(depths_mm) != len(self.cameras) or len(colors_rgb) != len(self.cameras):
             raise ValueError(f"expected {len(self.cameras)} clusters, got {len(depths_mm)} depth images")
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
-        pts_all: list[F32] = []
-        col_all: list[npt.NDArray[np.uint8]] = []
-        cid_all: list[npt.NDArray[np.uint8]] = []
-        nrm_all: list[F32] = []
+        parts: list[tuple[int, F32, npt.NDArray[np.uint8], F32]] = []
+        dense_parts: list[tuple[int, F32, npt.NDArray[np.uint8], F32]] = []
         for i, (d, c) in enumerate(zip(depths_mm, colors_rgb, strict=True)):
             if d is None or c is None:
                 continue
@@ -271,10 +295,13 @@ class Fuser:
                     f"{rays.x_over_z.shape}"
                 )
             if self.compiled:
-                pts, col, nrm = _fuse_cluster(
-                    np.asarray(d), np.asarray(c), rays.x_over_z, rays.y_over_z, self._R[i], self._t[i],
-                    stride, normals, max(1, stride // 2 + 1), np.float32(0.05),
+                # Read-only views: images decoded from packets are, and one compiled kernel serves both.
+                pts, col, nrm, dpts, dcol = _fuse_cluster(
+                    readonly(np.asarray(d)), readonly(np.asarray(c)), rays.x_over_z, rays.y_over_z,
+                    self._R[i], self._t[i], stride, normals, max(1, stride // 2 + 1), np.float32(0.05), dense,
                 )  # fmt: skip
+                if dense:
+                    dense_parts.append((i, dpts, dcol, dpts[:0]))
             else:
                 p_cam, flat = rays.backproject(d, stride)
                 pts = p_cam @ self._R[i].T + self._t[i]
@@ -282,22 +309,23 @@ class Fuser:
                 nrm = (
                     rays.normals(d, flat, step=max(1, stride // 2 + 1)) @ self._R[i].T if normals else pts[:0]
                 )
-            pts_all.append(pts)
-            col_all.append(col)
-            cid_all.append(np.full(len(pts), i, dtype=np.uint8))
-            if normals:
-                nrm_all.append(nrm)
-        if not pts_all:
-            empty = np.zeros((0, 3), np.float32)
-            return FusedCloud(
-                empty, np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8), empty if normals else None
-            )
+            parts.append((i, pts, col, nrm))
+        return _cloud(parts, normals), (_cloud(dense_parts, False) if dense else None)
+
+
+def _cloud(parts: list[tuple[int, F32, npt.NDArray[np.uint8], F32]], normals: bool) -> FusedCloud:
+    """One FusedCloud of (cluster index, points, colours, normals) parts."""
+    if not parts:
+        empty = np.zeros((0, 3), np.float32)
         return FusedCloud(
-            np.concatenate(pts_all).astype(np.float32, copy=False),
-            np.concatenate(col_all),
-            np.concatenate(cid_all),
-            np.concatenate(nrm_all).astype(np.float32, copy=False) if normals else None,
+            empty, np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8), empty if normals else None
         )
+    return FusedCloud(
+        np.concatenate([p[1] for p in parts]).astype(np.float32, copy=False),
+        np.concatenate([p[2] for p in parts]),
+        np.concatenate([np.full(len(p[1]), p[0], dtype=np.uint8) for p in parts]),
+        np.concatenate([p[3] for p in parts]).astype(np.float32, copy=False) if normals else None,
+    )
 
 
 @kernel
@@ -312,31 +340,46 @@ def _fuse_cluster(
     normals: bool,
     step: int,
     max_jump: np.float32,
-) -> tuple[F32, npt.NDArray[np.uint8], F32]:
+    dense: int,
+) -> tuple[F32, npt.NDArray[np.uint8], F32, F32, npt.NDArray[np.uint8]]:
     """One cluster's valid pixels at `stride`, back-projected into the world (N, 3), their colours
     and, with `normals`, their unit world normals facing the camera (PixelRays.normals: central
     differences `step` pixels apart, one-sided next to a hole or a depth jump, else facing the
-    camera); all in float32 as the numpy reference computes them."""
+    camera); all in float32 as the numpy reference computes them. With `dense` (a divisor of
+    `stride`; 0: none) also the points and colours at that stride, from the same pass."""
     h, w = depth.shape
-    n = 0
-    for v in range(0, h, stride):
-        for u in range(0, w, stride):
+    walk = dense if dense > 0 else stride
+    n = nd = 0
+    for v in range(0, h, walk):
+        for u in range(0, w, walk):
             if depth[v, u] != 0:
-                n += 1
+                nd += 1
+                if v % stride == 0 and u % stride == 0:
+                    n += 1
     pts = np.empty((n, 3), np.float32)
     col = np.empty((n, 3), np.uint8)
     nrm = np.empty((n if normals else 0, 3), np.float32)
+    dpts = np.empty((nd if dense > 0 else 0, 3), np.float32)
+    dcol = np.empty((nd if dense > 0 else 0, 3), np.uint8)
     mm = np.float32(1e-3)
-    k = 0
-    for v in range(0, h, stride):
-        for u in range(0, w, stride):
+    k = kd = 0
+    for v in range(0, h, walk):
+        for u in range(0, w, walk):
             if depth[v, u] == 0:
                 continue
             z = np.float32(depth[v, u]) * mm
             x, y = xoz[v, u] * z, yoz[v, u] * z
-            for j in range(3):
-                pts[k, j] = R[j, 0] * x + R[j, 1] * y + R[j, 2] * z + t[j]
-                col[k, j] = color[v, u, j]
+            wx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+            wy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+            wz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+            if dense > 0:
+                dpts[kd, 0], dpts[kd, 1], dpts[kd, 2] = wx, wy, wz
+                dcol[kd, 0], dcol[kd, 1], dcol[kd, 2] = color[v, u, 0], color[v, u, 1], color[v, u, 2]
+                kd += 1
+            if v % stride != 0 or u % stride != 0:
+                continue
+            pts[k, 0], pts[k, 1], pts[k, 2] = wx, wy, wz
+            col[k, 0], col[k, 1], col[k, 2] = color[v, u, 0], color[v, u, 1], color[v, u, 2]
             if normals:
                 # Tangents along u and v from the neighbours `step` pixels away on either side.
                 ux, uy, uz = _tangent(depth, xoz, yoz, v, u, 0, step, x, y, z, max_jump)
@@ -353,7 +396,7 @@ def _fuse_cluster(
                 for j in range(3):
                     nrm[k, j] = R[j, 0] * nx + R[j, 1] * ny + R[j, 2] * nz
             k += 1
-    return pts, col, nrm
+    return pts, col, nrm, dpts, dcol
 
 
 @kernel
@@ -392,3 +435,4 @@ def warm_up() -> None:
     fuser = Fuser([Camera("warm", intr, np.eye(4))])
     for normals in (False, True):
         fuser.fuse([d], [c], 2, normals)
+    fuser.fuse_pair([d], [c], 4, 2)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.jit import kernel
+from skelcomp_core.jit import kernel, readonly
 from skelcomp_core.residuals import (
     NO_DATA,
     OFFSET_LEVELS,
@@ -193,21 +193,9 @@ class Codec:
         if labels is not None and len(labels) != len(points_world):
             labels = None
         if self.compiled and self.offsets:
-            shapes = self.model.shapes
-            depth, color, offset = frame_residuals(
-                points_world, colors, T_world_link, shapes.lengths_m, shapes.radii_m, gs.table, labels,
-                max_dist_m, self.depth_step_m,
-            )  # fmt: skip
-            for i, g in enumerate(gs.links):
-                if g is None:
-                    continue
-                a, b = int(gs.table.base[i]), int(gs.table.base[i + 1])
-                hw = (g.grid.height, g.grid.width)
-                out[i] = Residual(
-                    depth[a:b].reshape(hw), color[a:b].reshape(*hw, 3), self.depth_step_m,
-                    offset[a:b].reshape(hw), absolute_color=True,
-                )  # fmt: skip
-            return out
+            atlas = self.residual_atlas(T_world_link, points_world, colors, level, labels, max_dist_m)
+            assert atlas is not None
+            return atlas.per_link(gs.table)
         q = np.asarray(points_world, dtype=np.float64)
         if labels is None:
             labels = segment_cylinders(points_world, T_world_link, self.model.shapes, max_dist_m)
@@ -228,15 +216,46 @@ class Codec:
             out[i] = r
         return out
 
+    def residual_atlas(
+        self,
+        T_world_link: F64,
+        points_world: F32 | F64,
+        colors: U8,
+        level: float,
+        labels: I64 | None = None,
+        max_dist_m: float = 0.12,
+    ) -> Atlas | None:
+        """Every link's residual maps at once, as the atlases of `GridSet.table` (what the wire
+        carries; `residuals` gives the same per link). None at level 0."""
+        gs = self.grids(level)
+        if level == 0.0:
+            return None
+        if labels is not None and len(labels) != len(points_world):
+            labels = None
+        shapes = self.model.shapes
+        depth, color, offset = frame_residuals(
+            points_world, colors, T_world_link, shapes.lengths_m, shapes.radii_m, gs.table, labels,
+            max_dist_m, self.depth_step_m,
+        )  # fmt: skip
+        return Atlas(depth, color, offset if self.offsets else None, self.depth_step_m)
+
     def reconstruct(
-        self, T_world_link: F64, residuals: list[Residual | None] | None, level: float
+        self, T_world_link: F64, residuals: list[Residual | None] | Atlas | None, level: float
     ) -> tuple[F32, U8]:
         """The decoded frame: the model moved by the poses, each link with residuals resampled from
-        its grid. (N, 3) float32 world points and (N, 3) uint8 colours."""
+        its grid (given per link, or as an Atlas). (N, 3) float32 world points and (N, 3) uint8
+        colours."""
         gs = self.grids(level)
         m = self.model
         if self.compiled and self.reach < 0:
-            return self._rebuild(gs, T_world_link, residuals)
+            atlas = (
+                residuals
+                if isinstance(residuals, Atlas) or residuals is None
+                else Atlas.of(residuals, gs.table)
+            )
+            return self._rebuild(gs, T_world_link, atlas)
+        if isinstance(residuals, Atlas):
+            residuals = residuals.per_link(gs.table)
         pts_all: list[F64] = []
         col_all: list[U8] = []
         for i in range(len(m.skeleton)):
@@ -255,57 +274,91 @@ class Codec:
         pts = np.concatenate(pts_all).astype(np.float32)
         return pts, np.concatenate(col_all)
 
-    def _rebuild(
-        self, gs: GridSet, T_world_link: F64, residuals: list[Residual | None] | None
-    ) -> tuple[F32, U8]:
+    def _rebuild(self, gs: GridSet, T_world_link: F64, atlas: Atlas | None) -> tuple[F32, U8]:
         """`reconstruct` with reach -1 in one compiled pass (`_rebuild`): the same points and colours."""
         t = gs.table
         L = len(self.model.skeleton)
-        use = np.zeros(L, bool)
-        depth = np.full(len(t.ref_radial_m), NO_DATA, np.int16)
-        color = np.zeros((len(t.ref_radial_m), 3), np.uint8)
-        offset = np.full(len(t.ref_radial_m), 255, np.uint8)
-        has_offsets = np.zeros(L, bool)
-        steps = np.zeros(L)
-        for i, g in enumerate(gs.links):
-            r = None if residuals is None else residuals[i]
-            if g is None or r is None:
-                continue
-            if not r.absolute_color:
-                raise ValueError("the compiled rebuild reads absolute colour maps (protocol version >= 3)")
-            a, b = int(t.base[i]), int(t.base[i + 1])
-            use[i] = True
-            depth[a:b] = r.depth.reshape(-1)
-            color[a:b] = r.color.reshape(-1, 3)
-            if r.offset is not None:
-                offset[a:b] = r.offset.reshape(-1)
-                has_offsets[i] = True
-            steps[i] = r.depth_step_m
+        if atlas is None:
+            use = np.zeros(L, bool)
+            depth = np.full(t.shape, NO_DATA, np.int16)
+            color = np.zeros((*t.shape, 3), np.uint8)
+            offset = np.full(t.shape, 255, np.uint8)
+            step = self.depth_step_m
+        else:
+            if atlas.depth.shape != t.shape or atlas.color.shape != (*t.shape, 3):
+                raise ValueError(f"residual maps of {atlas.depth.shape}, the model's grids make {t.shape}")
+            if atlas.offset is not None and atlas.offset.shape != t.shape:
+                raise ValueError(f"offset map of {atlas.offset.shape}, the model's grids make {t.shape}")
+            use, depth, color, step = t.has, atlas.depth, atlas.color, atlas.depth_step_m
+            offset = atlas.offset if atlas.offset is not None else np.full(t.shape, 255, np.uint8)
         m = self.model
         return _rebuild(
-            m.points_link, m.colors, self._by_link, self._link_start.astype(np.int64),
-            np.ascontiguousarray(T_world_link, np.float64), use, t.height, t.width, t.z_min_m, t.z_max_m,
-            t.base, t.ref_radial_m, depth, color, offset, has_offsets, steps,
+            readonly(m.points_link), readonly(m.colors), self._by_link, self._link_start.astype(np.int64),
+            np.ascontiguousarray(T_world_link, np.float64), np.ascontiguousarray(use), t.height, t.width,
+            t.z_min_m, t.z_max_m, t.base, t.atlas_width, t.ref_radial_m,
+            readonly(np.ascontiguousarray(depth, np.int16).reshape(-1)),
+            readonly(np.ascontiguousarray(color, np.uint8).reshape(-1, 3)),
+            readonly(np.ascontiguousarray(offset, np.uint8).reshape(-1)),
+            atlas is not None and atlas.offset is not None, step,
         )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Atlas:
+    """One frame's residual maps of every link, stacked as `residuals.GridTable` lays them out."""
+
+    depth: npt.NDArray[np.int16]  # (rows, cols) depth codes, NO_DATA where nothing was seen
+    color: U8  # (rows, cols, 3) mean colours
+    offset: U8 | None  # (rows, cols) packed cell offsets, or None (cell centres)
+    depth_step_m: float
+
+    def per_link(self, table: GridTable) -> list[Residual | None]:
+        """Each link's residual maps (views of the atlas); None for links without a grid."""
+        out: list[Residual | None] = []
+        for i in range(len(table.has)):
+            off = None if self.offset is None else table.cells_of(self.offset, i)
+            d, c = table.cells_of(self.depth, i), table.cells_of(self.color, i)
+            out.append(Residual(d, c, self.depth_step_m, off, absolute_color=True) if table.has[i] else None)
+        return out
+
+    @staticmethod
+    def of(residuals: list[Residual | None], table: GridTable) -> Atlas | None:
+        """The atlas of per-link residuals (absolute colours); None if no link has any."""
+        given = [(i, r) for i, r in enumerate(residuals) if r is not None and table.has[i]]
+        if not given:
+            return None
+        depth = np.full(table.shape, NO_DATA, np.int16)
+        color = np.full((*table.shape, 3), 128, np.uint8)
+        offsets = all(r.offset is not None for _, r in given)
+        offset = np.full(table.shape, 255, np.uint8) if offsets else None
+        for i, r in given:
+            if not r.absolute_color:
+                raise ValueError("the compiled rebuild reads absolute colour maps (protocol version >= 3)")
+            table.cells_of(depth, i)[...] = r.depth
+            table.cells_of(color, i)[...] = r.color
+            if offset is not None and r.offset is not None:
+                table.cells_of(offset, i)[...] = r.offset
+        return Atlas(depth, color, offset, given[0][1].depth_step_m)
 
 
 @kernel
 def _rebuild(
     pts: F64, cols: U8, by_link: I64, link_start: I64, T: F64, use: npt.NDArray[np.bool_], H: I64, W: I64,
-    zmin: F64, zmax: F64, base: I64, ref: F64, depth: npt.NDArray[np.int16], color: U8, offset: U8,
-    has_offsets: npt.NDArray[np.bool_], steps: F64,
+    zmin: F64, zmax: F64, base: I64, aw: int, ref: F64, depth: npt.NDArray[np.int16], color: U8,
+    offset: U8, has_offsets: bool, step: float,
 ) -> tuple[F32, U8]:  # fmt: skip
     """Model points of the links without residuals moved by their poses, and one point per seen cell
     of the links with them (`residuals.resample_residual`), in the world; model points first in
-    link order as `Codec.reconstruct` concatenates them."""
+    link order as `Codec.reconstruct` concatenates them. Residual maps as atlases (flattened)."""
     L = T.shape[0]
     n = 0
     for i in range(L):
         if not use[i]:
             n += link_start[i + 1] - link_start[i]
-        else:
-            for c in range(base[i], base[i + 1]):
-                if depth[c] != NO_DATA:
+            continue
+        for row in range(H[i]):
+            for col in range(W[i]):
+                if depth[base[i] + row * aw + col] != NO_DATA:
                     n += 1
     out = np.empty((n, 3), np.float32)
     out_c = np.empty((n, 3), np.uint8)
@@ -322,23 +375,24 @@ def _rebuild(
                 k += 1
             continue
         w, h = W[i], H[i]
-        for c in range(base[i], base[i + 1]):
-            if depth[c] == NO_DATA:
-                continue
-            row, col = divmod(c - base[i], w)
-            fu = fz = 0.5
-            if has_offsets[i]:
-                o = offset[c]
-                fu = (min(o >> 4, top) + 0.5) / OFFSET_LEVELS
-                fz = (min(o & 0x0F, top) + 0.5) / OFFSET_LEVELS
-            r = ref[c] + depth[c] * steps[i]
-            theta = (col + fu) / w * 2 * math.pi - math.pi
-            x, y = r * math.cos(theta), r * math.sin(theta)
-            z = zmin[i] + (row + fz) / h * (zmax[i] - zmin[i])
-            for j in range(3):
-                out[k, j] = R[j, 0] * x + R[j, 1] * y + R[j, 2] * z + R[j, 3]
-                out_c[k, j] = color[c, j]
-            k += 1
+        for row in range(h):
+            for col in range(w):
+                c = base[i] + row * aw + col
+                if depth[c] == NO_DATA:
+                    continue
+                fu = fz = 0.5
+                if has_offsets:
+                    o = offset[c]
+                    fu = (min(o >> 4, top) + 0.5) / OFFSET_LEVELS
+                    fz = (min(o & 0x0F, top) + 0.5) / OFFSET_LEVELS
+                r = ref[c] + depth[c] * step
+                theta = (col + fu) / w * 2 * math.pi - math.pi
+                x, y = r * math.cos(theta), r * math.sin(theta)
+                z = zmin[i] + (row + fz) / h * (zmax[i] - zmin[i])
+                for j in range(3):
+                    out[k, j] = R[j, 0] * x + R[j, 1] * y + R[j, 2] * z + R[j, 3]
+                    out_c[k, j] = color[c, j]
+                k += 1
     return out, out_c
 
 
@@ -355,3 +409,4 @@ def warm_up() -> None:
     T = np.tile(np.eye(4), (2, 1, 1))
     res = codec.residuals(T, rng.random((30, 3)) * 0.05, np.zeros((30, 3), np.uint8), 50.0)
     codec.reconstruct(T, [res[0], None], 50.0)
+    codec.reconstruct(T, None, 50.0)

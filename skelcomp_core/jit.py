@@ -82,6 +82,9 @@ def _first_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
+_KERNELS: list[Any] = []  # every dispatcher `kernel` made, for `specializations`
+
+
 def kernel(fn: F) -> F:
     """``numba.njit(cache=True, nogil=True)``: compiled on first call (or loaded from the cache)."""
     if _numba is None:
@@ -90,7 +93,32 @@ def kernel(fn: F) -> F:
             raise KernelError(_IMPORT_ERROR)
 
         return cast(F, missing)
-    return cast(F, _numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
+    dispatcher = _numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    _KERNELS.append(dispatcher)
+    return cast(F, dispatcher)
+
+
+def readonly(a: Any) -> Any:
+    """A read-only view of array `a` (no copy). numba compiles a kernel separately for read-only and
+    writable arrays; kernel wrappers pass arguments that may come either way (an image decoded from
+    a packet, or made in memory) through this, so one specialization, the warmed one, serves both."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+def specializations() -> dict[str, int]:
+    """How many type specializations each kernel has loaded or compiled so far in this process.
+
+    A service takes this after `warm_up()`; a kernel whose count grows later was compiled on the
+    live path (called with argument types the warm-up did not cover, e.g. a read-only array)."""
+    return {f"{d.py_func.__module__}.{d.__name__}": len(d.signatures) for d in _KERNELS}
+
+
+def new_specializations(before: dict[str, int]) -> list[str]:
+    """The kernels with more specializations than in `before` (see `specializations`)."""
+    now = specializations()
+    return sorted(k for k, n in now.items() if n > before.get(k, 0))
 
 
 def require() -> None:

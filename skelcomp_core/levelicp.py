@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.icp import ICPConfig, MultiICPResult
-from skelcomp_core.jit import kernel
+from skelcomp_core.jit import kernel, readonly
 from skelcomp_core.nckdtree import ClusterConfig, colour_count, normal_bounds, normal_cell
 from skelcomp_core.voxelgrid import VoxelGrid, build_grid, knn_into
 
@@ -54,8 +54,10 @@ def make_targets(points: F64, normals: F64 | None, cells: I64 | None, compat: B 
     grid = build_grid(points)
     n = np.zeros((0, 3)) if normals is None else np.ascontiguousarray(normals, dtype=np.float64)
     if cells is None or compat is None:
-        return Targets(grid, n, np.zeros(len(points), np.int64), np.ones((1, 1), bool), False)
-    return Targets(grid, n, np.ascontiguousarray(cells, np.int64), np.ascontiguousarray(compat), True)
+        return Targets(grid, n, np.zeros(len(points), np.int64), readonly(np.ones((1, 1), bool)), False)
+    return Targets(
+        grid, n, np.ascontiguousarray(cells, np.int64), readonly(np.ascontiguousarray(compat)), True
+    )
 
 
 @dataclass(frozen=True)

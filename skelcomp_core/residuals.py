@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -30,6 +31,8 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 I16 = npt.NDArray[np.int16]
 U8 = npt.NDArray[np.uint8]
+
+A = TypeVar("A", bound=npt.NDArray[Any])
 
 NO_DATA = np.int16(-32768)  # depth-residual code of a cell without current points
 
@@ -387,16 +390,19 @@ def compute_residuals(
 
 @dataclass(frozen=True)
 class GridTable:
-    """Every link's grid flattened for the kernels: link i's cells are base[i]:base[i + 1] (none
-    for a link without a grid), with `ref_radial` the reference radii of all of them."""
+    """Every link's grid in one image, the atlas the kernels and the wire use: the grids packed on
+    shelves as wide as the widest grid (`_shelves`); cells between them hold no data. Link i's
+    cell (row, col) is atlas cell base[i] + row * atlas_width + col, base[i] being its first cell."""
 
-    has: npt.NDArray[np.bool_]  # (L,)
+    has: npt.NDArray[np.bool_]  # (L,) the link has a grid
     height: I64  # (L,)
     width: I64  # (L,)
     z_min_m: F64  # (L,)
     z_max_m: F64  # (L,)
-    base: I64  # (L + 1,)
-    ref_radial_m: F64  # (total cells,)
+    base: I64  # (L,) first atlas cell of each link's grid
+    atlas_height: int
+    atlas_width: int
+    ref_radial_m: F64  # (atlas cells,) the reference radius of each cell, 0 past a grid's width
 
     @staticmethod
     def create(grids: list[LinkGrid | None], refs: list[ReferenceMaps | None]) -> GridTable:
@@ -405,10 +411,47 @@ class GridTable:
         w = np.array([g.width if g else 0 for g in grids], np.int64)
         zmin = np.array([g.z_min_m if g else 0.0 for g in grids])
         zmax = np.array([g.z_max_m if g else 0.0 for g in grids])
-        base = np.concatenate([[0], np.cumsum(h * w)]).astype(np.int64)
-        radial = [r.radial_m for r in refs if r is not None]
-        ref = np.concatenate(radial) if radial else np.zeros(0)
-        return GridTable(has, h, w, zmin, zmax, base, ref)
+        aw, ah, row0, col0 = _shelves(h, w)
+        ref = np.zeros((ah, aw))
+        for i, r in enumerate(refs):
+            if r is not None and has[i]:
+                ref[row0[i] : row0[i] + h[i], col0[i] : col0[i] + w[i]] = r.radial_m.reshape(h[i], w[i])
+        return GridTable(has, h, w, zmin, zmax, row0 * aw + col0, ah, aw, ref.reshape(-1))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The atlas (rows, columns)."""
+        return self.atlas_height, self.atlas_width
+
+    def cells_of(self, atlas: A, link: int) -> A:
+        """Link `link`'s (H, W, ...) grid: a view of an (atlas rows, atlas columns, ...) array."""
+        r0, c0 = divmod(int(self.base[link]), max(self.atlas_width, 1))
+        return cast(A, atlas[r0 : r0 + int(self.height[link]), c0 : c0 + int(self.width[link])])
+
+
+def _shelves(h: I64, w: I64) -> tuple[int, int, I64, I64]:
+    """Grids of heights h and widths w packed on shelves as wide as the widest grid: the tallest
+    first, each on the first shelf it fits beside the grids already there, else on a new shelf.
+    Returns (atlas width, atlas height, each grid's first row, first column); deterministic, so
+    both ends lay out the same atlas from the same model."""
+    aw = int(w.max(initial=0))
+    row0 = np.zeros(len(h), np.int64)
+    col0 = np.zeros(len(h), np.int64)
+    shelves: list[list[int]] = []  # [first row, height, next free column]
+    top = 0
+    for i in sorted(range(len(h)), key=lambda k: (-int(h[k]), k)):
+        if h[i] == 0 or w[i] == 0:
+            continue
+        for sh in shelves:
+            if h[i] <= sh[1] and sh[2] + w[i] <= aw:
+                row0[i], col0[i] = sh[0], sh[2]
+                sh[2] += int(w[i])
+                break
+        else:
+            shelves.append([top, int(h[i]), int(w[i])])
+            row0[i], col0[i] = top, 0
+            top += int(h[i])
+    return aw, top, row0, col0
 
 
 def frame_residuals(
@@ -424,32 +467,42 @@ def frame_residuals(
 ) -> tuple[I16, U8, U8]:
     """The residual maps of every link with a grid, in one pass over a frame's points: what
     `codec.segment_cylinders` (when no `labels` say which link each point is on) and
-    `compute_residuals(..., offsets=True, absolute_color=True)` give (tested), over all cells of
-    `table`: depth codes (cells,) int16 with NO_DATA where nothing was seen, mean colours (cells, 3)
-    uint8 (128 where nothing was seen) and packed offsets (cells,) uint8 (OFFSET_NONE likewise)."""
+    `compute_residuals(..., offsets=True, absolute_color=True)` give (tested), as atlases of
+    `table` (see GridTable): depth codes (rows, cols) int16 with NO_DATA where nothing was seen,
+    mean colours (rows, cols, 3) uint8 (128 where nothing was seen) and packed offsets (rows, cols)
+    uint8 (OFFSET_NONE likewise)."""
     p = np.ascontiguousarray(points_world, dtype=np.float64)
     lab = np.zeros(0, np.int64) if labels is None else np.ascontiguousarray(labels, np.int64)
     if labels is not None and len(lab) != len(p):
         raise ValueError(f"{len(lab)} labels for {len(p)} points")
     t = table
-    return _frame_residuals(
+    depth, color, offset = _frame_residuals(
         p, np.ascontiguousarray(colors, np.uint8), np.ascontiguousarray(T_world_link, np.float64),
-        lengths_m, radii_m, t.has, t.height, t.width, t.z_min_m, t.z_max_m, t.base, t.ref_radial_m,
-        lab, labels is not None, max_dist_m, depth_step_m,
+        lengths_m, radii_m, t.has, t.height, t.width, t.z_min_m, t.z_max_m, t.base, t.atlas_width,
+        t.ref_radial_m, lab, labels is not None, max_dist_m, depth_step_m,
     )  # fmt: skip
+    return depth.reshape(t.shape), color.reshape(*t.shape, 3), offset.reshape(t.shape)
 
 
 @kernel
 def _frame_residuals(
     p: F64, colors: U8, T: F64, lengths: F64, radii: F64, has: npt.NDArray[np.bool_], H: I64, W: I64,
-    zmin: F64, zmax: F64, base: I64, ref: F64, labels: I64, use_labels: bool, max_d: float, step: float,
+    zmin: F64, zmax: F64, base: I64, aw: int, ref: F64, labels: I64, use_labels: bool, max_d: float,
+    step: float,
 ) -> tuple[I16, U8, U8]:  # fmt: skip
-    L = T.shape[0]
-    total = base[L]
+    total = ref.shape[0]
     count = np.zeros(total, np.int64)
     sums = np.zeros((total, 6))  # radius, r, g, b, azimuth and axial offset within the cell
+    prev = -1
     if not use_labels:
         vox, lo, size, dims = _link_voxels(p, T, lengths, radii, max_d)
+        L = T.shape[0]
+        mid = np.empty((L, 3))
+        ball = np.empty(L)
+        for i in range(L):
+            for j in range(3):
+                mid[i, j] = T[i, j, 3] + 0.5 * lengths[i] * T[i, j, 2]
+            ball[i] = math.sqrt(0.25 * lengths[i] ** 2 + radii[i] ** 2)
     for m in range(p.shape[0]):
         x, y, z = p[m, 0], p[m, 1], p[m, 2]
         if use_labels:
@@ -460,21 +513,22 @@ def _frame_residuals(
             iy = min(max(int((y - lo[1]) / size), 0), dims[1] - 1)
             iz = min(max(int((z - lo[2]) / size), 0), dims[2] - 1)
             bits = vox[ix, iy, iz]
+            # The previous point's link first (neighbouring pixels mostly share one): once a near
+            # surface is known, a link whose bounding ball is farther cannot win and is skipped.
+            if prev >= 0 and (bits >> prev) & 1:
+                best, best_d = prev, _surface_distance(x, y, z, T[prev], lengths[prev], radii[prev])
             i = 0
             while bits:
-                if bits & 1:
-                    R = T[i]
-                    ox, oy, oz = x - R[0, 3], y - R[1, 3], z - R[2, 3]
-                    lx = ox * R[0, 0] + oy * R[1, 0] + oz * R[2, 0]
-                    ly = ox * R[0, 1] + oy * R[1, 1] + oz * R[2, 1]
-                    lz = ox * R[0, 2] + oy * R[1, 2] + oz * R[2, 2]
-                    over = max(0.0, max(-lz, lz - lengths[i]))
-                    dr = math.sqrt(lx * lx + ly * ly) - radii[i]
-                    d = math.sqrt(dr * dr + over * over)
-                    if d < best_d:
-                        best, best_d = i, d
+                if bits & 1 and i != prev:
+                    ox, oy, oz = x - mid[i, 0], y - mid[i, 1], z - mid[i, 2]
+                    lb = math.sqrt(ox * ox + oy * oy + oz * oz) - ball[i]
+                    if lb <= best_d:
+                        d = _surface_distance(x, y, z, T[i], lengths[i], radii[i])
+                        if d < best_d or (d == best_d and i < best):
+                            best, best_d = i, d
                 bits >>= 1
                 i += 1
+            prev = best
             if not best_d <= max_d:
                 best = -1
         if best < 0 or not has[best]:
@@ -492,7 +546,7 @@ def _frame_residuals(
         col = int(fc) % w
         uz = (lz - zmin[best]) / max(zmax[best] - zmin[best], 1e-9) * h
         row = min(max(math.floor(uz), 0), h - 1)
-        c = base[best] + row * w + col
+        c = base[best] + row * aw + col
         count[c] += 1
         sums[c, 0] += math.sqrt(lx * lx + ly * ly)
         sums[c, 1] += colors[m, 0]
@@ -516,6 +570,18 @@ def _frame_residuals(
         qz = int(min(max(math.floor(sums[c, 5] * inv * n_lv), 0.0), n_lv - 1.0))
         offset[c] = np.uint8((qu << 4) | qz)
     return depth, color, offset
+
+
+@kernel
+def _surface_distance(x: float, y: float, z: float, R: F64, length: float, radius: float) -> float:
+    """Distance of (x, y, z) to the surface of the cylinder of pose R (joint at its origin, axis z)."""
+    ox, oy, oz = x - R[0, 3], y - R[1, 3], z - R[2, 3]
+    lx = ox * R[0, 0] + oy * R[1, 0] + oz * R[2, 0]
+    ly = ox * R[0, 1] + oy * R[1, 1] + oz * R[2, 1]
+    lz = ox * R[0, 2] + oy * R[1, 2] + oz * R[2, 2]
+    over = max(0.0, max(-lz, lz - length))
+    dr = math.sqrt(lx * lx + ly * ly) - radius
+    return math.sqrt(dr * dr + over * over)
 
 
 @kernel
@@ -621,6 +687,6 @@ def warm_up() -> None:
     pts = np.array([[0.05, 0.0, 0.1], [0.0, 0.05, 0.2]])
     T = np.eye(4)[None]
     for labels in (None, np.zeros(2, np.int64)):
-        frame_residuals(pts, np.zeros((2, 3), np.uint8), T, np.array([0.3]), np.array([0.05]), table, labels,
-                        0.12, 0.001)  # fmt: skip
-    fill_unseen(np.zeros((2, 3, 3), np.uint8), np.array([[True, False, False], [False, False, True]]))
+        _, color, _ = frame_residuals(pts, np.zeros((2, 3), np.uint8), T, np.array([0.3]), np.array([0.05]),
+                                      table, labels, 0.12, 0.001)  # fmt: skip
+        fill_unseen(color, np.array([[True, False, False], [False, False, True]]))

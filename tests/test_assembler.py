@@ -69,3 +69,23 @@ def test_a_step_of_the_model_frame_waits_longer_for_its_clusters() -> None:
     st = a.take(now=1.95, priority_frame=9)
     assert st is not None and st.step == 9 and a.priority_timeout_s == 1.0
     assert StepAssembler(CLUSTERS, timeout_s=0.06).priority_timeout_s == 2.0
+
+
+def test_waiting_for_the_model_frame_holds_back_newer_steps_until_it_closes() -> None:
+    """A tracker that must start over at the model frame (a loop, the model's build) waits for that
+    frame's step, even incomplete (a cluster that stopped), rather than take newer steps and lose it."""
+    a = StepAssembler(CLUSTERS, timeout_s=0.04, priority_timeout_s=1.0)
+    _add(a, 10, ["c00", "c01"], now=0.0)  # frame 10 is the model frame here; c02 never comes
+    _add(a, 11, ["c00", "c01"], now=0.07)
+    assert a.take(now=0.2, priority_frame=10, wait_for_priority=True) is None  # step 11 closed, held back
+    assert a.holds(10) and not a.holds(12)
+    st = a.take(now=1.0, priority_frame=10, wait_for_priority=True)
+    assert st is not None and st.frame == 10 and len(st.parts) == 2  # closed by its timeout
+    st = a.take(now=1.0, priority_frame=10, wait_for_priority=True)
+    assert st is not None and st.frame == 11
+    # Without waiting, the newest closed step is handed out and the model frame's is dropped.
+    b = StepAssembler(CLUSTERS, timeout_s=0.04, priority_timeout_s=1.0)
+    _add(b, 10, ["c00", "c01"], now=0.0)
+    _add(b, 11, ["c00", "c01"], now=0.07)
+    st = b.take(now=0.2, priority_frame=10)
+    assert st is not None and st.frame == 11 and b.dropped == 0 and not b.holds(10)

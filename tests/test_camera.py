@@ -141,3 +141,23 @@ def test_fusion_rejects_images_that_do_not_fit_the_calibration() -> None:
     cams = make_ring_rig(RigConfig(clusters=1, width=32, height=24))
     with pytest.raises(ValueError, match="calibration says"):
         Fuser(cams).fuse([np.zeros((24, 30), np.uint16)], [np.zeros((24, 30, 3), np.uint8)])
+
+
+def test_fuse_pair_is_both_fusions_in_one_pass() -> None:
+    cams = make_ring_rig(RigConfig(clusters=2, width=64, height=48))
+    rng = np.random.default_rng(5)
+    depths = [(2000 + rng.normal(0, 30, (48, 64))).astype(np.uint16) for _ in cams]
+    for d in depths:
+        d[rng.random(d.shape) < 0.3] = 0
+    colors = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in cams]
+    fuser = Fuser(cams)
+    cloud, dense = fuser.fuse_pair(depths, colors, 4, 2)  # type: ignore[arg-type]
+    ref_cloud = fuser.fuse(depths, colors, 4, normals=True)  # type: ignore[arg-type]
+    ref_dense = fuser.fuse(depths, colors, 2)  # type: ignore[arg-type]
+    for a, b in ((cloud, ref_cloud), (dense, ref_dense)):
+        np.testing.assert_array_equal(a.points_world, b.points_world)
+        np.testing.assert_array_equal(a.colors, b.colors)
+        np.testing.assert_array_equal(a.cluster, b.cluster)
+    assert cloud.normals_world is not None and ref_cloud.normals_world is not None
+    np.testing.assert_array_equal(cloud.normals_world, ref_cloud.normals_world)
+    assert dense.normals_world is None and len(dense) > 3 * len(cloud)

@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from protocol import FramePacket, ModelPacket
+from protocol import ATLAS_LINK, FramePacket, ModelPacket
 from services.compress import (
     CompressConfig,
     compress,
@@ -17,7 +18,7 @@ from services.compress import (
     decode_stream,
     shared_model,
 )
-from skelcomp_core.codec import Codec
+from skelcomp_core.codec import Atlas, Codec
 from skelcomp_core.residuals import NO_DATA
 
 
@@ -57,8 +58,13 @@ def test_motion_only_frames_are_small_and_residuals_resample_the_frame(tmp_path:
     # With residuals, every link is resampled from its grid: one point per cell the frame saw (the
     # frame fused at stride 2 has ~1.1x as many points as the model: a cell holds about 1.5).
     for fp, p, _ in decode_stream(tmp_path / "r.skc"):
-        assert {m.channel for m in fp.residuals} == {"depth", "color", "offset"}
-        seen = sum(int(np.count_nonzero(r.depth != NO_DATA)) for r in decode_residuals(fp, 15) if r)
+        # One atlas per channel holds every link's grid (protocol version 4).
+        assert sorted((m.link, m.channel) for m in fp.residuals) == [
+            (ATLAS_LINK, "color"), (ATLAS_LINK, "depth"), (ATLAS_LINK, "offset"),
+        ]  # fmt: skip
+        atlas = decode_residuals(fp, 15)
+        assert isinstance(atlas, Atlas)
+        seen = int(np.count_nonzero(atlas.depth != NO_DATA))
         assert len(p) == seen
         assert 0.4 * n0[0] < seen < n0[0]
 
@@ -160,3 +166,40 @@ def test_compiled_fill_of_unseen_cells_matches_the_opencv_box_mean() -> None:
     a, b = fill_unseen(color, seen), fill_empty(color, seen)
     np.testing.assert_array_equal(a[seen], color[seen])
     assert np.abs(a.astype(int) - b).max() <= 1  # float32 box sums in OpenCV, float64 here
+
+
+def test_per_link_maps_and_the_atlas_rebuild_the_same_frame(capture_30) -> None:  # type: ignore[no-untyped-def]
+    """A decoder reads both layouts of protocol version 4: one map per link and channel, or one
+    atlas per channel; with lossless codecs they rebuild the same points. An atlas whose shape is
+    not the model's grids' is refused."""
+    from protocol import FrameFlags, ResidualMap
+    from services.compress import StreamEncoder, atlas_maps, residual_maps
+    from skelcomp_core.capture import load_initial_skeleton
+
+    _, cap = capture_30
+    enc = StreamEncoder(
+        load_initial_skeleton(cap.path), cap.fuse(0, stride=2, normals=True), raw_bytes_per_frame=1,
+        fps=cap.fps, cfg=CompressConfig(),
+    )  # fmt: skip
+    codec = Codec(shared_model(enc.model))
+    cloud, dense = cap.fuser.fuse_pair(list(cap.frame(4).depth_mm), list(cap.frame(4).color_rgb), 4, 2)
+    T = enc.tracker.track(cloud).T_world_link
+    atlas = codec.residual_atlas(T, dense.points_world, dense.colors, 100.0)
+    assert atlas is not None
+    packets = [
+        FramePacket(1, 0, 0.0, T.astype(np.float32), 100.0, int(FrameFlags(0)), maps)
+        for maps in (
+            atlas_maps(atlas, "zsparse", "png", "zsparse"),
+            residual_maps(atlas.per_link(codec.grids(100.0).table), "zsparse", "png", "zsparse"),
+        )
+    ]
+    (p1, c1), (p2, c2) = (
+        codec.reconstruct(fp.poses.astype(np.float64), decode_residuals(fp, 15), 100.0) for fp in packets
+    )
+    np.testing.assert_array_equal(c1, c2)
+    np.testing.assert_allclose(p1, p2, atol=1e-6)
+    bad = ResidualMap(ATLAS_LINK, "depth", "raw", 3, 4, "<i2", 1, 0.001, np.zeros((3, 4), np.int16).tobytes())
+    with pytest.raises(ValueError, match="grids make"):
+        codec.reconstruct(
+            T, decode_residuals(FramePacket(1, 0, 0.0, T.astype(np.float32), 100.0, 0, (bad,)), 15), 100.0
+        )

@@ -7,6 +7,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from skelcomp_core import jit
@@ -55,3 +56,39 @@ def test_the_cache_is_named_after_the_kernel_sources(monkeypatch: pytest.MonkeyP
     assert a.parent == tmp_path / "kernels"
     monkeypatch.setattr(jit, "KERNEL_MODULES", (*jit.KERNEL_MODULES[:-1],))
     assert jit.cache_dir() != a
+
+
+def test_a_live_frame_compiles_nothing_after_the_warm_up(capture_30) -> None:  # type: ignore[no-untyped-def]
+    """What a live encoder and decoder do with a frame (packets decoded into read-only images, the
+    model from its packet) runs on the kernels warm_up() loaded: no compilation on the live path."""
+    from protocol import CaptureFrame, decode, encode
+    from services.compress import CompressConfig, StreamDecoder, StreamEncoder
+    from skelcomp_core.camera import Fuser
+    from skelcomp_core.capture import load_initial_skeleton
+
+    _, cap = capture_30
+    jit.warm_up()
+    before = jit.specializations()
+
+    def images(i: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        f = cap.frame(i)
+        msgs = [
+            decode(encode(CaptureFrame(f"c{k}", i, i, 0.0, d, c)))
+            for k, (d, c) in enumerate(zip(f.depth_mm, f.color_rgb, strict=True))
+        ]
+        assert all(isinstance(m, CaptureFrame) and not m.depth_mm.flags.writeable for m in msgs)
+        return [m.depth_mm for m in msgs], [m.color_rgb for m in msgs]  # type: ignore[union-attr]
+
+    fuser = Fuser(cap.cameras)
+    d, c = images(0)
+    enc = StreamEncoder(load_initial_skeleton(cap.path), fuser.fuse(d, c, 2, normals=True),  # type: ignore[arg-type]
+                        raw_bytes_per_frame=1, fps=cap.fps, cfg=CompressConfig())  # fmt: skip
+    dec = StreamDecoder()
+    dec.set_model(decode(encode(enc.model)))  # type: ignore[arg-type]
+    for i in (1, 2):
+        d, c = images(i)
+        cloud, dense = fuser.fuse_pair(d, c, 4, 2)  # type: ignore[arg-type]
+        fp, _ = enc.pack(cloud, enc.tracker.track(cloud), i, 0.0, residual_cloud=dense)
+        pts, _ = dec.decode(decode(encode(fp)))  # type: ignore[arg-type]
+        assert len(pts) > 1000
+    assert jit.new_specializations(before) == []

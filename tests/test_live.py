@@ -241,6 +241,7 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     assert d is not None
     assert d["site"] == "A" and d["frames_decoded"] == n and d["frames_lost"] == 0 and d["rejected"] == 0
     assert d["epochs"] == 1 and d["epoch_ids"] == e["epochs"] and d["rrd"] == str(rrd)
+    assert e["kernels_compiled_live"] == [] and d["kernels_compiled_live"] == []  # all warmed up
     assert 0 < d["latency_ms_p50"] <= d["latency_ms_p95"] < 10_000
     assert d["ratio"] > 1 and d["mbit_s"] > 0
     assert ra.stop() == 0 and rb.stop() == 0
@@ -250,19 +251,23 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     from rerun.chunk import RrdReader
 
     reader = RrdReader(rrd)
-    counts = [
-        len(row)
-        for chunk in reader.stream().filter(content="/world/points", components="Points3D:positions")
-        for row in chunk.to_record_batch().column("Points3D:positions")
+    # Each frame's cloud and skeleton share one row: no viewer can draw one frame's skeleton on
+    # another frame's cloud.
+    rows = [
+        (frame, points, strips)
+        for chunk in reader.stream().filter(content="/world/person")
+        for batch in [chunk.to_record_batch()]
+        for frame, points, strips in zip(
+            batch.column("frame").to_pylist(),
+            batch.column("Points3D:positions").to_pylist(),
+            batch.column("LineStrips3D:strips").to_pylist(),
+            strict=True,
+        )
     ]
-    # Motion only (--residuals 0): every rebuilt frame is the whole model, moved.
-    assert counts == [len(model.colors)] * n
-    strips = [
-        len(row)
-        for chunk in reader.stream().filter(content="/world/skeleton", components="LineStrips3D:strips")
-        for row in chunk.to_record_batch().column("LineStrips3D:strips")
-    ]
-    assert strips == [15] * n
+    assert [f for f, _, _ in rows] == list(range(n))
+    # Motion only (--residuals 0): every rebuilt frame is the whole model, moved; 15 links.
+    assert [len(p) for _, p, _ in rows] == [len(model.colors)] * n
+    assert [len(s) for _, _, s in rows] == [15] * n
     summary = reader.store().summary()
     assert "/plots/latency_ms" in summary and "/plots/bytes" in summary
     psnr = {
@@ -407,8 +412,8 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
     e0 = field(enc, "frames_encoded")
     site.wait("the encoder to keep encoding", lambda: field(enc, "frames_encoded") >= e0 + 3)
     site.wait("degraded frames at the decoder", lambda: field(dec, "frames_degraded") >= 2)
-    # The capture loops; its model frame never comes round complete again, so the tracker must start
-    # over from that frame's pose on whatever step is newest instead of waiting for it.
+    # The capture loops; its model frame never comes round complete again, so the tracker starts
+    # over at that frame's incomplete step (waited for until its timeout), never on another frame.
     site.wait("the capture to loop twice", lambda: field(enc, "capture_loops") >= 2, 90)
     e1 = field(enc, "frames_encoded")
     site.wait("the encoder to encode after the loops", lambda: field(enc, "frames_encoded") >= e1 + 3)
@@ -424,6 +429,7 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
     assert missing[DROPPED] <= e["steps_incomplete"] <= missing[DROPPED] + others
     # Incomplete steps are encoded with the clusters that did report: the frame count keeps growing.
     assert e["frames_encoded"] >= e1 + 3 and len(e["epochs"]) == 1
+    assert e["capture_loops"] >= 2 and e["gap_restarts"] == 0
 
 
 @pytest.mark.parametrize(

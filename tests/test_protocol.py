@@ -360,7 +360,7 @@ def test_wrong_magic() -> None:
         peek_kind(bytes(data))
 
 
-@pytest.mark.parametrize("version", [0, 1, 2, 4, 65535])
+@pytest.mark.parametrize("version", [0, 1, 2, 3, 5, 65535])
 def test_wrong_version(version: int) -> None:
     data = raw_packet(MessageKind.CONTROL, body_of(example_control()), version=version)
     with pytest.raises(UnsupportedVersion) as info:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import struct
 from pathlib import Path
 
 import msgpack
@@ -207,21 +208,48 @@ def _repack(data: bytes, body: dict[str, object]) -> bytes:
     return data[:HEADER_SIZE] + msgpack.packb(body, use_bin_type=True)
 
 
+def _capture_parts(data: bytes) -> tuple[dict[str, object], bytes]:
+    """A version-4 CaptureFrame packet's meta map and the image bytes after it."""
+    (n,) = struct.unpack_from("<I", data, HEADER_SIZE)
+    meta: dict[str, object] = msgpack.unpackb(data[HEADER_SIZE + 4 : HEADER_SIZE + 4 + n], raw=False)
+    return meta, data[HEADER_SIZE + 4 + n :]
+
+
+def _capture_packet(data: bytes, meta: dict[str, object], images: bytes) -> bytes:
+    m = msgpack.packb(meta, use_bin_type=True)
+    return data[:HEADER_SIZE] + struct.pack("<I", len(m)) + m + images
+
+
+def test_capture_frame_images_follow_the_meta_map_and_decode_in_place() -> None:
+    msg = example_capture_frame()
+    data = encode(msg)
+    meta, images = _capture_parts(data)
+    assert images == msg.depth_mm.tobytes() + msg.color_rgb.tobytes()
+    assert meta["depth_mm"] == {"dtype": "<u2", "shape": list(msg.depth_mm.shape)}
+    out = decode(data)
+    assert isinstance(out, CaptureFrame) and not out.depth_mm.flags.writeable
+    # Views of the packet's own bytes, not copies.
+    assert np.shares_memory(out.depth_mm, np.frombuffer(data, np.uint8))
+
+
 def test_corrupt_packets_raise_protocol_errors_only() -> None:
     good = encode(example_capture_frame())
-    with pytest.raises(Truncated):
-        decode(good[:-5])
-    body = _body(good)
-    depth = dict(body["depth_mm"])  # type: ignore[call-overload]
-    depth["data"] = depth["data"][:-2]
-    with pytest.raises(InvalidField, match=r"depth_mm\.data"):
-        decode(_repack(good, {**body, "depth_mm": depth}))
-    depth = dict(body["depth_mm"])  # type: ignore[call-overload]
-    depth["dtype"] = "<f4"
+    for cut in (5, len(good) - HEADER_SIZE - 2):
+        with pytest.raises(Truncated):
+            decode(good[:-cut])
+    meta, images = _capture_parts(good)
+    with pytest.raises(InvalidField, match="trailing"):
+        decode(good + b"\0")
+    big = {**meta, "depth_mm": {"dtype": "<u2", "shape": [30, 40]}}
+    with pytest.raises(Truncated, match="depth_mm"):
+        decode(_capture_packet(good, big, images))
+    wrong = {**meta, "depth_mm": {"dtype": "<f4", "shape": [3, 4]}}
     with pytest.raises(InvalidField, match="dtype"):
-        decode(_repack(good, {**body, "depth_mm": depth}))
+        decode(_capture_packet(good, wrong, images))
     with pytest.raises(InvalidField, match="unexpected keys"):
-        decode(_repack(good, {**body, "extra": 1}))
+        decode(_capture_packet(good, {**meta, "extra": 1}, images))
+    with pytest.raises(Truncated, match="meta"):
+        decode(good[:HEADER_SIZE] + struct.pack("<I", 10**6) + good[HEADER_SIZE + 4 :])
     rig = encode(example_rig())
     rbody = _body(rig)
     cams = list(rbody["cameras"])  # type: ignore[call-overload]

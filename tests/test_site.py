@@ -297,9 +297,9 @@ def test_demo_json_two_sites(tiny_data: Path, tmp_path: Path) -> None:
         assert Path(s["rrd"]).is_file() and Path(s["rrd"]).parent == rrd_dir
         # The recording holds what the site says it decoded: one point cloud per frame, a skeleton.
         summary = str(RrdReader(s["rrd"]).store().summary())
-        rows = sum(int(n) for n in re.findall(r"^/world/points rows=(\d+)", summary, re.M))
+        rows = sum(int(n) for n in re.findall(r"^/world/person rows=(\d+)", summary, re.M))
         assert rows == s["frames_decoded"]
-        assert re.search(r"^/world/skeleton ", summary, re.M)
+        assert re.search(r"^/world/person .*LineStrips3D:strips.*Points3D:positions", summary, re.M)
     assert sites[0]["rrd"] != sites[1]["rrd"]
     assert _leftovers(str(tmp_path)) == []
 
