@@ -77,6 +77,31 @@ def _cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _children_of(pid: int) -> list[int]:
+    """Every descendant process of `pid` (the encoder's packing worker, the decoder's viewer)."""
+    out: list[int] = []
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return out
+    for t in tasks:
+        try:
+            kids = [int(k) for k in (t / "children").read_text().split()]
+        except OSError:
+            continue
+        for k in kids:
+            out += [k, *_children_of(k)]
+    return out
+
+
+def _cpu_tree_s(pid: int) -> float | None:
+    """CPU seconds of a process and of its descendants alive now."""
+    own = _cpu_s(pid)
+    if own is None:
+        return None
+    return own + sum(_cpu_s(k) or 0.0 for k in _children_of(pid))
+
+
 def _summary(ch: Child) -> dict[str, Any]:
     try:
         s = json.loads(ch.summary_path(0).read_text())
@@ -240,6 +265,7 @@ def main() -> int:
         _start(children, routers=2)
         t_run = time.monotonic()
         cpu0 = {c.name: _cpu_s(c.proc.pid) for c in children if c.proc is not None}
+        tree0 = {c.name: _cpu_tree_s(c.proc.pid) for c in children if c.proc is not None}
         while time.monotonic() - t_run < a.duration and not stop["flag"]:
             dead = [c for c in children if not c.alive()]
             if dead:
@@ -249,10 +275,14 @@ def main() -> int:
         ran_s = time.monotonic() - t_run
         # Where the two cores went during the run: cores used by each process (1.0 = one core).
         cores: dict[str, float | None] = {}
+        tree: dict[str, float | None] = {}
         for c in children:
             c1 = _cpu_s(c.proc.pid) if c.proc is not None else None
             c0 = cpu0.get(c.name)
             cores[c.name] = round((c1 - c0) / ran_s, 2) if c1 is not None and c0 is not None else None
+            t1 = _cpu_tree_s(c.proc.pid) if c.proc is not None else None
+            t0 = tree0.get(c.name)
+            tree[c.name] = round((t1 - t0) / ran_s, 2) if t1 is not None and t0 is not None else None
         load = os.getloadavg()
     finally:
         _stop(children)
@@ -267,6 +297,7 @@ def main() -> int:
         "workdir": str(wd),
         "exit_codes": {c.name: c.runs[-1]["exit_code"] for c in children if c.runs},
         "cores_used": cores,
+        "cores_used_with_children": tree,
         "machine_cores": os.cpu_count(),
         "load_avg_1_5_15_at_end": [round(v, 2) for v in load],
         "A_to_B": _direction(s["encoder-A"], s["replay-A"], s["decoder-B"]),

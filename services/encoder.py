@@ -181,8 +181,28 @@ RESTART_GAP = 1000
 #: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
 #: followed, every 4th loses the person).
 MAX_TRACK_GAP = 4
+#: A step with fewer than this share of the clusters that recent steps had is not tracked (see
+#: steps_sparse); "recent" is the last SPARSE_WINDOW steps, so clusters that stopped for good stop
+#: counting after that many steps.
+MIN_CLUSTER_SHARE = 0.6
+SPARSE_WINDOW = 15
 #: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
 QUALITY_PERIOD_S = 1.0
+
+
+class ClusterShare:
+    """Is a time step sparse: fewer than MIN_CLUSTER_SHARE of the clusters the last SPARSE_WINDOW
+    steps had at most? Clusters that stopped for good stop counting after that many steps, so the
+    rest is tracked again (degraded) rather than never."""
+
+    def __init__(self) -> None:
+        self._arrived: collections.deque[int] = collections.deque(maxlen=SPARSE_WINDOW)
+
+    def sparse(self, clusters: int) -> bool:
+        """Record a step with this many clusters and say whether it is sparse."""
+        out = bool(self._arrived) and clusters < MIN_CLUSTER_SHARE * max(self._arrived)
+        self._arrived.append(clusters)
+        return out
 
 
 class StepAssembler:
@@ -468,6 +488,8 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
     last_frame = -1
     last_tracked_step = 0  # the publisher's step number of the last tracked time step
     gaps = 0  # restarts because too many steps passed since the last tracked one
+    steps_sparse = 0  # steps skipped because most of their clusters had not arrived
+    share = ClusterShare()
     seq = 0
     frames_encoded = steps_incomplete = steps_waiting = steps_paused = rejected = capture_loops = 0
     epochs: list[int] = []
@@ -504,6 +526,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             "steps_paused": steps_paused,
             "capture_loops": capture_loops,
             "gap_restarts": gaps,
+            "steps_sparse": steps_sparse,
             "missing_cluster_counts": dict(missing),
             "messages_received": received[0],
             "rejected": rejected + (assembler.rejected if assembler else 0),
@@ -670,6 +693,11 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             if not frames:
                 continue
             miss = tuple(n for n in names if n not in frames)
+            if share.sparse(len(frames)) and enc is not None and not restart:
+                # A step the timeout closed with most of its clusters still out (a stalled machine):
+                # a fit to a small part of the body goes astray; the next step is better.
+                steps_sparse += 1
+                continue
             new_publisher, publisher_restarts = assembler.restarts != publisher_restarts, assembler.restarts
             if enc is not None and new_publisher:
                 # Perhaps another capture: its model must come from its own model frame.

@@ -87,8 +87,17 @@ class TrackerConfig:
     # A point whose cached answer is not provably the tree's keeps it until it has moved this far
     # (0: exact). Measured: 10% faster, same e_t within +-0.002 on five clips.
     cache_refresh_m: float = 0.01
+    # Coarse to fine (compiled only): large links are first fitted on every n-th model point until
+    # an update moves less than coarse_convergence_m, then on all (1: off, every update on all).
+    coarse_stride: int = 1
+    coarse_convergence_m: float = 2e-3
     articulation: bool = True  # ablation: False fits every link as a free rigid body
     global_fitting: bool = True  # ablation: False skips Sec. 3.4
+    # Global fitting refits a failing link from where ICP left it and from these starts (_start):
+    # its first-frame pose, straightened, and its last frame's pose relative to its parent (a
+    # start that won the first pass by pairs and proved wrong; measured: without it, every 2nd
+    # frame of 01_03 gave mean e_t 0.035, max 0.122, with it 0.028 / 0.053).
+    global_restarts: tuple[str, ...] = ("rest", "extended", "previous")
     global_threshold: float = 0.5  # relative second-moment error above which a link is in S-
     global_rounds: int = 1
     # Links global fitting never refits (their own ICP fit stands): the hands, ~60 noisy points each,
@@ -108,10 +117,12 @@ class TrackerConfig:
     # Links also fitted from their straightened pose every frame; the better fit wins (_better).
     hypotheses: tuple[str, ...] = ("l_forearm", "r_forearm")
     hypothesis_min_deg: float = 30.0  # only when bent more than this off the parent's axis
-    hypothesis_gain: float = 1.15  # more pairs by this factor win outright...
-    # ...unless their RMS error is larger by more than this factor (a start that swung onto another
-    # body part collects more pairs, farther off: a fresh 01_01 clip's right forearm flipped so).
-    hypothesis_max_error_ratio: float = 1.25
+    # A start's fit wins by the truncated cost of _better: an unpaired point costs this much (a
+    # start that swung onto another body part collects more pairs, farther off: a fresh 01_01
+    # clip's right forearm flipped so; 0 selects the older rule below).
+    hypothesis_tau_m: float = 0.04
+    hypothesis_gain: float = 1.15  # (tau 0) more pairs by this factor win outright (and see patience)...
+    hypothesis_max_error_ratio: float = 1.25  # ...unless their RMS error is larger by this factor
     hypothesis_swing: bool = True  # also start them where they would be had they kept swinging...
     hypothesis_swing_min_deg: float = 4.0  # ...when they swung more than this since the last frame
     # After this many updates, a start with fewer pairs than its rival's / gain stops (it would lose).
@@ -144,6 +155,10 @@ class TrackerConfig:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
         if self.hypothesis_patience < 1 or any(cap < 1 for _, cap in self.link_max_iterations):
             raise ValueError("hypothesis_patience and every link_max_iterations cap must be >= 1")
+        if unknown := set(self.global_restarts) - {"rest", "extended", "previous"}:
+            raise ValueError(f"unknown global_restarts {sorted(unknown)}: use rest, extended, previous")
+        if self.hypothesis_tau_m < 0 or self.coarse_stride < 1:
+            raise ValueError("hypothesis_tau_m must be >= 0 and coarse_stride >= 1")
 
 
 @dataclass(frozen=True)
@@ -330,7 +345,7 @@ class Tracker:
         self._T0 = T0
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._swing: dict[int, F64] = {}  # this frame's swing starts (_swing_axis), by link
-        self._centroid: F64 | None = None
+        self._cluster_sums: tuple[F64, I64] | None = None  # per-cluster point sums of the last cloud
         self._frame_tree: NCKDTree | PlainKDTree | Targets | None = None
         self._qn: F64 | None = None  # this frame's normals
         self._refit_wait = np.zeros(L, np.int64)  # frames until a failing link may be refitted again
@@ -342,7 +357,7 @@ class Tracker:
         a stream that went back to the frame the skeleton describes, such as a replay's loop."""
         L = len(self.skeleton)
         self._poses = [self._T0, self._T0]
-        self._centroid = None
+        self._cluster_sums = None
         self._refit_wait = np.zeros(L, np.int64)
         self._refit_backoff = np.ones(L, np.int64)
         self.frames = 0
@@ -394,12 +409,13 @@ class Tracker:
         """(L, 4, 4) the newest fitted T_world_link."""
         return self._poses[-1].copy()
 
-    def predict(self, centroid: F64 | None = None) -> F64:
+    def predict(self, shift: F64 | None = None) -> F64:
         """The starting poses for this frame, from the previous frame(s).
 
         `prediction`: "hold" keeps the last poses; "centroid" (default) moves the whole skeleton by
-        the shift of the cloud's centroid since the last frame, which follows jumps and steps without
-        amplifying per-link noise; "velocity" extrapolates every link at constant velocity.
+        `shift`, how far the cloud moved since the last frame (`centroid_shift`), which follows jumps
+        and steps without amplifying per-link noise; "velocity" extrapolates every link at constant
+        velocity.
         """
         prev2, prev = self._poses
         mode = self.cfg.prediction
@@ -407,9 +423,27 @@ class Tracker:
             out: F64 = (prev @ np.linalg.inv(prev2)) @ prev
             return out
         T = prev.copy()
-        if mode == "centroid" and centroid is not None and self._centroid is not None:
-            T[:, :3, 3] += centroid - self._centroid
+        if mode == "centroid" and shift is not None:
+            T[:, :3, 3] += shift
         return T
+
+    def centroid_shift(self, cloud: FusedCloud) -> F64 | None:
+        """How far the cloud's centre moved since the last tracked cloud (None for the first one),
+        measured cluster by cluster over the clusters both clouds have, weighted by the smaller
+        point count: a cluster missing from one of them (a late camera) would otherwise shift the
+        centroid of what is left by tens of centimetres, and the whole skeleton with it."""
+        sums, counts = cloud.cluster_sums()
+        prev, self._cluster_sums = self._cluster_sums, (sums, counts)
+        if prev is None:
+            return None
+        psums, pcounts = prev
+        both = (counts > 0) & (pcounts > 0)
+        if not both.any():
+            return None
+        w = np.minimum(counts[both], pcounts[both]).astype(np.float64)
+        moved = sums[both] / counts[both, None] - psums[both] / pcounts[both, None]
+        out: F64 = w @ moved / w.sum()
+        return out
 
     def points_of(self, T: F64) -> F64:
         """(P, 3) world positions of the named joints for link poses T."""
@@ -452,36 +486,43 @@ class Tracker:
             # swung past a local minimum (a forearm flung open), one from the straightened pose.
             gl, pre = self._hypotheses(T, lv, restarts)
             Ts = pre @ T[gl]
+            sizes = [self._rows[i].size for i in gl]
             rows = np.concatenate([self._rows[i] for i in gl])
-            grp = np.repeat(np.arange(gl.size), [self._rows[i].size for i in gl])
+            grp = np.repeat(np.arange(gl.size), sizes)
             is_root = self.parents[gl] < 0
             articulated = ~is_root & c.articulation
-            dT = np.tile(np.eye(4), (gl.size, 1, 1))
+            dT: F64 | None = None  # the roots' far first match, when there is one
             if is_root.any() and c.coarse_corr_dist_m > c.icp.max_corr_dist_m:
                 # Roots first match far (whole-body jumps), then refine at the normal distance.
                 coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
                 r0 = self._level_icp(tree, rows, grp, Ts, available, articulated, coarse)
                 ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
+                dT = np.tile(np.eye(4), (gl.size, 1, 1))
                 dT[ok0] = r0.T[ok0]
+                Ts = dT @ Ts
             # Each extra start races its link's first one: clearly behind after a few updates, it
             # stops (it would lose `_better` anyway) instead of holding up the whole level.
-            rival = np.array([-1] * lv.size + [int(np.flatnonzero(lv == i)[0]) for i in gl[lv.size :]])
+            rival = np.full(gl.size, -1, np.int64)
+            first = {int(i): n for n, i in enumerate(lv)}
+            for k in range(lv.size, gl.size):
+                rival[k] = first[int(gl[k])]
             rivals = Rivals(True, rival, self._max_updates[gl], c.hypothesis_patience, c.hypothesis_gain)
-            res = self._level_icp(tree, rows, grp, dT @ Ts, available, articulated, c.icp, rivals)
-            fit = res.pairs >= c.icp.min_pairs
-            fit &= np.all(np.isfinite(res.T.reshape(gl.size, -1)), axis=1)
-            chosen = {int(i): k for k, i in enumerate(lv)}
+            res = self._level_icp(tree, rows, grp, Ts, available, articulated, c.icp, rivals)
+            fit = (res.pairs >= c.icp.min_pairs) & np.isfinite(res.T).all(axis=(1, 2))
+            chosen = dict(first)
             for k in range(lv.size, gl.size):
                 i = int(gl[k])
                 b = chosen[i]
                 if fit[k] and (not fit[b] or self._better(res, k, b)):
                     chosen[i] = k
-            steps = np.empty((lv.size, 4, 4))
-            for n, i in enumerate(lv):
-                k = chosen[int(i)]
-                iterations[i] += res.iterations[gl == i].sum()
-                errors[i] = res.error_m[k]
-                steps[n] = (res.T[k] @ dT[k] if fit[k] else dT[k]) @ pre[k]
+            np.add.at(iterations, gl, res.iterations)
+            ks = np.array([chosen[int(i)] for i in lv], dtype=np.int64)
+            errors[lv] = res.error_m[ks]
+            # Each link's world update: its chosen fit (after the far match) from its start.
+            steps = np.where(fit[ks, None, None], res.T[ks], np.eye(4))
+            if dT is not None:
+                steps = steps @ dT[ks]
+            steps = steps @ pre[ks]
             self._apply(T, lv, steps)
             if c.claim and c.compiled:
                 available[:] = claim(
@@ -546,7 +587,7 @@ class Tracker:
             )  # fmt: skip
             res, _ = fit_level(
                 src, grp, cells, tree, available, icp, pivots, articulated, rivals,
-                c.candidates, c.cache_margin_m, c.cache_refresh_m,
+                c.candidates, c.cache_margin_m, c.cache_refresh_m, c.coarse_stride, c.coarse_convergence_m,
             )  # fmt: skip
             return res
         R0, t0 = T_start[:, :3, :3], T_start[:, :3, 3]
@@ -589,7 +630,8 @@ class Tracker:
     def _start(self, T: F64, i: int, mode: str) -> F64:
         """(4, 4) world transform restarting non-root link i about its joint, by the smallest
         rotation: "rest" turns its axis back to where it was at the start relative to its parent,
-        "extended" onto its parent's axis (a straight elbow or knee)."""
+        "extended" onto its parent's axis (a straight elbow or knee), "previous" back to its axis
+        relative to its parent in the last frame's fit, "swing" on along its last swing."""
         p = self.parents[i]
         if mode == "rest":
             # The axis it had at the start relative to its parent; its spin stays (no ICP fixes a
@@ -597,6 +639,10 @@ class Tracker:
             R = align(T[i, :3, 2], T[p, :3, :3] @ self.rel_rest[i][:, 2])
         elif mode == "extended":
             R = align(T[i, :3, 2], T[p, :3, 2])
+        elif mode == "previous":
+            # Its axis relative to its parent in the last frame's fit (a start that lost this frame).
+            prev = self._poses[-1]
+            R = align(T[i, :3, 2], T[p, :3, :3] @ (prev[p, :3, :3].T @ prev[i, :3, 2]))
         elif mode == "swing":
             # Its axis relative to its parent keeps turning as it did between the last two frames.
             R = align(T[i, :3, 2], T[p, :3, :3] @ self._swing[i])
@@ -621,10 +667,17 @@ class Tracker:
         return out
 
     def _better(self, res: MultiICPResult, k: int, b: int) -> bool:
-        """Does ICP problem k explain its link's points better than problem b: clearly more pairs at
-        a not much larger error, or as many at a lower error."""
+        """Does ICP problem k explain its link's points better than problem b (both fit the same
+        model points)? By a truncated least-squares cost (`hypothesis_tau_m` > 0): each paired point
+        costs its squared distance, each unpaired one tau squared, so more pairs win only if they
+        are not much worse fits. With tau 0, the older rule: clearly more pairs (x hypothesis_gain)
+        at an RMS error at most hypothesis_max_error_ratio times the rival's, or as many at a lower
+        error."""
         pk, pb = float(res.pairs[k]), float(res.pairs[b])
         ek, eb = float(res.error_m[k]), float(res.error_m[b])
+        tau = self.cfg.hypothesis_tau_m
+        if tau > 0:
+            return (pb - pk) * tau**2 + pk * ek**2 < pb * eb**2
         more = pk > self.cfg.hypothesis_gain * pb and ek <= self.cfg.hypothesis_max_error_ratio * eb
         return more or (pk >= pb and ek < eb)
 
@@ -693,24 +746,26 @@ class Tracker:
     def _global_errors(self, T: F64, q: F64, labels: I64) -> F64:
         """(L,) relative second-moment difference |mu(P_l) - mu(Q_l)| / |mu(P_l)| (Eq. 4)."""
         L = len(self.skeleton)
-        err = np.zeros(L)
+        m = self.model
         if self.cfg.compiled:
             moments, counts = link_moments(q, labels, T)
+            err: F64 = np.linalg.norm((moments - m.moments).reshape(L, 9), axis=1) / np.maximum(
+                np.linalg.norm(m.moments.reshape(L, 9), axis=1), 1e-12
+            )
+            err[counts < self.cfg.min_cover * m.share * len(q)] = np.inf
+            err[m.counts == 0] = 0.0
+            return err
+        err = np.zeros(L)
         for i in range(L):
-            if self.model.counts[i] == 0:
+            if m.counts[i] == 0:
                 continue
-            if self.cfg.compiled:
-                n_i, mq = int(counts[i]), moments[i]
-            else:
-                qi = q[labels == i]
-                n_i = len(qi)
-            if n_i < self.cfg.min_cover * self.model.share[i] * len(q):
+            qi = q[labels == i]
+            if len(qi) < self.cfg.min_cover * m.share[i] * len(q):
                 err[i] = np.inf  # the link lost its points: someone else explains them, or nobody
                 continue
-            if not self.cfg.compiled:
-                Ti = _invert(T[i])
-                mq = second_moments(qi @ Ti[:3, :3].T + Ti[:3, 3])
-            mp = self.model.moments[i]
+            Ti = _invert(T[i])
+            mq = second_moments(qi @ Ti[:3, :3].T + Ti[:3, 3])
+            mp = m.moments[i]
             err[i] = float(np.linalg.norm(mq - mp)) / max(float(np.linalg.norm(mp)), 1e-12)
         return err
 
@@ -724,8 +779,7 @@ class Tracker:
         t0 = self._now()
         timings: dict[str, float] = {}
         L = len(self.skeleton)
-        centroid = cloud.points_world.mean(axis=0).astype(np.float64) if len(cloud) else None
-        T = self.predict(centroid)
+        T = self.predict(self.centroid_shift(cloud) if len(cloud) >= self.cfg.min_points else None)
         # The forearms' swing starts depend only on the last two fits: found once per frame.
         self._swing = {}
         if self.cfg.hypothesis_swing:
@@ -772,9 +826,10 @@ class Tracker:
                 # pose relative to its parent and straightened (a limb that flipped onto a wrong
                 # local minimum): the best fit of each link wins (`_better`).
                 T_try = T.copy()
+                c_restarts = self.cfg.global_restarts
                 it2 = np.zeros(L, np.int64)
                 err2 = errors.copy()
-                self._fit_links(T_try, bad, q, qn, cloud.colors, qmask, it2, err2, ("rest", "extended"))
+                self._fit_links(T_try, bad, q, qn, cloud.colors, qmask, it2, err2, c_restarts)
                 labels2 = self._segment(q, T_try, qn)
                 gerr2 = self._global_errors(T_try, q, labels2)
                 best = (float(np.sum(np.minimum(gerr2, 10.0))), T_try, labels2, gerr2, err2, it2)
@@ -804,7 +859,6 @@ class Tracker:
         U, _, Vt = np.linalg.svd(T[:, :3, :3])
         T[:, :3, :3] = U @ Vt
         self._poses = [self._poses[-1], T]
-        self._centroid = centroid
         self.frames += 1
         missing = f"clusters missing: {', '.join(missing_clusters)}" if missing_clusters else ""
         return TrackResult(

@@ -222,6 +222,24 @@ class FusedCloud:
     def __len__(self) -> int:
         return int(self.points_world.shape[0])
 
+    def cluster_sums(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        """(256, 3) float64 sum of the points of each cluster index and (256,) their counts."""
+        return _cluster_sums(self.points_world, self.cluster)
+
+
+@kernel
+def _cluster_sums(
+    p: F32, cluster: npt.NDArray[np.uint8]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    sums = np.zeros((256, 3))
+    counts = np.zeros(256, np.int64)
+    for m in range(p.shape[0]):
+        c = cluster[m]
+        for j in range(3):
+            sums[c, j] += p[m, j]
+        counts[c] += 1
+    return sums, counts
+
 
 class Fuser:
     """Fuses the depth/color images of all clusters into one colored world-space cloud.
@@ -434,5 +452,5 @@ def warm_up() -> None:
     intr = Intrinsics(5.0, 5.0, 4.0, 3.0, 8, 6)
     fuser = Fuser([Camera("warm", intr, np.eye(4))])
     for normals in (False, True):
-        fuser.fuse([d], [c], 2, normals)
+        fuser.fuse([d], [c], 2, normals).cluster_sums()
     fuser.fuse_pair([d], [c], 4, 2)

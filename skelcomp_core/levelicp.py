@@ -36,6 +36,8 @@ I64 = npt.NDArray[np.int64]
 B = npt.NDArray[np.bool_]
 
 _FAR = 1e3  # metres: where a missing cache candidate is put (as NeighbourCache does)
+#: A group gets a coarse first pass only with at least this many points per coarse share.
+COARSE_MIN_ROWS = 40
 
 
 @dataclass(frozen=True)
@@ -84,14 +86,18 @@ def fit_level(
     candidates: int,
     margin_m: float,
     refresh_m: float,
+    coarse: int = 1,
+    coarse_convergence_m: float = 2e-3,
 ) -> tuple[MultiICPResult, int]:
     """`multi_icp(source, group, ..., find=NeighbourCache(...).query)` in one compiled call.
 
     source: (N, 3) float64 model points at their start poses, world frame, sorted by group (each
     group one contiguous run); group (N,) int64 in [0, K); source_cells (N,) flat (n, c) cell ids of
     the model points (ignored unless targets.use_cells); available (T,) bool: the targets that may be
-    matched. pivots (K, 3), articulated (K,): as multi_icp. Returns the result and how many cache
-    rows were bound again.
+    matched. pivots (K, 3), articulated (K,): as multi_icp. With `coarse` > 1, groups of at least
+    COARSE_MIN_ROWS * coarse points are first fitted on every coarse-th of them until an update moves
+    less than coarse_convergence_m, then on all (not multi_icp's steps any more; 1 is exactly them).
+    Returns the result and how many cache rows were bound again.
     """
     src = np.ascontiguousarray(source, dtype=np.float64)
     g = np.ascontiguousarray(group, dtype=np.int64)
@@ -120,7 +126,7 @@ def fit_level(
         rv.patience, rv.gain,
         cfg.max_iterations, cfg.max_corr_dist_m, cfg.trim_fraction, cfg.min_pairs, cfg.convergence_m,
         plane, cfg.point_weight, cfg.relaxation,
-        candidates, margin_m, refresh_m,
+        candidates, margin_m, refresh_m, coarse, coarse_convergence_m,
     )  # fmt: skip
     return MultiICPResult(T=T, error_m=err, iterations=updates, pairs=pairs, converged=converged), int(
         rebinds
@@ -414,7 +420,7 @@ def _fit_level(
     give_up: bool, rival: I64, cap: I64, patience: int, hgain: float,
     max_iter: int, max_d: float, trim: float, min_pairs: int, conv: float,
     plane: bool, point_w: float, relax: float,
-    kc: int, margin: float, refresh: float,
+    kc: int, margin: float, refresh: float, coarse: int, coarse_conv: float,
 ) -> tuple[F64, F64, I64, I64, B, int]:  # fmt: skip
     n = src.shape[0]
     k = starts.shape[0] - 1
@@ -433,10 +439,18 @@ def _fit_level(
     sel = np.zeros(n, np.bool_)
     scratch = np.empty(n)
     rebinds = 0
-    for r in range(n):
-        _bind(r, src[r, 0], src[r, 1], src[r, 2], qcell[r], tpts, sorted_points, order, start, origin,
-              dims, h, tcell, compat, use_cells, avail, kc, bound, anchor, cand, allowed, rel, rel_sq,
-              reach, d2buf, ibuf)  # fmt: skip
+    # Coarse to fine: a first pass on every `coarse`-th point of each large group (to a looser
+    # convergence), then all points from there; the first pass does most of the moving on a share
+    # of the points, and the second starts near the fit, where cached candidates mostly hold.
+    stride = np.ones(k, np.int64)
+    for u in range(k):
+        if coarse > 1 and starts[u + 1] - starts[u] >= COARSE_MIN_ROWS * coarse:
+            stride[u] = coarse
+    two_phases = False
+    for u in range(k):
+        two_phases = two_phases or stride[u] > 1
+    active = np.zeros(n, np.bool_)
+    bound_at = np.zeros(n, np.bool_)  # the row has been bound
 
     R_acc = np.zeros((k, 3, 3))
     t_acc = np.zeros((k, 3))
@@ -449,142 +463,173 @@ def _fit_level(
     pairs = np.zeros(k, np.int64)
     err = np.full(k, np.inf)
     converged = np.zeros(k, np.bool_)
+    done = np.zeros(k, np.bool_)  # lost its pairs, gave up or used up its updates: stops for good
     gain = np.full(k, relax)
     running = np.zeros(k, np.bool_)
-    for u in range(k):
-        running[u] = starts[u + 1] > starts[u]
     n_g = np.zeros(k, np.int64)
     e = np.zeros(k)
     R = np.empty((3, 3))
     t = np.empty(3)
     cp = np.empty(3)
-    while True:
-        any_running = False
+    for phase in range(2 if two_phases else 1):
+        last = phase == 1 or not two_phases
+        threshold = conv if last else coarse_conv
         for u in range(k):
-            if not running[u]:
-                continue
-            any_running = True
+            running[u] = starts[u + 1] > starts[u] and not done[u]
+            if running[u]:
+                # (A group that stopped in the coarse pass keeps its error and pairs from there.)
+                converged[u] = False
+                err[u] = np.inf
             Ru, tu = R_acc[u], t_acc[u]
             for r in range(starts[u], starts[u + 1]):
-                x0, y0, z0 = src[r, 0], src[r, 1], src[r, 2]
-                x = Ru[0, 0] * x0 + Ru[0, 1] * y0 + Ru[0, 2] * z0 + tu[0]
-                y = Ru[1, 0] * x0 + Ru[1, 1] * y0 + Ru[1, 2] * z0 + tu[1]
-                z = Ru[2, 0] * x0 + Ru[2, 1] * y0 + Ru[2, 2] * z0 + tu[2]
-                moved[r, 0], moved[r, 1], moved[r, 2] = x, y, z
-                # The cached answer (NeighbourCache.query): the nearest allowed candidate, from
-                # |c - x|^2 = |c - a|^2 - 2 (c - a).(x - a) + |x - a|^2, a the anchor (the last term
-                # is the same for every candidate).
-                ox, oy, oz = x - anchor[r, 0], y - anchor[r, 1], z - anchor[r, 2]
-                m2 = ox * ox + oy * oy + oz * oz
-                best, bd = -1, np.inf
-                for j in range(kc):
-                    if cand[r, j] < 0:
-                        break
-                    d2 = rel_sq[r, j] - 2.0 * (rel[r, j, 0] * ox + rel[r, j, 1] * oy + rel[r, j, 2] * oz)
-                    if allowed[r, j] and d2 < bd:
-                        best, bd = j, d2
-                dd = math.sqrt(max(bd + m2, 0.0)) if best >= 0 else np.inf
-                ii = cand[r, best] if best >= 0 else -1
-                # Provably the search's answer when no target outside the cache (all at least
-                # reach - mv from here) could be nearer than it, or within max_d.
-                mv = math.sqrt(m2)
-                if mv > refresh and min(dd, max_d) > reach[r] - mv:
-                    rebinds += 1
-                    dd, ii = _bind(r, x, y, z, qcell[r], tpts, sorted_points, order, start, origin, dims,
-                                   h, tcell, compat, use_cells, avail, kc, bound, anchor, cand, allowed, rel,
-                                   rel_sq, reach, d2buf, ibuf)  # fmt: skip
-                if ii < 0 or not dd <= max_d:
-                    dd, ii = np.inf, -1
-                dist[r], idx[r] = dd, ii
-        if not any_running:
-            break
-        # Inliers: matched within max_d, each group's best (1 - trim) share (icp._group_inliers).
-        for u in range(k):
-            n_g[u] = 0
-            e[u] = 0.0
-            if not running[u]:
-                continue
-            a, b = starts[u], starts[u + 1]
-            c = 0
-            for r in range(a, b):
-                ok = idx[r] >= 0 and dist[r] <= max_d
-                sel[r] = ok
-                if ok:
-                    scratch[c] = dist[r]
-                    c += 1
-            if trim > 0 and c > 0:
-                keep = math.ceil((1.0 - trim) * c)
-                if keep < c:
-                    limit = _select(scratch, c, keep - 1)
-                    for r in range(a, b):
-                        if sel[r] and dist[r] > limit:
-                            sel[r] = False
-            s = 0.0
-            m = 0
-            for r in range(a, b):
-                if sel[r]:
-                    i = idx[r]
-                    px, py, pz = moved[r, 0] - tpts[i, 0], moved[r, 1] - tpts[i, 1], moved[r, 2] - tpts[i, 2]
-                    s += px * px + py * py + pz * pz
-                    m += 1
-            n_g[u] = m
-            e[u] = math.sqrt(s / max(m, 1))
-        for u in range(k):
-            if running[u] and n_g[u] < min_pairs:
-                # A group that lost its pairs falls back to the transform that still had them.
-                if updates[u] > 0:
-                    R_acc[u] = R_prev[u]
-                    t_acc[u] = t_prev[u]
-                    updates[u] -= 1
-                converged[u] = False
-                running[u] = False
-        for u in range(k):
-            if running[u]:
-                if e[u] > err[u]:
-                    gain[u] = 1.0  # an over-relaxed step made it worse: plain steps from now
-                err[u] = e[u]
-                pairs[u] = n_g[u]
-        for u in range(k):
-            if converged[u] or updates[u] >= max_iter:
-                running[u] = False
-        if give_up:
-            stop = np.zeros(k, np.bool_)
+                active[r] = last or (r - starts[u]) % stride[u] == 0
+                if active[r] and not bound_at[r]:
+                    x0, y0, z0 = src[r, 0], src[r, 1], src[r, 2]
+                    x = Ru[0, 0] * x0 + Ru[0, 1] * y0 + Ru[0, 2] * z0 + tu[0]
+                    y = Ru[1, 0] * x0 + Ru[1, 1] * y0 + Ru[1, 2] * z0 + tu[1]
+                    z = Ru[2, 0] * x0 + Ru[2, 1] * y0 + Ru[2, 2] * z0 + tu[2]
+                    _bind(r, x, y, z, qcell[r], tpts, sorted_points, order, start, origin, dims, h, tcell,
+                          compat, use_cells, avail, kc, bound, anchor, cand, allowed, rel, rel_sq, reach,
+                          d2buf, ibuf)  # fmt: skip
+                    bound_at[r] = True
+        while True:
+            any_running = False
             for u in range(k):
-                v = rival[u]
-                behind = v >= 0 and updates[u] >= patience and pairs[u] * hgain < pairs[v]
-                stop[u] = behind or updates[u] >= cap[u]
+                if not running[u]:
+                    continue
+                any_running = True
+                Ru, tu = R_acc[u], t_acc[u]
+                for r in range(starts[u], starts[u + 1]):
+                    if not active[r]:
+                        continue
+                    x0, y0, z0 = src[r, 0], src[r, 1], src[r, 2]
+                    x = Ru[0, 0] * x0 + Ru[0, 1] * y0 + Ru[0, 2] * z0 + tu[0]
+                    y = Ru[1, 0] * x0 + Ru[1, 1] * y0 + Ru[1, 2] * z0 + tu[1]
+                    z = Ru[2, 0] * x0 + Ru[2, 1] * y0 + Ru[2, 2] * z0 + tu[2]
+                    moved[r, 0], moved[r, 1], moved[r, 2] = x, y, z
+                    # The cached answer (NeighbourCache.query): the nearest allowed candidate, from
+                    # |c - x|^2 = |c - a|^2 - 2 (c - a).(x - a) + |x - a|^2, a the anchor (the last
+                    # term is the same for every candidate).
+                    ox, oy, oz = x - anchor[r, 0], y - anchor[r, 1], z - anchor[r, 2]
+                    m2 = ox * ox + oy * oy + oz * oz
+                    best, bd = -1, np.inf
+                    for j in range(kc):
+                        if cand[r, j] < 0:
+                            break
+                        d2 = rel_sq[r, j] - 2.0 * (rel[r, j, 0] * ox + rel[r, j, 1] * oy + rel[r, j, 2] * oz)
+                        if allowed[r, j] and d2 < bd:
+                            best, bd = j, d2
+                    dd = math.sqrt(max(bd + m2, 0.0)) if best >= 0 else np.inf
+                    ii = cand[r, best] if best >= 0 else -1
+                    # Provably the search's answer when no target outside the cache (all at least
+                    # reach - mv from here) could be nearer than it, or within max_d.
+                    mv = math.sqrt(m2)
+                    if mv > refresh and min(dd, max_d) > reach[r] - mv:
+                        rebinds += 1
+                        dd, ii = _bind(r, x, y, z, qcell[r], tpts, sorted_points, order, start, origin, dims,
+                                       h, tcell, compat, use_cells, avail, kc, bound, anchor, cand, allowed,
+                                       rel, rel_sq, reach, d2buf, ibuf)  # fmt: skip
+                    if ii < 0 or not dd <= max_d:
+                        dd, ii = np.inf, -1
+                    dist[r], idx[r] = dd, ii
+            if not any_running:
+                break
+            # Inliers: matched within max_d, each group's best (1 - trim) share (icp._group_inliers).
             for u in range(k):
-                if stop[u]:
-                    running[u] = False
-        for u in range(k):
-            if not running[u]:
-                continue
-            a, b = starts[u], starts[u + 1]
-            cnt = n_g[u]
-            if art[u]:
-                cp[:] = pivots[u]
-            else:
-                cp[:] = 0.0
+                n_g[u] = 0
+                e[u] = 0.0
+                if not running[u]:
+                    continue
+                a, b = starts[u], starts[u + 1]
+                c = 0
+                for r in range(a, b):
+                    ok = active[r] and idx[r] >= 0 and dist[r] <= max_d
+                    sel[r] = ok
+                    if ok:
+                        scratch[c] = dist[r]
+                        c += 1
+                if trim > 0 and c > 0:
+                    keep = math.ceil((1.0 - trim) * c)
+                    if keep < c:
+                        limit = _select(scratch, c, keep - 1)
+                        for r in range(a, b):
+                            if sel[r] and dist[r] > limit:
+                                sel[r] = False
+                s = 0.0
+                m = 0
                 for r in range(a, b):
                     if sel[r]:
-                        for j in range(3):
-                            cp[j] += moved[r, j]
-                cp /= cnt
-            if plane:
-                step = _plane_step(moved, tpts, tnrm, idx, sel, a, b, cnt, cp[0], cp[1], cp[2], art[u],
-                                   point_w, gain[u], R, t)  # fmt: skip
-            else:
-                step = _kabsch_step(moved, tpts, idx, sel, a, b, cnt, cp, art[u], pivots[u], R, t)
-            R_prev[u] = R_acc[u]
-            t_prev[u] = t_acc[u]
-            Ra = R_acc[u].copy()
-            ta = t_acc[u].copy()
-            for i in range(3):
-                for j in range(3):
-                    R_acc[u, i, j] = R[i, 0] * Ra[0, j] + R[i, 1] * Ra[1, j] + R[i, 2] * Ra[2, j]
-                t_acc[u, i] = R[i, 0] * ta[0] + R[i, 1] * ta[1] + R[i, 2] * ta[2] + t[i]
-            updates[u] += 1
-            converged[u] = step < conv
+                        i = idx[r]
+                        px, py, pz = (
+                            moved[r, 0] - tpts[i, 0],
+                            moved[r, 1] - tpts[i, 1],
+                            moved[r, 2] - tpts[i, 2],
+                        )
+                        s += px * px + py * py + pz * pz
+                        m += 1
+                n_g[u] = m
+                e[u] = math.sqrt(s / max(m, 1))
+            for u in range(k):
+                # Too few pairs (a coarse pass counts its share of the points as all of them).
+                if running[u] and n_g[u] * (1 if last else stride[u]) < min_pairs:
+                    # A group that lost its pairs falls back to the transform that still had them.
+                    if updates[u] > 0:
+                        R_acc[u] = R_prev[u]
+                        t_acc[u] = t_prev[u]
+                        updates[u] -= 1
+                    converged[u] = False
+                    running[u] = False
+                    done[u] = True
+            for u in range(k):
+                if running[u]:
+                    if e[u] > err[u]:
+                        gain[u] = 1.0  # an over-relaxed step made it worse: plain steps from now
+                    err[u] = e[u]
+                    pairs[u] = n_g[u]
+            for u in range(k):
+                if updates[u] >= max_iter:
+                    done[u] = True
+                if converged[u] or done[u]:
+                    running[u] = False
+            if give_up:
+                stop = np.zeros(k, np.bool_)
+                for u in range(k):
+                    v = rival[u]
+                    behind = v >= 0 and updates[u] >= patience and pairs[u] * hgain < pairs[v]
+                    stop[u] = behind or updates[u] >= cap[u]
+                for u in range(k):
+                    if stop[u]:
+                        running[u] = False
+                        done[u] = True
+            for u in range(k):
+                if not running[u]:
+                    continue
+                a, b = starts[u], starts[u + 1]
+                cnt = n_g[u]
+                if art[u]:
+                    cp[:] = pivots[u]
+                else:
+                    cp[:] = 0.0
+                    for r in range(a, b):
+                        if sel[r]:
+                            for j in range(3):
+                                cp[j] += moved[r, j]
+                    cp /= cnt
+                if plane:
+                    step = _plane_step(moved, tpts, tnrm, idx, sel, a, b, cnt, cp[0], cp[1], cp[2], art[u],
+                                       point_w, gain[u], R, t)  # fmt: skip
+                else:
+                    step = _kabsch_step(moved, tpts, idx, sel, a, b, cnt, cp, art[u], pivots[u], R, t)
+                R_prev[u] = R_acc[u]
+                t_prev[u] = t_acc[u]
+                Ra = R_acc[u].copy()
+                ta = t_acc[u].copy()
+                for i in range(3):
+                    for j in range(3):
+                        R_acc[u, i, j] = R[i, 0] * Ra[0, j] + R[i, 1] * Ra[1, j] + R[i, 2] * Ra[2, j]
+                    t_acc[u, i] = R[i, 0] * ta[0] + R[i, 1] * ta[1] + R[i, 2] * ta[2] + t[i]
+                updates[u] += 1
+                converged[u] = step < threshold
     T = np.zeros((k, 4, 4))
     for u in range(k):
         T[u, :3, :3] = R_acc[u]

@@ -139,11 +139,24 @@ def _segment(
             mid[i, j] = T[i, j, 3] + 0.5 * lengths[i] * T[i, j, 2]
         reach = np.hypot(0.5 * lengths[i], radii[i]) + slack
         reach2[i] = reach * reach
+    ball = np.empty(L)
+    for i in range(L):
+        ball[i] = np.hypot(0.5 * lengths[i], radii[i])
+    prev = -1
     for m in range(n):
         best_cost = np.inf
-        for i in range(L):
+        best_i = -1
+        # The previous point's link first (neighbouring points mostly share one): a link whose
+        # bounding ball lies farther than the best cost so far cannot win (cost >= distance).
+        for step in range(L + 1):
+            i = prev if step == 0 else step - 1
+            if i < 0 or (step > 0 and i == prev):
+                continue
             ox, oy, oz = p[m, 0] - mid[i, 0], p[m, 1] - mid[i, 1], p[m, 2] - mid[i, 2]
-            if ox * ox + oy * oy + oz * oz > reach2[i]:
+            d2_mid = ox * ox + oy * oy + oz * oz
+            if d2_mid > reach2[i]:
+                continue
+            if best_i >= 0 and np.sqrt(d2_mid) - ball[i] > best_cost:
                 continue
             R = T[i]
             x = ox * R[0, 0] + oy * R[1, 0] + oz * R[2, 0]
@@ -159,10 +172,13 @@ def _segment(
                 ny = nrm[m, 0] * R[0, 1] + nrm[m, 1] * R[1, 1] + nrm[m, 2] * R[2, 1]
                 agree = (x * nx + y * ny) / max(radial, 1e-9)
                 cost = d + w * (1.0 - agree)
-            if cost < best_cost:
+            # Ties go to the lower link index, as in link order.
+            if cost < best_cost or (cost == best_cost and i < best_i):
                 best_cost = cost
+                best_i = i
                 best[m] = d
                 labels[m] = i
+        prev = best_i
         if not best[m] <= max_d:
             labels[m] = -1
     return labels, best

@@ -23,7 +23,7 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
 #: Voxel edge (metres): about the distance of the 8th nearest point on a stride-4 body surface.
-DEFAULT_VOXEL_M = 0.04
+DEFAULT_VOXEL_M = 0.03
 #: A grid never has more voxels than this; a cloud spread wider gets larger voxels.
 MAX_VOXELS = 2_000_000
 

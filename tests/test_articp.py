@@ -143,6 +143,49 @@ def test_config_rejects_nonsense() -> None:
         TrackerConfig(candidates=0)
     with pytest.raises(ValueError, match="link_max_iterations"):
         TrackerConfig(link_max_iterations=(("l_hand", 0),))
+    with pytest.raises(ValueError, match="global_restarts"):
+        TrackerConfig(global_restarts=("rest", "somewhere"))
+    with pytest.raises(ValueError, match="coarse_stride"):
+        TrackerConfig(coarse_stride=0)
+
+
+def test_the_prediction_follows_the_cloud_not_a_cluster_that_went_missing(walk) -> None:  # type: ignore[no-untyped-def]
+    """centroid_shift compares the clusters both clouds have: the body moved 5 cm in x and one of
+    four clusters (the side facing +x) is missing from the new cloud; the whole cloud's centroid
+    moved a centimetre less, the shift is the body's."""
+    rng = np.random.default_rng(8)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    c0 = _cloud(walk, 0, 1.0, rng)
+    # Four "clusters" by the side each point faces.
+    quad = (np.degrees(np.arctan2(c0.normals_world[:, 1], c0.normals_world[:, 0])) + 45) // 90 % 4
+    c0 = replace(c0, cluster=quad.astype(np.uint8))
+    tracker = Tracker(skel, c0, TrackerConfig())
+    assert tracker.centroid_shift(c0) is None  # the first cloud: nothing to compare with
+    moved = replace(c0, points_world=c0.points_world + np.float32([0.05, 0.0, 0.0]))
+    keep = moved.cluster != 0
+    part = FusedCloud(
+        moved.points_world[keep], moved.colors[keep], moved.cluster[keep], moved.normals_world[keep]
+    )
+    whole = part.points_world.mean(axis=0) - c0.points_world.mean(axis=0)
+    assert np.linalg.norm(whole - [0.05, 0.0, 0.0]) > 0.008  # the plain centroid's shift is off
+    np.testing.assert_allclose(tracker.centroid_shift(part), [0.05, 0.0, 0.0], atol=1e-6)
+    sums, counts = part.cluster_sums()
+    np.testing.assert_array_equal(counts, np.bincount(part.cluster, minlength=256))
+    ref = np.stack([np.bincount(part.cluster, part.points_world[:, k], 256) for k in range(3)], axis=1)
+    np.testing.assert_allclose(sums, ref, rtol=1e-12)
+
+
+def test_restart_tracks_on_from_the_initial_pose(walk) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(9)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    c0 = _cloud(walk, 0, 1.0, rng)
+    tracker = Tracker(skel, c0, TrackerConfig())
+    T0 = tracker.poses
+    tracker.track(_cloud(walk, 4, 0.3, rng))
+    assert not np.allclose(tracker.poses, T0) and tracker.frames == 1
+    tracker.restart()
+    np.testing.assert_array_equal(tracker.poses, T0)
+    assert tracker.frames == 0 and tracker.centroid_shift(c0) is None
 
 
 def test_config_naming_a_link_the_skeleton_lacks_is_rejected(walk) -> None:  # type: ignore[no-untyped-def]
@@ -274,8 +317,12 @@ def test_a_limbs_spin_is_the_smallest_turn_from_its_start(walk) -> None:  # type
 
 
 def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
-    """_better: clearly more pairs win outright only at an error at most 1.25x the rival's (a fresh
-    01_01 clip's forearm start swung onto another body part: 61 pairs at 31 mm beat 51 at 20 mm)."""
+    """_better: a start's fit wins by the truncated least-squares cost (an unpaired point costs
+    tau^2 = 40 mm squared): two fresh 01_01 clips' forearm starts swung onto another body part and
+    collected more pairs, farther off (61 at 31 mm against 51 at 19.6 mm; 63 at 26.3 against 53 at
+    21.7); a few more pairs at a slightly larger error, or as many at a lower one, do win. tau 0
+    keeps the older rule (x1.15 the pairs at <= 1.25x the error)."""
+    from dataclasses import replace
     from types import SimpleNamespace
 
     from skelcomp_core.icp import MultiICPResult
@@ -289,10 +336,17 @@ def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
 
     me = SimpleNamespace(cfg=TrackerConfig())
     better = Tracker._better
-    assert not better(me, res([51, 61], [19.6, 31.0]), 1, 0)  # the clip's frame 136
-    assert better(me, res([51, 61], [19.6, 24.0]), 1, 0)  # more pairs, error within 1.25x
+    assert me.cfg.hypothesis_tau_m == 0.04
+    assert not better(me, res([51, 61], [19.6, 31.0]), 1, 0)  # 42.6 against 19.6 (x1e3 mm^2)
+    assert not better(me, res([53, 63], [21.73, 26.29]), 1, 0)  # 27.5 against 25.0
+    assert better(me, res([51, 61], [19.6, 24.0]), 1, 0)  # 19.1 against 19.6
     assert better(me, res([51, 51], [19.6, 18.0]), 1, 0)  # as many, lower error
-    assert not better(me, res([51, 55], [19.6, 21.0]), 1, 0)  # not clearly more, higher error
+    assert better(me, res([51, 55], [19.6, 21.0]), 1, 0)  # 17.9 against 19.6
+    assert not better(me, res([51, 45], [19.6, 19.0]), 1, 0)  # fewer pairs: 25.8 against 19.6
+    old = SimpleNamespace(cfg=replace(TrackerConfig(), hypothesis_tau_m=0.0))
+    assert not better(old, res([51, 61], [19.6, 31.0]), 1, 0)  # error above 1.25x
+    assert better(old, res([51, 61], [19.6, 24.0]), 1, 0)
+    assert not better(old, res([51, 55], [19.6, 21.0]), 1, 0)  # not clearly more, higher error
 
 
 @pytest.mark.parametrize("swing", [True, False])

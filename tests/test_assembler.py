@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.encoder import Part, StepAssembler
+from services.encoder import SPARSE_WINDOW, ClusterShare, Part, StepAssembler
 
 CLUSTERS = ["c00", "c01", "c02"]
 
@@ -89,3 +89,14 @@ def test_waiting_for_the_model_frame_holds_back_newer_steps_until_it_closes() ->
     _add(b, 11, ["c00", "c01"], now=0.07)
     st = b.take(now=0.2, priority_frame=10)
     assert st is not None and st.frame == 11 and b.dropped == 0 and not b.holds(10)
+
+
+def test_a_step_with_most_clusters_out_is_sparse_until_they_stop_for_good() -> None:
+    """ClusterShare: 4 of 10 clusters (a stalled machine's timeout) is sparse next to steps of 10;
+    6 is not; when 6 clusters stop for good, steps of 4 are tracked again after SPARSE_WINDOW."""
+    share = ClusterShare()
+    assert not share.sparse(10)  # the first step: nothing to compare with
+    assert share.sparse(4) and not share.sparse(6) and not share.sparse(10)
+    flags = [share.sparse(4) for _ in range(SPARSE_WINDOW + 2)]
+    # Sparse while a step of 10 is among the last SPARSE_WINDOW, then not.
+    assert flags == [True] * SPARSE_WINDOW + [False] * 2

@@ -111,6 +111,19 @@ def test_fit_level_equals_multi_icp_with_the_neighbour_cache(
     assert rebinds == cache.rebinds > 0
     assert res.iterations[2] <= 5 and res.iterations.max() > 5  # the cap held, others ran longer
     assert res.error_m[:4].max() < 0.02  # the limbs were found: errors at the noise level, not the offsets
+    if plane and clustered and refresh > 0:
+        # Coarse to fine (every 4th point first, then all; TrackerConfig.coarse_stride): the same
+        # limbs found, at the same errors, within the fits' noise of the one-phase poses.
+        res4, _ = fit_level(
+            src_a, grp, src_cells, targets, available, icp_cfg, pivots, articulated, rivals, 8, 0.02,
+            refresh, 4, 2e-3,
+        )  # fmt: skip
+        moved = np.einsum("nij,nj->ni", res.T[grp, :3, :3], src_a) + res.T[grp, :3, 3]
+        moved4 = np.einsum("nij,nj->ni", res4.T[grp, :3, :3], src_a) + res4.T[grp, :3, 3]
+        d = np.linalg.norm(moved4 - moved, axis=1)
+        assert d[grp < 3].max() < 3e-3 and d[grp == 3].max() < 0.01  # limb 3: the noisiest fit
+        assert np.isfinite(res4.error_m).all() and res4.iterations[2] <= 5
+        np.testing.assert_allclose(res4.error_m[:4], res.error_m[:4], rtol=0.03)
 
 
 def test_place_turns_points_and_normals_into_their_start_pose_cells() -> None:
