@@ -181,6 +181,10 @@ RESTART_GAP = 1000
 #: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
 #: followed, every 4th loses the person).
 MAX_TRACK_GAP = 4
+#: Steps the assembler holds (~15 MB each for a 10-cluster VGA rig): enough for the tracker to
+#: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
+STEPS_KEPT = 8
+CATCH_UP_STRIDE = 2
 #: A step with fewer than this share of the clusters that recent steps had is not tracked (see
 #: steps_sparse); "recent" is the last SPARSE_WINDOW steps, so clusters that stopped for good stop
 #: counting after that many steps.
@@ -264,12 +268,18 @@ class StepAssembler:
         priority_frame: int | None = None,
         wait_for_priority: bool = False,
         patient: bool = True,
+        catch_up: tuple[int, int, int] | None = None,
     ) -> Step | None:
         """The newest closed step, or (`priority_frame`) a closed step of that frame if there is one.
         With `wait_for_priority`, a step of that frame still open holds back every newer one until
         it closes (all its clusters, or its timeout): what a tracker that must start over at that
         frame needs, instead of newer steps it cannot use. Steps of that frame time out after
-        priority_timeout_s if `patient` (a model needs them complete), else after timeout_s."""
+        priority_timeout_s if `patient` (a model needs them complete), else after timeout_s.
+
+        `catch_up` (last, max_gap, stride): a tracker that can follow only steps at most max_gap
+        after its last one (`last`) and is behind (the newest closed step is further) gets the
+        newest closed step at most `stride` after `last` instead, if one is held: it works through
+        the backlog every stride-th step rather than start over."""
         if not self.pending:
             return None
         newest_complete = max((s.step for s in self.pending.values() if self._complete(s)), default=-1)
@@ -288,6 +298,11 @@ class StepAssembler:
         if not closed:
             return None
         pick = max(closed, key=lambda s: s.step)
+        if catch_up is not None:
+            last, max_gap, stride = catch_up
+            near = [s for s in closed if last < s.step <= last + stride]
+            if pick.step - last > max_gap and near:
+                pick = max(near, key=lambda s: s.step)
         if priority_frame is not None:
             prio = [s for s in closed if s.frame == priority_frame]
             if prio:
@@ -633,11 +648,12 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
         fuser = Fuser(cameras)
         skel = _skeleton(rig)
         names = [c.name for c in cameras]
-        assembler = StepAssembler(names, cfg.step_timeout_ms / 1e3)
+        assembler = StepAssembler(names, cfg.step_timeout_ms / 1e3, keep=STEPS_KEPT)
         shapes = {c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras}
-        # Hold about three time steps of payloads: newest-only, and zenoh's shared-memory pool of the
-        # publisher is not pinned by frames that will be dropped anyway.
-        box[0] = collections.deque(box[0], maxlen=3 * len(names))
+        # Hold the assembler's STEPS_KEPT time steps of payloads (copies: zenoh's shared-memory pool
+        # of the publisher is not pinned by them): the steps that arrive while the model is built
+        # are there to catch up on.
+        box[0] = collections.deque(box[0], maxlen=STEPS_KEPT * len(names))
         prio[1] = collections.deque(prio[1], maxlen=2 * len(names))
         prio[0] = struct.pack("<I", rig.skeleton_frame)  # the frame field of a capture tag
         raw_bytes = sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras)
@@ -678,11 +694,13 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             loop_begins = (
                 enc is not None and last_frame > rig.skeleton_frame and assembler.holds(rig.skeleton_frame)
             )
+            behind = (last_tracked_step, MAX_TRACK_GAP, CATCH_UP_STRIDE)
             step = assembler.take(
                 now,
                 rig.skeleton_frame,
                 wait_for_priority=need_init or restart or loop_begins,
                 patient=need_init,
+                catch_up=None if need_init or restart else behind,
             )
             if step is None:
                 continue

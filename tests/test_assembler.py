@@ -100,3 +100,24 @@ def test_a_step_with_most_clusters_out_is_sparse_until_they_stop_for_good() -> N
     flags = [share.sparse(4) for _ in range(SPARSE_WINDOW + 2)]
     # Sparse while a step of 10 is among the last SPARSE_WINDOW, then not.
     assert flags == [True] * SPARSE_WINDOW + [False] * 2
+
+
+def test_a_tracker_behind_catches_up_every_second_step_instead_of_starting_over() -> None:
+    """take(catch_up=(last, max_gap, stride)): the tracker's last step was 0 and steps 1..9 are
+    held; the newest (9) is past its max_gap 4, so it gets step 2, then 4, 6 (the newest at most
+    2 after its last), then 9 (within 4 of 6). Steps in between count as dropped; nothing starts
+    over."""
+    a = StepAssembler(CLUSTERS, timeout_s=0.06, keep=10)
+    for k in range(1, 10):
+        _add(a, k, CLUSTERS, now=0.0)
+    got, last = [], 0
+    while (st := a.take(now=0.0, catch_up=(last, 4, 2))) is not None:
+        got.append(st.step)
+        last = st.step
+    assert got == [2, 4, 6, 9]
+    assert a.dropped == 4 and a.restarts == 0  # 3, 5, 7, 8 (1 came before the first taken)
+    # Within max_gap the newest step is taken as always.
+    for k in range(10, 13):
+        _add(a, k, CLUSTERS, now=0.0)
+    st = a.take(now=0.0, catch_up=(9, 4, 2))
+    assert st is not None and st.step == 12
