@@ -164,3 +164,8 @@ def test_dockerfile_builds_what_compose_runs() -> None:
     mod = __import__(module, fromlist=[func])
     assert callable(getattr(mod, func))
     assert "pip install" in run and "." in run.split("pip install", 1)[1].split()
+    # The kernels are compiled at build time, into the image's SKELCOMP_CACHE, as setup.sh does:
+    # no container compiles them on its live path.
+    assert "skelcomp kernels" in run and "skelcomp kernels" in setup
+    env = " ".join(rest for word, rest in ins if word == "ENV")
+    assert "SKELCOMP_CACHE=" in env
