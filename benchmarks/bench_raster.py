@@ -1,4 +1,4 @@
-"""Benchmark skelcomp_core.raster on the mannequin mesh: one 640x480 view from 3 m, N repeats.
+"""Benchmark skelcomp_core.synth.raster on the mannequin mesh: one 640x480 view from 3 m, N repeats.
 
 Usage: python benchmarks/bench_raster.py [path/to/wooden.npz] [N]
 Prints one JSON object: {"median_ms", "p90_ms", "covered_pixels", "faces"}.
@@ -15,7 +15,7 @@ import numpy as np
 
 # Allow `python benchmarks/bench_raster.py` from a checkout without installing the package.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from skelcomp_core.raster import rasterize
+from skelcomp_core.synth.raster import rasterize
 
 DEFAULT_MESH = Path("/tmp/probe/lib/python3.11/site-packages/mannequin/assets/wooden.npz")
 WIDTH, HEIGHT = 640, 480

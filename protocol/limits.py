@@ -54,7 +54,7 @@ U64_MAX: Final = 2**64 - 1
 MAX_PACKET_BYTES: Final = 64 * 1024 * 1024
 MAX_LINKS: Final = 64
 #: ResidualMap.link of a map holding every link's grid at once (an atlas, new in version 4), laid out
-#: as both ends derive it from the shared model (skelcomp_core.residuals.GridTable).
+#: as both ends derive it from the shared model (skelcomp_core.codec.residuals.GridTable).
 ATLAS_LINK: Final = 255
 MAX_POINTS: Final = 500_000
 MAX_MAPS: Final = 256

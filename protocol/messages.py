@@ -428,9 +428,9 @@ class ResidualMap(_NumpyEq):
     Attributes:
         link: index of the link (and of its pose in :attr:`FramePacket.poses`), 0..MAX_LINKS-1; or
             ATLAS_LINK: the grids of every link that has one in one map, laid out as both ends derive
-            it from the shared model (``skelcomp_core.residuals.GridTable``).
+            it from the shared model (``skelcomp_core.codec.residuals.GridTable``).
         channel: ``"depth"`` (exactly 1 channel), ``"color"`` or ``"offset"`` (1 channel of
-            ``|u1``: where in its cell each cell's points lie, see ``skelcomp_core.residuals``).
+            ``|u1``: where in its cell each cell's points lie, see ``skelcomp_core.codec.residuals``).
         codec: codec name; ``"raw"``, ``"png"``, ``"jpeg"`` or any other printable-ASCII name of
             1..MAX_CODEC_LEN characters (unknown codecs are carried, not interpreted).
         height, width: grid shape in cells, each 1..MAX_MAP_DIM, ``height * width <= MAX_MAP_CELLS``.

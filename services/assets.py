@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skelcomp_core.body import BodyMesh, body_from_makehuman
+from skelcomp_core.synth.body import BodyMesh, body_from_makehuman
 
 ANNY_WHEEL = "anny-0.6.2-py3-none-any.whl"
 ANNY_REQ = "anny==0.6.2"

@@ -28,12 +28,12 @@ from protocol import (
 )
 from protocol.mapcodec import codec as map_codec
 from protocol.quant import snap_poses
-from skelcomp_core.articp import Model, Tracker, TrackerConfig, TrackResult, build_model
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.capture import Capture, load_initial_skeleton
-from skelcomp_core.codec import Atlas, Codec, SkeletonModel
-from skelcomp_core.residuals import NO_DATA, Residual, fill_unseen
+from skelcomp_core.codec.codec import Atlas, Codec, SkeletonModel
+from skelcomp_core.codec.residuals import NO_DATA, Residual, fill_unseen
 from skelcomp_core.skeleton import Link, Skeleton
+from skelcomp_core.track.articp import Model, Tracker, TrackerConfig, TrackResult, build_model
 
 
 @dataclass(frozen=True)

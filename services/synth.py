@@ -15,13 +15,19 @@ import numpy as np
 from tqdm import tqdm
 
 from services.assets import load_body
-from skelcomp_core.body import TRACKED_POINT_NAMES, initial_skeleton, link_poses, retarget, tracked_points
 from skelcomp_core.capture import Capture, CaptureWriter
-from skelcomp_core.garment import add_skirt
-from skelcomp_core.motion import Motion, MotionFormatError, parse_bvh, parse_deepmimic
-from skelcomp_core.noise import NOISE_LEVELS
-from skelcomp_core.rig import RigConfig, make_ring_rig
-from skelcomp_core.synth import Scene, render_frame
+from skelcomp_core.synth.body import (
+    TRACKED_POINT_NAMES,
+    initial_skeleton,
+    link_poses,
+    retarget,
+    tracked_points,
+)
+from skelcomp_core.synth.garment import add_skirt
+from skelcomp_core.synth.motion import Motion, MotionFormatError, parse_bvh, parse_deepmimic
+from skelcomp_core.synth.noise import NOISE_LEVELS
+from skelcomp_core.synth.rig import RigConfig, make_ring_rig
+from skelcomp_core.synth.scene import Scene, render_frame
 
 # Bump when the rendering of a capture changes, so cached default captures are remade.
 SYNTH_VERSION = 2

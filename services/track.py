@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from skelcomp_core.articp import Tracker, TrackerConfig
 from skelcomp_core.capture import Capture, GroundTruth, load_ground_truth, load_initial_skeleton
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
+from skelcomp_core.track.articp import Tracker, TrackerConfig
 
 
 @dataclass(frozen=True)

@@ -37,22 +37,22 @@ class KernelError(RuntimeError):
 # The modules with kernels; each has a `warm_up()` that calls all of its kernels once on tiny inputs.
 KERNEL_MODULES = (
     "skelcomp_core.camera",
-    "skelcomp_core.voxelgrid",
-    "skelcomp_core.nckdtree",
-    "skelcomp_core.segment",
-    "skelcomp_core.levelicp",
-    "skelcomp_core.levelpose",
-    "skelcomp_core.residuals",
-    "skelcomp_core.codec",
+    "skelcomp_core.track.voxelgrid",
+    "skelcomp_core.track.nckdtree",
+    "skelcomp_core.track.segment",
+    "skelcomp_core.track.levelicp",
+    "skelcomp_core.track.levelpose",
+    "skelcomp_core.codec.residuals",
+    "skelcomp_core.codec.codec",
 )
 
 
 def cache_dir() -> Path:
     """Where the compiled kernels of these exact sources are cached."""
     h = hashlib.sha256(f"{sys.version}|{_numba_version()}".encode())
-    here = Path(__file__).resolve().parent
-    for name in sorted({*(m.rsplit(".", 1)[1] for m in KERNEL_MODULES), "jit"}):
-        h.update((here / f"{name}.py").read_bytes())
+    root = Path(__file__).resolve().parent.parent  # the directory holding skelcomp_core/
+    for name in sorted({*KERNEL_MODULES, __name__}):
+        h.update((root / (name.replace(".", "/") + ".py")).read_bytes())
     base = os.environ.get("SKELCOMP_CACHE") or str(Path.home() / ".cache" / "skelcomp")
     return Path(base) / "kernels" / h.hexdigest()[:16]
 

@@ -8,11 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skelcomp_core.articp import Tracker, TrackerConfig
-from skelcomp_core.body import TRACKED_POINT_NAMES, initial_skeleton, skin, tracked_points, vertex_normals
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
-from skelcomp_core.texture import albedo
+from skelcomp_core.synth.body import (
+    TRACKED_POINT_NAMES,
+    initial_skeleton,
+    skin,
+    tracked_points,
+    vertex_normals,
+)
+from skelcomp_core.synth.texture import albedo
+from skelcomp_core.track.articp import Tracker, TrackerConfig
 from tests.conftest import require_cmu
 
 
@@ -289,7 +295,7 @@ def test_a_limbs_spin_is_the_smallest_turn_from_its_start(walk) -> None:  # type
     """Limbs (twist gain 0) leave every frame with the spin of the smallest turn from their start
     pose relative to their parent: swing-only updates cannot pile up a spin that swings a carried
     hand away. Off by `canonical_twist=False`, the spin drifts."""
-    from skelcomp_core.icp import align
+    from skelcomp_core.track.icp import align
 
     rng = np.random.default_rng(5)
     skel = initial_skeleton(walk.body, walk.motion, 0)
@@ -325,7 +331,7 @@ def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
     from dataclasses import replace
     from types import SimpleNamespace
 
-    from skelcomp_core.icp import MultiICPResult
+    from skelcomp_core.track.icp import MultiICPResult
 
     def res(pairs: list[int], err_mm: list[float]) -> MultiICPResult:
         k = len(pairs)

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from skelcomp_core.body import (
+from skelcomp_core.synth.body import (
     LINK_TABLE,
     TRACKED_POINT_NAMES,
     BodyMesh,
@@ -16,7 +16,7 @@ from skelcomp_core.body import (
     tracked_points,
     vertex_normals,
 )
-from skelcomp_core.garment import add_skirt
+from skelcomp_core.synth.garment import add_skirt
 
 
 def _pose_with(body: BodyMesh, joint: str, rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +120,7 @@ def test_skirt_follows_no_single_bone(body: BodyMesh) -> None:
 def test_skirt_motion_is_not_rigid(body: BodyMesh) -> None:
     """Between two frames of a walk, no rigid transform explains the hem; one does the shin."""
     from services.synth import SynthConfig, build_scene
-    from skelcomp_core.synth import posed_vertices
+    from skelcomp_core.synth.scene import posed_vertices
     from tests.conftest import require_cmu
 
     cfg = SynthConfig(motion=str(require_cmu()), out=Path("unused"), frames=20, garment="skirt")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from skelcomp_core.camera import Camera, Fuser, Intrinsics, PixelRays, invert_transform, look_at, project
-from skelcomp_core.rig import RigConfig, make_ring_rig
+from skelcomp_core.synth.rig import RigConfig, make_ring_rig
 
 INTR = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
 

@@ -18,8 +18,8 @@ from services.compress import (
     decode_stream,
     shared_model,
 )
-from skelcomp_core.codec import Atlas, Codec
-from skelcomp_core.residuals import NO_DATA
+from skelcomp_core.codec.codec import Atlas, Codec
+from skelcomp_core.codec.residuals import NO_DATA
 
 
 def test_stream_file_reconstruction_equals_in_memory(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
@@ -157,7 +157,7 @@ def test_compiled_residuals_and_rebuild_equal_the_numpy_codec(capture_30) -> Non
 
 def test_compiled_fill_of_unseen_cells_matches_the_opencv_box_mean() -> None:
     from services.compress import fill_empty
-    from skelcomp_core.residuals import fill_unseen
+    from skelcomp_core.codec.residuals import fill_unseen
 
     rng = np.random.default_rng(3)
     color = rng.integers(0, 256, (40, 57, 3), dtype=np.uint8)

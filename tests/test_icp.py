@@ -7,7 +7,7 @@ import numpy.typing as npt
 import pytest
 
 from skelcomp_core.camera import transform_points
-from skelcomp_core.icp import (
+from skelcomp_core.track.icp import (
     GroupCorrespondenceFn,
     ICPConfig,
     MultiICPResult,
@@ -17,7 +17,7 @@ from skelcomp_core.icp import (
     multi_icp,
     rigid_transform,
 )
-from skelcomp_core.nckdtree import NCKDTree, PlainKDTree, estimate_normals
+from skelcomp_core.track.nckdtree import NCKDTree, PlainKDTree, estimate_normals
 
 F64 = npt.NDArray[np.float64]
 
@@ -231,7 +231,7 @@ def _swing_twist_reference(R: F64, axis: F64, gain: float) -> F64:
 
 @pytest.mark.parametrize("gain", [0.0, 0.5, 1.0])
 def test_limit_twist_matches_the_quaternion_swing_twist(gain: float) -> None:
-    from skelcomp_core.icp import limit_twist
+    from skelcomp_core.track.icp import limit_twist
 
     rng = np.random.default_rng(3)
     for _ in range(50):
@@ -248,7 +248,7 @@ def test_plane_steps_match_a_least_squares_gauss_newton_step() -> None:
     stacked row by row (plane row + sqrt(w) point rows), for a free and an articulated group."""
     from scipy.spatial.transform import Rotation
 
-    from skelcomp_core.icp import _plane_steps
+    from skelcomp_core.track.icp import _plane_steps
 
     rng = np.random.default_rng(1)
     p = rng.normal(size=(60, 3))
@@ -428,7 +428,7 @@ def test_give_up_stops_a_group_where_it_is() -> None:
 def test_group_inliers_keep_each_groups_best_share() -> None:
     """Per group, the pairs kept are exactly its best ceil(0.9 n) matched pairs within range, against
     a per-group full sort (unmatched and out-of-range pairs never count)."""
-    from skelcomp_core.icp import _group_inliers
+    from skelcomp_core.track.icp import _group_inliers
 
     rng = np.random.default_rng(3)
     counts = [0, 1, 7, 40, 333]

@@ -8,10 +8,10 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from skelcomp_core.articp import _give_up
-from skelcomp_core.icp import ICPConfig, multi_icp
-from skelcomp_core.levelicp import Rivals, fit_level, make_targets, place
-from skelcomp_core.nckdtree import (
+from skelcomp_core.track.articp import _give_up
+from skelcomp_core.track.icp import ICPConfig, multi_icp
+from skelcomp_core.track.levelicp import Rivals, fit_level, make_targets, place
+from skelcomp_core.track.nckdtree import (
     ClusterConfig,
     NCKDTree,
     NeighbourCache,

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skelcomp_core import icp
-from skelcomp_core.articp import Tracker, TrackerConfig
-from skelcomp_core.body import initial_skeleton
 from skelcomp_core.camera import FusedCloud
-from skelcomp_core.levelpose import align, limit_twist
+from skelcomp_core.synth.body import initial_skeleton
+from skelcomp_core.track import icp
+from skelcomp_core.track.articp import Tracker, TrackerConfig
+from skelcomp_core.track.levelpose import align, limit_twist
 from tests.conftest import require_cmu
 
 
@@ -41,7 +41,7 @@ def test_align_and_limit_twist_equal_their_numpy_versions() -> None:
 @pytest.fixture(scope="module")
 def tracker_pair():  # type: ignore[no-untyped-def]
     from services.synth import SynthConfig, build_scene
-    from skelcomp_core.body import skin, vertex_normals
+    from skelcomp_core.synth.body import skin, vertex_normals
 
     cfg = SynthConfig(motion=str(require_cmu()), out=Path("unused"), frames=2, noise="none")
     scene, _ = build_scene(cfg)

@@ -1,4 +1,4 @@
-"""Tests for skelcomp_core.motion: BVH/DeepMimic parsing, forward kinematics, resampling, validation."""
+"""Tests for skelcomp_core.synth.motion: BVH/DeepMimic parsing, forward kinematics, resampling, validation."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from skelcomp_core.motion import (
+from skelcomp_core.synth.motion import (
     CANONICAL_NAMES,
     CMU_UNIT_M,
     Motion,

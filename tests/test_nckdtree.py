@@ -8,7 +8,7 @@ import numpy.typing as npt
 import pytest
 from scipy.spatial import cKDTree
 
-from skelcomp_core.nckdtree import (
+from skelcomp_core.track.nckdtree import (
     ClusterConfig,
     NCKDTree,
     NeighbourCache,

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from skelcomp_core.noise import NOISE_LEVELS, NoiseConfig, apply_depth_noise, depth_discontinuities
+from skelcomp_core.synth.noise import NOISE_LEVELS, NoiseConfig, apply_depth_noise, depth_discontinuities
 
 
 def _plane(z: float, shape: tuple[int, int] = (240, 320)) -> np.ndarray:

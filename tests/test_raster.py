@@ -1,4 +1,4 @@
-"""Tests for skelcomp_core.raster: z-buffer coverage, depth, barycentrics, edge rules, validation."""
+"""Tests for skelcomp_core.synth.raster: z-buffer coverage, depth, barycentrics, edge rules, validation."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from skelcomp_core.raster import Raster, interpolate, rasterize
+from skelcomp_core.synth.raster import Raster, interpolate, rasterize
 
 # ----------------------------------------------------------------------------------------------
 # Mesh builders (camera frame, OpenCV: x right, y down, z forward; metres)

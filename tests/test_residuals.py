@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from skelcomp_core.residuals import (
+from skelcomp_core.codec.residuals import (
     NO_DATA,
     apply_residual,
     cell_of,

@@ -4,7 +4,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from skelcomp_core.segment import (
+from skelcomp_core.track.segment import (
     LinkShapes,
     claim,
     cylinder_distance,

@@ -12,8 +12,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from skelcomp_core.capture import Capture, CaptureError, load_ground_truth, load_initial_skeleton
-from skelcomp_core.noise import NOISE_LEVELS
-from skelcomp_core.synth import posed_vertices
+from skelcomp_core.synth.noise import NOISE_LEVELS
+from skelcomp_core.synth.scene import posed_vertices
 
 
 def _surface_samples(v: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from skelcomp_core.voxelgrid import build_grid, knn
+from skelcomp_core.track.voxelgrid import build_grid, knn
 
 
 def _surface(rng: np.random.Generator, n: int) -> np.ndarray:

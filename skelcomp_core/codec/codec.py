@@ -5,10 +5,10 @@ link coordinates, rounded to float32 as the wire carries them, so that encoder a
 bit-identical residual grids from it. Per frame the encoder sends the link poses and, at a residual
 level x > 0, each link's quantized residual maps: depth (against the model's map), the cells' mean
 colour, and where in each cell its points lie. The decoder moves the model by the poses; a link with
-residual maps is resampled from them (:func:`~skelcomp_core.residuals.resample_residual`): every
+residual maps is resampled from them (:func:`~skelcomp_core.codec.residuals.resample_residual`): every
 cell the frame saw becomes a point with the current radius and colour, and model points remain only
 where the grid saw nothing nearby (by default nowhere). Resampling restores what rigid motion misses
-in every direction; a radial-only correction (:func:`~skelcomp_core.residuals.apply_residual`)
+in every direction; a radial-only correction (:func:`~skelcomp_core.codec.residuals.apply_residual`)
 cannot undo a tangential misregistration.
 """
 
@@ -20,8 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.jit import kernel, readonly
-from skelcomp_core.residuals import (
+from skelcomp_core.codec.residuals import (
     NO_DATA,
     OFFSET_LEVELS,
     GridTable,
@@ -35,8 +34,9 @@ from skelcomp_core.residuals import (
     reference_maps,
     resample_residual,
 )
-from skelcomp_core.segment import LinkShapes
+from skelcomp_core.jit import kernel, readonly
 from skelcomp_core.skeleton import Skeleton
+from skelcomp_core.track.segment import LinkShapes
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]

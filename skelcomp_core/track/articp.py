@@ -27,11 +27,12 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.camera import FusedCloud
-from skelcomp_core.icp import ICPConfig, MultiICPResult, align, limit_twist, multi_icp
 from skelcomp_core.jit import require as require_kernels
-from skelcomp_core.levelicp import Rivals, Targets, fit_level, make_targets, place
-from skelcomp_core.levelpose import apply_level
-from skelcomp_core.nckdtree import (
+from skelcomp_core.skeleton import Skeleton
+from skelcomp_core.track.icp import ICPConfig, MultiICPResult, align, limit_twist, multi_icp
+from skelcomp_core.track.levelicp import Rivals, Targets, fit_level, make_targets, place
+from skelcomp_core.track.levelpose import apply_level
+from skelcomp_core.track.nckdtree import (
     ClusterConfig,
     NCKDTree,
     NeighbourCache,
@@ -41,7 +42,7 @@ from skelcomp_core.nckdtree import (
     colour_cells,
     compatibility_table,
 )
-from skelcomp_core.segment import (
+from skelcomp_core.track.segment import (
     LinkShapes,
     claim,
     link_moments,
@@ -49,7 +50,6 @@ from skelcomp_core.segment import (
     segment,
     segment_compiled,
 )
-from skelcomp_core.skeleton import Skeleton
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]

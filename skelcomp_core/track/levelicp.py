@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.icp import ICPConfig, MultiICPResult
 from skelcomp_core.jit import kernel, readonly
-from skelcomp_core.nckdtree import ClusterConfig, colour_count, normal_bounds, normal_cell
-from skelcomp_core.voxelgrid import VoxelGrid, build_grid, knn_into
+from skelcomp_core.track.icp import ICPConfig, MultiICPResult
+from skelcomp_core.track.nckdtree import ClusterConfig, colour_count, normal_bounds, normal_cell
+from skelcomp_core.track.voxelgrid import VoxelGrid, build_grid, knn_into
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]

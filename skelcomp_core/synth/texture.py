@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.body import Region
+from skelcomp_core.synth.body import Region
 
 F64 = npt.NDArray[np.float64]
 

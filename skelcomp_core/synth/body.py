@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.motion import Motion
 from skelcomp_core.skeleton import Link, Skeleton
+from skelcomp_core.synth.motion import Motion
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]

@@ -12,18 +12,18 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.body import BodyMesh, BodyMotion, skin, vertex_normals
 from skelcomp_core.camera import Camera, transform_points
-from skelcomp_core.garment import Skirt, skirt_offsets
-from skelcomp_core.noise import (
+from skelcomp_core.synth.body import BodyMesh, BodyMotion, skin, vertex_normals
+from skelcomp_core.synth.garment import Skirt, skirt_offsets
+from skelcomp_core.synth.noise import (
     NoiseConfig,
     apply_color_noise,
     apply_depth_noise,
     perturb_extrinsics,
     white_balance_gains,
 )
-from skelcomp_core.raster import rasterize
-from skelcomp_core.texture import albedo, shade
+from skelcomp_core.synth.raster import rasterize
+from skelcomp_core.synth.texture import albedo, shade
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]

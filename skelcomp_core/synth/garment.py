@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from skelcomp_core.body import BodyMesh, BodyMotion, Region
+from skelcomp_core.synth.body import BodyMesh, BodyMotion, Region
 
 F64 = npt.NDArray[np.float64]
 

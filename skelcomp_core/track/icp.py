@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.camera import transform_points
-from skelcomp_core.nckdtree import PlainKDTree
+from skelcomp_core.track.nckdtree import PlainKDTree
 
 F64 = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

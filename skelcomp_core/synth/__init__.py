@@ -1,0 +1,1 @@
+"""Capture synthesis: motion clips, the skinned body, clothing, the camera rig, noise and rendering."""

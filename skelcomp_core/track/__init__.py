@@ -1,0 +1,1 @@
+"""Tracking: ARTICP (segmentation, the (n,c)-clustered k-d tree, hierarchical ICP, global fitting)."""
