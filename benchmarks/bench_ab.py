@@ -51,10 +51,12 @@ def _baseline(commit: str, where: Path) -> Any:
         tar.extractall(where, filter="data")
     pkg = where / BASELINE
     (where / "skelcomp_core").rename(pkg)
-    for f in pkg.glob("*.py"):
+    for f in pkg.rglob("*.py"):
         f.write_text(f.read_text().replace("skelcomp_core", BASELINE))
     sys.path.insert(0, str(where))
-    return importlib.import_module(f"{BASELINE}.articp")
+    # articp.py sat at the package's top level before the package was split by role (track/).
+    where_articp = "track.articp" if (pkg / "track" / "articp.py").exists() else "articp"
+    return importlib.import_module(f"{BASELINE}.{where_articp}")
 
 
 def main() -> None:

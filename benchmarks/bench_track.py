@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from services.synth import SynthConfig, synthesize
 from services.track import TrackRun, load_truth, track_capture
 from skelcomp_core.capture import Capture, CaptureError
-from skelcomp_core.track.articp import TrackerConfig
+from skelcomp_core.track.config import TrackerConfig
 
 
 def main() -> None:
@@ -42,9 +42,9 @@ def main() -> None:
     runs = {"default": base}
     if a.ablations:
         runs |= {
-            "no_global": replace(base, global_fitting=False),
+            "no_global": replace(base, global_fit=replace(base.global_fit, enabled=False)),
             "no_articulation": replace(base, articulation=False),
-            "plain_kdtree": replace(base, clustered_kdtree=False),
+            "plain_kdtree": replace(base, matching=replace(base.matching, clustered_kdtree=False)),
         }
     out = {}
     for name, tc in runs.items():

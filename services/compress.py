@@ -33,7 +33,8 @@ from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.codec.codec import Atlas, Codec, SkeletonModel
 from skelcomp_core.codec.residuals import NO_DATA, Residual, fill_unseen
 from skelcomp_core.skeleton import Link, Skeleton
-from skelcomp_core.track.articp import Model, Tracker, TrackerConfig, TrackResult, build_model
+from skelcomp_core.track.articp import Model, Tracker, TrackResult, build_model
+from skelcomp_core.track.config import TrackerConfig
 
 
 @dataclass(frozen=True)

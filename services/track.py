@@ -12,7 +12,8 @@ from tqdm import tqdm
 
 from skelcomp_core.capture import Capture, GroundTruth, load_ground_truth, load_initial_skeleton
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
-from skelcomp_core.track.articp import Tracker, TrackerConfig
+from skelcomp_core.track.articp import Tracker
+from skelcomp_core.track.config import TrackerConfig
 
 
 @dataclass(frozen=True)
@@ -69,10 +70,10 @@ def track_capture(
         "degraded_frames": degraded,
         "refits": refits,
         "settings": {
-            "downsample": run.tracker.model_fraction,
-            "global_fitting": run.tracker.global_fitting,
+            "downsample": run.tracker.model.fraction,
+            "global_fitting": run.tracker.global_fit.enabled,
             "articulation": run.tracker.articulation,
-            "clustered_kdtree": run.tracker.clustered_kdtree,
+            "clustered_kdtree": run.tracker.matching.clustered_kdtree,
             "input_stride": run.input_stride,
         },
     }
@@ -92,12 +93,13 @@ def track_capture(
 def run_from_flags(
     frames: int | None, downsample: float, no_global: bool, no_articulation: bool, plain_kdtree: bool
 ) -> TrackRun:
+    base = TrackerConfig()
     cfg = replace(
-        TrackerConfig(),
-        model_fraction=downsample,
-        global_fitting=not no_global,
+        base,
+        model=replace(base.model, fraction=downsample),
+        global_fit=replace(base.global_fit, enabled=not no_global),
         articulation=not no_articulation,
-        clustered_kdtree=not plain_kdtree,
+        matching=replace(base.matching, clustered_kdtree=not plain_kdtree),
     )
     return TrackRun(frames=frames, tracker=cfg)
 
@@ -152,12 +154,16 @@ def sweep(capture: Capture, frames: int, out_dir: Path, progress: bool = False) 
     def run(cap: Capture, tr: TrackerConfig, gt: GroundTruth) -> dict[str, Any]:
         return track_capture(cap, replace(base, tracker=tr), gt, progress=progress)
 
+    tc = base.tracker
     glob = {
         "with_global": run(capture, base.tracker, truth),
-        "without_global": run(capture, replace(base.tracker, global_fitting=False), truth),
+        "without_global": run(capture, replace(tc, global_fit=replace(tc.global_fit, enabled=False)), truth),
     }
     result["global"] = {k: _brief(v) for k, v in glob.items()}
-    down = {f"{f:g}": run(capture, replace(base.tracker, model_fraction=f), truth) for f in SWEEP_DOWNSAMPLE}
+    down = {
+        f"{f:g}": run(capture, replace(tc, model=replace(tc.model, fraction=f)), truth)
+        for f in SWEEP_DOWNSAMPLE
+    }
     result["downsample"] = {k: _brief(v) for k, v in down.items()}
     src = capture.meta.get("source", {})
     noise: dict[str, dict[str, Any]] = {}

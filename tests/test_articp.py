@@ -18,7 +18,15 @@ from skelcomp_core.synth.body import (
     vertex_normals,
 )
 from skelcomp_core.synth.texture import albedo
-from skelcomp_core.track.articp import Tracker, TrackerConfig
+from skelcomp_core.track.articp import Tracker
+from skelcomp_core.track.config import (
+    GlobalFitConfig,
+    HypothesisConfig,
+    JointConfig,
+    MatchingConfig,
+    ModelConfig,
+    TrackerConfig,
+)
 from tests.conftest import require_cmu
 
 
@@ -45,7 +53,7 @@ def test_recovers_known_articulated_motion_with_75_percent_dropped(walk) -> None
     no point has its exact correspondence (as in the paper). Joints within 3 cm mean, 8 cm worst."""
     rng = np.random.default_rng(0)
     skel = initial_skeleton(walk.body, walk.motion, 0)
-    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig(model_fraction=0.5))
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig(model=ModelConfig(fraction=0.5)))
     names = list(TRACKED_POINT_NAMES)
     idx = [names.index(n) for n in tracker.point_names]
     for f in range(1, walk.motion.frame_count):
@@ -79,7 +87,11 @@ def test_ablations_run_and_free_links_may_detach(walk) -> None:  # type: ignore[
     rng = np.random.default_rng(2)
     skel = initial_skeleton(walk.body, walk.motion, 0)
     first = _cloud(walk, 0, 1.0, rng)
-    cfg = TrackerConfig(articulation=False, global_fitting=False, clustered_kdtree=False)
+    cfg = TrackerConfig(
+        articulation=False,
+        global_fit=GlobalFitConfig(enabled=False),
+        matching=MatchingConfig(clustered_kdtree=False),
+    )
     tracker = Tracker(skel, first, cfg)
     res = tracker.track(_cloud(walk, 3, 0.25, rng))
     assert not res.degraded and np.all(np.isfinite(res.T_world_link))
@@ -143,16 +155,24 @@ def test_bounding_ball_and_e_t() -> None:
 def test_config_rejects_nonsense() -> None:
     with pytest.raises(ValueError, match="prediction"):
         TrackerConfig(prediction="psychic")
-    with pytest.raises(ValueError, match="model_fraction"):
-        TrackerConfig(model_fraction=0.0)
-    with pytest.raises(ValueError, match="candidates"):
-        TrackerConfig(candidates=0)
+    with pytest.raises(ValueError, match=r"model\.fraction"):
+        ModelConfig(fraction=0.0)
+    with pytest.raises(ValueError, match="min_link_points"):
+        ModelConfig(min_link_points=200, max_link_points=100)
+    with pytest.raises(ValueError, match=r"matching\.candidates"):
+        MatchingConfig(candidates=0)
+    with pytest.raises(ValueError, match=r"matching\.coarse_stride"):
+        MatchingConfig(coarse_stride=0)
+    with pytest.raises(ValueError, match=r"hypotheses\.patience"):
+        HypothesisConfig(patience=0)
+    with pytest.raises(ValueError, match=r"hypotheses\.tau_m"):
+        HypothesisConfig(tau_m=-0.01)
     with pytest.raises(ValueError, match="link_max_iterations"):
         TrackerConfig(link_max_iterations=(("l_hand", 0),))
-    with pytest.raises(ValueError, match="global_restarts"):
-        TrackerConfig(global_restarts=("rest", "somewhere"))
-    with pytest.raises(ValueError, match="coarse_stride"):
-        TrackerConfig(coarse_stride=0)
+    with pytest.raises(ValueError, match=r"global_fit\.restarts"):
+        GlobalFitConfig(restarts=("rest", "somewhere"))
+    with pytest.raises(ValueError, match=r"global_fit\.threshold"):
+        GlobalFitConfig(threshold=0.0)
 
 
 def test_the_prediction_follows_the_cloud_not_a_cluster_that_went_missing(walk) -> None:  # type: ignore[no-untyped-def]
@@ -197,8 +217,8 @@ def test_restart_tracks_on_from_the_initial_pose(walk) -> None:  # type: ignore[
 def test_config_naming_a_link_the_skeleton_lacks_is_rejected(walk) -> None:  # type: ignore[no-untyped-def]
     skel = initial_skeleton(walk.body, walk.motion, 0)
     cloud = _cloud(walk, 0, 1.0, np.random.default_rng(0))
-    with pytest.raises(ValueError, match="hypotheses names links the skeleton lacks: l_forarm"):
-        Tracker(skel, cloud, TrackerConfig(hypotheses=("l_forarm",)))
+    with pytest.raises(ValueError, match=r"hypotheses\.links names links the skeleton lacks: l_forarm"):
+        Tracker(skel, cloud, TrackerConfig(hypotheses=HypothesisConfig(links=("l_forarm",))))
     with pytest.raises(ValueError, match="link_max_iterations"):
         Tracker(skel, cloud, TrackerConfig(link_max_iterations=(("tail", 3),)))
 
@@ -225,7 +245,8 @@ def test_carried_links_ride_rigidly_and_bends_stay_within_limits(walk) -> None: 
     skel = initial_skeleton(walk.body, walk.motion, 0)
     names = [lk.name for lk in skel.links]
     limit = 5.0
-    cfg = TrackerConfig(carried=("l_hand", "r_hand"), bend_limits_deg=(("l_shin", limit), ("r_shin", limit)))
+    limits = (("l_shin", limit), ("r_shin", limit))
+    cfg = TrackerConfig(carried=("l_hand", "r_hand"), joints=JointConfig(bend_limits_deg=limits))
     tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
     T0 = tracker.poses
     for f in range(1, walk.motion.frame_count):
@@ -276,7 +297,9 @@ def test_a_forearm_flung_open_is_caught_by_the_straightened_start(walk, hypothes
     too far for ICP from the folded pose; the straightened hypothesis, fitted side by side, wins."""
     rng = np.random.default_rng(11)
     skel = initial_skeleton(walk.body, walk.motion, 0)
-    cfg = TrackerConfig(hypotheses=hypotheses, global_fitting=False)
+    cfg = TrackerConfig(
+        hypotheses=HypothesisConfig(links=hypotheses), global_fit=GlobalFitConfig(enabled=False)
+    )
     tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
     wrist = tracker.point_names.index("RightHand")
     for deg in (20, 40, 60, 80, 100):
@@ -319,7 +342,7 @@ def test_a_limbs_spin_is_the_smallest_turn_from_its_start(walk) -> None:  # type
         return worst
 
     assert spin_gap(TrackerConfig()) < 1e-3
-    assert spin_gap(TrackerConfig(canonical_twist=False)) > 0.5
+    assert spin_gap(TrackerConfig(joints=JointConfig(canonical_twist=False))) > 0.5
 
 
 def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
@@ -328,7 +351,6 @@ def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
     collected more pairs, farther off (61 at 31 mm against 51 at 19.6 mm; 63 at 26.3 against 53 at
     21.7); a few more pairs at a slightly larger error, or as many at a lower one, do win. tau 0
     keeps the older rule (x1.15 the pairs at <= 1.25x the error)."""
-    from dataclasses import replace
     from types import SimpleNamespace
 
     from skelcomp_core.track.icp import MultiICPResult
@@ -342,14 +364,14 @@ def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
 
     me = SimpleNamespace(cfg=TrackerConfig())
     better = Tracker._better
-    assert me.cfg.hypothesis_tau_m == 0.04
+    assert me.cfg.hypotheses.tau_m == 0.04
     assert not better(me, res([51, 61], [19.6, 31.0]), 1, 0)  # 42.6 against 19.6 (x1e3 mm^2)
     assert not better(me, res([53, 63], [21.73, 26.29]), 1, 0)  # 27.5 against 25.0
     assert better(me, res([51, 61], [19.6, 24.0]), 1, 0)  # 19.1 against 19.6
     assert better(me, res([51, 51], [19.6, 18.0]), 1, 0)  # as many, lower error
     assert better(me, res([51, 55], [19.6, 21.0]), 1, 0)  # 17.9 against 19.6
     assert not better(me, res([51, 45], [19.6, 19.0]), 1, 0)  # fewer pairs: 25.8 against 19.6
-    old = SimpleNamespace(cfg=replace(TrackerConfig(), hypothesis_tau_m=0.0))
+    old = SimpleNamespace(cfg=TrackerConfig(hypotheses=HypothesisConfig(tau_m=0.0)))
     assert not better(old, res([51, 61], [19.6, 31.0]), 1, 0)  # error above 1.25x
     assert better(old, res([51, 61], [19.6, 24.0]), 1, 0)
     assert not better(old, res([51, 55], [19.6, 21.0]), 1, 0)  # not clearly more, higher error
@@ -358,12 +380,11 @@ def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
 @pytest.mark.parametrize("swing", [True, False])
 def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool) -> None:  # type: ignore[no-untyped-def]
     """The elbow folds 30 degrees a frame: ICP from the last pose falls behind and loses the forearm;
-    the start that keeps it swinging as between the last two frames (`hypothesis_swing`) follows."""
+    the start that keeps it swinging as between the last two frames (`hypotheses.swing`) follows."""
     rng = np.random.default_rng(11)
     skel = initial_skeleton(walk.body, walk.motion, 0)
-    tracker = Tracker(
-        skel, _cloud(walk, 0, 1.0, rng), TrackerConfig(global_fitting=False, hypothesis_swing=swing)
-    )
+    cfg = TrackerConfig(global_fit=GlobalFitConfig(enabled=False), hypotheses=HypothesisConfig(swing=swing))
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
     wrist = tracker.point_names.index("RightHand")
     errs = []
     for deg in (0, 30, 60, 90, 120):
@@ -384,7 +405,7 @@ def test_compiled_tracker_fits_what_the_numpy_reference_fits(capture_30) -> None
     _, cap = capture_30
     skel = load_initial_skeleton(cap.path)
     dense = cap.fuse(0, stride=2, normals=True)
-    cfg = replace(TrackerConfig(), global_threshold=0.15)
+    cfg = TrackerConfig(global_fit=GlobalFitConfig(threshold=0.15))
     fast = Tracker(skel, dense, cfg)
     ref = Tracker(skel, dense, replace(cfg, compiled=False))
     refits = 0

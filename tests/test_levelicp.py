@@ -112,7 +112,7 @@ def test_fit_level_equals_multi_icp_with_the_neighbour_cache(
     assert res.iterations[2] <= 5 and res.iterations.max() > 5  # the cap held, others ran longer
     assert res.error_m[:4].max() < 0.02  # the limbs were found: errors at the noise level, not the offsets
     if plane and clustered and refresh > 0:
-        # Coarse to fine (every 4th point first, then all; TrackerConfig.coarse_stride): the same
+        # Coarse to fine (every 4th point first, then all; TrackerConfig.matching.coarse_stride): the same
         # limbs found, at the same errors, within the fits' noise of the one-phase poses.
         res4, _ = fit_level(
             src_a, grp, src_cells, targets, available, icp_cfg, pivots, articulated, rivals, 8, 0.02,

@@ -11,7 +11,8 @@ import pytest
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.synth.body import initial_skeleton
 from skelcomp_core.track import icp
-from skelcomp_core.track.articp import Tracker, TrackerConfig
+from skelcomp_core.track.articp import Tracker
+from skelcomp_core.track.config import TrackerConfig
 from skelcomp_core.track.levelpose import align, limit_twist
 from tests.conftest import require_cmu
 

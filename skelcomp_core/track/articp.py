@@ -4,8 +4,13 @@ One `Tracker` per stream. It builds the model P from the first frame (segmented 
 skeleton, every point stored in its link's frame), then `track(cloud)` fits the skeleton to each new
 cloud Q:
 
-1. predict every link pose from the previous two frames (constant velocity);
-2. cluster Q by normal and colour into an (n, c)-clustered k-d tree;
+1. predict: the last frame's poses, all moved by how far the cloud moved: the mean shift of the
+   capture clusters' centroids, over the clusters both clouds have and weighted by the smaller
+   point count (`centroid_shift`, from `FusedCloud.cluster_sums`; no shift for the first cloud after
+   the model or a restart). `prediction` "hold" keeps the last poses, "velocity" extrapolates each
+   link from the last two fits (constant velocity);
+2. cluster Q by normal and colour into an (n, c)-clustered k-d tree (compiled: a voxel grid of
+   the clustered cells);
 3. hierarchical ICP, root first then breadth-first: each link's update is applied to its whole
    subtree before its children are fitted, and a child rotates about its joint (articulation). The
    links of one depth are fitted side by side in one batched ICP (point-to-plane steps blended with
@@ -14,13 +19,16 @@ cloud Q:
    limbs keep the spin of the smallest turn from their start pose relative to their parent;
 4. global fitting: segment Q with the fitted skeleton, compare each link's second moments of P_l and
    Q_l (Eq. 4) and refit the links that fail (S-) against the points they should explain (Q-),
-   from three starts side by side, keeping the refit if it lowers the global error.
+   from where ICP left them and from the restarts of `global_fit.restarts` side by side, keeping
+   the refit if it lowers the global error.
+
+The settings are `config.TrackerConfig`, one section per stage.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -29,11 +37,11 @@ import numpy.typing as npt
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.jit import require as require_kernels
 from skelcomp_core.skeleton import Skeleton
+from skelcomp_core.track.config import TrackerConfig
 from skelcomp_core.track.icp import ICPConfig, MultiICPResult, align, limit_twist, multi_icp
 from skelcomp_core.track.levelicp import Rivals, Targets, fit_level, make_targets, place
 from skelcomp_core.track.levelpose import apply_level
 from skelcomp_core.track.nckdtree import (
-    ClusterConfig,
     NCKDTree,
     NeighbourCache,
     PlainKDTree,
@@ -55,110 +63,6 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 U8 = npt.NDArray[np.uint8]
 Clock = Callable[[], float]
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """ARTICP settings. Distances in metres."""
-
-    model_fraction: float = 0.15  # share of the first (dense) cloud's points kept in the model P
-    min_link_points: int = 60  # but never fewer than this per link (thin limbs need points to fit)
-    max_link_points: int = 100_000  # and never more (bounds the ICP cost of big links)
-    icp: ICPConfig = field(
-        default_factory=lambda: ICPConfig(
-            max_iterations=20,
-            max_corr_dist_m=0.08,
-            trim_fraction=0.1,
-            min_pairs=12,
-            convergence_m=5e-4,
-            point_to_plane=True,
-            point_weight=0.3,
-            # Measured on four 150-frame clips: 13-16% fewer updates, mean e_t within 0.0007 of
-            # plain steps on each. 1.5 saves 5% more but a fresh clip's forearm flip lasted longer
-            # (mean 0.031 -> 0.033); 1.8 lost an arm on a benchmark clip (max 0.056 -> 0.093). On
-            # the sweep's ti clip 1.3 set off a forearm loss that the swing start now catches.
-            relaxation=1.3,
-        )
-    )
-    clusters: ClusterConfig = field(default_factory=ClusterConfig)
-    clustered_kdtree: bool = True  # ablation: False uses one plain k-d tree
-    candidates: int = 8  # nearest neighbours examined for the first one in an allowed cluster
-    cache_margin_m: float = 0.02  # candidates are cached this much beyond the matching distance
-    # A point whose cached answer is not provably the tree's keeps it until it has moved this far
-    # (0: exact). Measured: 10% faster, same e_t within +-0.002 on five clips.
-    cache_refresh_m: float = 0.01
-    # Coarse to fine (compiled only): large links are first fitted on every n-th model point until
-    # an update moves less than coarse_convergence_m, then on all (1: off, every update on all).
-    coarse_stride: int = 1
-    coarse_convergence_m: float = 2e-3
-    articulation: bool = True  # ablation: False fits every link as a free rigid body
-    global_fitting: bool = True  # ablation: False skips Sec. 3.4
-    # Global fitting refits a failing link from where ICP left it and from these starts (_start):
-    # its first-frame pose, straightened, and its last frame's pose relative to its parent (a
-    # start that won the first pass by pairs and proved wrong; measured: without it, every 2nd
-    # frame of 01_03 gave mean e_t 0.035, max 0.122, with it 0.028 / 0.053).
-    global_restarts: tuple[str, ...] = ("rest", "extended", "previous")
-    global_threshold: float = 0.5  # relative second-moment error above which a link is in S-
-    global_rounds: int = 1
-    # Links global fitting never refits (their own ICP fit stands): the hands, ~60 noisy points each,
-    # fail the moment test often and a refit seldom helps (measured: same e_t, 4x the refit time).
-    no_refit: tuple[str, ...] = ("l_hand", "r_hand")
-    max_refit_backoff: int = 8  # frames a link whose refits keep failing waits, at most, between tries
-    min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
-    segment_max_dist_m: float = 0.12
-    model_shell_m: float = 0.025  # limbs keep model points within this of their cylinder surface
-    carried: tuple[str, ...] = ()  # links not fitted: they ride rigidly on their parent
-    # (link, largest angle between its axis and its parent's): elbows and knees cannot fold flat, and
-    # a wrist bends at most 45 degrees (a hand fitted to ~60 noisy points would otherwise flip).
-    bend_limits_deg: tuple[tuple[str, float], ...] = (
-        ("l_forearm", 150.0), ("r_forearm", 150.0), ("l_shin", 150.0), ("r_shin", 150.0),
-        ("l_hand", 45.0), ("r_hand", 45.0),
-    )  # fmt: skip
-    # Links also fitted from their straightened pose every frame; the better fit wins (_better).
-    hypotheses: tuple[str, ...] = ("l_forearm", "r_forearm")
-    hypothesis_min_deg: float = 30.0  # only when bent more than this off the parent's axis
-    # A start's fit wins by the truncated cost of _better: an unpaired point costs this much (a
-    # start that swung onto another body part collects more pairs, farther off: a fresh 01_01
-    # clip's right forearm flipped so; 0 selects the older rule below).
-    hypothesis_tau_m: float = 0.04
-    hypothesis_gain: float = 1.15  # (tau 0) more pairs by this factor win outright (and see patience)...
-    hypothesis_max_error_ratio: float = 1.25  # ...unless their RMS error is larger by this factor
-    hypothesis_swing: bool = True  # also start them where they would be had they kept swinging...
-    hypothesis_swing_min_deg: float = 4.0  # ...when they swung more than this since the last frame
-    # After this many updates, a start with fewer pairs than its rival's / gain stops (it would lose).
-    hypothesis_patience: int = 4
-    # (link, cap) below icp.max_iterations: a hand's ~60 noisy points jitter about its fit long after
-    # it stopped improving (measured: 5 updates give the same e_t as 20, and 10% fewer queries).
-    link_max_iterations: tuple[tuple[str, int], ...] = (("l_hand", 5), ("r_hand", 5))
-    canonical_twist: bool = True  # limbs get the spin of the smallest turn from their start (_untwist)
-    twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
-    claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
-    claim_m: float = 0.015  # shell half-width around a fitted link's cylinder
-    prediction: str = "centroid"  # "hold" | "centroid" | "velocity" (see Tracker.predict)
-    coarse_corr_dist_m: float = 0.0  # > max_corr_dist_m: roots first match this far (whole-body jumps)
-    min_points: int = 300  # fewer input points: hold the pose and flag the frame degraded
-    seed: int = 0
-    # The compiled kernels (levelicp, segment_compiled, on_surface, link_moments); False runs the
-    # numpy reference they are tested against (the same fits, several times slower).
-    compiled: bool = True
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.model_fraction <= 1.0:
-            raise ValueError(f"model_fraction must be in (0, 1], got {self.model_fraction}")
-        if self.global_threshold <= 0 or self.global_rounds < 0:
-            raise ValueError("global_threshold must be > 0 and global_rounds >= 0")
-        if self.prediction not in ("hold", "centroid", "velocity"):
-            raise ValueError(f"prediction must be hold, centroid or velocity, got {self.prediction!r}")
-        if not 1 <= self.min_link_points <= self.max_link_points:
-            raise ValueError("need 1 <= min_link_points <= max_link_points")
-        if self.candidates < 1:
-            raise ValueError(f"candidates must be >= 1, got {self.candidates}")
-        if self.hypothesis_patience < 1 or any(cap < 1 for _, cap in self.link_max_iterations):
-            raise ValueError("hypothesis_patience and every link_max_iterations cap must be >= 1")
-        if unknown := set(self.global_restarts) - {"rest", "extended", "previous"}:
-            raise ValueError(f"unknown global_restarts {sorted(unknown)}: use rest, extended, previous")
-        if self.hypothesis_tau_m < 0 or self.coarse_stride < 1:
-            raise ValueError("hypothesis_tau_m must be >= 0 and coarse_stride >= 1")
 
 
 @dataclass(frozen=True)
@@ -280,68 +184,16 @@ class Tracker:
         self.shapes = LinkShapes(
             np.array([lk.length_m for lk in skeleton.links]), np.array([lk.radius_m for lk in skeleton.links])
         )
-        self.parents = skeleton.parents
-        self.depth = skeleton.depth()
-        self.order = np.argsort(self.depth, kind="stable")  # breadth-first: parents before children
-        self.subtree = [self._subtree(i) for i in range(L)]
-        self._sub_ptr = np.cumsum([0] + [len(t) for t in self.subtree]).astype(np.int64)
-        self._sub_idx = np.concatenate(self.subtree).astype(np.int64)
-        self.children_of = [skeleton.children(i) for i in range(L)]
-        self._has_children = np.array([bool(ch) for ch in self.children_of])
+        self._init_topology()
         if self.cfg.compiled:
             require_kernels()
         T0 = np.stack([lk.frame() for lk in skeleton.links])
-        # Each child's joint, fixed in its parent's frame: where the articulation pins it.
-        self.joint_in_parent = np.zeros((L, 3))
-        for i, lk in enumerate(skeleton.links):
-            if lk.parent >= 0:
-                Tp = _invert(T0[lk.parent])
-                self.joint_in_parent[i] = Tp[:3, :3] @ lk.joint_m + Tp[:3, 3]
-        self.point_names, self._point_src = self._named_points()
-        # Each link's rotation relative to its parent at the start (global fitting re-seeds from it).
-        self.rel_rest = np.stack(
-            [
-                T0[lk.parent, :3, :3].T @ T0[i, :3, :3] if lk.parent >= 0 else np.eye(3)
-                for i, lk in enumerate(skeleton.links)
-            ]
-        )
-        # A link's spin about its own axis is observable only where children hang off the axis
-        # (hips, shoulders); limbs and the head are near-cylinders whose spin is noise.
-        self.twist_gain = np.zeros(L)
-        for i, lk in enumerate(skeleton.links):
-            for c in self.children_of[i]:
-                off_axis = float(np.hypot(*self.joint_in_parent[c][:2]))
-                if off_axis > 0.5 * lk.radius_m:
-                    self.twist_gain[i] = self.cfg.twist_gain
-            if lk.parent < 0:
-                self.twist_gain[i] = 1.0
+        self._init_rest_pose(T0)
         self.model = self._build_model(first_cloud, T0)
         self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
-        self._colour_cells = colour_cells(self.model.colors, self.cfg.clusters) if self.cfg.compiled else None
-        limits = dict(self.cfg.bend_limits_deg)
-        caps = dict(self.cfg.link_max_iterations)
-        known = {lk.name for lk in skeleton.links}
-        named_links = {
-            "carried": self.cfg.carried, "no_refit": self.cfg.no_refit, "hypotheses": self.cfg.hypotheses,
-            "bend_limits_deg": tuple(limits), "link_max_iterations": tuple(caps),
-        }  # fmt: skip
-        for what, named in named_links.items():
-            unknown = sorted(set(named) - known)
-            if unknown:
-                raise ValueError(f"TrackerConfig.{what} names links the skeleton lacks: {', '.join(unknown)}")
-        self._bend_limit = np.array(
-            [np.radians(limits.get(lk.name, 180.0)) if lk.parent >= 0 else np.pi for lk in skeleton.links]
-        )
-        # Links too small to fit reliably ride on their parent at their start relative pose.
-        self._carried = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.carried}
-        self._hyp = {i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.hypotheses}
-        self._max_updates = np.array(
-            [caps.get(lk.name, self.cfg.icp.max_iterations) for lk in skeleton.links]
-        )
-        self._fixed = self._carried | {
-            i for i, lk in enumerate(skeleton.links) if lk.name in self.cfg.no_refit
-        }
-        self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
+        clusters = self.cfg.matching.clusters
+        self._colour_cells = colour_cells(self.model.colors, clusters) if self.cfg.compiled else None
+        self._init_link_settings()
         self._T0 = T0
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._swing: dict[int, F64] = {}  # this frame's swing starts (_swing_axis), by link
@@ -363,6 +215,74 @@ class Tracker:
         self.frames = 0
 
     # -- set-up ---------------------------------------------------------------------------------
+    def _init_topology(self) -> None:
+        """Parents, depths, the breadth-first order, subtrees and children of the skeleton's links."""
+        skeleton = self.skeleton
+        L = len(skeleton)
+        self.parents = skeleton.parents
+        self.depth = skeleton.depth()
+        self.order = np.argsort(self.depth, kind="stable")  # breadth-first: parents before children
+        self.subtree = [self._subtree(i) for i in range(L)]
+        self._sub_ptr = np.cumsum([0] + [len(t) for t in self.subtree]).astype(np.int64)
+        self._sub_idx = np.concatenate(self.subtree).astype(np.int64)
+        self.children_of = [skeleton.children(i) for i in range(L)]
+        self._has_children = np.array([bool(ch) for ch in self.children_of])
+        self.levels = [np.flatnonzero(self.depth == d) for d in range(int(self.depth.max()) + 1)]
+
+    def _init_rest_pose(self, T0: F64) -> None:
+        """What the start poses T0 fix: joints in their parents' frames, the named points, each
+        link's rotation relative to its parent and which links' spin is observable."""
+        skeleton = self.skeleton
+        L = len(skeleton)
+        # Each child's joint, fixed in its parent's frame: where the articulation pins it.
+        self.joint_in_parent = np.zeros((L, 3))
+        for i, lk in enumerate(skeleton.links):
+            if lk.parent >= 0:
+                Tp = _invert(T0[lk.parent])
+                self.joint_in_parent[i] = Tp[:3, :3] @ lk.joint_m + Tp[:3, 3]
+        self.point_names, self._point_src = self._named_points()
+        # Each link's rotation relative to its parent at the start (global fitting re-seeds from it).
+        self.rel_rest = np.stack(
+            [
+                T0[lk.parent, :3, :3].T @ T0[i, :3, :3] if lk.parent >= 0 else np.eye(3)
+                for i, lk in enumerate(skeleton.links)
+            ]
+        )
+        # A link's spin about its own axis is observable only where children hang off the axis
+        # (hips, shoulders); limbs and the head are near-cylinders whose spin is noise.
+        self.twist_gain = np.zeros(L)
+        for i, lk in enumerate(skeleton.links):
+            for c in self.children_of[i]:
+                off_axis = float(np.hypot(*self.joint_in_parent[c][:2]))
+                if off_axis > 0.5 * lk.radius_m:
+                    self.twist_gain[i] = self.cfg.joints.twist_gain
+            if lk.parent < 0:
+                self.twist_gain[i] = 1.0
+
+    def _init_link_settings(self) -> None:
+        """The per-link settings the configuration names links for, checked against the skeleton."""
+        c, links = self.cfg, self.skeleton.links
+        limits = dict(c.joints.bend_limits_deg)
+        caps = dict(c.link_max_iterations)
+        known = {lk.name for lk in links}
+        named_links = {
+            "carried": c.carried, "global_fit.no_refit": c.global_fit.no_refit,
+            "hypotheses.links": c.hypotheses.links, "joints.bend_limits_deg": tuple(limits),
+            "link_max_iterations": tuple(caps),
+        }  # fmt: skip
+        for what, named in named_links.items():
+            unknown = sorted(set(named) - known)
+            if unknown:
+                raise ValueError(f"TrackerConfig.{what} names links the skeleton lacks: {', '.join(unknown)}")
+        self._bend_limit = np.array(
+            [np.radians(limits.get(lk.name, 180.0)) if lk.parent >= 0 else np.pi for lk in links]
+        )
+        # Links too small to fit reliably ride on their parent at their start relative pose.
+        self._carried = {i for i, lk in enumerate(links) if lk.name in c.carried}
+        self._hyp = {i for i, lk in enumerate(links) if lk.name in c.hypotheses.links}
+        self._max_updates = np.array([caps.get(lk.name, c.icp.max_iterations) for lk in links])
+        self._fixed = self._carried | {i for i, lk in enumerate(links) if lk.name in c.global_fit.no_refit}
+
     def _subtree(self, i: int) -> I64:
         out = [i]
         for j in range(i + 1, len(self.skeleton)):
@@ -392,12 +312,12 @@ class Tracker:
             cloud,
             T0,
             self.shapes,
-            c.model_fraction,
-            c.min_link_points,
-            c.max_link_points,
+            c.model.fraction,
+            c.model.min_link_points,
+            c.model.max_link_points,
             c.segment_max_dist_m,
-            c.seed,
-            c.model_shell_m,
+            c.model.seed,
+            c.model.shell_m,
         )
 
     # -- per frame ------------------------------------------------------------------------------
@@ -473,67 +393,107 @@ class Tracker:
         its surface, so a child fitted after its parent is not pulled onto the parent (a forearm
         folded against the upper arm, a hand resting on the chest).
         """
-        c = self.cfg
         wanted = set(links) - self._carried
         for level in self.levels:
             lv = np.array([i for i in level if i in wanted and self._rows[i].size], dtype=np.int64)
             if lv.size == 0:
                 continue
-            if np.count_nonzero(available) < c.icp.min_pairs:
+            if np.count_nonzero(available) < self.cfg.icp.min_pairs:
                 continue
             tree = self._tree(q, qn, colors)
-            # One ICP problem per link from its predicted pose, plus, for the links that may have
-            # swung past a local minimum (a forearm flung open), one from the straightened pose.
-            gl, pre = self._hypotheses(T, lv, restarts)
-            Ts = pre @ T[gl]
-            sizes = [self._rows[i].size for i in gl]
-            rows = np.concatenate([self._rows[i] for i in gl])
-            grp = np.repeat(np.arange(gl.size), sizes)
-            is_root = self.parents[gl] < 0
-            articulated = ~is_root & c.articulation
-            dT: F64 | None = None  # the roots' far first match, when there is one
-            if is_root.any() and c.coarse_corr_dist_m > c.icp.max_corr_dist_m:
-                # Roots first match far (whole-body jumps), then refine at the normal distance.
-                coarse = replace(c.icp, max_corr_dist_m=c.coarse_corr_dist_m, max_iterations=5)
-                r0 = self._level_icp(tree, rows, grp, Ts, available, articulated, coarse)
-                ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
-                dT = np.tile(np.eye(4), (gl.size, 1, 1))
-                dT[ok0] = r0.T[ok0]
-                Ts = dT @ Ts
-            # Each extra start races its link's first one: clearly behind after a few updates, it
-            # stops (it would lose `_better` anyway) instead of holding up the whole level.
-            rival = np.full(gl.size, -1, np.int64)
-            first = {int(i): n for n, i in enumerate(lv)}
-            for k in range(lv.size, gl.size):
-                rival[k] = first[int(gl[k])]
-            rivals = Rivals(True, rival, self._max_updates[gl], c.hypothesis_patience, c.hypothesis_gain)
-            res = self._level_icp(tree, rows, grp, Ts, available, articulated, c.icp, rivals)
-            fit = (res.pairs >= c.icp.min_pairs) & np.isfinite(res.T).all(axis=(1, 2))
-            chosen = dict(first)
-            for k in range(lv.size, gl.size):
-                i = int(gl[k])
-                b = chosen[i]
-                if fit[k] and (not fit[b] or self._better(res, k, b)):
-                    chosen[i] = k
-            np.add.at(iterations, gl, res.iterations)
-            ks = np.array([chosen[int(i)] for i in lv], dtype=np.int64)
-            errors[lv] = res.error_m[ks]
-            # Each link's world update: its chosen fit (after the far match) from its start.
-            steps = np.where(fit[ks, None, None], res.T[ks], np.eye(4))
-            if dT is not None:
-                steps = steps @ dT[ks]
-            steps = steps @ pre[ks]
-            self._apply(T, lv, steps)
-            if c.claim and c.compiled:
-                available[:] = claim(
-                    q, available, T, self.shapes, lv, self.parents, self._has_children, c.claim_m
-                )
-            elif c.claim:
-                avail = np.flatnonzero(available)
-                claimed = np.zeros(len(avail), bool)
-                for i in lv:
-                    claimed |= self._on_surface(q[avail], T, int(i))
-                available[avail[claimed]] = False
+            self._fit_level(T, lv, tree, available, iterations, errors, restarts)
+            if self.cfg.matching.claim:
+                self._claim(q, available, T, lv)
+
+    def _fit_level(
+        self,
+        T: F64,
+        lv: I64,
+        tree: NCKDTree | PlainKDTree | Targets,
+        available: npt.NDArray[np.bool_],
+        iterations: I64,
+        errors: F64,
+        restarts: tuple[str, ...],
+    ) -> None:
+        """Fit the links `lv` of one tree depth side by side, from every start, and apply each link's
+        best fit to T (and its subtree); adds to `iterations`, sets `errors`."""
+        c = self.cfg
+        # One ICP problem per link from its predicted pose, plus, for the links that may have
+        # swung past a local minimum (a forearm flung open), one from the straightened pose.
+        gl, pre = self._hypotheses(T, lv, restarts)
+        Ts = pre @ T[gl]
+        sizes = [self._rows[i].size for i in gl]
+        rows = np.concatenate([self._rows[i] for i in gl])
+        grp = np.repeat(np.arange(gl.size), sizes)
+        is_root = self.parents[gl] < 0
+        articulated = ~is_root & c.articulation
+        dT: F64 | None = None  # the roots' far first match, when there is one
+        if is_root.any() and c.matching.coarse_corr_dist_m > c.icp.max_corr_dist_m:
+            dT = self._far_match(tree, rows, grp, Ts, available, articulated, is_root)
+            Ts = dT @ Ts
+        # Each extra start races its link's first one: clearly behind after a few updates, it
+        # stops (it would lose `_better` anyway) instead of holding up the whole level.
+        rival = np.full(gl.size, -1, np.int64)
+        first = {int(i): n for n, i in enumerate(lv)}
+        for k in range(lv.size, gl.size):
+            rival[k] = first[int(gl[k])]
+        rivals = Rivals(True, rival, self._max_updates[gl], c.hypotheses.patience, c.hypotheses.gain)
+        res = self._level_icp(tree, rows, grp, Ts, available, articulated, c.icp, rivals)
+        fit = (res.pairs >= c.icp.min_pairs) & np.isfinite(res.T).all(axis=(1, 2))
+        ks = self._choose(res, gl, lv, fit)
+        np.add.at(iterations, gl, res.iterations)
+        errors[lv] = res.error_m[ks]
+        # Each link's world update: its chosen fit (after the far match) from its start.
+        steps = np.where(fit[ks, None, None], res.T[ks], np.eye(4))
+        if dT is not None:
+            steps = steps @ dT[ks]
+        steps = steps @ pre[ks]
+        self._apply(T, lv, steps)
+
+    def _far_match(
+        self,
+        tree: NCKDTree | PlainKDTree | Targets,
+        rows: I64,
+        grp: I64,
+        Ts: F64,
+        available: npt.NDArray[np.bool_],
+        articulated: npt.NDArray[np.bool_],
+        is_root: npt.NDArray[np.bool_],
+    ) -> F64:
+        """(G, 4, 4) the roots' first match at `matching.coarse_corr_dist_m` (whole-body jumps; the
+        identity for other problems and for a root with too few pairs); the level refines from it."""
+        c = self.cfg
+        coarse = replace(c.icp, max_corr_dist_m=c.matching.coarse_corr_dist_m, max_iterations=5)
+        r0 = self._level_icp(tree, rows, grp, Ts, available, articulated, coarse)
+        ok0 = is_root & (r0.pairs >= c.icp.min_pairs)
+        dT = np.tile(np.eye(4), (len(Ts), 1, 1))
+        dT[ok0] = r0.T[ok0]
+        return dT
+
+    def _choose(self, res: MultiICPResult, gl: I64, lv: I64, fit: npt.NDArray[np.bool_]) -> I64:
+        """(len(lv),) the ICP problem whose fit each link of `lv` keeps: its first start's, unless an
+        extra start (problems len(lv).., link gl[k]) fitted and was `_better`, in order."""
+        chosen = {int(i): n for n, i in enumerate(lv)}
+        for k in range(lv.size, gl.size):
+            i = int(gl[k])
+            b = chosen[i]
+            if fit[k] and (not fit[b] or self._better(res, k, b)):
+                chosen[i] = k
+        return np.array([chosen[int(i)] for i in lv], dtype=np.int64)
+
+    def _claim(self, q: F64, available: npt.NDArray[np.bool_], T: F64, lv: I64) -> None:
+        """The fitted links `lv` claim the available points of Q on their surface, in place."""
+        c = self.cfg
+        if c.compiled:
+            available[:] = claim(
+                q, available, T, self.shapes, lv, self.parents, self._has_children, c.matching.claim_m
+            )
+            return
+        avail = np.flatnonzero(available)
+        claimed = np.zeros(len(avail), bool)
+        for i in lv:
+            claimed |= self._on_surface(q[avail], T, int(i))
+        available[avail[claimed]] = False
 
     def _apply(self, T: F64, lv: I64, steps: F64) -> None:
         """Apply the world updates `steps` (n, 4, 4) of a level's links to T, in place: each link's
@@ -542,7 +502,7 @@ class Tracker:
         c = self.cfg
         if c.compiled:
             apply_level(
-                T, lv, steps, self.twist_gain, self._bend_limit, c.canonical_twist, self.parents,
+                T, lv, steps, self.twist_gain, self._bend_limit, c.joints.canonical_twist, self.parents,
                 self.rel_rest, self._sub_ptr, self._sub_idx,
             )  # fmt: skip
             return
@@ -558,7 +518,7 @@ class Tracker:
             T[self.subtree[i]] = step @ T[self.subtree[i]]
             if self._bend_limit[i] < np.pi:
                 self._limit_bend(T, int(i))
-            if self.twist_gain[i] == 0.0 and c.canonical_twist:
+            if self.twist_gain[i] == 0.0 and c.joints.canonical_twist:
                 self._untwist(T, int(i))
 
     def _level_icp(
@@ -577,7 +537,7 @@ class Tracker:
         `multi_icp` with a `NeighbourCache` (the reference; same fits). Each point's normal and
         colour are bound at the start pose, so it searches the same cells in every iteration, which
         keeps ICP monotone (Theorem 3.1); each problem turns about its joint (T_start's origin)."""
-        c, m = self.cfg, self.model
+        c, m = self.cfg.matching, self.model
         pivots = T_start[:, :3, 3]
         if isinstance(tree, Targets):
             assert self._colour_cells is not None
@@ -608,7 +568,7 @@ class Tracker:
     def _hypotheses(self, T: F64, lv: I64, restarts: tuple[str, ...] = ()) -> tuple[I64, F64]:
         """The ICP problems of one level: (link of each problem, (G, 4, 4) world transform taking the
         link from T to that problem's start). First one per link at T; then, for each link named in
-        `hypotheses` bent more than `hypothesis_min_deg` off its parent's axis, one straightened;
+        `hypotheses.links` bent more than `hypotheses.min_deg` off its parent's axis, one straightened;
         then one per non-root link and start in `restarts`."""
         links = [int(i) for i in lv]
         pre = [np.eye(4) for _ in links]
@@ -618,7 +578,7 @@ class Tracker:
                 continue
             modes = list(restarts)
             a, b = T[i, :3, 2], T[p, :3, 2]
-            if i in self._hyp and float(a @ b) < np.cos(np.radians(self.cfg.hypothesis_min_deg)):
+            if i in self._hyp and float(a @ b) < np.cos(np.radians(self.cfg.hypotheses.min_deg)):
                 modes.append("extended")
             if int(i) in self._swing:
                 modes.append("swing")
@@ -656,29 +616,29 @@ class Tracker:
 
     def _swing_axis(self, i: int) -> F64 | None:
         """Link i's axis in its parent's frame one frame ahead, if it kept swinging as between the
-        last two fits; None when it swung less than hypothesis_swing_min_deg."""
+        last two fits; None when it swung less than hypotheses.swing_min_deg."""
         p = self.parents[i]
         prev2, prev = self._poses
         a1 = prev2[p, :3, :3].T @ prev2[i, :3, 2]
         a2 = prev[p, :3, :3].T @ prev[i, :3, 2]
-        if float(a1 @ a2) > np.cos(np.radians(self.cfg.hypothesis_swing_min_deg)):
+        if float(a1 @ a2) > np.cos(np.radians(self.cfg.hypotheses.swing_min_deg)):
             return None
         out: F64 = align(a1, a2) @ a2
         return out
 
     def _better(self, res: MultiICPResult, k: int, b: int) -> bool:
         """Does ICP problem k explain its link's points better than problem b (both fit the same
-        model points)? By a truncated least-squares cost (`hypothesis_tau_m` > 0): each paired point
+        model points)? By a truncated least-squares cost (`hypotheses.tau_m` > 0): each paired point
         costs its squared distance, each unpaired one tau squared, so more pairs win only if they
-        are not much worse fits. With tau 0, the older rule: clearly more pairs (x hypothesis_gain)
-        at an RMS error at most hypothesis_max_error_ratio times the rival's, or as many at a lower
+        are not much worse fits. With tau 0, the older rule: clearly more pairs (x hypotheses.gain)
+        at an RMS error at most hypotheses.max_error_ratio times the rival's, or as many at a lower
         error."""
         pk, pb = float(res.pairs[k]), float(res.pairs[b])
         ek, eb = float(res.error_m[k]), float(res.error_m[b])
-        tau = self.cfg.hypothesis_tau_m
+        tau = self.cfg.hypotheses.tau_m
         if tau > 0:
             return (pb - pk) * tau**2 + pk * ek**2 < pb * eb**2
-        more = pk > self.cfg.hypothesis_gain * pb and ek <= self.cfg.hypothesis_max_error_ratio * eb
+        more = pk > self.cfg.hypotheses.gain * pb and ek <= self.cfg.hypotheses.max_error_ratio * eb
         return more or (pk >= pb and ek < eb)
 
     def _untwist(self, T: F64, i: int) -> None:
@@ -718,7 +678,9 @@ class Tracker:
         lo = 0.15 * L if self.parents[i] >= 0 else -np.inf
         hi = 0.85 * L if self.children_of[i] else L
         out: npt.NDArray[np.bool_] = (
-            (np.abs(np.hypot(pl[:, 0], pl[:, 1]) - r) < self.cfg.claim_m) & (pl[:, 2] > lo) & (pl[:, 2] < hi)
+            (np.abs(np.hypot(pl[:, 0], pl[:, 1]) - r) < self.cfg.matching.claim_m)
+            & (pl[:, 2] > lo)
+            & (pl[:, 2] < hi)
         )
         return out
 
@@ -726,13 +688,15 @@ class Tracker:
         """This frame's search structure over Q, built once: (n, c)-clustered, or plain for the
         ablation; for the compiled kernels a voxel grid with the cells, else k-d trees."""
         if self._frame_tree is None:
-            clustered = self.cfg.clustered_kdtree and qn is not None
+            clustered = self.cfg.matching.clustered_kdtree and qn is not None
             if self.cfg.compiled:
-                cells = cell_ids(qn, colors, self.cfg.clusters) if clustered and qn is not None else None
-                table = compatibility_table(self.cfg.clusters) if clustered else None
+                cells = (
+                    cell_ids(qn, colors, self.cfg.matching.clusters) if clustered and qn is not None else None
+                )
+                table = compatibility_table(self.cfg.matching.clusters) if clustered else None
                 self._frame_tree = make_targets(q, qn, cells, table)
             elif clustered and qn is not None:
-                self._frame_tree = NCKDTree(q, qn, colors, self.cfg.clusters)
+                self._frame_tree = NCKDTree(q, qn, colors, self.cfg.matching.clusters)
             else:
                 self._frame_tree = PlainKDTree(q)
         return self._frame_tree
@@ -752,7 +716,7 @@ class Tracker:
             err: F64 = np.linalg.norm((moments - m.moments).reshape(L, 9), axis=1) / np.maximum(
                 np.linalg.norm(m.moments.reshape(L, 9), axis=1), 1e-12
             )
-            err[counts < self.cfg.min_cover * m.share * len(q)] = np.inf
+            err[counts < self.cfg.global_fit.min_cover * m.share * len(q)] = np.inf
             err[m.counts == 0] = 0.0
             return err
         err = np.zeros(L)
@@ -760,7 +724,7 @@ class Tracker:
             if m.counts[i] == 0:
                 continue
             qi = q[labels == i]
-            if len(qi) < self.cfg.min_cover * m.share[i] * len(q):
+            if len(qi) < self.cfg.global_fit.min_cover * m.share[i] * len(q):
                 err[i] = np.inf  # the link lost its points: someone else explains them, or nobody
                 continue
             Ti = _invert(T[i])
@@ -780,23 +744,12 @@ class Tracker:
         timings: dict[str, float] = {}
         L = len(self.skeleton)
         T = self.predict(self.centroid_shift(cloud) if len(cloud) >= self.cfg.min_points else None)
-        # The forearms' swing starts depend only on the last two fits: found once per frame.
-        self._swing = {}
-        if self.cfg.hypothesis_swing:
-            for i in self._hyp:
-                axis = self._swing_axis(i)
-                if axis is not None:
-                    self._swing[i] = axis
+        self._swing = self._swing_starts()
         iterations = np.zeros(L, np.int64)
         errors = np.full(L, np.nan)
         if len(cloud) < self.cfg.min_points:
-            T = self._poses[-1].copy()
-            self._poses = [T, T]  # hold still: no velocity carried across a gap
-            self.frames += 1
-            return TrackResult(
-                T, self.points_of(T), True, f"{len(cloud)} input points (< {self.cfg.min_points})",
-                iterations, errors, np.full(L, np.nan), (), len(cloud), timings,
-            )  # fmt: skip
+            reason = f"{len(cloud)} input points (< {self.cfg.min_points})"
+            return self._hold(reason, iterations, errors, np.full(L, np.nan), len(cloud), timings)
         q = cloud.points_world.astype(np.float64)
         qn = None if cloud.normals_world is None else cloud.normals_world.astype(np.float64)
         self._frame_tree = None  # Q's tree, built on first use
@@ -806,55 +759,20 @@ class Tracker:
         self._fit_links(T, list(range(L)), q, qn, cloud.colors, np.ones(len(q), bool), iterations, errors)
         t2 = self._now()
         timings["icp_ms"] = 1e3 * (t2 - t1)
-        refitted: list[str] = []
         labels = self._segment(q, T, qn)
         gerr = self._global_errors(T, q, labels)
         self._refit_wait -= 1
-        if self.cfg.global_fitting:
-            for _ in range(self.cfg.global_rounds):
-                # A link whose refits keep failing is retried after 1, 2, 4, ... frames, not every
-                # frame: a hopeless refit costs as much as a useful one.
-                failing = np.flatnonzero(gerr > self.cfg.global_threshold)
-                bad = [int(i) for i in failing if i not in self._fixed and self._refit_wait[i] <= 0]
-                if not bad:
-                    break
-                # Q-: the points that the passing links do not explain.
-                qmask = ~np.isin(labels, [i for i in range(L) if i not in bad])
-                if qmask.sum() < self.cfg.icp.min_pairs:
-                    break
-                # S- refitted from where ICP left it and, side by side, re-seeded at its start
-                # pose relative to its parent and straightened (a limb that flipped onto a wrong
-                # local minimum): the best fit of each link wins (`_better`).
-                T_try = T.copy()
-                c_restarts = self.cfg.global_restarts
-                it2 = np.zeros(L, np.int64)
-                err2 = errors.copy()
-                self._fit_links(T_try, bad, q, qn, cloud.colors, qmask, it2, err2, c_restarts)
-                labels2 = self._segment(q, T_try, qn)
-                gerr2 = self._global_errors(T_try, q, labels2)
-                best = (float(np.sum(np.minimum(gerr2, 10.0))), T_try, labels2, gerr2, err2, it2)
-                if best[0] >= float(np.sum(np.minimum(gerr, 10.0))):
-                    self._refit_wait[bad] = self._refit_backoff[bad]
-                    self._refit_backoff[bad] = np.minimum(
-                        2 * self._refit_backoff[bad], self.cfg.max_refit_backoff
-                    )
-                    break  # no improvement: keep the first fit
-                self._refit_backoff[bad] = 1
-                _, T, labels, gerr, errors, it2 = best
-                iterations += it2
-                refitted.extend(self.skeleton.links[i].name for i in bad)
+        refitted: list[str] = []
+        if self.cfg.global_fit.enabled:
+            T, labels, gerr, errors = self._global_fit(
+                T, q, qn, cloud.colors, labels, gerr, errors, iterations, refitted
+            )
         t3 = self._now()
         timings["global_ms"] = 1e3 * (t3 - t2)
         timings["total_ms"] = 1e3 * (t3 - t0)
         if not np.all(np.isfinite(T)):
             # A numerical failure must not poison the stream: hold the last pose, say so.
-            T = self._poses[-1].copy()
-            self._poses = [T, T]
-            self.frames += 1
-            return TrackResult(
-                T, self.points_of(T), True, "fit diverged; pose held", iterations, errors, gerr, (),
-                len(cloud), timings, None,
-            )  # fmt: skip
+            return self._hold("fit diverged; pose held", iterations, errors, gerr, len(cloud), timings)
         # Re-project rotations onto SO(3): thousands of composed updates drift off orthonormality.
         U, _, Vt = np.linalg.svd(T[:, :3, :3])
         T[:, :3, :3] = U @ Vt
@@ -865,3 +783,69 @@ class Tracker:
             T, self.points_of(T), bool(missing_clusters), missing, iterations, errors, gerr,
             tuple(dict.fromkeys(refitted)), len(cloud), timings, labels,
         )  # fmt: skip
+
+    def _swing_starts(self) -> dict[int, F64]:
+        """The forearms' swing starts (`_swing_axis`) by link: they depend only on the last two fits,
+        so they are found once per frame."""
+        swing: dict[int, F64] = {}
+        if self.cfg.hypotheses.swing:
+            for i in self._hyp:
+                axis = self._swing_axis(i)
+                if axis is not None:
+                    swing[i] = axis
+        return swing
+
+    def _hold(
+        self, reason: str, iterations: I64, errors: F64, gerr: F64, n: int, timings: dict[str, float]
+    ) -> TrackResult:
+        """Hold the last pose, flagged degraded for `reason`: no velocity is carried across the gap."""
+        T = self._poses[-1].copy()
+        self._poses = [T, T]
+        self.frames += 1
+        return TrackResult(T, self.points_of(T), True, reason, iterations, errors, gerr, (), n, timings)
+
+    def _global_fit(
+        self,
+        T: F64,
+        q: F64,
+        qn: F64 | None,
+        colors: U8,
+        labels: I64,
+        gerr: F64,
+        errors: F64,
+        iterations: I64,
+        refitted: list[str],
+    ) -> tuple[F64, I64, F64, F64]:
+        """Global fitting (Sec. 3.4): refit the links that fail the moment test and keep the refit if
+        it lowers the global error. Returns (T, labels, gerr, errors) after it; adds the refits'
+        updates to `iterations` and the refitted links' names to `refitted`."""
+        c = self.cfg.global_fit
+        L = len(self.skeleton)
+        for _ in range(c.rounds):
+            # A link whose refits keep failing is retried after 1, 2, 4, ... frames, not every
+            # frame: a hopeless refit costs as much as a useful one.
+            failing = np.flatnonzero(gerr > c.threshold)
+            bad = [int(i) for i in failing if i not in self._fixed and self._refit_wait[i] <= 0]
+            if not bad:
+                break
+            # Q-: the points that the passing links do not explain.
+            qmask = ~np.isin(labels, [i for i in range(L) if i not in bad])
+            if qmask.sum() < self.cfg.icp.min_pairs:
+                break
+            # S- refitted from where ICP left it and, side by side, from the restarts (a limb that
+            # flipped onto a wrong local minimum): the best fit of each link wins (`_better`).
+            T_try = T.copy()
+            it2 = np.zeros(L, np.int64)
+            err2 = errors.copy()
+            self._fit_links(T_try, bad, q, qn, colors, qmask, it2, err2, c.restarts)
+            labels2 = self._segment(q, T_try, qn)
+            gerr2 = self._global_errors(T_try, q, labels2)
+            if float(np.sum(np.minimum(gerr2, 10.0))) >= float(np.sum(np.minimum(gerr, 10.0))):
+                self._refit_wait[bad] = self._refit_backoff[bad]
+                self._refit_backoff[bad] = np.minimum(2 * self._refit_backoff[bad], c.max_refit_backoff)
+                break  # no improvement: keep the first fit
+            self._refit_backoff[bad] = 1
+            T, labels, gerr, errors = T_try, labels2, gerr2, err2
+            iterations += it2
+            refitted.extend(self.skeleton.links[i].name for i in bad)
+        return T, labels, gerr, errors

@@ -1,0 +1,152 @@
+"""The tracker's configuration: one frozen section per stage of ARTICP, validated at construction.
+
+Distances in metres, angles in degrees. Links are named as in the skeleton (`Skeleton.links`); the
+`Tracker` checks the names against its skeleton. Why each default is what it is, and what it was
+measured against, is in docs/tracking-notes.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from skelcomp_core.track.icp import ICPConfig
+from skelcomp_core.track.nckdtree import ClusterConfig
+
+RESTARTS = ("rest", "extended", "previous")
+PREDICTIONS = ("hold", "centroid", "velocity")
+
+
+def _default_icp() -> ICPConfig:
+    """The per-level ICP: point-to-plane steps blended with point-to-point ones, over-relaxed."""
+    return ICPConfig(
+        max_iterations=20,
+        max_corr_dist_m=0.08,
+        trim_fraction=0.1,
+        min_pairs=12,
+        convergence_m=5e-4,
+        point_to_plane=True,
+        point_weight=0.3,
+        # Over-relaxed steps take fewer updates to the same fits; larger factors lose limbs.
+        relaxation=1.3,
+    )
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The model P: which points of the first (dense) cloud each link keeps, in its own frame."""
+
+    fraction: float = 0.15  # share of each link's first-cloud points kept
+    min_link_points: int = 60  # but never fewer than this per link (thin limbs need points to fit)
+    max_link_points: int = 100_000  # and never more (bounds the ICP cost of big links)
+    shell_m: float = 0.025  # limbs keep only points within this of their cylinder surface
+    seed: int = 0  # of the random draw of the kept points
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.fraction <= 1.0:
+            raise ValueError(f"model.fraction must be in (0, 1], got {self.fraction}")
+        if not 1 <= self.min_link_points <= self.max_link_points:
+            raise ValueError("need 1 <= model.min_link_points <= model.max_link_points")
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Correspondences: the (n, c)-clustered search over Q, its cache, and which points are free."""
+
+    clusters: ClusterConfig = field(default_factory=ClusterConfig)  # normal and colour bins
+    clustered_kdtree: bool = True  # ablation: False searches one plain k-d tree
+    candidates: int = 8  # nearest neighbours examined for the first one in an allowed cluster
+    cache_margin_m: float = 0.02  # candidates are cached this much beyond the matching distance
+    cache_refresh_m: float = (
+        0.01  # an inexact cached answer is kept until its point moved this far (0: exact)
+    )
+    coarse_stride: int = 1  # compiled only: large links first fit every n-th model point (1: off)
+    coarse_convergence_m: float = 2e-3  # ...until an update moves less than this, then all points
+    coarse_corr_dist_m: float = 0.0  # > icp.max_corr_dist_m: roots first match this far (whole-body jumps)
+    claim: bool = True  # a fitted link claims the points on its surface; later links cannot match them
+    claim_m: float = 0.015  # half-width of the claimed shell around a fitted link's cylinder
+
+    def __post_init__(self) -> None:
+        if self.candidates < 1:
+            raise ValueError(f"matching.candidates must be >= 1, got {self.candidates}")
+        if self.coarse_stride < 1:
+            raise ValueError(f"matching.coarse_stride must be >= 1, got {self.coarse_stride}")
+
+
+@dataclass(frozen=True)
+class HypothesisConfig:
+    """Extra ICP starts for links that may have swung past a local minimum; the better fit wins."""
+
+    links: tuple[str, ...] = ("l_forearm", "r_forearm")  # links also fitted from their straightened pose
+    min_deg: float = 30.0  # only when bent more than this off their parent's axis
+    tau_m: float = 0.04  # a fit's cost charges an unpaired point this much (0: the pair-count rule)
+    gain: float = 1.15  # (tau 0) more pairs by this factor win outright; also the early-stop factor
+    max_error_ratio: float = 1.25  # (tau 0) ...unless their RMS error is larger by this factor
+    swing: bool = True  # also start them where they would be had they kept swinging
+    swing_min_deg: float = 4.0  # ...when they swung more than this since the last frame
+    patience: int = 4  # after this many updates, a start with fewer pairs than its rival's / gain stops
+
+    def __post_init__(self) -> None:
+        if self.patience < 1:
+            raise ValueError(f"hypotheses.patience must be >= 1, got {self.patience}")
+        if self.tau_m < 0:
+            raise ValueError(f"hypotheses.tau_m must be >= 0, got {self.tau_m}")
+
+
+@dataclass(frozen=True)
+class GlobalFitConfig:
+    """Global fitting (Sec. 3.4): links whose second moments disagree with the model's are refitted."""
+
+    enabled: bool = True  # ablation: False skips it
+    restarts: tuple[str, ...] = RESTARTS  # starts a refit also tries: rest, extended, previous (see _start)
+    threshold: float = 0.5  # relative second-moment error (Eq. 4) above which a link fails (S-)
+    rounds: int = 1  # refit rounds per frame at most
+    no_refit: tuple[str, ...] = ("l_hand", "r_hand")  # links never refitted (their own ICP fit stands)
+    max_refit_backoff: int = 8  # frames a link whose refits keep failing waits, at most, between tries
+    min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
+
+    def __post_init__(self) -> None:
+        if self.threshold <= 0 or self.rounds < 0:
+            raise ValueError("global_fit.threshold must be > 0 and global_fit.rounds >= 0")
+        if unknown := set(self.restarts) - set(RESTARTS):
+            raise ValueError(f"unknown global_fit.restarts {sorted(unknown)}: use rest, extended, previous")
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    """Joint limits: how far a link may bend off its parent's axis and spin about its own."""
+
+    # (link, largest angle between its axis and its parent's): elbows and knees cannot fold flat, and
+    # a hand fitted to ~60 noisy points would otherwise flip.
+    bend_limits_deg: tuple[tuple[str, float], ...] = (
+        ("l_forearm", 150.0), ("r_forearm", 150.0), ("l_shin", 150.0), ("r_shin", 150.0),
+        ("l_hand", 45.0), ("r_hand", 45.0),
+    )  # fmt: skip
+    canonical_twist: bool = True  # limbs get the spin of the smallest turn from their start (_untwist)
+    twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """ARTICP settings: the stages' sections plus what spans them."""
+
+    icp: ICPConfig = field(default_factory=_default_icp)  # each level's batched ICP
+    model: ModelConfig = field(default_factory=ModelConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    hypotheses: HypothesisConfig = field(default_factory=HypothesisConfig)
+    global_fit: GlobalFitConfig = field(default_factory=GlobalFitConfig)
+    joints: JointConfig = field(default_factory=JointConfig)
+    articulation: bool = True  # ablation: False fits every link as a free rigid body
+    prediction: str = "centroid"  # "hold" | "centroid" | "velocity" (see Tracker.predict)
+    carried: tuple[str, ...] = ()  # links not fitted: they ride rigidly on their parent
+    # (link, cap) below icp.max_iterations: a hand's ~60 noisy points jitter about its fit long after
+    # it stopped improving.
+    link_max_iterations: tuple[tuple[str, int], ...] = (("l_hand", 5), ("r_hand", 5))
+    segment_max_dist_m: float = 0.12  # segmentation (model and global fitting): farther points are no link's
+    min_points: int = 300  # fewer input points: hold the pose and flag the frame degraded
+    compiled: bool = True  # the compiled kernels; False runs their numpy reference (same fits, slower)
+
+    def __post_init__(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be hold, centroid or velocity, got {self.prediction!r}")
+        if any(cap < 1 for _, cap in self.link_max_iterations):
+            raise ValueError("every link_max_iterations cap must be >= 1")
