@@ -469,6 +469,116 @@ def _plane_steps(
     return R, t, step
 
 
+def _point_steps(
+    p: F64, q: F64, counts: IntArray, starts: IntArray, cp: F64, cq: F64
+) -> tuple[F64, F64, F64]:
+    """One Kabsch step per group of pairs p -> q (sorted by group: counts (U,) pairs each, the first
+    at starts (U,)) about the centres cp, cq (U, 3). Returns R (U, 3, 3), t (U, 3) and step (U,):
+    how far the update moves each group's pairs (RMS, metres)."""
+    slot = np.repeat(np.arange(counts.size), counts)
+    pc, qc = p - cp[slot], q - cq[slot]
+    H = np.add.reduceat((pc[:, :, None] * qc[:, None, :]).reshape(-1, 9), starts, axis=0)
+    R = _rotations(H.reshape(-1, 3, 3))
+    t = cq - np.einsum("uij,uj->ui", R, cp)
+    # Convergence: how far the update moves each group's paired points (RMS).
+    shift = np.einsum("mij,mj->mi", R[slot], p) + t[slot] - p
+    moved2 = np.einsum("mi,mi->m", shift, shift)
+    step = np.sqrt(np.bincount(slot, weights=moved2, minlength=counts.size) / counts)
+    return R, t, step
+
+
+def _group_steps(
+    p: F64,
+    q: F64,
+    n: F64 | None,
+    counts: IntArray,
+    pivots: F64,
+    articulated: npt.NDArray[np.bool_],
+    gain: F64,
+    cfg: ICPConfig,
+) -> tuple[F64, F64, F64]:
+    """One update per group of pairs p -> q (sorted by group, counts (U,) pairs each): Gauss-Newton
+    plane steps scaled by gain (U,) when the targets' normals n are given, else Kabsch steps. A group
+    with articulated[u] turns about pivots[u], the others about their pairs' centroid. Returns R, t
+    and the unrelaxed step (U,), as `_plane_steps`."""
+    starts = np.cumsum(counts) - counts
+    cp = np.add.reduceat(p, starts, axis=0) / counts[:, None]
+    a = articulated
+    cp[a] = pivots[a]
+    if n is not None:
+        R, t, step = _plane_steps(p, q, n, counts, cp, a, cfg.point_weight, gain)
+        step /= gain  # the convergence test reads the Gauss-Newton step
+        return R, t, step
+    cq = np.add.reduceat(q, starts, axis=0) / counts[:, None]
+    cq[a] = pivots[a]
+    return _point_steps(p, q, counts, starts, cp, cq)
+
+
+def _pair_errors(p: F64, q: F64, group: IntArray, counts: IntArray) -> F64:
+    """(K,) RMS distance of the pairs p -> q (M, 3) of each group (`group` (M,), counts (K,))."""
+    pq = p - q
+    d2 = np.einsum("mi,mi->m", pq, pq)
+    out: F64 = np.sqrt(np.bincount(group, weights=d2, minlength=len(counts)) / np.maximum(counts, 1))
+    return out
+
+
+def _rows_of(running: npt.NDArray[np.bool_], group: IntArray, src: F64) -> tuple[IntArray, IntArray, F64]:
+    """The source rows of the running groups, in order: (rows, their groups, their points)."""
+    rows = np.flatnonzero(running[group])
+    return rows, group[rows], src[rows]
+
+
+class _GroupPoses:
+    """The transforms accumulated by K groups so far, and each one's before its last update."""
+
+    def __init__(self, k: int) -> None:
+        self.R = np.tile(np.eye(3), (k, 1, 1))
+        self.t = np.zeros((k, 3))
+        self.R_prev, self.t_prev = self.R.copy(), self.t.copy()
+
+    def move(self, group: IntArray, points: F64) -> F64:
+        """(M, 3) the points moved by their groups' transforms."""
+        out: F64 = np.einsum("nij,nj->ni", self.R[group], points) + self.t[group]
+        return out
+
+    def undo(self, which: npt.NDArray[np.bool_]) -> None:
+        """Groups `which` go back to their transforms before their last update."""
+        self.R[which], self.t[which] = self.R_prev[which], self.t_prev[which]
+
+    def compose(self, ui: IntArray, R: F64, t: F64) -> None:
+        """Groups ui take the update p -> R p + t on top of their transforms."""
+        self.R_prev[ui], self.t_prev[ui] = self.R[ui], self.t[ui]
+        self.R[ui] = R @ self.R[ui]
+        self.t[ui] = np.einsum("uij,uj->ui", R, self.t[ui]) + t
+
+    def matrices(self) -> F64:
+        """(K, 4, 4) the accumulated transforms."""
+        T = np.tile(np.eye(4), (len(self.R), 1, 1))
+        T[:, :3, :3] = self.R
+        T[:, :3, 3] = self.t
+        return T
+
+
+def _sorted_by_group(
+    src: F64, group: IntArray, find_correspondences: GroupCorrespondenceFn
+) -> tuple[F64, IntArray, Callable[[F64, IntArray | None], tuple[F64, IntArray]]]:
+    """The source sorted by group (a stable sort, so each group keeps its order: every group's pairs
+    are then one contiguous run), its groups, and a correspondence call that still sees the
+    caller's row numbers."""
+    perm: IntArray | None = None
+    if np.any(group[1:] < group[:-1]):
+        perm = np.argsort(group, kind="stable")
+        src, group = src[perm], group[perm]
+
+    def find(moved: F64, rows: IntArray | None) -> tuple[F64, IntArray]:
+        if perm is not None:
+            rows = perm if rows is None else perm[rows]
+        d, i = find_correspondences(moved, rows)
+        return np.asarray(d, np.float64), np.asarray(i, np.int64)
+
+    return src, group, find
+
+
 def multi_icp(
     source: F64,
     group: IntArray,
@@ -497,27 +607,13 @@ def multi_icp(
     gives up, and only the groups still running are queried. The updates are batched over groups.
     """
     k = len(pivots)
-    src = np.asarray(source, dtype=np.float64)
-    g_all = np.asarray(group, dtype=np.int64)
     piv = np.asarray(pivots, dtype=np.float64)
     art = np.asarray(articulated, dtype=bool)
     nrm = None if target_normals is None or not cfg.point_to_plane else np.asarray(target_normals, np.float64)
-    # Work on the source sorted by group (a stable sort, so each group keeps its order): every
-    # group's pairs are then one contiguous run. `find` still sees the caller's row numbers.
-    perm: IntArray | None = None
-    if np.any(g_all[1:] < g_all[:-1]):
-        perm = np.argsort(g_all, kind="stable")
-        src, g_all = src[perm], g_all[perm]
-
-    def find(moved: F64, rows: IntArray | None) -> tuple[F64, IntArray]:
-        if perm is not None:
-            rows = perm if rows is None else perm[rows]
-        d, i = find_correspondences(moved, rows)
-        return np.asarray(d, np.float64), np.asarray(i, np.int64)
-
-    R_acc = np.tile(np.eye(3), (k, 1, 1))
-    t_acc = np.zeros((k, 3))
-    R_prev, t_prev = R_acc.copy(), t_acc.copy()
+    src, g_all, find = _sorted_by_group(
+        np.asarray(source, dtype=np.float64), np.asarray(group, dtype=np.int64), find_correspondences
+    )
+    poses = _GroupPoses(k)
     updates = np.zeros(k, np.int64)
     pairs = np.zeros(k, np.int64)
     err = np.full(k, np.inf)
@@ -527,11 +623,10 @@ def multi_icp(
     rows: IntArray | None = None  # the source rows of the running groups (None: all)
     g, src_r = g_all, src
     if not running.all():
-        rows = np.flatnonzero(running[g_all])
-        g, src_r = g_all[rows], src[rows]
+        rows, g, src_r = _rows_of(running, g_all, src)
     n_running = int(running.sum())
     while n_running:
-        moved = np.einsum("nij,nj->ni", R_acc[g], src_r) + t_acc[g]
+        moved = poses.move(g, src_r)
         dist, idx = find(moved, rows)
         sel = _group_inliers(dist, idx, g, k, cfg)  # ascending, so grouped like the source
         gs = g[sel]
@@ -540,14 +635,12 @@ def multi_icp(
         if lost.any():
             # A group that lost its pairs falls back to the transform that still had them.
             back = lost & (updates > 0)
-            R_acc[back], t_acc[back] = R_prev[back], t_prev[back]
+            poses.undo(back)
             updates[back] -= 1
             converged[lost] = False
             running &= ~lost
         p, q = moved[sel], target[idx[sel]]
-        pq = p - q
-        d2 = np.einsum("mi,mi->m", pq, pq)
-        e = np.sqrt(np.bincount(gs, weights=d2, minlength=k) / np.maximum(n_g, 1))
+        e = _pair_errors(p, q, gs, n_g)
         gain[running & (e > err)] = 1.0  # an over-relaxed step made it worse: plain steps from now
         err[running] = e[running]
         pairs[running] = n_g[running]
@@ -557,40 +650,15 @@ def multi_icp(
         if not running.any():
             break
         ui = np.flatnonzero(running)  # the groups updated now, each with >= min_pairs pairs
-        cnt = n_g[ui]
         upd = running[gs]  # their pairs, still in group order
         if not upd.all():
             p, q, sel = p[upd], q[upd], sel[upd]
-        starts = np.cumsum(cnt) - cnt
-        cp = np.add.reduceat(p, starts, axis=0) / cnt[:, None]
-        a = art[ui]
-        cp[a] = piv[ui][a]
-        if nrm is not None:
-            g_u = gain[ui]
-            R, t, step = _plane_steps(p, q, nrm[idx[sel]], cnt, cp, a, cfg.point_weight, g_u)
-            step /= g_u  # the convergence test reads the Gauss-Newton step
-        else:
-            cq = np.add.reduceat(q, starts, axis=0) / cnt[:, None]
-            cq[a] = piv[ui][a]
-            slot = np.repeat(np.arange(ui.size), cnt)
-            pc, qc = p - cp[slot], q - cq[slot]
-            H = np.add.reduceat((pc[:, :, None] * qc[:, None, :]).reshape(-1, 9), starts, axis=0)
-            R = _rotations(H.reshape(-1, 3, 3))
-            t = cq - np.einsum("uij,uj->ui", R, cp)
-            # Convergence: how far the update moves each group's paired points (RMS).
-            shift = np.einsum("mij,mj->mi", R[slot], p) + t[slot] - p
-            moved2 = np.einsum("mi,mi->m", shift, shift)
-            step = np.sqrt(np.bincount(slot, weights=moved2, minlength=ui.size) / cnt)
-        R_prev[ui], t_prev[ui] = R_acc[ui], t_acc[ui]
-        R_acc[ui] = R @ R_acc[ui]
-        t_acc[ui] = np.einsum("uij,uj->ui", R, t_acc[ui]) + t
+        n_u = None if nrm is None else nrm[idx[sel]]
+        R, t, step = _group_steps(p, q, n_u, n_g[ui], piv[ui], art[ui], gain[ui], cfg)
+        poses.compose(ui, R, t)
         updates[ui] += 1
         converged[ui] = step < cfg.convergence_m
         if ui.size != n_running:  # a group stopped: query only the rows still running
             n_running = ui.size
-            rows = np.flatnonzero(running[g_all])
-            g, src_r = g_all[rows], src[rows]
-    T = np.tile(np.eye(4), (k, 1, 1))
-    T[:, :3, :3] = R_acc
-    T[:, :3, 3] = t_acc
-    return MultiICPResult(T=T, error_m=err, iterations=updates, pairs=pairs, converged=converged)
+            rows, g, src_r = _rows_of(running, g_all, src)
+    return MultiICPResult(poses.matrices(), error_m=err, iterations=updates, pairs=pairs, converged=converged)
