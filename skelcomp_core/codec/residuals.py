@@ -484,6 +484,7 @@ def frame_residuals(
     return depth.reshape(t.shape), color.reshape(*t.shape, 3), offset.reshape(t.shape)
 
 
+# Kept whole: one compiled pass over a frame's points into cell sums, then one over the cells.
 @kernel
 def _frame_residuals(
     p: F64, colors: U8, T: F64, lengths: F64, radii: F64, has: npt.NDArray[np.bool_], H: I64, W: I64,

@@ -264,6 +264,7 @@ def _solve(A: F64, b: F64, n: int, x: F64) -> None:
         x[c] = s / A[c, c]
 
 
+# Kept whole: one pass over a group's pairs into scalar moment sums, then its 6x6 solve.
 @kernel
 def _plane_step(
     moved: F64, tpts: F64, tnrm: F64, idx: I64, sel: B, a: int, b: int, cnt: int,
@@ -411,6 +412,7 @@ def _kabsch_step(
     return math.sqrt(s / cnt)
 
 
+# Kept whole: a level's whole ICP is one compiled loop with its state in locals, on purpose.
 @kernel
 def _fit_level(
     src: F64, starts: I64, qcell: I64,
