@@ -479,24 +479,59 @@ def _parse_hierarchy(lines: Sequence[str]) -> list[_BvhJoint]:
     if not tokens or tokens[0][0].upper() != "HIERARCHY":
         where = f"line {tokens[0][1]}" if tokens else "line 1"
         raise MotionFormatError(f"{where}: BVH must start with HIERARCHY")
-    joints: list[_BvhJoint] = []
-    stack: list[_BvhJoint | _EndSite] = []
-    closed_root = False
-    k = 1
+    return _HierarchyParser(tokens).parse()
 
-    def take(what: str) -> tuple[str, int]:
-        nonlocal k
-        if k >= len(tokens):
-            last = tokens[-1][1]
+
+class _HierarchyParser:
+    """Reads the tokens after HIERARCHY left to right: one method per keyword, a stack of open blocks."""
+
+    def __init__(self, tokens: list[tuple[str, int]]) -> None:
+        self.tokens = tokens
+        self.k = 1
+        self.joints: list[_BvhJoint] = []
+        self.stack: list[_BvhJoint | _EndSite] = []
+        self.closed_root = False
+
+    def parse(self) -> list[_BvhJoint]:
+        while self.k < len(self.tokens):
+            tok, line = self.take("a keyword")
+            key = tok.upper()
+            top = self.stack[-1] if self.stack else None
+            if key in ("ROOT", "JOINT"):
+                self.joint(tok, key, line, top)
+            elif key == "END":
+                self.end_site(line, top)
+            elif key == "OFFSET":
+                self.offset(line, top)
+            elif key == "CHANNELS":
+                self.channels(line, top)
+            elif tok == "}":
+                self.close(line, top)
+            else:
+                raise MotionFormatError(f"line {line}: unexpected {tok!r} in HIERARCHY")
+        if self.stack:
+            top = self.stack[-1]
+            name = "End Site" if isinstance(top, _EndSite) else f"joint {top.name!r}"
+            raise MotionFormatError(
+                f"line {self.tokens[-1][1]}: hierarchy ends before {name} (line {top.line}) is closed"
+            )
+        if not self.joints:
+            raise MotionFormatError("line 1: HIERARCHY has no ROOT joint")
+        return self.joints
+
+    # -- tokens ---------------------------------------------------------------------------------
+    def take(self, what: str) -> tuple[str, int]:
+        if self.k >= len(self.tokens):
+            last = self.tokens[-1][1]
             raise MotionFormatError(f"line {last}: hierarchy ends early, expected {what}")
-        tok = tokens[k]
-        k += 1
+        tok = self.tokens[self.k]
+        self.k += 1
         return tok
 
-    def take_floats(n: int, what: str) -> tuple[float, ...]:
+    def take_floats(self, n: int, what: str) -> tuple[float, ...]:
         values = []
         for _ in range(n):
-            tok, line = take(f"a number in {what}")
+            tok, line = self.take(f"a number in {what}")
             try:
                 v = float(tok)
             except ValueError:
@@ -506,101 +541,88 @@ def _parse_hierarchy(lines: Sequence[str]) -> list[_BvhJoint]:
             values.append(v)
         return tuple(values)
 
-    def rest_of_line(line: int) -> list[str]:
+    def rest_of_line(self, line: int) -> list[str]:
         # Names may contain spaces; they run to the end of the line or to an opening brace.
-        nonlocal k
         words = []
-        while k < len(tokens) and tokens[k][1] == line and tokens[k][0] != "{":
-            words.append(tokens[k][0])
-            k += 1
+        while self.k < len(self.tokens) and self.tokens[self.k][1] == line and self.tokens[self.k][0] != "{":
+            words.append(self.tokens[self.k][0])
+            self.k += 1
         return words
 
-    def expect_open(context: str) -> None:
-        tok, line = take(f"'{{' after {context}")
+    def expect_open(self, context: str) -> None:
+        tok, line = self.take(f"'{{' after {context}")
         if tok != "{":
             raise MotionFormatError(f"line {line}: expected '{{' after {context}, got {tok!r}")
 
-    while k < len(tokens):
-        tok, line = take("a keyword")
-        key = tok.upper()
-        top = stack[-1] if stack else None
-        if key in ("ROOT", "JOINT"):
-            if key == "ROOT" and (stack or closed_root):
-                msg = "only one ROOT hierarchy is supported" if closed_root else "ROOT inside a joint"
-                raise MotionFormatError(f"line {line}: {msg}")
-            if key == "JOINT" and not isinstance(top, _BvhJoint):
-                where = "inside an End Site" if top is not None else "outside any ROOT"
-                raise MotionFormatError(f"line {line}: JOINT {where}")
-            name = " ".join(rest_of_line(line))
-            if not name:
-                raise MotionFormatError(f"line {line}: {tok} without a name")
-            if any(j.name == name for j in joints):
-                raise MotionFormatError(f"line {line}: duplicate joint name {name!r}")
-            expect_open(f"{tok} {name}")
-            parent = joints.index(top) if isinstance(top, _BvhJoint) else -1
-            joint = _BvhJoint(name=name, parent=parent, line=line)
-            joints.append(joint)
-            stack.append(joint)
-        elif key == "END":
-            if not isinstance(top, _BvhJoint):
-                raise MotionFormatError(f"line {line}: End Site outside a joint")
-            if top.end_site is not None:
-                raise MotionFormatError(f"line {line}: joint {top.name!r} has more than one End Site")
-            rest_of_line(line)  # the word "Site"
-            expect_open("End Site")
-            stack.append(_EndSite(joint=joints.index(top), line=line))
-        elif key == "OFFSET":
-            if top is None:
-                raise MotionFormatError(f"line {line}: OFFSET outside a joint")
-            if top.offset is not None:
-                raise MotionFormatError(f"line {line}: second OFFSET in the same block")
-            x, y, z = take_floats(3, "OFFSET")
-            top.offset = (x, y, z)
-        elif key == "CHANNELS":
-            if not isinstance(top, _BvhJoint):
-                raise MotionFormatError(f"line {line}: CHANNELS outside a joint")
-            if top.channels is not None:
-                raise MotionFormatError(f"line {line}: second CHANNELS for joint {top.name!r}")
-            count_tok, count_line = take("the channel count")
-            if not count_tok.isdigit():
+    # -- keywords -------------------------------------------------------------------------------
+    def joint(self, tok: str, key: str, line: int, top: _BvhJoint | _EndSite | None) -> None:
+        if key == "ROOT" and (self.stack or self.closed_root):
+            msg = "only one ROOT hierarchy is supported" if self.closed_root else "ROOT inside a joint"
+            raise MotionFormatError(f"line {line}: {msg}")
+        if key == "JOINT" and not isinstance(top, _BvhJoint):
+            where = "inside an End Site" if top is not None else "outside any ROOT"
+            raise MotionFormatError(f"line {line}: JOINT {where}")
+        name = " ".join(self.rest_of_line(line))
+        if not name:
+            raise MotionFormatError(f"line {line}: {tok} without a name")
+        if any(j.name == name for j in self.joints):
+            raise MotionFormatError(f"line {line}: duplicate joint name {name!r}")
+        self.expect_open(f"{tok} {name}")
+        parent = self.joints.index(top) if isinstance(top, _BvhJoint) else -1
+        joint = _BvhJoint(name=name, parent=parent, line=line)
+        self.joints.append(joint)
+        self.stack.append(joint)
+
+    def end_site(self, line: int, top: _BvhJoint | _EndSite | None) -> None:
+        if not isinstance(top, _BvhJoint):
+            raise MotionFormatError(f"line {line}: End Site outside a joint")
+        if top.end_site is not None:
+            raise MotionFormatError(f"line {line}: joint {top.name!r} has more than one End Site")
+        self.rest_of_line(line)  # the word "Site"
+        self.expect_open("End Site")
+        self.stack.append(_EndSite(joint=self.joints.index(top), line=line))
+
+    def offset(self, line: int, top: _BvhJoint | _EndSite | None) -> None:
+        if top is None:
+            raise MotionFormatError(f"line {line}: OFFSET outside a joint")
+        if top.offset is not None:
+            raise MotionFormatError(f"line {line}: second OFFSET in the same block")
+        x, y, z = self.take_floats(3, "OFFSET")
+        top.offset = (x, y, z)
+
+    def channels(self, line: int, top: _BvhJoint | _EndSite | None) -> None:
+        if not isinstance(top, _BvhJoint):
+            raise MotionFormatError(f"line {line}: CHANNELS outside a joint")
+        if top.channels is not None:
+            raise MotionFormatError(f"line {line}: second CHANNELS for joint {top.name!r}")
+        count_tok, count_line = self.take("the channel count")
+        if not count_tok.isdigit():
+            raise MotionFormatError(f"line {count_line}: channel count must be an integer, got {count_tok!r}")
+        channels = []
+        for _ in range(int(count_tok)):
+            ch, ch_line = self.take(f"a channel name for joint {top.name!r}")
+            m = _CHANNEL_RE.match(ch)
+            if m is None:
                 raise MotionFormatError(
-                    f"line {count_line}: channel count must be an integer, got {count_tok!r}"
+                    f"line {ch_line}: unknown channel name {ch!r} (expected X/Y/Z position/rotation)"
                 )
-            channels = []
-            for _ in range(int(count_tok)):
-                ch, ch_line = take(f"a channel name for joint {top.name!r}")
-                m = _CHANNEL_RE.match(ch)
-                if m is None:
-                    raise MotionFormatError(
-                        f"line {ch_line}: unknown channel name {ch!r} (expected X/Y/Z position/rotation)"
-                    )
-                channels.append((m.group(2).lower(), _AXES[m.group(1).lower()]))
-            positions = [a for kind, a in channels if kind == "position"]
-            if len(set(positions)) != len(positions):
-                raise MotionFormatError(f"line {line}: repeated position channel for joint {top.name!r}")
-            top.channels = tuple(channels)
-        elif tok == "}":
-            if top is None:
-                raise MotionFormatError(f"line {line}: unmatched '}}'")
-            if top.offset is None:
-                what = "End Site" if isinstance(top, _EndSite) else f"joint {top.name!r}"
-                raise MotionFormatError(f"line {line}: {what} has no OFFSET")
-            stack.pop()
-            if isinstance(top, _EndSite):
-                joints[top.joint].end_site = top.offset
-            elif not stack:
-                closed_root = True
-        else:
-            raise MotionFormatError(f"line {line}: unexpected {tok!r} in HIERARCHY")
-    if stack:
-        top = stack[-1]
-        name = "End Site" if isinstance(top, _EndSite) else f"joint {top.name!r}"
-        raise MotionFormatError(
-            f"line {tokens[-1][1]}: hierarchy ends before {name} (line {top.line}) is closed"
-        )
-    if not joints:
-        raise MotionFormatError("line 1: HIERARCHY has no ROOT joint")
-    return joints
+            channels.append((m.group(2).lower(), _AXES[m.group(1).lower()]))
+        positions = [a for kind, a in channels if kind == "position"]
+        if len(set(positions)) != len(positions):
+            raise MotionFormatError(f"line {line}: repeated position channel for joint {top.name!r}")
+        top.channels = tuple(channels)
+
+    def close(self, line: int, top: _BvhJoint | _EndSite | None) -> None:
+        if top is None:
+            raise MotionFormatError(f"line {line}: unmatched '}}'")
+        if top.offset is None:
+            what = "End Site" if isinstance(top, _EndSite) else f"joint {top.name!r}"
+            raise MotionFormatError(f"line {line}: {what} has no OFFSET")
+        self.stack.pop()
+        if isinstance(top, _EndSite):
+            self.joints[top.joint].end_site = top.offset
+        elif not self.stack:
+            self.closed_root = True
 
 
 def _guess_unit_m(height_units: float) -> float:
@@ -649,9 +671,35 @@ def parse_bvh(text: str, unit_m: float | None = None, *, up_axis: str = "y") -> 
     if motion_at is None:
         raise MotionFormatError("no MOTION section (line 'MOTION' not found)")
     joints = _parse_hierarchy(lines[:motion_at])
-
-    # --- MOTION header: "Frames: N" then "Frame Time: T", blank lines tolerated.
+    # "Frames: N" then "Frame Time: T", blank lines tolerated, then the frame rows.
     rest = [(i + 1, ln) for i, ln in enumerate(lines[motion_at + 1 :], start=motion_at + 1) if ln.strip()]
+    n_frames, frame_time = _parse_motion_header(rest, motion_at)
+    channel_lists = [j.channels or () for j in joints]
+    data = _parse_frame_rows(rest[2:], n_frames, sum(len(c) for c in channel_lists), rest[1][0])
+    offsets = np.array([j.offset for j in joints], dtype=np.float64)
+    rotations, translations, moved = _apply_channels(channel_lists, offsets, data)
+    parents = np.array([j.parent for j in joints], dtype=np.int64)
+    end_sites = {j.name: np.array(j.end_site, dtype=np.float64) for j in joints if j.end_site is not None}
+    local_translations = translations if moved[1:].any() else None
+    motion = Motion(
+        joint_names=tuple(j.name for j in joints),
+        parents=parents,
+        offsets=offsets,
+        end_sites=end_sites,
+        root_positions=translations[:, 0],
+        local_rotations=rotations,
+        frame_time_s=frame_time,
+        unit_m=1.0 if unit_m is None else unit_m,
+        up_axis=up_axis,
+        local_translations=local_translations,
+    )
+    if unit_m is None:
+        motion = _with_unit(motion, _guess_unit_m(motion.rest_height()))
+    return motion
+
+
+def _parse_motion_header(rest: list[tuple[int, str]], motion_at: int) -> tuple[int, float]:
+    """(frame count, frame time in s, snapped to 1/n) from the non-blank (line, text) after MOTION."""
     if not rest:
         raise MotionFormatError(f"line {motion_at + 1}: MOTION section is truncated (no 'Frames:' line)")
     frames_line, frames_text = rest[0]
@@ -683,10 +731,13 @@ def parse_bvh(text: str, unit_m: float | None = None, *, up_axis: str = "y") -> 
     digits = frame_time_dec.as_tuple()
     significant = len(str(int("".join(map(str, digits.digits)) or "0")))
     exponent = digits.exponent if isinstance(digits.exponent, int) else 0
-    frame_time = _snap_frame_time(frame_time, 10.0**exponent if significant >= 4 else 0.0)
+    return n_frames, _snap_frame_time(frame_time, 10.0**exponent if significant >= 4 else 0.0)
 
-    # --- Frame rows.
-    rows = rest[2:]
+
+def _parse_frame_rows(
+    rows: list[tuple[int, str]], n_frames: int, n_channels: int, time_line: int
+) -> FloatArray:
+    """(F, C) the values of the frame rows (line, text), checked: count, width, numbers, finite."""
     if len(rows) == n_frames + 1:
         # Exporter off-by-one (Boxing_Toes.bvh declares 3069 frames and has 3070 rows): read the declared
         # count and ignore the single extra row, as assimp and three.js do.
@@ -697,8 +748,6 @@ def parse_bvh(text: str, unit_m: float | None = None, *, up_axis: str = "y") -> 
         raise MotionFormatError(
             f"line {last}: {problem}: 'Frames: {n_frames}' but {len(rows)} rows of values"
         )
-    channel_lists = [j.channels or () for j in joints]
-    n_channels = sum(len(c) for c in channel_lists)
     split_rows = [ln.split() for _, ln in rows]
     for (number, _), values in zip(rows, split_rows, strict=True):
         if len(values) != n_channels:
@@ -725,10 +774,15 @@ def parse_bvh(text: str, unit_m: float | None = None, *, up_axis: str = "y") -> 
             f"line {rows[bad_row][0]}: non-finite value {split_rows[bad_row][bad_col]!r} "
             f"(column {bad_col + 1})"
         )
+    return data
 
-    # --- Channels -> per-joint translations and rotations, vectorised over frames.
-    n_joints = len(joints)
-    offsets = np.array([j.offset for j in joints], dtype=np.float64)
+
+def _apply_channels(
+    channel_lists: list[tuple[tuple[str, int], ...]], offsets: FloatArray, data: FloatArray
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """Channels -> per-joint (F, J, 3, 3) rotations and (F, J, 3) translations, vectorised over
+    frames, and (J,) which joints a position channel moves."""
+    n_frames, n_joints = len(data), len(offsets)
     rotations = np.broadcast_to(np.eye(3), (n_frames, n_joints, 3, 3)).copy()
     translations = np.broadcast_to(offsets, (n_frames, n_joints, 3)).copy()
     moved = np.zeros(n_joints, dtype=bool)
@@ -746,25 +800,7 @@ def parse_bvh(text: str, unit_m: float | None = None, *, up_axis: str = "y") -> 
                 rot = step if rot is None else rot @ step  # intrinsic: later channels act on the right
         if rot is not None:
             rotations[:, j] = rot
-
-    parents = np.array([j.parent for j in joints], dtype=np.int64)
-    end_sites = {j.name: np.array(j.end_site, dtype=np.float64) for j in joints if j.end_site is not None}
-    local_translations = translations if moved[1:].any() else None
-    motion = Motion(
-        joint_names=tuple(j.name for j in joints),
-        parents=parents,
-        offsets=offsets,
-        end_sites=end_sites,
-        root_positions=translations[:, 0],
-        local_rotations=rotations,
-        frame_time_s=frame_time,
-        unit_m=1.0 if unit_m is None else unit_m,
-        up_axis=up_axis,
-        local_translations=local_translations,
-    )
-    if unit_m is None:
-        motion = _with_unit(motion, _guess_unit_m(motion.rest_height()))
-    return motion
+    return rotations, translations, moved
 
 
 def _with_unit(motion: Motion, unit_m: float) -> Motion:
@@ -895,6 +931,29 @@ def parse_deepmimic(text: str, urdf_text: str) -> Motion:
             non-numeric/non-finite values, zero quaternions, non-positive dt, or a URDF whose joints do not
             match the layout (names, 4-DOF spherical vs 1-DOF revolute).
     """
+    data = _deepmimic_frames(text)
+    urdf_joints, links = _parse_urdf(urdf_text)
+    order = _deepmimic_tree(urdf_joints)
+    names = [CANONICAL_NAMES["root"]] + [CANONICAL_NAMES[uj.name] for uj, _ in order[1:] if uj is not None]
+    parents = np.array([p for _, p in order], dtype=np.int64)
+    offsets = np.array([(0.0, 0.0, 0.0)] + [uj.xyz for uj, _ in order[1:] if uj is not None])
+    index_of = {uj.name: i for i, (uj, _) in enumerate(order) if uj is not None}
+    motion = Motion(
+        joint_names=tuple(names),
+        parents=parents,
+        offsets=offsets,
+        end_sites=_deepmimic_end_sites(links, urdf_joints),
+        root_positions=data[:, 1:4] * DEEPMIMIC_URDF_SCALE,
+        local_rotations=_deepmimic_rotations(data, len(order), index_of, urdf_joints),
+        frame_time_s=1.0,  # placeholder, set below
+        unit_m=1.0 / DEEPMIMIC_URDF_SCALE,
+        up_axis="y",
+    )
+    return _retime_deepmimic(motion, data[:, 0])
+
+
+def _deepmimic_frames(text: str) -> FloatArray:
+    """(F, _DEEPMIMIC_FRAME_LEN) the frames of a DeepMimic clip's JSON text, checked."""
     if not text.strip():
         raise MotionFormatError("DeepMimic text is empty")
     try:
@@ -917,8 +976,13 @@ def parse_deepmimic(text: str, urdf_text: str) -> Motion:
     data = np.array(frames_raw, dtype=np.float64)
     if not np.isfinite(data).all():
         raise MotionFormatError(f"frame {int(np.argmin(np.isfinite(data).all(axis=1)))}: non-finite value")
+    return data
 
-    urdf_joints, links = _parse_urdf(urdf_text)
+
+def _deepmimic_tree(urdf_joints: Mapping[str, _UrdfJoint]) -> list[tuple[_UrdfJoint | None, int]]:
+    """The joint tree as (URDF joint, parent index), the root (None) first: depth-first from the root
+    link over the layout joints and the fixed wrists, so parents precede children whatever order the
+    URDF lists them in. Checks the URDF's joints against `DEEPMIMIC_LAYOUT`."""
     dof_of_kind = {"spherical": 4, "revolute": 1, "continuous": 1}
     for name, dof in DEEPMIMIC_LAYOUT:
         if name not in urdf_joints:
@@ -929,9 +993,6 @@ def parse_deepmimic(text: str, urdf_text: str) -> Motion:
                 f"URDF joint {name!r} is {kind!r} but the DeepMimic layout stores {dof} value(s) for it"
             )
     root_link = urdf_joints["chest"].parent_link
-
-    # Joint tree: depth-first from the root link over the layout joints and the fixed wrists, so parents
-    # precede children whatever order the URDF lists them in.
     wanted = {name for name, _ in DEEPMIMIC_LAYOUT} | {"right_wrist", "left_wrist"}
     children: dict[str, list[_UrdfJoint]] = {}
     for uj in urdf_joints.values():
@@ -947,27 +1008,30 @@ def parse_deepmimic(text: str, urdf_text: str) -> Motion:
     missing = sorted(n for n, _ in DEEPMIMIC_LAYOUT if n not in placed)
     if missing:
         raise MotionFormatError(f"URDF joints {missing} are not connected to the root link {root_link!r}")
+    return order
 
-    names = [CANONICAL_NAMES["root"]] + [CANONICAL_NAMES[uj.name] for uj, _ in order[1:] if uj is not None]
-    parents = np.array([p for _, p in order], dtype=np.int64)
-    offsets = np.array([(0.0, 0.0, 0.0)] + [uj.xyz for uj, _ in order[1:] if uj is not None])
-    index_of = {uj.name: i for i, (uj, _) in enumerate(order) if uj is not None}
 
+def _quat_matrices(cols: FloatArray, what: str) -> FloatArray:
+    """(F, 3, 3) rotations of the (F, 4) quaternions (w, x, y, z), normalised; a zero one raises."""
+    norms = np.linalg.norm(cols, axis=1)
+    if np.any(norms < 1e-6):
+        raise MotionFormatError(f"frame {int(np.argmin(norms))}: zero quaternion for {what}")
+    return np.asarray(Rotation.from_quat(cols[:, [1, 2, 3, 0]]).as_matrix())  # (w,x,y,z) -> scipy xyzw
+
+
+def _deepmimic_rotations(
+    data: FloatArray, n_joints: int, index_of: Mapping[str, int], urdf_joints: Mapping[str, _UrdfJoint]
+) -> FloatArray:
+    """(F, J, 3, 3) local rotations from the frames: the root's quaternion, then `DEEPMIMIC_LAYOUT`'s
+    quaternions and revolute angles (about the URDF joint axis); the wrists stay identity."""
     n_frames = data.shape[0]
-    rotations = np.broadcast_to(np.eye(3), (n_frames, len(order), 3, 3)).copy()
-
-    def quat_matrices(cols: FloatArray, what: str) -> FloatArray:
-        norms = np.linalg.norm(cols, axis=1)
-        if np.any(norms < 1e-6):
-            raise MotionFormatError(f"frame {int(np.argmin(norms))}: zero quaternion for {what}")
-        return np.asarray(Rotation.from_quat(cols[:, [1, 2, 3, 0]]).as_matrix())  # (w,x,y,z) -> scipy xyzw
-
-    rotations[:, 0] = quat_matrices(data[:, 4:8], "root")
+    rotations = np.broadcast_to(np.eye(3), (n_frames, n_joints, 3, 3)).copy()
+    rotations[:, 0] = _quat_matrices(data[:, 4:8], "root")
     col = 8
     for name, dof in DEEPMIMIC_LAYOUT:
         j = index_of[name]
         if dof == 4:
-            rotations[:, j] = quat_matrices(data[:, col : col + 4], name)
+            rotations[:, j] = _quat_matrices(data[:, col : col + 4], name)
         else:
             axis = np.array(urdf_joints[name].axis)
             if np.linalg.norm(axis) < 1e-9:
@@ -975,19 +1039,7 @@ def parse_deepmimic(text: str, urdf_text: str) -> Motion:
             axis = axis / np.linalg.norm(axis)
             rotations[:, j] = Rotation.from_rotvec(data[:, col, None] * axis).as_matrix()
         col += dof
-
-    motion = Motion(
-        joint_names=tuple(names),
-        parents=parents,
-        offsets=offsets,
-        end_sites=_deepmimic_end_sites(links, urdf_joints),
-        root_positions=data[:, 1:4] * DEEPMIMIC_URDF_SCALE,
-        local_rotations=rotations,
-        frame_time_s=1.0,  # placeholder, set below
-        unit_m=1.0 / DEEPMIMIC_URDF_SCALE,
-        up_axis="y",
-    )
-    return _retime_deepmimic(motion, data[:, 0])
+    return rotations
 
 
 def _retime_deepmimic(motion: Motion, dts: FloatArray) -> Motion:
