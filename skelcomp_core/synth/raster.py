@@ -201,8 +201,21 @@ def rasterize(
     width, height = int(width), int(height)
     if tris.shape[0] == 0:
         return _empty_raster(width, height)
+    vertex_ok, face_idx = _visible_faces(verts, tris, near_m, cull_backfaces)
+    if face_idx.size == 0:
+        return _empty_raster(width, height)
+    screen = _screen_triangles(verts, vertex_ok, tris[face_idx], fx, fy, cx, cy, width, height)
+    if screen is None:
+        return _empty_raster(width, height)
+    zkey = _zbuffer(screen, width, height)
+    return _resolve(zkey, screen, face_idx, width, height)
 
-    # --- Face culling: near plane, non-finite data, optional back faces. ---
+
+def _visible_faces(
+    verts: FloatArray, tris: IntArray, near_m: float, cull_backfaces: bool
+) -> tuple[BoolArray, IntArray]:
+    """Face culling: near plane, non-finite data, optional back faces. Returns (V,) which vertices
+    are usable and the indices of the faces kept."""
     finite_vertex = np.isfinite(verts).all(axis=1)
     z_all = verts[:, 2]
     vertex_ok = finite_vertex & (z_all >= near_m)
@@ -215,19 +228,48 @@ def rasterize(
         # Camera at the origin: the face is front-facing iff its normal points back along the
         # viewing ray, n . (p0 - 0) < 0.
         keep &= np.einsum("ij,ij->i", normal, p0) < 0
-    face_idx = np.flatnonzero(keep)
-    if face_idx.size == 0:
-        return _empty_raster(width, height)
+    return vertex_ok, np.flatnonzero(keep)
 
-    # --- Projection (per vertex, so shared vertices get bit-identical screen coordinates). ---
-    z_safe = np.where(vertex_ok, z_all, 1.0)  # values for dropped vertices are never used
+
+@dataclass(frozen=True)
+class _Screen:
+    """The kept triangles that cover a pixel centre, in screen space, positively oriented."""
+
+    tri: IntArray  # (T, 3) vertex indices (vertices 1 and 2 swapped where `flipped`)
+    fu: FloatArray  # (T, 3) screen u of the vertices, pixels
+    fv: FloatArray  # (T, 3) screen v
+    inv_z: FloatArray  # (T, 3) 1 / z of the vertices
+    threshold: FloatArray  # (T, 3) inside iff E_i > threshold_i (the tie rule)
+    umin: IntArray  # (T,) pixel bounding box, clipped to the image
+    vmin: IntArray
+    umax: IntArray
+    vmax: IntArray
+    box_w: IntArray  # (T,) its width and height in pixels
+    box_h: IntArray
+    live_idx: IntArray  # (T,) index of each into the kept faces
+    flipped: BoolArray  # (kept faces,) which had their vertices 1 and 2 swapped
+
+
+def _screen_triangles(
+    verts: FloatArray,
+    vertex_ok: BoolArray,
+    tri: IntArray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+) -> _Screen | None:
+    """Project the kept faces `tri`, orient them positively and box them; None if none covers a
+    pixel centre."""
+    # Projection (per vertex, so shared vertices get bit-identical screen coordinates).
+    z_safe = np.where(vertex_ok, verts[:, 2], 1.0)  # values for dropped vertices are never used
     inv_z_vert = 1.0 / z_safe
     u_vert = fx * verts[:, 0] * inv_z_vert + cx
     v_vert = fy * verts[:, 1] * inv_z_vert + cy
     u_vert = np.where(vertex_ok, u_vert, 0.0)
     v_vert = np.where(vertex_ok, v_vert, 0.0)
-
-    tri = tris[face_idx]
     # Signed doubled screen area; positive means counter-clockwise in (u, v) with v pointing down.
     fu = u_vert[tri]
     fv = v_vert[tri]
@@ -236,8 +278,7 @@ def rasterize(
     # inside test is "all E_i > 0" for everyone; remember the swap to restore vertex order later.
     flipped = area2 < 0
     tri = np.where(flipped[:, None], tri[:, [0, 2, 1]], tri)
-
-    # --- Integer bounding boxes of pixel centres, clipped to the image. ---
+    # Integer bounding boxes of pixel centres, clipped to the image.
     fu = u_vert[tri]
     fv = v_vert[tri]
     # Clip before ceil/floor so vertices projected far off-screen cannot overflow int64.
@@ -259,26 +300,29 @@ def rasterize(
     # triangles of a dense mesh end here).
     live = (box_w > 0) & (box_h > 0) & (area2 != 0)
     if not live.any():
-        return _empty_raster(width, height)
+        return None
     live_idx = np.flatnonzero(live)
-    tri, fu, fv = tri[live_idx], fu[live_idx], fv[live_idx]
-    umin, vmin, umax, vmax = umin[live_idx], vmin[live_idx], umax[live_idx], vmax[live_idx]
-    box_w, box_h = box_w[live_idx], box_h[live_idx]
-    inv_z = inv_z_vert[tri]  # (T, 3)
-
+    fu, fv = fu[live_idx], fv[live_idx]
     # Per-edge tie thresholds from the (ε, ε²) nudge: the edge a->b opposite vertex i owns the
     # centres on it iff its direction d = b - a has d_v < 0, or d_v == 0 and d_u > 0. Because d
     # flips sign for the neighbouring triangle, exactly one of the two triangles owns the edge.
     d_u = np.stack([fu[:, 2] - fu[:, 1], fu[:, 0] - fu[:, 2], fu[:, 1] - fu[:, 0]], axis=1)
     d_v = np.stack([fv[:, 2] - fv[:, 1], fv[:, 0] - fv[:, 2], fv[:, 1] - fv[:, 0]], axis=1)
     owns_edge = (d_v < 0) | ((d_v == 0) & (d_u > 0))
-    threshold = np.where(owns_edge, -_TIE_EPS, 0.0)  # (T, 3): inside iff E_i > threshold_i
+    threshold = np.where(owns_edge, -_TIE_EPS, 0.0)
+    tri = tri[live_idx]
+    return _Screen(
+        tri, fu, fv, inv_z_vert[tri], threshold, umin[live_idx], vmin[live_idx], umax[live_idx],
+        vmax[live_idx], box_w[live_idx], box_h[live_idx], live_idx, flipped,
+    )  # fmt: skip
 
-    # --- Fragment generation per size class, z-buffer via packed keys. ---
+
+def _zbuffer(s: _Screen, width: int, height: int) -> IntArray:
+    """(H * W,) the z-buffer's packed keys (depth, triangle): fragments generated per size class."""
     zkey = np.full(width * height, _EMPTY_KEY, dtype=np.int64)
     sizes = _size_classes(max(width, height))
-    cls_w = np.searchsorted(sizes, box_w)
-    cls_h = np.searchsorted(sizes, box_h)
+    cls_w = np.searchsorted(sizes, s.box_w)
+    cls_h = np.searchsorted(sizes, s.box_h)
     cls = cls_h * sizes.size + cls_w
     order = np.argsort(cls, kind="stable")
     cls_sorted = cls[order]
@@ -295,44 +339,35 @@ def rasterize(
         for c0 in range(start, stop, chunk):
             sel = order[c0 : min(c0 + chunk, stop)]
             _fragments_into(
-                zkey,
-                sel,
-                fu,
-                fv,
-                inv_z,
-                threshold,
-                umin,
-                vmin,
-                umax,
-                vmax,
-                off_u,
-                off_v,
+                zkey, sel, s.fu, s.fv, s.inv_z, s.threshold, s.umin, s.vmin, s.umax, s.vmax, off_u, off_v,
                 width,
-            )
+            )  # fmt: skip
+    return zkey
 
-    # --- Resolve: decode winners and recompute their barycentrics once per covered pixel. ---
+
+def _resolve(zkey: IntArray, s: _Screen, face_idx: IntArray, width: int, height: int) -> Raster:
+    """Decode the winners and recompute their barycentrics once per covered pixel."""
     covered = np.flatnonzero(zkey != _EMPTY_KEY)
     if covered.size == 0:
         return _empty_raster(width, height)
     winner = (zkey[covered] & 0xFFFFFFFF).astype(np.int64)  # index into the live arrays
     px = (covered % width).astype(np.float64)
     py = (covered // width).astype(np.float64)
-    e0, e1, e2 = _edge_functions(fu[winner], fv[winner], px, py)
-    iz = inv_z[winner]
+    e0, e1, e2 = _edge_functions(s.fu[winner], s.fv[winner], px, py)
+    iz = s.inv_z[winner]
     # Perspective correction: screen-space weights E_i / sum(E) scaled by 1/z_i and renormalized.
     w0, w1, w2 = e0 * iz[:, 0], e1 * iz[:, 1], e2 * iz[:, 2]
     w_sum = w0 + w1 + w2
     depth = (e0 + e1 + e2) / w_sum  # = 1 / (sum_i b_i / z_i) with screen-space b_i = E_i / sum(E)
     lam = np.stack([w0, w1, w2], axis=1) / w_sum[:, None]
     # Undo the orientation swap so weights follow the caller's vertex order of faces[face_id].
-    was_flipped = flipped[live_idx[winner]]
+    was_flipped = s.flipped[s.live_idx[winner]]
     lam[was_flipped] = lam[was_flipped][:, [0, 2, 1]]
-
     depth_img = np.zeros(width * height, dtype=np.float32)
     face_img = np.full(width * height, -1, dtype=np.int32)
     bary_img = np.zeros((width * height, 3), dtype=np.float32)
     depth_img[covered] = depth
-    face_img[covered] = face_idx[live_idx[winner]]
+    face_img[covered] = face_idx[s.live_idx[winner]]
     bary_img[covered] = lam
     return Raster(
         depth_m=depth_img.reshape(height, width),
