@@ -208,7 +208,7 @@ class RerunSink:
             else:
                 self.rec.connect_grpc(default_blueprint=bp)
         else:  # serve: the bundled web viewer and a gRPC proxy, on 127.0.0.1 only
-            # rr.serve_grpc / serve_web_viewer bind 0.0.0.0 and take no address in Rerun 0.41, so
+            # rr.serve_grpc / serve_web_viewer bind 0.0.0.0 and take no address (Rerun 0.46), so
             # the real rerun binary (not the Python wrapper, which orphans it on SIGTERM) serves.
             import rerun_cli
 

@@ -183,7 +183,7 @@ RESTART_GAP = 1000
 MAX_TRACK_GAP = 4
 #: Steps the assembler holds (~15 MB each for a 10-cluster VGA rig): enough for the tracker to
 #: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
-STEPS_KEPT = 8
+STEPS_KEPT = 12
 CATCH_UP_STRIDE = 2
 #: A step with fewer than this share of the clusters that recent steps had is not tracked (see
 #: steps_sparse); "recent" is the last SPARSE_WINDOW steps, so clusters that stopped for good stop
@@ -278,8 +278,9 @@ class StepAssembler:
 
         `catch_up` (last, max_gap, stride): a tracker that can follow only steps at most max_gap
         after its last one (`last`) and is behind (the newest closed step is further) gets the
-        newest closed step at most `stride` after `last` instead, if one is held: it works through
-        the backlog every stride-th step rather than start over."""
+        newest closed step at most `stride` after `last` instead, if one is held, else the oldest
+        held within `max_gap`: it works through the backlog every stride-th step rather than start
+        over."""
         if not self.pending:
             return None
         newest_complete = max((s.step for s in self.pending.values() if self._complete(s)), default=-1)
@@ -301,8 +302,13 @@ class StepAssembler:
         if catch_up is not None:
             last, max_gap, stride = catch_up
             near = [s for s in closed if last < s.step <= last + stride]
+            reach = [s for s in closed if last < s.step <= last + max_gap]
             if pick.step - last > max_gap and near:
                 pick = max(near, key=lambda s: s.step)
+            elif pick.step - last > max_gap and reach:
+                # The steps right after `last` fell out of the box (a stall longer than it holds):
+                # the oldest one the tracker can still follow.
+                pick = min(reach, key=lambda s: s.step)
         if priority_frame is not None:
             prio = [s for s in closed if s.frame == priority_frame]
             if prio:

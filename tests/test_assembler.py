@@ -121,3 +121,19 @@ def test_a_tracker_behind_catches_up_every_second_step_instead_of_starting_over(
         _add(a, k, CLUSTERS, now=0.0)
     st = a.take(now=0.0, catch_up=(9, 4, 2))
     assert st is not None and st.step == 12
+
+
+def test_a_tracker_whose_next_steps_fell_out_takes_the_oldest_it_can_still_follow() -> None:
+    """The steps right after the last tracked one (0) are gone (a stall longer than the box holds):
+    of the held steps 3..9 the tracker gets 3, the oldest within its max_gap 4, not a restart at 9."""
+    a = StepAssembler(CLUSTERS, timeout_s=0.06, keep=10)
+    for k in range(3, 10):
+        _add(a, k, CLUSTERS, now=0.0)
+    st = a.take(now=0.0, catch_up=(0, 4, 2))
+    assert st is not None and st.step == 3
+    # Nothing within max_gap: the newest, and the caller starts over.
+    b = StepAssembler(CLUSTERS, timeout_s=0.06, keep=10)
+    for k in range(6, 10):
+        _add(b, k, CLUSTERS, now=0.0)
+    st = b.take(now=0.0, catch_up=(0, 4, 2))
+    assert st is not None and st.step == 9
