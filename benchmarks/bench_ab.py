@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.track import load_truth
+from services.tools.track import load_truth
 from skelcomp_core.capture import Capture, CaptureError, load_initial_skeleton
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
 from skelcomp_core.track.articp import Tracker

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
-from services.site import Child, free_port, wait_for_port
+from services.sites.site import Child, free_port, wait_for_port
 
 TARGET_FPS = 14.5
 TARGET_DROPPED_PCT = 3.0

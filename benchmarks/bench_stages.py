@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from protocol import decode, encode
-from services.compress import CompressConfig, StreamDecoder, StreamEncoder
+from services.stream import CompressConfig, StreamDecoder, StreamEncoder
 from skelcomp_core import jit
 from skelcomp_core.camera import Fuser
 from skelcomp_core.capture import Capture, CaptureError, load_initial_skeleton

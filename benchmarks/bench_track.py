@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.synth import SynthConfig, synthesize
-from services.track import TrackRun, load_truth, track_capture
+from services.tools.synth import SynthConfig, synthesize
+from services.tools.track import TrackRun, load_truth, track_capture
 from skelcomp_core.capture import Capture, CaptureError
 from skelcomp_core.track.articp import TrackerConfig
 

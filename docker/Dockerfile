@@ -21,7 +21,7 @@ COPY skelcomp_core ./skelcomp_core
 COPY protocol ./protocol
 COPY services ./services
 RUN pip install --no-cache-dir . \
-    && python -m services.assets \
+    && python -m services.tools.assets \
     && skelcomp kernels
 
 # Captures and recordings live in volumes mounted here (see compose.yaml).

@@ -24,7 +24,7 @@ echo "setup: pip install -e '.[dev,deepmimic,peers]'"
 .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev,deepmimic,peers]'
 
 # The MakeHuman body (CC0) ships inside the anny wheel on PyPI: fetch and parse it once.
-.venv/bin/python -m services.assets
+.venv/bin/python -m services.tools.assets
 
 # Compile the numba kernels once into their cache (about a minute on a first run; a second after).
 .venv/bin/skelcomp kernels

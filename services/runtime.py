@@ -1,8 +1,10 @@
-"""What every live service shares: stop handling, bounded runs, JSON summaries, logging, flags."""
+"""What every service shares: stop handling (signals, bounded runs), JSON summaries, logging, the
+zenoh session a stop request can interrupt, and child processes that die with their parent."""
 
 from __future__ import annotations
 
-import argparse
+import contextlib
+import ctypes
 import json
 import logging
 import math
@@ -11,60 +13,17 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
-from services.topics import check_endpoint
+from services.errors import ServiceError
 
-DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
-
-
-class ServiceError(ValueError):
-    """A service cannot start (bad flag value, router port taken, capture unreadable): one line, exit 2."""
-
-
-def endpoint(s: str) -> str:
-    try:
-        return check_endpoint(s)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def nonneg_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {s!r}")
-    return v
-
-
-def add_common(p: argparse.ArgumentParser, *, connect: bool = True) -> None:
-    """Flags every live service has: its router, a bounded run, a summary file, log level."""
-    if connect:
-        p.add_argument(
-            "--connect",
-            type=endpoint,
-            action="append",
-            default=None,
-            metavar="ENDPOINT",
-            help=f"router to connect to, tcp/HOST:PORT (repeatable; default {DEFAULT_ROUTER})",
-        )
-        p.add_argument("--no-shm", action="store_true", help="turn zenoh's shared-memory transport off")
-    p.add_argument(
-        "--duration", type=nonneg_float, default=0.0, help="stop after SECONDS (default: run until SIGTERM)"
-    )
-    p.add_argument(
-        "--summary",
-        type=Path,
-        default=None,
-        help="write a JSON summary here (rewritten about once a second while running, final at exit)",
-    )
-    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="info")
+_PR_SET_PDEATHSIG = 1
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def setup_logging(name: str, level: str) -> logging.Logger:
@@ -85,7 +44,7 @@ class Runner:
         self.started = time.monotonic()
         self.deadline = self.started + duration_s if duration_s > 0 else math.inf
         self.signal: str | None = None
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in STOP_SIGNALS:
             signal.signal(sig, self._on_signal)
 
     def _on_signal(self, signum: int, _frame: object) -> None:
@@ -146,16 +105,14 @@ def rounded(v: float | None, nd: int = 2) -> float | None:
     return None if v is None else round(v, nd)
 
 
-def open_session(cfg: Any, runner: Runner, log: logging.Logger, what: str) -> Any:
+def open_session(cfg: zenoh.Config, runner: Runner, log: logging.Logger, what: str) -> zenoh.Session | None:
     """``zenoh.open(cfg)`` that a stop request can interrupt; None if asked to stop first.
 
     A client waits for its router forever (``connect/timeout_ms: -1``) inside ``zenoh.open``, which
     no signal interrupts; the open runs on a daemon thread so SIGTERM or ``--duration`` still end
     the service while its router is down.
     """
-    import zenoh
-
-    box: list[Any] = []
+    box: list[zenoh.Session | zenoh.ZError] = []
 
     def target() -> None:
         try:
@@ -172,6 +129,25 @@ def open_session(cfg: Any, runner: Runner, log: logging.Logger, what: str) -> An
         if not said and runner.elapsed() > 2.0:
             log.info("waiting for the router at %s", what)
             said = True
-    if isinstance(box[0], Exception):
+    if isinstance(box[0], zenoh.ZError):
         raise ServiceError(f"cannot open a zenoh session to {what}: {box[0]}")
     return box[0]
+
+
+@contextlib.contextmanager
+def on_stop_signals(handler: Callable[[], None]) -> Iterator[None]:
+    """Call `handler()` on SIGINT or SIGTERM while inside; the previous handlers come back after."""
+    previous = {s: signal.signal(s, lambda *_: handler()) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def die_with_parent() -> None:
+    """A child process's `preexec_fn` (between fork and exec): the kernel sends it SIGTERM when its
+    parent dies, even by SIGKILL (Linux's PR_SET_PDEATHSIG; elsewhere nothing)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)

@@ -21,7 +21,7 @@ def require_cmu() -> Path:
 
 @pytest.fixture(scope="session")
 def body():  # type: ignore[no-untyped-def]
-    from services.assets import load_body
+    from services.tools.assets import load_body
 
     return load_body()
 
@@ -29,7 +29,7 @@ def body():  # type: ignore[no-untyped-def]
 @pytest.fixture(scope="session")
 def capture_30(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
     """The acceptance capture: CMU 01_01, 30 frames, default 10-cluster 640x480 rig, ti noise."""
-    from services.synth import SynthConfig, synthesize
+    from services.tools.synth import SynthConfig, synthesize
 
     out = tmp_path_factory.mktemp("cap") / "c30"
     cfg = SynthConfig(motion=str(require_cmu()), out=out, frames=30, preview=True)

@@ -33,7 +33,7 @@ def _cloud(scene, frame: int, keep: float, rng: np.random.Generator) -> FusedClo
 
 @pytest.fixture(scope="module")
 def walk():  # type: ignore[no-untyped-def]
-    from services.synth import SynthConfig, build_scene
+    from services.tools.synth import SynthConfig, build_scene
 
     cfg = SynthConfig(motion=str(require_cmu()), out=Path("unused"), frames=8, noise="none")
     scene, _ = build_scene(cfg)

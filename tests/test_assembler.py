@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.encoder import SPARSE_WINDOW, ClusterShare, Part, StepAssembler
+from services.live.assembler import SPARSE_WINDOW, ClusterShare, Part, StepAssembler
 
 CLUSTERS = ["c00", "c01", "c02"]
 

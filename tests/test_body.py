@@ -119,7 +119,7 @@ def test_skirt_follows_no_single_bone(body: BodyMesh) -> None:
 
 def test_skirt_motion_is_not_rigid(body: BodyMesh) -> None:
     """Between two frames of a walk, no rigid transform explains the hem; one does the shin."""
-    from services.synth import SynthConfig, build_scene
+    from services.tools.synth import SynthConfig, build_scene
     from skelcomp_core.synth.scene import posed_vertices
     from tests.conftest import require_cmu
 

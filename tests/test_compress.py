@@ -10,14 +10,8 @@ import numpy as np
 import pytest
 
 from protocol import ATLAS_LINK, FramePacket, ModelPacket
-from services.compress import (
-    CompressConfig,
-    compress,
-    compress_frames,
-    decode_residuals,
-    decode_stream,
-    shared_model,
-)
+from services.stream import CompressConfig, decode_residuals, shared_model
+from services.tools.compress import compress, compress_frames, decode_stream
 from skelcomp_core.codec.codec import Atlas, Codec
 from skelcomp_core.codec.residuals import NO_DATA
 
@@ -95,7 +89,7 @@ def test_decompress_writes_ply_and_rejects_a_corrupt_stream(tmp_path: Path, capt
 
 def test_fill_empty_keeps_seen_cells_and_smooths_the_rest() -> None:
     from protocol.mapcodec import codec
-    from services.compress import fill_empty
+    from services.stream import fill_empty
 
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:48, 0:64]
@@ -117,7 +111,7 @@ def test_fill_empty_keeps_seen_cells_and_smooths_the_rest() -> None:
 def test_compiled_residuals_and_rebuild_equal_the_numpy_codec(capture_30) -> None:  # type: ignore[no-untyped-def]
     """On real frames: the compiled frame residuals (segmenting the dense cloud, or with the
     tracker's labels) are the numpy codec's maps exactly, and so is the compiled rebuild."""
-    from services.compress import StreamEncoder
+    from services.stream import StreamEncoder
     from skelcomp_core.capture import load_initial_skeleton
 
     _, cap = capture_30
@@ -156,7 +150,7 @@ def test_compiled_residuals_and_rebuild_equal_the_numpy_codec(capture_30) -> Non
 
 
 def test_compiled_fill_of_unseen_cells_matches_the_opencv_box_mean() -> None:
-    from services.compress import fill_empty
+    from services.stream import fill_empty
     from skelcomp_core.codec.residuals import fill_unseen
 
     rng = np.random.default_rng(3)
@@ -173,7 +167,7 @@ def test_per_link_maps_and_the_atlas_rebuild_the_same_frame(capture_30) -> None:
     atlas per channel; with lossless codecs they rebuild the same points. An atlas whose shape is
     not the model's grids' is refused."""
     from protocol import FrameFlags, ResidualMap
-    from services.compress import StreamEncoder, atlas_maps, residual_maps
+    from services.stream import StreamEncoder, atlas_maps, residual_maps
     from skelcomp_core.capture import load_initial_skeleton
 
     _, cap = capture_30

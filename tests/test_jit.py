@@ -62,7 +62,7 @@ def test_a_live_frame_compiles_nothing_after_the_warm_up(capture_30) -> None:  #
     """What a live encoder and decoder do with a frame (packets decoded into read-only images, the
     model from its packet) runs on the kernels warm_up() loaded: no compilation on the live path."""
     from protocol import CaptureFrame, decode, encode
-    from services.compress import CompressConfig, StreamDecoder, StreamEncoder
+    from services.stream import CompressConfig, StreamDecoder, StreamEncoder
     from skelcomp_core.camera import Fuser
     from skelcomp_core.capture import load_initial_skeleton
 

@@ -40,7 +40,7 @@ def test_align_and_limit_twist_equal_their_numpy_versions() -> None:
 
 @pytest.fixture(scope="module")
 def tracker_pair():  # type: ignore[no-untyped-def]
-    from services.synth import SynthConfig, build_scene
+    from services.tools.synth import SynthConfig, build_scene
     from skelcomp_core.synth.body import skin, vertex_normals
 
     cfg = SynthConfig(motion=str(require_cmu()), out=Path("unused"), frames=2, noise="none")

@@ -33,7 +33,7 @@ DROPPED = "c01"
 
 @pytest.fixture(scope="module")
 def live_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from services.synth import SynthConfig, synthesize
+    from services.tools.synth import SynthConfig, synthesize
     from tests.conftest import require_cmu
 
     out = tmp_path_factory.mktemp("live") / "cap"
@@ -163,7 +163,7 @@ def ep(port: int) -> str:
 def zenoh_client(port: int) -> Any:
     import zenoh
 
-    from services.topics import zenoh_config
+    from services.live.topics import zenoh_config
 
     return zenoh.open(zenoh_config("client", connect=[ep(port)]))
 

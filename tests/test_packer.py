@@ -8,8 +8,8 @@ from typing import Any
 
 import pytest
 
-from services.compress import CompressConfig, StreamEncoder
-from services.packer import Packed, PackJob, PackWorker
+from services.live.packer import Packed, PackJob, PackWorker
+from services.stream import CompressConfig, StreamEncoder
 from skelcomp_core.capture import load_initial_skeleton
 
 

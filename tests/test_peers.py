@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from services.peers import (
+from services.tools.peers import (
     DRACO_QUANT_BITS,
     DracoPeer,
     H264Peer,

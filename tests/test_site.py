@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from rerun.chunk import RrdReader
 
-from services.site import free_port
+from services.sites.site import free_port
 from tests.conftest import require_cmu
 
 CMU_01_03 = Path("/usr/share/assimp/models/BVH/01_03.bvh")
@@ -27,7 +27,7 @@ CMU_01_03 = Path("/usr/share/assimp/models/BVH/01_03.bvh")
 
 def _tiny_capture(out: Path, motion: Path) -> Path:
     """A small capture (4 clusters, 320x240, 12 frames) that a 2-core machine tracks in real time."""
-    from services.synth import SynthConfig, synthesize
+    from services.tools.synth import SynthConfig, synthesize
 
     cfg = SynthConfig(motion=str(motion), out=out, frames=12, clusters=4, width=320, height=240, jobs=1)
     synthesize(cfg, progress=False)
@@ -334,7 +334,7 @@ def test_children_of_a_killed_site_exit_too(tiny_data: Path, tmp_path: Path) -> 
 
 
 def test_the_view_line_names_the_senders_psnr_only_when_known() -> None:
-    from services.site import format_view
+    from services.sites.site import format_view
 
     view = {"frames_decoded": 9, "fps": 2.0, "mbit_s": 1.5, "ratio": 160.0, "frames_lost": 0}
     view |= {"latency_ms_p50": 400.0, "latency_ms_p95": 600.0}

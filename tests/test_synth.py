@@ -45,7 +45,7 @@ def test_capture_has_default_rig(capture_30) -> None:  # type: ignore[no-untyped
 
 def test_fused_cloud_lies_on_the_body(capture_30) -> None:  # type: ignore[no-untyped-def]
     """Median distance of fused frame-0 points to the rendered mesh is at most the noise level."""
-    from services.synth import build_scene
+    from services.tools.synth import build_scene
 
     cfg, cap = capture_30
     scene, _ = build_scene(cfg)
@@ -122,7 +122,7 @@ def test_deepmimic_dance_with_skirt(tmp_path: Path) -> None:
     """The second motion format and the loose garment, end to end on a small rig."""
     import importlib.util
 
-    from services.synth import SynthConfig, synthesize
+    from services.tools.synth import SynthConfig, synthesize
 
     if importlib.util.find_spec("pybullet_data") is None:
         pytest.skip("pybullet_data not installed (the 'deepmimic' extra; make test installs it)")

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from services.topics import zenoh_config
+from services.live.topics import zenoh_config
 
 
 def _shm(cfg: object) -> dict[str, object]:
@@ -32,8 +32,8 @@ def test_a_pool_too_small_is_refused() -> None:
 def test_the_replays_pool_is_eight_steps_and_fits_in_dev_shm() -> None:
     import logging
 
-    from services.replay import shm_pool_mb
-    from services.runtime import ServiceError
+    from services.errors import ServiceError
+    from services.live.replay import shm_pool_mb
 
     log = logging.getLogger("test")
     step = 10 * 640 * 480 * 5  # the default rig: 15.4 MB a time step

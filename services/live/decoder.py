@@ -25,36 +25,24 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
-import os
-import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
-import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
-from urllib.parse import quote
 
 import numpy as np
 import zenoh
 
 from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, StatsMessage, decode_as
-from services import topics
-from services.runtime import (
-    DEFAULT_ROUTER,
-    Runner,
-    ServiceError,
-    SummaryFile,
-    add_common,
-    open_session,
-    percentile,
-    rounded,
-    setup_logging,
-)
+from services.args import DEFAULT_ROUTER, Subcommands, add_common, parse_sink, positive_int
+from services.live import topics
+from services.live.rerun_sink import RerunSink, skeleton_strips
+from services.runtime import Runner, SummaryFile, open_session, percentile, rounded, setup_logging
+from services.stream import StreamDecoder
+from skelcomp_core import jit
 
 M = TypeVar("M", ModelPacket, FramePacket, StatsMessage)  # the messages the decoder reads
 
@@ -74,9 +62,7 @@ class DecoderConfig:
     poses_out: Path | None = None  # write every decoded frame's capture time and poses here (.npz)
 
 
-def add_parser(sub: Any) -> None:
-    from services.cli import _positive_int
-
+def add_parser(sub: Subcommands) -> None:
     p = sub.add_parser(
         "decoder",
         help="rebuild another site's stream and log it to Rerun",
@@ -94,9 +80,9 @@ def add_parser(sub: Any) -> None:
         "(a web viewer on 127.0.0.1, and with PATH a recording too) | none",
     )
     p.add_argument("--site", default=None, help="the watching site (names the liveliness token)")
-    p.add_argument("--max-frames", type=_positive_int, default=None, help="stop after N decoded frames")
-    p.add_argument("--web-port", type=_positive_int, default=9090, help="web viewer port for --rerun serve")
-    p.add_argument("--grpc-port", type=_positive_int, default=9876, help="gRPC port for --rerun serve")
+    p.add_argument("--max-frames", type=positive_int, default=None, help="stop after N decoded frames")
+    p.add_argument("--web-port", type=positive_int, default=9090, help="web viewer port for --rerun serve")
+    p.add_argument("--grpc-port", type=positive_int, default=9876, help="gRPC port for --rerun serve")
     p.add_argument(
         "--poses-out",
         type=Path,
@@ -107,27 +93,6 @@ def add_parser(sub: Any) -> None:
     )
     add_common(p)
     p.set_defaults(func=_cmd)
-
-
-def parse_sink(spec: str) -> tuple[str, str | None]:
-    """``save:PATH`` / ``connect:URL`` / ``connect`` / ``serve`` / ``serve:PATH`` / ``none`` ->
-    (kind, argument)."""
-    kind, sep, arg = spec.partition(":")
-    if kind == "save" and arg:
-        return kind, arg
-    if kind in ("connect", "serve"):
-        return kind, arg or None
-    if kind == "none" and not sep:
-        return kind, None
-    raise ServiceError(f"--rerun {spec!r}: expected save:PATH.rrd, connect:URL, serve[:PATH.rrd] or none")
-
-
-def viewer_url(web_port: int, grpc_port: int) -> str:
-    """The bundled web viewer's page, opened straight on the decoder's stream: the stream's URL
-    percent-encoded (a bare '+' in a query is a space) and no welcome screen (it fetches the
-    examples from the internet, and shows "Failed to load examples" until the stream arrives)."""
-    stream = quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
-    return f"http://127.0.0.1:{web_port}/?url={stream}&hide_welcome_screen"
 
 
 def _cmd(a: argparse.Namespace) -> int:
@@ -151,148 +116,6 @@ def _cmd(a: argparse.Namespace) -> int:
     return run(cfg, setup_logging("decoder", a.log_level))
 
 
-def _require_free_port(flag: str, port: int) -> None:
-    """A taken viewer port is bad input (exit 2), not a crash the site should retry."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError as exc:
-            raise ServiceError(f"{flag} {port}: 127.0.0.1:{port} is not free ({exc.strerror})") from None
-
-
-def _die_with_parent() -> None:
-    """In the viewer child: SIGTERM when the decoder dies, even by SIGKILL (Linux prctl)."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-class RerunSink:
-    """The decoder's view: a Rerun recording, or nothing at all for ``none`` (a null sink)."""
-
-    def __init__(self, spec: str, watch: str, web_port: int, grpc_port: int, log: logging.Logger) -> None:
-        self.kind, arg = parse_sink(spec)
-        self.path: str | None = arg if self.kind in ("save", "serve") else None
-        self.rec: Any = None
-        self.server: subprocess.Popen[bytes] | None = None
-        if self.kind == "none":
-            return
-        import rerun as rr
-        import rerun.blueprint as rrb
-
-        self.rr = rr
-        self.rec = rr.RecordingStream(f"skelcomp-{watch}", recording_id=str(uuid.uuid4()))
-        bp = rrb.Blueprint(
-            rrb.Horizontal(
-                rrb.Spatial3DView(origin="/world", name=f"site {watch}"),
-                rrb.Vertical(
-                    rrb.TimeSeriesView(origin="/plots/latency_ms", name="latency (ms)"),
-                    rrb.TimeSeriesView(origin="/plots/bytes", name="bytes per frame"),
-                    rrb.TimeSeriesView(origin="/plots/residual_level", name="residual level (%)"),
-                    rrb.TimeSeriesView(origin="/plots/points", name="points"),
-                    rrb.TimeSeriesView(origin="/plots/psnr_db", name="PSNR at the sender (dB)"),
-                ),
-                column_shares=[3, 1],
-            ),
-            rrb.TimePanel(timeline="frame"),
-            collapse_panels=True,
-        )
-        if self.kind == "save":
-            assert self.path is not None
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(self.path, default_blueprint=bp)
-        elif self.kind == "connect":
-            if arg:
-                self.rec.connect_grpc(arg, default_blueprint=bp)
-            else:
-                self.rec.connect_grpc(default_blueprint=bp)
-        else:  # serve: the bundled web viewer and a gRPC proxy, on 127.0.0.1 only
-            # rr.serve_grpc / serve_web_viewer bind 0.0.0.0 and take no address in Rerun 0.41, so
-            # the real rerun binary (not the Python wrapper, which orphans it on SIGTERM) serves.
-            import rerun_cli
-
-            for flag, port in (("--grpc-port", grpc_port), ("--web-port", web_port)):
-                _require_free_port(flag, port)
-            exe = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
-            args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port)]
-            args += ["--web-viewer-port", str(web_port), "--server-memory-limit", "1GB"]
-            self.server = subprocess.Popen(
-                [exe, *args],
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                start_new_session=True,
-                preexec_fn=_die_with_parent,
-            )
-            url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-            if self.path is None:
-                self.rec.connect_grpc(url, default_blueprint=bp)
-            else:  # and a recording of it, as `save` writes
-                Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-                self.rec.set_sinks(rr.GrpcSink(url), rr.FileSink(self.path), default_blueprint=bp)
-            log.info("watch live: %s", viewer_url(web_port, grpc_port))
-        self.rec.send_blueprint(bp)
-        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-
-    def log_frame(
-        self,
-        n: int,
-        capture_time_s: float,
-        points: np.ndarray,
-        colors: np.ndarray,
-        strips: np.ndarray,
-        nbytes: int,
-        latency_ms: float,
-        level: float,
-    ) -> None:
-        if self.rec is None:
-            return
-        rr, rec = self.rr, self.rec
-        rec.set_time("frame", sequence=n)
-        rec.set_time("capture_time", timestamp=capture_time_s)
-        # The cloud and its skeleton in one row of one entity: a viewer that lags behind the stream
-        # can only ever draw them together, never one frame's skeleton on another frame's cloud.
-        rec.log(
-            "world/person",
-            rr.Points3D(points, colors=colors, radii=0.004),
-            rr.LineStrips3D(strips, radii=0.01, colors=[255, 200, 0]),
-        )
-        rec.log("plots/bytes", rr.Scalars(float(nbytes)))
-        rec.log("plots/latency_ms", rr.Scalars(latency_ms))
-        rec.log("plots/residual_level", rr.Scalars(level))
-        rec.log("plots/points", rr.Scalars(float(len(points))))
-
-    def log_quality(self, n: int, capture_time_s: float, d1_db: float, y_db: float) -> None:
-        if self.rec is None:
-            return
-        rr, rec = self.rr, self.rec
-        rec.set_time("frame", sequence=n)
-        rec.set_time("capture_time", timestamp=capture_time_s)
-        rec.log("plots/psnr_db/d1", rr.Scalars(d1_db))
-        rec.log("plots/psnr_db/y", rr.Scalars(y_db))
-
-    def close(self) -> None:
-        if self.rec is not None:
-            self.rec.flush()
-            self.rec.disconnect()  # writes the .rrd footer
-        if self.server is not None:
-            self.server.terminate()
-            try:
-                self.server.wait(5)
-            except subprocess.TimeoutExpired:
-                self.server.kill()
-                self.server.wait(5)
-
-
-def skeleton_strips(model: ModelPacket, poses: np.ndarray) -> np.ndarray:
-    """(L, 2, 3) float32: each link from its joint (link origin) to its end (length along link z)."""
-    T = poses.astype(np.float64)
-    lengths = np.array([lk.length_m for lk in model.links])
-    start = T[:, :3, 3]
-    end = start + T[:, :3, 2] * lengths[:, None]
-    return np.stack([start, end], axis=1).astype(np.float32)
-
-
 def _empty_summary(cfg: DecoderConfig, rrd: str | None) -> dict[str, Any]:
     keys = ("frames_decoded", "frames_lost", "epochs", "rejected")
     nones = ("fps", "mbit_s", "ratio", "latency_ms_p50", "latency_ms_p95")
@@ -309,9 +132,6 @@ def _empty_summary(cfg: DecoderConfig, rrd: str | None) -> dict[str, Any]:
 
 
 def run(cfg: DecoderConfig, log: logging.Logger) -> int:
-    from services.compress import StreamDecoder
-    from skelcomp_core import jit
-
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
     jit.warm_up()  # the rebuild kernel, before the decoder shows up anywhere

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,8 +16,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from services.assets import load_body
-from skelcomp_core.capture import Capture, CaptureWriter
+from services.args import Subcommands, positive_float, positive_int
+from services.errors import UserError
+from services.tools.assets import load_body
+from skelcomp_core.capture import Capture, CaptureWriter, summarize
 from skelcomp_core.synth.body import (
     TRACKED_POINT_NAMES,
     initial_skeleton,
@@ -31,10 +35,6 @@ from skelcomp_core.synth.scene import Scene, render_frame
 
 # Bump when the rendering of a capture changes, so cached default captures are remade.
 SYNTH_VERSION = 2
-
-
-class UserError(Exception):
-    """A problem the user can fix (bad path, bad argument); printed as one line, no traceback."""
 
 
 @dataclass(frozen=True)
@@ -246,3 +246,76 @@ def format_summary(s: dict[str, Any]) -> str:
             f"source      {json.dumps(s.get('source', {}))}",
         ]
     )
+
+
+def add_parser(sub: Subcommands) -> None:
+    """`skelcomp synth` and `skelcomp inspect`."""
+    p = sub.add_parser(
+        "synth",
+        help="synthesize a TI capture from a motion clip",
+        description=(
+            "Render a real motion-capture clip through a skinned human body and a ring of RGB-D camera "
+            "clusters, with a stereo-like noise model, into a capture directory."
+        ),
+    )
+    p.add_argument("--motion", required=True, help="BVH file, DeepMimic clip file, or deepmimic:NAME")
+    p.add_argument("--out", required=True, type=Path, help="capture directory to create")
+    p.add_argument("--frames", type=positive_int, default=150, help="frames to render (default 150)")
+    p.add_argument(
+        "--start", type=int, default=None, help="clip frame to start at (default: skip a leading T-pose)"
+    )
+    p.add_argument("--clusters", type=positive_int, default=10, help="camera clusters on the ring (10)")
+    p.add_argument("--width", type=positive_int, default=640, help="image width in pixels (640)")
+    p.add_argument("--height", type=positive_int, default=480, help="image height in pixels (480)")
+    p.add_argument("--fps", type=positive_float, default=15.0, help="capture frame rate (15)")
+    p.add_argument("--noise", choices=["none", "low", "ti", "high"], default="ti", help="noise model (ti)")
+    p.add_argument("--garment", choices=["none", "skirt"], default="none", help="loose non-rigid garment")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (0)")
+    p.add_argument("--jobs", type=int, default=0, help="render processes (default: one per core)")
+    p.add_argument("--preview", action="store_true", help="also write DIR/preview.png (all clusters)")
+    p.add_argument("--force", action="store_true", help="replace an existing capture at --out")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("inspect", help="summarize an existing capture", description="Summarize a capture.")
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--preview", type=Path, default=None, help="write a PNG montage of frame --frame here")
+    p.add_argument("--frame", type=int, default=0, help="frame for --preview (0)")
+    p.set_defaults(func=_cmd_inspect)
+
+
+def _cmd_synth(a: argparse.Namespace) -> int:
+    cfg = SynthConfig(
+        motion=a.motion,
+        out=a.out,
+        frames=a.frames,
+        start=a.start,
+        clusters=a.clusters,
+        width=a.width,
+        height=a.height,
+        fps=a.fps,
+        noise=a.noise,
+        garment=a.garment,
+        seed=a.seed,
+        preview=a.preview,
+        force=a.force,
+        jobs=a.jobs,
+    )
+    cap = synthesize(cfg, progress=not a.json and sys.stderr.isatty())
+    s = summarize(cap)
+    print(json.dumps(s) if a.json else format_summary(s))
+    if a.preview and not a.json:
+        print(f"preview     {cfg.out / 'preview.png'}")
+    return 0
+
+
+def _cmd_inspect(a: argparse.Namespace) -> int:
+    cap = Capture(a.capture)
+    if a.preview is not None:
+        if not 0 <= a.frame < cap.frame_count:
+            raise UserError(f"--frame must be within 0..{cap.frame_count - 1}")
+        write_preview(cap, a.frame, a.preview)
+    s = summarize(cap)
+    print(json.dumps(s) if a.json else format_summary(s))
+    return 0

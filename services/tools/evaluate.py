@@ -17,6 +17,8 @@ degrees apart), D1 PSNR (peak = the reference's bounding-box diagonal) and Y PSN
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -27,9 +29,10 @@ import numpy as np
 from tqdm import tqdm
 
 from protocol import FramePacket, ModelPacket, decode_as, encode
-from services.compress import CompressConfig, StreamDecoder, StreamEncoder
-from services.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
-from skelcomp_core.capture import Capture, load_initial_skeleton
+from services.args import Subcommands, crf, positive_int, subset_of
+from services.stream import CompressConfig, StreamDecoder, StreamEncoder
+from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
+from skelcomp_core.capture import Capture, CaptureError, load_initial_skeleton
 from skelcomp_core.metrics import d1_y_psnr, psnr, ring_views, splat
 
 LEVELS = (0.0, 25.0, 50.0, 100.0)
@@ -207,6 +210,48 @@ def evaluate(
     }
 
 
+def add_parser(sub: Subcommands) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="measure skelcomp at residual levels 0/25/50/100 against yang, rvl-jpeg, h264 and draco",
+        description=(
+            "Track the capture once, pack every frame at residual levels 0, 25, 50 and 100, run the peer "
+            "codecs on the same frames, and report ratio, bits per point, Mbit/s, encode/decode ms, "
+            "render-PSNR, D1 PSNR and Y PSNR per method (means; per frame with --json)."
+        ),
+    )
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--frames", type=positive_int, default=None, help="evaluate only the first N frames")
+    p.add_argument("--stride", type=positive_int, default=2, help="pixel stride of the reference cloud (2)")
+    p.add_argument("--plot", type=Path, default=None, help="write a rate-distortion PNG here")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument(
+        "--methods",
+        type=subset_of(METHODS, "method"),
+        default=None,
+        help="comma-separated subset, e.g. skelcomp-100,h264 (default: all eight)",
+    )
+    p.add_argument(
+        "--h264-crf",
+        type=crf,
+        default=13,
+        help="CRF of the h264 peer's colour streams, 0 (best) .. 51 (default 13; depth stays lossless)",
+    )
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    cap = Capture(a.capture)
+    if a.plot is not None and not a.plot.parent.is_dir():
+        raise CaptureError(f"--plot: directory {a.plot.parent} does not exist")
+    methods = a.methods if a.methods is not None else METHODS
+    s = evaluate(cap, frames=a.frames, stride=a.stride, methods=methods, progress=True, h264_crf=a.h264_crf)
+    if a.plot is not None:
+        plot_rd(s, a.plot)
+    print(json.dumps(s) if a.json else format_table(s))
+    return 0
+
+
 def format_table(summary: dict[str, Any]) -> str:
     """The summary as a plain-text table (means over the frames; null dB = identical, infinite)."""
 
@@ -229,6 +274,7 @@ def format_table(summary: dict[str, Any]) -> str:
 
 def plot_rd(summary: dict[str, Any], path: Path) -> None:
     """Rate-distortion PNG: bits per point (log) against render-PSNR, one marker per method."""
+    # matplotlib takes about half a second to import, and only the plot needs it.
     import matplotlib
 
     matplotlib.use("Agg")

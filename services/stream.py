@@ -1,19 +1,16 @@
-"""`skelcomp compress` / `decompress`: a capture to a .skc stream file and back to PLY point clouds.
+"""A stream's two ends: the encoder (tracker, shared model, frame packer) and the decoder.
 
-The adapter between the core (tracker, residual codec) and the wire (protocol messages, map codecs).
+The adapter between the core (tracker, residual codec) and the wire (protocol messages, map codecs),
+driven alike by the live encoder and decoder, `skelcomp compress` / `decompress` and `evaluate`.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from protocol import (
     ATLAS_LINK,
@@ -22,14 +19,10 @@ from protocol import (
     LinkSpec,
     ModelPacket,
     ResidualMap,
-    StreamReader,
-    StreamWriter,
-    encode,
 )
 from protocol.mapcodec import codec as map_codec
 from protocol.quant import snap_poses
 from skelcomp_core.camera import FusedCloud
-from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.codec.codec import Atlas, Codec, SkeletonModel
 from skelcomp_core.codec.residuals import NO_DATA, Residual, fill_unseen
 from skelcomp_core.skeleton import Link, Skeleton
@@ -355,98 +348,3 @@ class StreamDecoder:
             decode_residuals(packet, len(self.model.links)),
             packet.residual_level,
         )
-
-
-def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = False) -> Iterator[Any]:
-    """Yield the model packet, then (FramePacket, encode_ms) per frame."""
-    skel = load_initial_skeleton(capture.path)
-    dense = capture.fuse(0, stride=cfg.model_stride, normals=True)
-    enc = StreamEncoder(
-        skel, dense, raw_bytes_per_frame=capture.raw_bytes_per_frame(), fps=capture.fps, cfg=cfg
-    )
-    yield enc.model
-    n = capture.frame_count if cfg.frames is None else min(cfg.frames, capture.frame_count)
-    for i in tqdm(range(n), desc="compressing", unit="frame", disable=not progress, leave=False):
-        frame = capture.frame(i)
-        dense_i = None
-        if cfg.level > 0:
-            cloud, dense_i = capture.fuser.fuse_pair(
-                list(frame.depth_mm), list(frame.color_rgb), cfg.input_stride, cfg.residual_stride
-            )
-        else:
-            cloud = capture.fuse(frame, stride=cfg.input_stride, normals=True)
-        fp, _, ms = enc.encode(cloud, i, i / capture.fps, residual_cloud=dense_i)
-        yield fp, ms
-
-
-def compress(capture: Capture, out: Path, cfg: CompressConfig, progress: bool = False) -> dict[str, Any]:
-    """Write a .skc stream; returns its summary."""
-    sizes: list[int] = []
-    enc_ms: list[float] = []
-    model_bytes = 0
-    with StreamWriter(out) as w:
-        for item in compress_frames(capture, cfg, progress):
-            if isinstance(item, ModelPacket):
-                packet = encode(item)
-                model_bytes = len(packet)
-                w.write_bytes(packet)
-                continue
-            fp, ms = item
-            packet = encode(fp)
-            sizes.append(len(packet))
-            w.write_bytes(packet)
-            enc_ms.append(ms)
-    raw = capture.raw_bytes_per_frame() * len(sizes)
-    total = model_bytes + sum(sizes)
-    return {
-        "stream": str(out),
-        "frames": len(sizes),
-        "residual_level": cfg.level,
-        "model_bytes": model_bytes,
-        "frame_bytes_median": int(np.median(sizes)),
-        "ratio": raw / total,
-        "residual_ms_median": float(np.median(enc_ms)),
-    }
-
-
-def decode_stream(path: Path) -> Iterator[tuple[FramePacket, np.ndarray, np.ndarray]]:
-    """Yield (frame packet, (N, 3) float32 world points, (N, 3) uint8 colours) per frame."""
-    dec = StreamDecoder()
-    with StreamReader(path) as reader:
-        for msg in reader:
-            if isinstance(msg, ModelPacket):
-                dec.set_model(msg)
-            elif isinstance(msg, FramePacket):
-                try:
-                    pts, col = dec.decode(msg)
-                except ValueError as exc:
-                    raise ValueError(f"{path}: {exc}") from None
-                yield msg, pts, col
-
-
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
-    """Binary little-endian PLY with x, y, z (float32) and red, green, blue (uint8)."""
-    n = len(points)
-    rec = np.empty(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
-    rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
-    rec["r"], rec["g"], rec["b"] = colors[:, 0], colors[:, 1], colors[:, 2]
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {n}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    with path.open("wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(rec.tobytes())
-
-
-def decompress(path: Path, out_dir: Path, progress: bool = False) -> dict[str, Any]:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    n = 0
-    points: list[int] = []
-    for msg, pts, col in tqdm(decode_stream(path), desc="decoding", unit="frame", disable=not progress):
-        write_ply(out_dir / f"frame_{msg.seq:06d}.ply", pts, col)
-        n += 1
-        points.append(len(pts))
-    return {"frames": n, "out": str(out_dir), "points_median": int(np.median(points)) if points else 0}

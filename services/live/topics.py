@@ -24,6 +24,8 @@ from typing import Any
 
 import zenoh
 
+from services.args import parse_endpoint
+
 ROOT = "ti"
 SERVICES = ("router", "replay", "encoder", "decoder")
 
@@ -78,20 +80,6 @@ def alive_all(site: str) -> str:
     return f"{ROOT}/{site}/alive/**"
 
 
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+")
-
-
-def check_endpoint(endpoint: str) -> str:
-    """``tcp/HOST:PORT`` (or another zenoh locator); a clear error for anything else."""
-    if not _ENDPOINT.match(endpoint):
-        raise ValueError(f"endpoint {endpoint!r} must look like tcp/HOST:PORT")
-    if endpoint.startswith(("tcp/", "udp/")):
-        host, sep, port = endpoint[4:].rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"endpoint {endpoint!r} must look like tcp/HOST:PORT with a port 1-65535")
-    return endpoint
-
-
 RETRY: dict[str, Any] = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
@@ -117,7 +105,7 @@ def zenoh_config(
     if mode not in ("router", "client", "peer"):
         raise ValueError(f"zenoh mode must be router, client or peer, got {mode!r}")
     for ep in (*listen, *connect):
-        check_endpoint(ep)
+        parse_endpoint(ep)
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")

@@ -25,9 +25,7 @@ from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, Protocol
 
-import av
 import cv2
-import DracoPy
 import numpy as np
 import numpy.typing as npt
 
@@ -43,6 +41,20 @@ H264_COLOR_CRF = 13
 H264_PRESET = "veryfast"
 DRACO_QUANT_BITS = 11
 DRACO_LEVEL = 7
+
+
+def _av() -> Any:
+    """PyAV (libx264), imported on first use: it is part of the optional `peers` extra."""
+    import av
+
+    return av
+
+
+def _draco() -> Any:
+    """DracoPy, imported on first use: it is part of the optional `peers` extra."""
+    import DracoPy
+
+    return DracoPy
 
 
 # --------------------------------------------------------------------------------------------------
@@ -275,7 +287,7 @@ class RvlPeer(_MapPeer):
 
 
 def _h264_encoder(width: int, height: int, pix_fmt: str, options: dict[str, str]) -> Any:
-    ctx = av.CodecContext.create("libx264", "w")
+    ctx = _av().CodecContext.create("libx264", "w")
     ctx.width, ctx.height, ctx.pix_fmt = width, height, pix_fmt
     ctx.time_base = Fraction(1, 15)
     ctx.options = {"preset": H264_PRESET, "tune": "zerolatency", **options}
@@ -295,7 +307,7 @@ class H264Peer(_MapPeer):
         self.crf = crf
         self._enc_color = [_h264_encoder(w, h, "yuv420p", {"crf": str(crf)}) for h, w in self.shapes]
         self._enc_depth = [_h264_encoder(w, h, "yuv444p", {"qp": "0"}) for h, w in self.shapes]
-        self._dec = [av.CodecContext.create("h264", "r") for _ in range(2 * len(self.shapes))]
+        self._dec = [_av().CodecContext.create("h264", "r") for _ in range(2 * len(self.shapes))]
         self._pts = 0
 
     @staticmethod
@@ -308,9 +320,11 @@ class H264Peer(_MapPeer):
             planes = np.zeros((3, *d.shape), np.uint8)
             planes[0] = d >> 8
             planes[1] = d & 0xFF
-            fd = av.VideoFrame.from_ndarray(planes, format="yuv444p")
-            fc = av.VideoFrame.from_ndarray(np.ascontiguousarray(c), format="rgb24").reformat(
-                format="yuv420p"
+            fd = _av().VideoFrame.from_ndarray(planes, format="yuv444p")
+            fc = (
+                _av()
+                .VideoFrame.from_ndarray(np.ascontiguousarray(c), format="rgb24")
+                .reformat(format="yuv420p")
             )
             fd.pts = fc.pts = self._pts
             out.append(self._packets(self._enc_depth[k], fd))
@@ -319,7 +333,7 @@ class H264Peer(_MapPeer):
         return out
 
     def _decode_one(self, i: int, data: bytes) -> Any:
-        frames = self._dec[i].decode(av.Packet(data)) if data else []
+        frames = self._dec[i].decode(_av().Packet(data)) if data else []
         if len(frames) != 1:
             raise ValueError(f"H.264 stream {i}: {len(frames)} frames decoded from one frame's packet")
         return frames[0]
@@ -344,7 +358,7 @@ class DracoPeer:
 
     def encode(self, depths: list[U16], colors: list[U8]) -> list[bytes]:
         cloud = self.fuser.fuse(list(depths), list(colors), self.stride)
-        data = DracoPy.encode(
+        data = _draco().encode(
             cloud.points_world,
             quantization_bits=DRACO_QUANT_BITS,
             compression_level=DRACO_LEVEL,
@@ -353,7 +367,7 @@ class DracoPeer:
         return [bytes(data)]
 
     def decode(self, payloads: list[bytes]) -> Decoded:
-        pc = DracoPy.decode(payloads[0])
+        pc = _draco().decode(payloads[0])
         pts = np.asarray(pc.points, dtype=np.float32).reshape(-1, 3)
         col = np.asarray(pc.colors, dtype=np.uint8).reshape(-1, 3)
         return Decoded(pts, col)

@@ -8,6 +8,7 @@ a bounded time, then their summaries are merged into one per-site report.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import shutil
@@ -21,8 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from services.decoder import viewer_url
-from services.site import _die_with_parent, format_view, free_port, wait_for_port
+import zenoh
+
+from protocol import ProtocolError, StatsMessage, decode
+from services.args import Subcommands, level, positive_float
+from services.live import topics
+from services.live.rerun_sink import viewer_url
+from services.runtime import die_with_parent
+from services.sites.site import format_view, free_port, wait_for_port
+from services.tools.captures import DEFAULT_CAPTURE_DIR, DEFAULT_CAPTURES, cached_capture, default_capture
 
 VIEW_KEYS = (
     "frames_decoded",
@@ -90,10 +98,6 @@ class StatusWatch:
     encoder's latest stats, seen through a zenoh client of site A's router (linked to B's)."""
 
     def __init__(self, endpoint: str) -> None:
-        import zenoh
-
-        from services import topics
-
         self._lock = threading.Lock()
         self.alive: dict[str, set[str]] = {}
         self.stats: dict[str, dict[str, float]] = {}
@@ -103,9 +107,7 @@ class StatusWatch:
             self.session.declare_subscriber(topics.stats("*"), self._on_stats),
         ]
 
-    def _on_alive(self, sample: Any) -> None:
-        import zenoh
-
+    def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")  # ti/<site>/alive/<service>
         if len(parts) < 4:
             return
@@ -116,9 +118,7 @@ class StatusWatch:
             else:
                 up.add("/".join(parts[3:]))
 
-    def _on_stats(self, sample: Any) -> None:
-        from protocol import ProtocolError, StatsMessage, decode
-
+    def _on_stats(self, sample: zenoh.Sample) -> None:
         try:
             msg = decode(sample.payload.to_bytes())
         except ProtocolError:
@@ -151,6 +151,57 @@ SERVE_PORTS = {"A": (9090, 9876), "B": (9091, 9877)}
 
 def rrd_path(cfg: DemoConfig, name: str, other: str) -> Path:
     return cfg.rerun_dir / f"site-{name}-watching-{other}.rrd"
+
+
+def add_parser(sub: Subcommands) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="two linked TI sites on this machine, each watching the other (bounded time)",
+        description=(
+            "Run two TI sites on this machine: A replays the built-in capture default-a (CMU 01_01), "
+            "B default-b (CMU 01_03); each has its own router, replay, encoder and decoder, the routers "
+            "are linked and each site's decoder rebuilds the other's person into a Rerun recording. "
+            "Synthesizes the captures on first use (about a minute each), then reuses them."
+        ),
+    )
+    p.add_argument("--duration", type=positive_float, default=30.0, help="seconds of streaming (30)")
+    p.add_argument("--json", action="store_true", help="print one JSON object with a sites list")
+    p.add_argument("--data", type=Path, default=DEFAULT_CAPTURE_DIR, help="where default captures live")
+    p.add_argument(
+        "--rerun-dir", type=Path, default=Path("out/demo"), help="where the .rrd files go (out/demo)"
+    )
+    p.add_argument(
+        "--rerun",
+        choices=["save", "serve"],
+        default="save",
+        help="save: one .rrd per site (default); serve: live web viewers on 127.0.0.1",
+    )
+    p.add_argument("--residuals", type=level, default=None, help="encoder residual level, percent")
+    p.add_argument("--workdir", type=Path, default=None, help="the sites' logs and summaries (a temp dir)")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    caps = []
+    for name in ("default-a", "default-b"):
+        if cached_capture(a.data, name) is None:
+            print(
+                f"demo: synthesizing {name} from {Path(DEFAULT_CAPTURES[name]).name} (once; about a minute)",
+                file=sys.stderr,
+                flush=True,
+            )
+        caps.append(default_capture(a.data, name, progress=sys.stderr.isatty()).path)
+    cfg = DemoConfig(
+        captures=(caps[0], caps[1]),
+        rerun_dir=a.rerun_dir,
+        duration_s=a.duration,
+        rerun=a.rerun,
+        residuals=a.residuals,
+        workdir=a.workdir,
+    )
+    r = run_demo(cfg)
+    print(json.dumps(r) if a.json else format_demo(r))
+    return 0 if all(s["error"] is None and s["frames_decoded"] > 0 for s in r["sites"]) else 1
 
 
 def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
@@ -194,7 +245,7 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     start_new_session=True,
-                    preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+                    preexec_fn=die_with_parent,
                 )
             say(
                 f"site {name} (capture {capture.name}, router {ends[name]}) watching {other}: "

@@ -32,17 +32,10 @@ from typing import Any
 import zenoh
 
 from protocol import CaptureFrame, LinkSpec, RigCamera, RigInfo, capture_tag, encode
-from services import topics
-from services.runtime import (
-    DEFAULT_ROUTER,
-    Runner,
-    ServiceError,
-    SummaryFile,
-    add_common,
-    nonneg_float,
-    open_session,
-    setup_logging,
-)
+from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float, positive_float, positive_int
+from services.errors import ServiceError
+from services.live import topics
+from services.runtime import Runner, SummaryFile, open_session, setup_logging
 from skelcomp_core.capture import Capture, load_initial_skeleton
 
 #: Time steps of raw frames the replay's shared-memory pool holds by default: the encoder keeps up
@@ -69,9 +62,7 @@ class ReplayConfig:
     summary: Path | None = None
 
 
-def add_parser(sub: Any) -> None:
-    from services.cli import _positive_float, _positive_int
-
+def add_parser(sub: Subcommands) -> None:
     p = sub.add_parser(
         "replay",
         help="publish a capture's cluster frames live, paced in real time",
@@ -84,8 +75,8 @@ def add_parser(sub: Any) -> None:
     p.add_argument("capture", type=Path, help="capture directory")
     p.add_argument("--site", required=True, help="site name (the topic namespace ti/SITE/)")
     p.add_argument("--loop", action="store_true", help="start over after the last frame")
-    p.add_argument("--frames", type=_positive_int, default=None, help="replay only the first N frames")
-    p.add_argument("--fps", type=_positive_float, default=None, help="pace at FPS instead of the capture's")
+    p.add_argument("--frames", type=positive_int, default=None, help="replay only the first N frames")
+    p.add_argument("--fps", type=positive_float, default=None, help="pace at FPS instead of the capture's")
     p.add_argument("--drop-cluster", default=None, metavar="NAME", help="stop publishing this cluster ...")
     p.add_argument(
         "--after", type=int, default=0, metavar="N", help="... after N published time steps (default 0)"
@@ -99,7 +90,7 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument(
         "--shm-pool-mb",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="MB",
         help=(

@@ -26,6 +26,9 @@ from typing import Any
 import numpy as np
 
 from protocol import ModelPacket, decode_as, encode
+from services.stream import CompressConfig, FramePacker, StreamDecoder
+from skelcomp_core import jit
+from skelcomp_core.metrics import d1_y_psnr
 
 
 @dataclass(frozen=True)
@@ -63,10 +66,6 @@ class Packed:
 def _serve(conn: Connection) -> None:
     """The worker process: ("model", model bytes, CompressConfig) and ("frame", PackJob) in,
     ("packet", ...) or ("error", seq, text) out, in order, until "stop" or the pipe closes."""
-    from services.compress import FramePacker, StreamDecoder
-    from skelcomp_core import jit
-    from skelcomp_core.metrics import d1_y_psnr
-
     jit.warm_up()  # the residual kernels, before the first frame (loaded from their cache)
     conn.send(("ready",))
 
@@ -162,7 +161,7 @@ class PackWorker:
         with self._lock:
             return len(self._pending)
 
-    def set_model(self, model: ModelPacket, cfg: Any) -> None:
+    def set_model(self, model: ModelPacket, cfg: CompressConfig) -> None:
         """Frames submitted from now on are packed against this model (CompressConfig `cfg`)."""
         self._send(("model", encode(model), cfg))
 

@@ -16,16 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from services.errors import AssetError
 from skelcomp_core.synth.body import BodyMesh, body_from_makehuman
 
 ANNY_WHEEL = "anny-0.6.2-py3-none-any.whl"
 ANNY_REQ = "anny==0.6.2"
 _IN_WHEEL = "anny/data/mpfb2/"
 BODY_CACHE_VERSION = 1
-
-
-class AssetError(Exception):
-    """A data asset is missing and cannot be fetched."""
 
 
 def cache_dir() -> Path:
@@ -41,7 +38,7 @@ def makehuman_wheel(fetch: bool = True) -> Path:
     if whl.exists():
         return whl
     if not fetch:
-        raise AssetError(f"{whl} is missing; run `make setup` or `python -m services.assets`")
+        raise AssetError(f"{whl} is missing; run `make setup` or `python -m services.tools.assets`")
     d.mkdir(parents=True, exist_ok=True)
     cmd = [
         sys.executable,

@@ -3,13 +3,13 @@
 Threads: zenoh callbacks only append the raw payload to a bounded deque (the newest few time steps'
 worth; older ones fall off) and set an event.  The main thread does everything else:
 
-1. decode the queued :class:`protocol.CaptureFrame` s into a :class:`StepAssembler`;
+1. decode the queued :class:`protocol.CaptureFrame` s into a :class:`services.live.assembler.StepAssembler`;
 2. take the *newest* closed time step (complete: every cluster reported; or incomplete: the step
    timeout passed, or a newer step is complete) and drop every older one (``steps_dropped``): latency
    beats completeness, and nothing ever queues behind a slow tracker;
 3. fuse it with the rig's calibration (learnt from the replay's ``ti/<site>/rig`` queryable) and
-   track it with :class:`services.compress.StreamEncoder`'s tracker;
-4. hand the tracked frame to the packing worker (:mod:`services.packer`, a child process: residual
+   track it with :class:`services.stream.StreamEncoder`'s tracker;
+4. hand the tracked frame to the packing worker (:mod:`services.live.packer`, a child process: residual
    grids, map codecs, packet bytes) and go on with the next step; the worker's reader thread
    publishes each packet as it comes back. Without the worker (``--no-pipeline``, or after it
    died) the frame is packed and published here.
@@ -38,43 +38,32 @@ import struct
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import zenoh
 
-from protocol import (
-    CaptureFrame,
-    ControlMessage,
-    InvalidField,
-    ProtocolError,
-    RigInfo,
-    StatsMessage,
-    decode,
-    decode_as,
-    encode,
-    parse_capture_tag,
-)
-from services import topics
-from services.packer import Packed, PackJob, PackWorker
+from protocol import ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
+from services import args
+from services.args import DEFAULT_ROUTER, Subcommands, add_common
+from services.live import topics
+from services.live.assembler import ClusterShare, StepAssembler, materialize, part_of
+from services.live.packer import Packed, PackJob, PackWorker
 from services.runtime import (
-    DEFAULT_ROUTER,
     Runner,
     SummaryFile,
-    add_common,
     median,
     open_session,
     percentile,
     rounded,
     setup_logging,
 )
-
-if TYPE_CHECKING:
-    from services.compress import StreamEncoder
-    from skelcomp_core.camera import Camera, FusedCloud
-    from skelcomp_core.skeleton import Skeleton
+from services.stream import CompressConfig, StreamEncoder
+from skelcomp_core import jit
+from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
+from skelcomp_core.skeleton import Link, Skeleton
 
 U32 = 2**32
 
@@ -94,9 +83,7 @@ class EncoderConfig:
     summary: Path | None = None
 
 
-def add_parser(sub: Any) -> None:
-    from services.cli import _level, _positive_float, _positive_int
-
+def add_parser(sub: Subcommands) -> None:
     p = sub.add_parser(
         "encoder",
         help="track and compress a site's live cluster frames into model/frame packets",
@@ -108,18 +95,20 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument("--site", required=True, help="site whose capture to encode")
     p.add_argument(
-        "--residuals", type=_level, default=100.0, help="residual level in percent, 0-100 (default 100)"
+        "--residuals", type=args.level, default=100.0, help="residual level in percent, 0-100 (default 100)"
     )
     p.add_argument(
         "--step-timeout-ms",
-        type=_positive_float,
+        type=args.positive_float,
         default=60.0,
         help="close an incomplete time step this long after its first cluster arrived (default 60)",
     )
-    p.add_argument("--input-stride", type=_positive_int, default=4, help="pixel stride of tracked input (4)")
-    p.add_argument("--model-stride", type=_positive_int, default=2, help="pixel stride of the model (2)")
     p.add_argument(
-        "--stats-period", type=_positive_float, default=1.0, help="seconds between stats messages (1)"
+        "--input-stride", type=args.positive_int, default=4, help="pixel stride of tracked input (4)"
+    )
+    p.add_argument("--model-stride", type=args.positive_int, default=2, help="pixel stride of the model (2)")
+    p.add_argument(
+        "--stats-period", type=args.positive_float, default=1.0, help="seconds between stats messages (1)"
     )
     p.add_argument(
         "--no-pipeline",
@@ -149,34 +138,6 @@ def _cmd(a: argparse.Namespace) -> int:
     return run(cfg, setup_logging("encoder", a.log_level))
 
 
-# --------------------------------------------------------------------------------------------------
-# Time-step assembly
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class Part:
-    """One cluster's message of a time step: decoded, or still the raw payload (decoded if taken)."""
-
-    cluster: str
-    step: int
-    frame: int
-    msg: CaptureFrame | None = None
-    payload: bytes | None = None  # the packet, decoded only if its step is taken
-
-
-@dataclass
-class Step:
-    """The clusters of one time step received so far."""
-
-    step: int
-    frame: int
-    first_arrival: float  # monotonic seconds
-    parts: dict[str, Part] = field(default_factory=dict)
-
-
-#: A jump of the publisher's step counter larger than this is a restarted publisher, not drops.
-RESTART_GAP = 1000
 #: More time steps than this since the last tracked one, and the tracker starts over at the model
 #: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
 #: followed, every 4th loses the person).
@@ -185,145 +146,8 @@ MAX_TRACK_GAP = 4
 #: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
 STEPS_KEPT = 8
 CATCH_UP_STRIDE = 2
-#: A step with fewer than this share of the clusters that recent steps had is not tracked (see
-#: steps_sparse); "recent" is the last SPARSE_WINDOW steps, so clusters that stopped for good stop
-#: counting after that many steps.
-MIN_CLUSTER_SHARE = 0.6
-SPARSE_WINDOW = 15
 #: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
 QUALITY_PERIOD_S = 1.0
-
-
-class ClusterShare:
-    """Is a time step sparse: fewer than MIN_CLUSTER_SHARE of the clusters the last SPARSE_WINDOW
-    steps had at most? Clusters that stopped for good stop counting after that many steps, so the
-    rest is tracked again (degraded) rather than never."""
-
-    def __init__(self) -> None:
-        self._arrived: collections.deque[int] = collections.deque(maxlen=SPARSE_WINDOW)
-
-    def sparse(self, clusters: int) -> bool:
-        """Record a step with this many clusters and say whether it is sparse."""
-        out = bool(self._arrived) and clusters < MIN_CLUSTER_SHARE * max(self._arrived)
-        self._arrived.append(clusters)
-        return out
-
-
-class StepAssembler:
-    """Groups a site's cluster messages by time step; hands out the newest closed step, counts the rest.
-
-    A step is closed when every cluster has reported, when ``timeout_s`` has passed since its first
-    cluster arrived, or when a newer step is complete. (Not merely begun: the clusters publish on
-    separate keys, so under load a step's last cluster may arrive after the next step's first.)
-    ``take`` returns the newest closed step (or a closed step of ``priority_frame``, the frame a
-    (re)initialization needs, if one is pending) and
-    forgets every older step: those count as ``dropped`` (including steps never seen at all, from the
-    gaps of the publisher's step counter).  At most ``keep`` steps are held (plus any of the
-    priority frame), so memory stays bounded however slow the consumer is.
-
-    A step of the priority frame times out only after ``priority_timeout_s`` (default the larger
-    of ``timeout_s`` and 2 s): the model can only be built from it complete, and a replay starved
-    of CPU may take longer than ``timeout_s`` to publish one step's clusters (seen in the two-site
-    demo: the model step closed incomplete, and the encoder waited a whole loop for the next one).
-    """
-
-    def __init__(
-        self, clusters: list[str], timeout_s: float, keep: int = 4, priority_timeout_s: float | None = None
-    ) -> None:
-        self.clusters = clusters
-        self.timeout_s = timeout_s
-        self.priority_timeout_s = max(timeout_s, 2.0) if priority_timeout_s is None else priority_timeout_s
-        self.keep = keep
-        self.pending: dict[int, Step] = {}
-        self.last_taken = -1
-        self.dropped = 0
-        self.restarts = 0
-        self.taken = 0
-        self.stale = 0  # messages of a step older than the last one taken
-        self.rejected = 0  # messages that do not fit the rig (unknown cluster)
-
-    def add(self, part: Part, now: float, priority_frame: int | None = None) -> bool:
-        if part.cluster not in self.clusters:
-            self.rejected += 1
-            return False
-        if part.step <= self.last_taken:
-            self.stale += 1
-            return False
-        st = self.pending.get(part.step)
-        if st is None:
-            st = self.pending[part.step] = Step(part.step, part.frame, now)
-            if len(self.pending) > self.keep:
-                old = [k for k in sorted(self.pending) if self.pending[k].frame != priority_frame]
-                for k in old[: len(self.pending) - self.keep]:
-                    del self.pending[k]
-        st.parts[part.cluster] = part
-        return True
-
-    def _complete(self, st: Step) -> bool:
-        return len(st.parts) == len(self.clusters)
-
-    def take(
-        self,
-        now: float,
-        priority_frame: int | None = None,
-        wait_for_priority: bool = False,
-        patient: bool = True,
-        catch_up: tuple[int, int, int] | None = None,
-    ) -> Step | None:
-        """The newest closed step, or (`priority_frame`) a closed step of that frame if there is one.
-        With `wait_for_priority`, a step of that frame still open holds back every newer one until
-        it closes (all its clusters, or its timeout): what a tracker that must start over at that
-        frame needs, instead of newer steps it cannot use. Steps of that frame time out after
-        priority_timeout_s if `patient` (a model needs them complete), else after timeout_s.
-
-        `catch_up` (last, max_gap, stride): a tracker that can follow only steps at most max_gap
-        after its last one (`last`) and is behind (the newest closed step is further) gets the
-        newest closed step at most `stride` after `last` instead, if one is held: it works through
-        the backlog every stride-th step rather than start over."""
-        if not self.pending:
-            return None
-        newest_complete = max((s.step for s in self.pending.values() if self._complete(s)), default=-1)
-        prio_timeout = self.priority_timeout_s if patient else self.timeout_s
-        closed = [
-            s
-            for s in self.pending.values()
-            if self._complete(s)
-            or s.step < newest_complete
-            or now - s.first_arrival >= (prio_timeout if s.frame == priority_frame else self.timeout_s)
-        ]
-        if wait_for_priority and any(
-            s.frame == priority_frame and s not in closed for s in self.pending.values()
-        ):
-            return None
-        if not closed:
-            return None
-        pick = max(closed, key=lambda s: s.step)
-        if catch_up is not None:
-            last, max_gap, stride = catch_up
-            near = [s for s in closed if last < s.step <= last + stride]
-            if pick.step - last > max_gap and near:
-                pick = max(near, key=lambda s: s.step)
-        if priority_frame is not None:
-            prio = [s for s in closed if s.frame == priority_frame]
-            if prio:
-                pick = max(prio, key=lambda s: s.step)
-        gap = pick.step - self.last_taken - 1
-        if self.last_taken >= 0 and gap > RESTART_GAP:
-            self.restarts += 1
-        elif self.last_taken >= 0:
-            self.dropped += max(0, gap)
-        for k in [k for k in self.pending if k <= pick.step]:
-            del self.pending[k]
-        self.last_taken = pick.step
-        self.taken += 1
-        return pick
-
-    def holds(self, frame: int) -> bool:
-        """Is a step of this capture frame pending?"""
-        return any(s.frame == frame for s in self.pending.values())
-
-    def queued(self) -> int:
-        return len(self.pending)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -332,8 +156,6 @@ class StepAssembler:
 
 
 def _skeleton(rig: RigInfo) -> Skeleton:
-    from skelcomp_core.skeleton import Link, Skeleton
-
     return Skeleton(
         tuple(
             Link(lk.name, lk.parent, np.asarray(lk.joint_m), np.asarray(lk.axis), lk.length_m, lk.radius_m)
@@ -343,8 +165,6 @@ def _skeleton(rig: RigInfo) -> Skeleton:
 
 
 def _cameras(rig: RigInfo) -> list[Camera]:
-    from skelcomp_core.camera import Camera, Intrinsics
-
     return [
         Camera(c.name, Intrinsics(c.fx, c.fy, c.cx, c.cy, c.width, c.height), np.asarray(c.T_world_camera))
         for c in rig.cameras
@@ -395,10 +215,6 @@ class _Stats:
 
 
 def run(cfg: EncoderConfig, log: logging.Logger) -> int:
-    from services.compress import CompressConfig, StreamEncoder
-    from skelcomp_core import jit
-    from skelcomp_core.camera import Fuser
-
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
     # The compiled kernels are loaded (or, on a machine's first run, compiled) before the encoder
@@ -671,7 +487,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             drain()
             now = time.monotonic()
             while prio[1] or box[0]:
-                part = _part(*(prio[1] or box[0]).popleft())
+                part = part_of(*(prio[1] or box[0]).popleft())
                 if isinstance(part, ProtocolError):
                     rejected += 1
                     log.warning("rejected a capture packet (%d so far): %s", rejected, part)
@@ -704,7 +520,7 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
             )
             if step is None:
                 continue
-            frames, bad = _materialize(step, shapes)
+            frames, bad = materialize(step, shapes)
             rejected += len(bad)
             for e in bad:
                 log.warning("rejected a capture packet (%d so far): %s", rejected, e)
@@ -894,53 +710,6 @@ def _by_loop(quality: collections.deque[tuple[int, int, float, float, int]]) -> 
         }
         for k, v in sorted(loops.items())
     ]
-
-
-def _part(key: str, tag: bytes | None, payload: bytes) -> Part | ProtocolError:
-    """A queued message as an assembler part: from its capture tag if it has one (no copy), else decoded."""
-    cluster = topics.cluster_of(key)
-    if tag is not None:
-        try:
-            step, frame = parse_capture_tag(tag)
-            return Part(cluster, step, frame, payload=payload)
-        except ProtocolError:
-            pass  # a foreign attachment: fall back to the packet itself
-    try:
-        msg = decode_as(payload, CaptureFrame)
-    except ProtocolError as e:
-        return e
-    if msg.cluster != cluster:
-        return InvalidField(f"cluster {msg.cluster!r} published on the topic of {cluster!r}")
-    return Part(cluster, msg.step, msg.frame, msg=msg)
-
-
-def _materialize(
-    step: Step, shapes: dict[str, tuple[int, int]]
-) -> tuple[dict[str, CaptureFrame], list[ProtocolError]]:
-    """Decode a taken step's parts and check them against their tag and the rig."""
-    out: dict[str, CaptureFrame] = {}
-    bad: list[ProtocolError] = []
-    for name, part in step.parts.items():
-        msg = part.msg
-        if msg is None:
-            try:
-                m = decode(part.payload or b"")
-            except ProtocolError as e:
-                bad.append(e)
-                continue
-            if not isinstance(m, CaptureFrame) or (m.cluster, m.step, m.frame) != (
-                name,
-                part.step,
-                part.frame,
-            ):
-                bad.append(InvalidField(f"capture packet on {name!r} does not match its tag"))
-                continue
-            msg = m
-        if msg.depth_mm.shape != shapes[name]:
-            bad.append(InvalidField(f"{name}: image {msg.depth_mm.shape}, the rig says {shapes[name]}"))
-            continue
-        out[name] = msg
-    return out, bad
 
 
 def _apply_control(

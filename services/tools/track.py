@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -10,6 +13,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from services.args import Subcommands, fraction, positive_int
+from services.tools.synth import SynthConfig, synthesize
 from skelcomp_core.capture import Capture, GroundTruth, load_ground_truth, load_initial_skeleton
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
 from skelcomp_core.track.articp import Tracker, TrackerConfig
@@ -23,6 +28,44 @@ class TrackRun:
     input_stride: int = 4  # fuse every 4th pixel row and column into Q
     model_stride: int = 2  # the model P is drawn from the first frame at this stride
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+
+
+def add_parser(sub: Subcommands) -> None:
+    p = sub.add_parser(
+        "track",
+        help="track the skeleton through a capture (ARTICP) and score it",
+        description=(
+            "Fit the articulated skeleton to every frame of a capture, starting from its initial "
+            "skeleton, and report speed and, for synthesized captures, the paper's normalized joint "
+            "error e_t. --sweep reproduces the paper's Figures 5-7 as tables and PNG plots."
+        ),
+    )
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--frames", type=positive_int, default=None, help="track only the first N frames")
+    p.add_argument(
+        "--downsample", type=fraction, default=0.15, help="share of the first frame kept in the model (0.15)"
+    )
+    p.add_argument("--no-global", action="store_true", help="ablation: no global fitting (Sec. 3.4)")
+    p.add_argument("--no-articulation", action="store_true", help="ablation: links fitted as free bodies")
+    p.add_argument("--plain-kdtree", action="store_true", help="ablation: one k-d tree, no (n,c) clusters")
+    p.add_argument("--sweep", action="store_true", help="run the Figures 5-7 sweep (slow)")
+    p.add_argument("--out", type=Path, default=None, help="sweep output folder (default CAPTURE-sweep)")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    cap = Capture(a.capture)
+    progress = not a.json and sys.stderr.isatty()
+    if a.sweep:
+        out = a.out if a.out is not None else a.capture.parent / (a.capture.name + "-sweep")
+        r = sweep(cap, a.frames or 60, out, progress=progress)
+        print(json.dumps(r) if a.json else format_sweep(r))
+        return 0
+    run = run_from_flags(a.frames, a.downsample, a.no_global, a.no_articulation, a.plain_kdtree)
+    s = track_capture(cap, run, load_truth(a.capture), progress=progress)
+    print(json.dumps(s) if a.json else format_table(s))
+    return 0
 
 
 def track_capture(
@@ -139,8 +182,6 @@ def sweep(capture: Capture, frames: int, out_dir: Path, progress: bool = False) 
     Noise levels need captures of the same clip at other noise levels: they are synthesized from the
     capture's own provenance (same clip, start, seed) next to `out_dir`, once.
     """
-    from services.synth import SynthConfig, synthesize
-
     truth = load_truth(capture.path)
     if truth is None:
         raise ValueError(f"{capture.path} has no ground truth: a sweep needs a synthesized capture")
@@ -188,6 +229,7 @@ def _brief(s: dict[str, Any]) -> dict[str, Any]:
 
 
 def _plots(glob: dict[str, Any], down: dict[str, Any], noise: dict[str, Any], out: Path) -> list[str]:
+    # matplotlib takes about half a second to import, and only the plots need it.
     import matplotlib
 
     matplotlib.use("Agg")

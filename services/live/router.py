@@ -16,8 +16,10 @@ from typing import Any
 
 import zenoh
 
-from services import topics
-from services.runtime import Runner, ServiceError, SummaryFile, add_common, endpoint, setup_logging
+from services.args import Subcommands, add_common, endpoint
+from services.errors import ServiceError
+from services.live import topics
+from services.runtime import Runner, SummaryFile, setup_logging
 
 
 @dataclass(frozen=True)
@@ -30,7 +32,7 @@ class RouterConfig:
     summary: Path | None = None
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Subcommands) -> None:
     p = sub.add_parser(
         "router",
         help="run one site's Zenoh router (linked to the other site's router)",

@@ -22,8 +22,8 @@ writes its JSON summary on the way out; the site collects them into one.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
-import ctypes
 import json
 import os
 import signal
@@ -38,10 +38,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.synth import UserError
+from services import args
+from services.args import Subcommands, tcp_host_port
+from services.errors import UserError
+from services.runtime import die_with_parent, on_stop_signals
 
 SERVICES = ("router", "encoder", "decoder", "replay")  # start order; stop order is replay-first
-_PR_SET_PDEATHSIG = 1
 
 
 @dataclass(frozen=True)
@@ -65,19 +67,9 @@ class SiteConfig:
     router_timeout_s: float = 20.0
 
 
-def parse_endpoint(ep: str) -> tuple[str, int]:
-    """``tcp/HOST:PORT`` -> (host, port); UserError for anything else."""
-    if not ep.startswith("tcp/"):
-        raise UserError(f"endpoint must look like tcp/HOST:PORT, got {ep!r}")
-    host, sep, port = ep[4:].rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise UserError(f"endpoint must look like tcp/HOST:PORT, got {ep!r}")
-    return host.strip("[]"), int(port)
-
-
 def local_endpoint(listen: str) -> str:
     """The endpoint a process on this machine dials to reach a router listening on ``listen``."""
-    host, port = parse_endpoint(listen)
+    host, port = tcp_host_port(listen)
     if host in ("0.0.0.0", ""):
         host = "127.0.0.1"
     elif host == "::":
@@ -103,12 +95,6 @@ def wait_for_port(host: str, port: int, timeout_s: float, alive: Callable[[], bo
         except OSError:
             time.sleep(0.1)
     return False
-
-
-def _die_with_parent() -> None:
-    # Runs in the child between fork and exec: if the site dies, the kernel sends SIGTERM.
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 @dataclass
@@ -152,7 +138,7 @@ class Child:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
-                preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+                preexec_fn=die_with_parent,
             )
         self.runs.append(
             {"pid": self.proc.pid, "argv": argv, "exit_code": None, "log": str(self.log_path(run))}
@@ -239,7 +225,7 @@ class Site:
         self.log(f"starting (logs and summaries in {self.workdir})")
         router = self.children["router"]
         router.start()
-        host, port = parse_endpoint(local_endpoint(self.cfg.listen))
+        host, port = tcp_host_port(local_endpoint(self.cfg.listen))
         if not wait_for_port(host, port, self.cfg.router_timeout_s, router.alive):
             router.reap()
             self.fatal = (
@@ -338,20 +324,85 @@ class Site:
         }
 
 
+def add_parser(sub: Subcommands) -> None:
+    p = sub.add_parser(
+        "site",
+        help="run one TI site: its router, replay, encoder and decoder as supervised child processes",
+        description=(
+            "Start this site's router (linked to the other sites' routers), a looping replay of the "
+            "capture, the encoder and a decoder watching another site; restart a child that dies (at "
+            "most 3 times), and stop them all on Ctrl-C, SIGTERM or after --duration."
+        ),
+    )
+    p.add_argument("--name", required=True, type=args.site_name, help="this site's name, e.g. A")
+    p.add_argument("--capture", required=True, type=Path, help="capture directory to replay")
+    p.add_argument(
+        "--listen", required=True, type=args.tcp_endpoint, help="this site's router, tcp/HOST:PORT"
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        type=args.tcp_endpoint,
+        help="another site's router (repeatable)",
+    )
+    p.add_argument("--watch", required=True, type=args.site_name, help="the site whose person to show")
+    p.add_argument(
+        "--rerun",
+        type=args.rerun_sink,
+        default="none",
+        help="save:PATH.rrd | connect:URL | serve[:PATH.rrd] (a web viewer on 127.0.0.1; with PATH a "
+        "recording too) | none",
+    )
+    p.add_argument("--residuals", type=args.level, default=None, help="encoder residual level, percent")
+    p.add_argument("--duration", type=args.positive_float, default=None, help="stop after this many seconds")
+    p.add_argument("--summary", type=Path, default=None, help="write the site's JSON summary here")
+    p.add_argument("--workdir", type=Path, default=None, help="children's logs and summaries (a temp dir)")
+    p.add_argument("--frames", type=args.positive_int, default=None, help="replay only the first N frames")
+    p.add_argument(
+        "--grace", type=args.positive_float, default=8.0, help="seconds before SIGKILL on stop (8)"
+    )
+    p.add_argument(
+        "--web-port", type=args.positive_int, default=9090, help="--rerun serve: web viewer port (9090)"
+    )
+    p.add_argument(
+        "--grpc-port", type=args.positive_int, default=9876, help="--rerun serve: gRPC port (9876)"
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    cfg = SiteConfig(
+        name=a.name,
+        capture=a.capture,
+        listen=a.listen,
+        connect=tuple(a.connect),
+        watch=a.watch,
+        rerun=a.rerun,
+        residuals=a.residuals,
+        duration_s=a.duration,
+        summary=a.summary,
+        workdir=a.workdir,
+        replay_frames=a.frames,
+        grace_s=a.grace,
+        web_port=a.web_port,
+        grpc_port=a.grpc_port,
+    )
+    rc, s = run_site(cfg)
+    print(json.dumps(s) if a.json else format_site(s))
+    return rc
+
+
 def run_site(cfg: SiteConfig) -> tuple[int, dict[str, Any]]:
     """The `skelcomp site` job: run until SIGINT/SIGTERM or the duration; (exit code, summary)."""
     if not cfg.capture.is_dir():
         raise UserError(f"capture directory not found: {cfg.capture}")
-    parse_endpoint(cfg.listen)
-    for ep in cfg.connect:
-        parse_endpoint(ep)
+    for ep in (cfg.listen, *cfg.connect):
+        tcp_host_port(ep)
     site = Site(cfg)
-    previous = {s: signal.signal(s, lambda *_: site.request_stop()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with on_stop_signals(site.request_stop):
         s = site.run()
-    finally:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
     if cfg.summary is not None:
         cfg.summary.parent.mkdir(parents=True, exist_ok=True)
         cfg.summary.write_text(json.dumps(s, indent=2))
