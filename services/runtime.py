@@ -21,6 +21,8 @@ import numpy as np
 import zenoh
 
 from services.errors import ServiceError
+from services.live import topics
+from skelcomp_core import jit
 
 _PR_SET_PDEATHSIG = 1
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -65,6 +67,39 @@ class Runner:
 
     def elapsed(self) -> float:
         return time.monotonic() - self.started
+
+
+class Service:
+    """What a live service object starts from: its log, its stop flag (SIGINT, SIGTERM or the
+    `duration_s` deadline), its summary file, the kernels it loaded before it went live, and (once
+    its router answers) its zenoh session and liveliness token."""
+
+    session: zenoh.Session
+    token: zenoh.LivelinessToken
+
+    def __init__(self, duration_s: float, summary: Path | None, log: logging.Logger) -> None:
+        self.log = log
+        self.runner = Runner(duration_s)
+        self.summary = SummaryFile(summary)
+        self.kernels0: dict[str, int] = {}
+
+    def warm_up(self) -> float:
+        """Load (or compile) every kernel, before the service shows up anywhere; seconds taken."""
+        t0 = time.perf_counter()
+        jit.warm_up()
+        self.kernels0 = jit.specializations()  # anything compiled after this was compiled live
+        return time.perf_counter() - t0
+
+    def open_client(
+        self, connect: Sequence[str], shm: bool, shm_pool_bytes: int | None = None
+    ) -> zenoh.Session | None:
+        """A client session to its router (`open_session`: None if asked to stop first)."""
+        cfg = topics.zenoh_config("client", connect=connect, shm=shm, shm_pool_bytes=shm_pool_bytes)
+        return open_session(cfg, self.runner, self.log, ", ".join(connect))
+
+    def kernels_compiled_live(self) -> list[str]:
+        """The kernels compiled since `warm_up` (none, unless the warm-up missed a specialization)."""
+        return jit.new_specializations(self.kernels0)
 
 
 class SummaryFile:

@@ -40,9 +40,8 @@ from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, StatsM
 from services.args import DEFAULT_ROUTER, Subcommands, add_common, parse_sink, positive_int
 from services.live import topics
 from services.live.rerun_sink import RerunSink, skeleton_strips
-from services.runtime import Runner, SummaryFile, open_session, percentile, rounded, setup_logging
+from services.runtime import Service, percentile, rounded, setup_logging
 from services.stream import StreamDecoder
-from skelcomp_core import jit
 
 M = TypeVar("M", ModelPacket, FramePacket, StatsMessage)  # the messages the decoder reads
 
@@ -113,7 +112,7 @@ def _cmd(a: argparse.Namespace) -> int:
         summary=a.summary,
         poses_out=a.poses_out,
     )
-    return run(cfg, setup_logging("decoder", a.log_level))
+    return Decoder(cfg, setup_logging("decoder", a.log_level)).run()
 
 
 def _empty_summary(cfg: DecoderConfig, rrd: str | None) -> dict[str, Any]:
@@ -131,241 +130,300 @@ def _empty_summary(cfg: DecoderConfig, rrd: str | None) -> dict[str, Any]:
     }
 
 
-def run(cfg: DecoderConfig, log: logging.Logger) -> int:
-    runner = Runner(cfg.duration_s)
-    summary = SummaryFile(cfg.summary)
-    jit.warm_up()  # the rebuild kernel, before the decoder shows up anywhere
-    kernels0 = jit.specializations()  # anything compiled after this was compiled on the live path
-    sink = RerunSink(cfg.rerun, cfg.watch, cfg.web_port, cfg.grpc_port, log)
-    session = open_session(
-        topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
-    )
-    if session is None:  # stopped while waiting for the router
-        sink.close()
-        summary.write(_empty_summary(cfg, sink.path))
-        return 0
-    wake = threading.Event()
-    frames_in: collections.deque[bytes] = collections.deque(maxlen=256)
-    models_in: collections.deque[bytes] = collections.deque(maxlen=4)
-    overflow = [0]
-    held: collections.deque[bytes] = collections.deque(maxlen=32)
+@dataclass
+class DecoderCounts:
+    """What the decoder counts (its summary's keys of the same names, mostly)."""
 
-    def on_frame(sample: zenoh.Sample) -> None:
-        if len(frames_in) == frames_in.maxlen:
-            overflow[0] += 1
-        frames_in.append(sample.payload.to_bytes())
-        wake.set()
+    frames_decoded: int = 0
+    frames_lost: int = 0  # gaps in a stream's sequence numbers
+    rejected: int = 0  # corrupt packets, and frames the model cannot use
+    no_model: int = 0  # frames dropped from the hold while their model had not arrived
+    frames_degraded: int = 0
+    frame_bytes: int = 0
+    model_bytes: int = 0
+    points_last: int = 0
+    t_first: float = 0.0  # monotonic seconds of the first and the last decoded frame
+    t_last: float = 0.0
 
-    def on_model(sample: zenoh.Sample) -> None:
-        models_in.append(sample.payload.to_bytes())
-        wake.set()
 
-    stats_in: collections.deque[bytes] = collections.deque(maxlen=16)
+class _Inbox:
+    """What the zenoh callbacks hand the main thread; they only enqueue and wake it."""
 
-    def on_stats(sample: zenoh.Sample) -> None:
-        stats_in.append(sample.payload.to_bytes())
+    def __init__(self) -> None:
+        self.wake = threading.Event()
+        self.frames: collections.deque[bytes] = collections.deque(maxlen=256)
+        self.models: collections.deque[bytes] = collections.deque(maxlen=4)
+        self.stats: collections.deque[bytes] = collections.deque(maxlen=16)
+        self.overflow = 0  # frames that fell off a full queue
 
-    def on_reply(reply: zenoh.Reply) -> None:
+    def on_frame(self, sample: zenoh.Sample) -> None:
+        if len(self.frames) == self.frames.maxlen:
+            self.overflow += 1
+        self.frames.append(sample.payload.to_bytes())
+        self.wake.set()
+
+    def on_model(self, sample: zenoh.Sample) -> None:
+        self.models.append(sample.payload.to_bytes())
+        self.wake.set()
+
+    def on_stats(self, sample: zenoh.Sample) -> None:
+        self.stats.append(sample.payload.to_bytes())
+
+    def on_reply(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
-            on_model(reply.ok)
+            self.on_model(reply.ok)
 
-    frame_sub = session.declare_subscriber(topics.frame(cfg.watch), on_frame)
-    model_sub = session.declare_subscriber(topics.model(cfg.watch), on_model)
-    stats_sub = session.declare_subscriber(topics.stats(cfg.watch), on_stats)
-    # Declared after the subscribers: whoever sees the token also sees (is routed to) them.
-    token = session.liveliness().declare_token(topics.alive(cfg.site or cfg.watch, f"decoder-{cfg.watch}"))
-    last_query = -1e9
 
-    def query_model() -> None:
-        nonlocal last_query
-        if time.monotonic() - last_query >= 0.5:
-            last_query = time.monotonic()
-            session.get(topics.model(cfg.watch), on_reply, timeout=2.0)
+class Decoder(Service):
+    """A decoder watching another site (see the module docstring): ``Decoder(cfg, log).run()``."""
 
-    dec = StreamDecoder()
-    models: dict[int, ModelPacket] = {}
-    decoded = lost = rejected = no_model = degraded = 0
-    frame_bytes = model_bytes_total = 0
-    last_seq: dict[int, int] = {}
-    epochs: list[int] = []
-    latencies: collections.deque[float] = collections.deque(maxlen=100_000)
-    decode_ms: collections.deque[float] = collections.deque(maxlen=10_000)
-    points_last = 0
-    t_first = t_last = 0.0
-    received: list[tuple[int, int, float, np.ndarray]] = []  # for --poses-out
-    raw_per_frame = 0
-    # (epoch, seq) -> (frame index, capture time) of the newest rebuilt frames, for the quality
-    # figures of the stats topic; figures of frames not rebuilt yet wait a little (`quality_wait`).
-    rebuilt: collections.OrderedDict[tuple[int, int], tuple[int, float]] = collections.OrderedDict()
-    quality_wait: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=8)
-    quality: dict[tuple[int, int], tuple[float, float]] = {}
+    sink: RerunSink  # made by run, before the session
+    subs: list[zenoh.Subscriber[None]]  # made by _declare
 
-    def state(final: bool = False) -> dict[str, Any]:
-        span = t_last - t_first
-        total = frame_bytes + model_bytes_total
-        lat = list(latencies)
-        return {
-            "service": "decoder",
-            "running": not final,
-            "site": cfg.watch,
-            "watching": cfg.watch,
-            "watcher": cfg.site,
-            "frames_decoded": decoded,
-            "fps": round((decoded - 1) / span, 3) if decoded > 1 and span > 0 else None,
-            "mbit_s": round(total * 8 / span / 1e6, 4) if decoded > 1 and span > 0 else None,
-            "ratio": round(raw_per_frame * decoded / total, 1) if decoded and total else None,
-            "latency_ms_p50": rounded(percentile(lat, 50)),
-            "latency_ms_p95": rounded(percentile(lat, 95)),
-            "frames_lost": lost,
-            "frames_no_model": no_model + len(held),
-            "frames_degraded": degraded,
-            "frame_bytes": frame_bytes,
-            "model_bytes": model_bytes_total,
-            "points_last": points_last,
-            "decode_ms_median": rounded(percentile(list(decode_ms), 50)),
-            "rrd": sink.path,
-            "epochs": len(epochs),
-            "epoch_ids": list(epochs),
-            "rejected": rejected,
-            "queue_overflow": overflow[0],
-            "kernels_compiled_live": jit.new_specializations(kernels0),
-            "quality_frames": len(quality),
-            "d1_psnr_db_median": rounded(percentile([q[0] for q in quality.values()], 50)),
-            "y_psnr_db_median": rounded(percentile([q[1] for q in quality.values()], 50)),
-        }
+    def __init__(self, cfg: DecoderConfig, log: logging.Logger) -> None:
+        super().__init__(cfg.duration_s, cfg.summary, log)
+        self.cfg = cfg
+        self.inbox = _Inbox()
+        self.counts = DecoderCounts()
+        self.dec = StreamDecoder()
+        self.models: dict[int, ModelPacket] = {}
+        self.held: collections.deque[bytes] = collections.deque(maxlen=32)  # frames awaiting their model
+        self.last_query = -1e9
+        self.last_seq: dict[int, int] = {}
+        self.epochs: list[int] = []
+        self.raw_per_frame = 0
+        self.latencies: collections.deque[float] = collections.deque(maxlen=100_000)
+        self.decode_ms: collections.deque[float] = collections.deque(maxlen=10_000)
+        self.received: list[tuple[int, int, float, np.ndarray]] = []  # for --poses-out
+        # (epoch, seq) -> (frame index, capture time) of the newest rebuilt frames, for the quality
+        # figures of the stats topic; figures of frames not rebuilt yet wait a little (`quality_wait`).
+        self.rebuilt: collections.OrderedDict[tuple[int, int], tuple[int, float]] = collections.OrderedDict()
+        self.quality_wait: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=8)
+        self.quality: dict[tuple[int, int], tuple[float, float]] = {}
 
-    def reject(what: str, e: Exception) -> None:
-        nonlocal rejected
-        rejected += 1
-        if rejected <= 10 or rejected % 100 == 0:
-            log.warning("rejected a %s packet (%d so far): %s", what, rejected, e)
+    def run(self) -> int:
+        cfg = self.cfg
+        self.warm_up()  # the rebuild kernel, before the decoder shows up anywhere
+        self.sink = RerunSink(cfg.rerun, cfg.watch, cfg.web_port, cfg.grpc_port, self.log)
+        session = self.open_client(cfg.connect, cfg.shm)
+        if session is None:  # stopped while waiting for the router
+            self.sink.close()
+            self.summary.write(_empty_summary(cfg, self.sink.path))
+            return 0
+        self.session = session
+        self._declare()
+        try:
+            self._query_model()
+            self.log.info("watching %s (rerun: %s)", cfg.watch, cfg.rerun)
+            while not self.runner.should_stop():
+                self._tick()
+        finally:
+            self._close()
+        return self._finish()
 
-    def drain(queue: collections.deque[bytes], cls: type[M], what: str) -> Iterator[tuple[bytes, M]]:
+    def _declare(self) -> None:
+        s, watch = self.session, self.cfg.watch
+        self.subs = [
+            s.declare_subscriber(topics.frame(watch), self.inbox.on_frame),
+            s.declare_subscriber(topics.model(watch), self.inbox.on_model),
+            s.declare_subscriber(topics.stats(watch), self.inbox.on_stats),
+        ]
+        # Declared after the subscribers: whoever sees the token also sees (is routed to) them.
+        self.token = s.liveliness().declare_token(topics.alive(self.cfg.site or watch, f"decoder-{watch}"))
+
+    def _close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.token.undeclare()
+        self.session.close()
+        self.sink.close()
+
+    def _finish(self) -> int:
+        final = self.state(final=True)
+        self.summary.write(final)
+        if self.cfg.poses_out is not None:
+            _write_poses(self.cfg.poses_out, self.received, self.log)
+        c = self.counts
+        print(
+            f"decoder {self.cfg.watch}: {c.frames_decoded} frames at {final['fps']} fps, "
+            f"{final['mbit_s']} Mbit/s, ratio {final['ratio']}, latency p50 {final['latency_ms_p50']} / "
+            f"p95 {final['latency_ms_p95']} ms, {c.frames_lost} lost, {c.rejected} rejected",
+            file=sys.stderr,
+        )
+        return 0
+
+    # -- the main loop ---------------------------------------------------------------------------
+
+    def _tick(self) -> None:
+        """One pass: new models, the queued frames, the sender's quality figures, the summary."""
+        self.inbox.wake.wait(0.2)
+        self.inbox.wake.clear()
+        for data, m in self._drain(self.inbox.models, ModelPacket, "model"):
+            self._add_model(data, m)
+        for data, fp in self._drain(self.inbox.frames, FramePacket, "frame"):
+            self._frame(data, fp)
+            if self.cfg.max_frames and self.counts.frames_decoded >= self.cfg.max_frames:
+                self.runner.stop.set()
+                break
+        for _, st in self._drain(self.inbox.stats, StatsMessage, "stats"):
+            self._add_quality(st)
+        self._log_quality()
+        self.summary.maybe_write(self.state)
+
+    def _drain(self, queue: collections.deque[bytes], cls: type[M], what: str) -> Iterator[tuple[bytes, M]]:
         """Pop and decode the queued packets, oldest first; a corrupt one is rejected and skipped."""
         while queue:
             data = queue.popleft()
             try:
                 msg = decode_as(data, cls)
             except ProtocolError as e:
-                reject(what, e)
+                self._reject(what, e)
                 continue
             yield data, msg
 
-    try:
-        query_model()
-        log.info("watching %s (rerun: %s)", cfg.watch, cfg.rerun)
-        while not runner.should_stop():
-            wake.wait(0.2)
-            wake.clear()
-            for data, m in drain(models_in, ModelPacket, "model"):
-                if m.epoch not in models:
-                    models[m.epoch] = m
-                    frames_in.extendleft(reversed(held))  # retry the held frames first, in order
-                    held.clear()
-                    model_bytes_total += len(data)
-                    log.info("model of epoch %d: %d links, %d points", m.epoch, len(m.links), len(m.colors))
-            for data, fp in drain(frames_in, FramePacket, "frame"):
-                if dec.epoch != fp.epoch:
-                    model = models.get(fp.epoch)
-                    if model is None:  # hold it: the model may be a moment behind on another topic
-                        if len(held) == held.maxlen:
-                            no_model += 1
-                        held.append(data)
-                        query_model()
-                        continue
-                    dec.set_model(model)
-                    raw_per_frame = model.raw_bytes_per_frame
-                    if fp.epoch not in epochs:
-                        epochs.append(fp.epoch)
-                    log.info("decoding epoch %d", fp.epoch)
-                assert dec.model is not None
-                if len(fp.poses) != len(dec.model.links):
-                    reject("frame", ValueError(f"{len(fp.poses)} poses for {len(dec.model.links)} links"))
-                    continue
-                prev = last_seq.get(fp.epoch)
-                log.debug("frame epoch %d seq %d, %d bytes", fp.epoch, fp.seq, len(data))
-                if prev is not None and fp.seq > prev + 1:
-                    lost += fp.seq - prev - 1
-                last_seq[fp.epoch] = fp.seq if prev is None else max(prev, fp.seq)
-                t0 = time.perf_counter()
-                try:
-                    pts, col = dec.decode(fp)
-                except (ValueError, KeyError, IndexError) as e:  # a valid packet the model cannot use
-                    reject("frame", e)
-                    continue
-                decode_ms.append(1e3 * (time.perf_counter() - t0))
-                if cfg.poses_out is not None and len(received) < 1_000_000:
-                    received.append((fp.epoch, fp.seq, fp.capture_time_s, fp.poses))
-                latency_ms = 1e3 * (time.time() - fp.capture_time_s)
-                latencies.append(latency_ms)
-                if fp.flags & FrameFlags.DEGRADED:
-                    degraded += 1
-                sink.log_frame(
-                    decoded,
-                    fp.capture_time_s,
-                    pts,
-                    col,
-                    skeleton_strips(dec.model, fp.poses),
-                    len(data),
-                    latency_ms,
-                    fp.residual_level,
-                )
-                decoded += 1
-                frame_bytes += len(data)
-                points_last = len(pts)
-                t_last = time.monotonic()
-                if decoded == 1:
-                    t_first = t_last
-                rebuilt[(fp.epoch, fp.seq)] = (decoded - 1, fp.capture_time_s)
-                if len(rebuilt) > 512:
-                    rebuilt.popitem(last=False)
-                if cfg.max_frames and decoded >= cfg.max_frames:
-                    runner.stop.set()
-                    break
-            for _, st in drain(stats_in, StatsMessage, "stats"):
-                v = st.values
-                if {"quality_epoch", "quality_seq", "d1_psnr_db", "y_psnr_db"} <= v.keys():
-                    key = (int(v["quality_epoch"]), int(v["quality_seq"]))
-                    if key not in quality and len(quality) < 100_000:
-                        quality_wait.append((*key, v["d1_psnr_db"], v["y_psnr_db"]))
-            for _ in range(len(quality_wait)):
-                q_epoch, q_seq, d1, y = quality_wait.popleft()
-                where = rebuilt.get((q_epoch, q_seq))
-                if where is None:
-                    quality_wait.append((q_epoch, q_seq, d1, y))  # not rebuilt yet (or never: falls off)
-                elif (q_epoch, q_seq) not in quality:
-                    quality[(q_epoch, q_seq)] = (d1, y)
-                    sink.log_quality(where[0], where[1], d1, y)
-            summary.maybe_write(state)
-    finally:
-        frame_sub.undeclare()
-        model_sub.undeclare()
-        stats_sub.undeclare()
-        token.undeclare()
-        session.close()
-        sink.close()
-    final = state(final=True)
-    summary.write(final)
-    if cfg.poses_out is not None:
-        _write_poses(cfg.poses_out, received, log)
-    print(
-        f"decoder {cfg.watch}: {decoded} frames at {final['fps']} fps, {final['mbit_s']} Mbit/s, "
-        f"ratio {final['ratio']}, latency p50 {final['latency_ms_p50']} / p95 {final['latency_ms_p95']} ms, "
-        f"{lost} lost, {rejected} rejected",
-        file=sys.stderr,
-    )
-    return 0
+    def _reject(self, what: str, e: Exception) -> None:
+        self.counts.rejected += 1
+        n = self.counts.rejected
+        if n <= 10 or n % 100 == 0:
+            self.log.warning("rejected a %s packet (%d so far): %s", what, n, e)
+
+    def _query_model(self) -> None:
+        if time.monotonic() - self.last_query >= 0.5:
+            self.last_query = time.monotonic()
+            self.session.get(topics.model(self.cfg.watch), self.inbox.on_reply, timeout=2.0)
+
+    def _add_model(self, data: bytes, m: ModelPacket) -> None:
+        if m.epoch in self.models:
+            return
+        self.models[m.epoch] = m
+        self.inbox.frames.extendleft(reversed(self.held))  # retry the held frames first, in order
+        self.held.clear()
+        self.counts.model_bytes += len(data)
+        self.log.info("model of epoch %d: %d links, %d points", m.epoch, len(m.links), len(m.colors))
+
+    def _frame(self, data: bytes, fp: FramePacket) -> None:
+        """Rebuild one frame packet and log it; held if its model has not arrived yet."""
+        if self.dec.epoch != fp.epoch and not self._switch_epoch(data, fp):
+            return
+        model = self.dec.model
+        assert model is not None
+        if len(fp.poses) != len(model.links):
+            self._reject("frame", ValueError(f"{len(fp.poses)} poses for {len(model.links)} links"))
+            return
+        prev = self.last_seq.get(fp.epoch)
+        self.log.debug("frame epoch %d seq %d, %d bytes", fp.epoch, fp.seq, len(data))
+        if prev is not None and fp.seq > prev + 1:
+            self.counts.frames_lost += fp.seq - prev - 1
+        self.last_seq[fp.epoch] = fp.seq if prev is None else max(prev, fp.seq)
+        t0 = time.perf_counter()
+        try:
+            pts, col = self.dec.decode(fp)
+        except (ValueError, KeyError, IndexError) as e:  # a valid packet the model cannot use
+            self._reject("frame", e)
+            return
+        self.decode_ms.append(1e3 * (time.perf_counter() - t0))
+        if self.cfg.poses_out is not None and len(self.received) < 1_000_000:
+            self.received.append((fp.epoch, fp.seq, fp.capture_time_s, fp.poses))
+        latency_ms = 1e3 * (time.time() - fp.capture_time_s)
+        self.latencies.append(latency_ms)
+        c = self.counts
+        if fp.flags & FrameFlags.DEGRADED:
+            c.frames_degraded += 1
+        strips = skeleton_strips(model, fp.poses)
+        self.sink.log_frame(
+            c.frames_decoded, fp.capture_time_s, pts, col, strips, len(data), latency_ms, fp.residual_level
+        )
+        c.frames_decoded += 1
+        c.frame_bytes += len(data)
+        c.points_last = len(pts)
+        c.t_last = time.monotonic()
+        if c.frames_decoded == 1:
+            c.t_first = c.t_last
+        self.rebuilt[(fp.epoch, fp.seq)] = (c.frames_decoded - 1, fp.capture_time_s)
+        if len(self.rebuilt) > 512:
+            self.rebuilt.popitem(last=False)
+
+    def _switch_epoch(self, data: bytes, fp: FramePacket) -> bool:
+        """Decode `fp`'s epoch from now on; False (the frame held, the model asked for) without its model."""
+        model = self.models.get(fp.epoch)
+        if model is None:  # hold it: the model may be a moment behind on another topic
+            if len(self.held) == self.held.maxlen:
+                self.counts.no_model += 1
+            self.held.append(data)
+            self._query_model()
+            return False
+        self.dec.set_model(model)
+        self.raw_per_frame = model.raw_bytes_per_frame
+        if fp.epoch not in self.epochs:
+            self.epochs.append(fp.epoch)
+        self.log.info("decoding epoch %d", fp.epoch)
+        return True
+
+    def _add_quality(self, st: StatsMessage) -> None:
+        v = st.values
+        if {"quality_epoch", "quality_seq", "d1_psnr_db", "y_psnr_db"} <= v.keys():
+            key = (int(v["quality_epoch"]), int(v["quality_seq"]))
+            if key not in self.quality and len(self.quality) < 100_000:
+                self.quality_wait.append((*key, v["d1_psnr_db"], v["y_psnr_db"]))
+
+    def _log_quality(self) -> None:
+        """Log the sender's figures of each frame at that frame, once it is rebuilt here."""
+        for _ in range(len(self.quality_wait)):
+            q_epoch, q_seq, d1, y = self.quality_wait.popleft()
+            where = self.rebuilt.get((q_epoch, q_seq))
+            if where is None:
+                self.quality_wait.append((q_epoch, q_seq, d1, y))  # not rebuilt yet (or never: falls off)
+            elif (q_epoch, q_seq) not in self.quality:
+                self.quality[(q_epoch, q_seq)] = (d1, y)
+                self.sink.log_quality(where[0], where[1], d1, y)
+
+    def state(self, final: bool = False) -> dict[str, Any]:
+        """The summary (the same keys running and final)."""
+        c = self.counts
+        span = c.t_last - c.t_first
+        total = c.frame_bytes + c.model_bytes
+        lat = list(self.latencies)
+        decoded = c.frames_decoded
+        return {
+            "service": "decoder",
+            "running": not final,
+            "site": self.cfg.watch,
+            "watching": self.cfg.watch,
+            "watcher": self.cfg.site,
+            "frames_decoded": decoded,
+            "fps": round((decoded - 1) / span, 3) if decoded > 1 and span > 0 else None,
+            "mbit_s": round(total * 8 / span / 1e6, 4) if decoded > 1 and span > 0 else None,
+            "ratio": round(self.raw_per_frame * decoded / total, 1) if decoded and total else None,
+            "latency_ms_p50": rounded(percentile(lat, 50)),
+            "latency_ms_p95": rounded(percentile(lat, 95)),
+            "frames_lost": c.frames_lost,
+            "frames_no_model": c.no_model + len(self.held),
+            "frames_degraded": c.frames_degraded,
+            "frame_bytes": c.frame_bytes,
+            "model_bytes": c.model_bytes,
+            "points_last": c.points_last,
+            "decode_ms_median": rounded(percentile(list(self.decode_ms), 50)),
+            "rrd": self.sink.path,
+            "epochs": len(self.epochs),
+            "epoch_ids": list(self.epochs),
+            "rejected": c.rejected,
+            "queue_overflow": self.inbox.overflow,
+            "kernels_compiled_live": self.kernels_compiled_live(),
+            "quality_frames": len(self.quality),
+            "d1_psnr_db_median": rounded(percentile([q[0] for q in self.quality.values()], 50)),
+            "y_psnr_db_median": rounded(percentile([q[1] for q in self.quality.values()], 50)),
+        }
 
 
 def _write_poses(path: Path, received: list[tuple[int, int, float, np.ndarray]], log: logging.Logger) -> None:
     """--poses-out: (N,) epoch, seq and capture time, and (N, L, 4, 4) float32 poses of each frame."""
     try:
-        arrays = {
+        arrays: dict[str, np.ndarray] = {
             "epoch": np.array([r[0] for r in received], np.int64),
             "seq": np.array([r[1] for r in received], np.int64),
             "capture_time_s": np.array([r[2] for r in received], np.float64),
             "poses": np.array([r[3] for r in received], np.float32).reshape(len(received), -1, 4, 4),
         }
-        np.savez(path, **arrays)
+        np.savez(path, allow_pickle=True, **arrays)  # allow_pickle: numpy's default, named for mypy
     except (OSError, ValueError) as e:  # ValueError: epochs of skeletons with different link counts
         log.warning("cannot write --poses-out %s: %s", path, e)

@@ -38,32 +38,31 @@ import struct
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
-from protocol import ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
+from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
 from services import args
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
 from services.live import topics
-from services.live.assembler import ClusterShare, StepAssembler, materialize, part_of
+from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
 from services.live.packer import Packed, PackJob, PackWorker
 from services.runtime import (
     Runner,
-    SummaryFile,
+    Service,
     median,
-    open_session,
     percentile,
     rounded,
     setup_logging,
 )
 from services.stream import CompressConfig, StreamEncoder
-from skelcomp_core import jit
 from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
 from skelcomp_core.skeleton import Link, Skeleton
+from skelcomp_core.track.articp import TrackResult
 
 U32 = 2**32
 
@@ -135,7 +134,7 @@ def _cmd(a: argparse.Namespace) -> int:
         duration_s=a.duration,
         summary=a.summary,
     )
-    return run(cfg, setup_logging("encoder", a.log_level))
+    return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
 
 
 #: More time steps than this since the last tracked one, and the tracker starts over at the model
@@ -214,233 +213,545 @@ class _Stats:
         return n / window_s
 
 
-def run(cfg: EncoderConfig, log: logging.Logger) -> int:
-    runner = Runner(cfg.duration_s)
-    summary = SummaryFile(cfg.summary)
-    # The compiled kernels are loaded (or, on a machine's first run, compiled) before the encoder
-    # shows up anywhere: no frame waits for them.
-    t_warm = time.perf_counter()
-    jit.warm_up()
-    kernels0 = jit.specializations()  # anything compiled after this was compiled on the live path
-    log.info("kernels ready in %.1f s", time.perf_counter() - t_warm)
-    # The kernels release the GIL, but fusing and tracking still run Python between them; a short
-    # switch interval lets the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
-    sys.setswitchinterval(0.001)
-    session = open_session(
-        topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm), runner, log, ", ".join(cfg.connect)
-    )
-    if session is None:  # stopped while waiting for the router
-        summary.write(
-            {
-                "service": "encoder",
-                "running": False,
-                "site": cfg.site,
-                "frames_encoded": 0,
-                "steps_dropped": 0,
-            }
-            | {"steps_incomplete": 0, "missing_cluster_counts": {}, "fps": None}
-        )
-        return 0
-    wake = threading.Event()
-    # (key, capture tag, packet) of the newest messages.
-    box: list[collections.deque[tuple[str, bytes | None, bytes]]] = [collections.deque(maxlen=64)]
-    controls: collections.deque[bytes] = collections.deque(maxlen=64)
-    received = [0]
+@dataclass
+class EncoderCounts:
+    """What the encoder counts (its summary's keys of the same names)."""
 
-    # The frame the model is built from must survive a burst that overflows the box, or a start
-    # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
-    # which frame that is, it is taken to be frame 0 (what the replay's rigs say).
-    prio: list[Any] = [struct.pack("<I", 0), collections.deque(maxlen=64)]  # [its tag's frame, box]
+    frames_encoded: int = 0
+    steps_incomplete: int = 0  # encoded without some of their clusters
+    steps_waiting: int = 0  # not the model frame's step while the tracker must start there
+    steps_paused: int = 0  # taken and discarded while not live
+    steps_sparse: int = 0  # skipped: most of their clusters had not arrived
+    capture_loops: int = 0
+    gap_restarts: int = 0  # restarts because too many steps passed since the last tracked one
+    rejected: int = 0  # capture packets that did not decode or fit the rig
+    frames_failed: int = 0  # frames the packing worker could not pack
+    frames_packed_by_worker: int = 0
+    missing_cluster_counts: dict[str, int] = field(default_factory=dict)
+    t_first: float = 0.0  # monotonic seconds of the first and the last encoded frame
+    t_last: float = 0.0
 
-    def on_capture(sample: zenoh.Sample) -> None:
+
+Message = tuple[str, bytes | None, bytes]  # (key, capture tag, packet) of a capture message
+
+
+class _Inbox:
+    """What the zenoh callbacks hand the main thread; they only enqueue and wake it."""
+
+    def __init__(self) -> None:
+        self.wake = threading.Event()
+        self.captures: collections.deque[Message] = collections.deque(maxlen=64)
+        # The frame the model is built from must survive a burst that overflows the box, or a start
+        # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
+        # which frame that is, it is taken to be frame 0 (what the replay's rigs say).
+        self.model_tag = struct.pack("<I", 0)  # the frame field of that frame's capture tags
+        self.model_frame: collections.deque[Message] = collections.deque(maxlen=64)
+        self.controls: collections.deque[bytes] = collections.deque(maxlen=64)
+        self.received = 0
+
+    def on_capture(self, sample: zenoh.Sample) -> None:
         att = sample.attachment
         tag = None if att is None else att.to_bytes()
-        q = prio[1] if tag is not None and tag[12:] == prio[0] else box[0]
+        q = self.model_frame if tag is not None and tag[12:] == self.model_tag else self.captures
         # Copied here (~0.2 ms a cluster): a payload of the replay's shared memory kept past its
         # callback was seen to block the encoder's later to_bytes() for good (zenoh 1.10).
         q.append((str(sample.key_expr), tag, sample.payload.to_bytes()))
-        received[0] += 1
-        wake.set()
+        self.received += 1
+        self.wake.set()
 
-    def on_control(sample: zenoh.Sample) -> None:
-        controls.append(sample.payload.to_bytes())
-        wake.set()
+    def on_control(self, sample: zenoh.Sample) -> None:
+        self.controls.append(sample.payload.to_bytes())
+        self.wake.set()
 
-    model_bytes: list[bytes] = []  # [current model packet], read by the queryable's callback
+    def fit(self, clusters: int, model_frame: int) -> None:
+        """Size the boxes for the rig. They hold the assembler's STEPS_KEPT time steps of payloads
+        (copies: zenoh's shared-memory pool of the publisher is not pinned by them): the steps that
+        arrive while the model is built are there to catch up on."""
+        self.captures = collections.deque(self.captures, maxlen=STEPS_KEPT * clusters)
+        self.model_frame = collections.deque(self.model_frame, maxlen=2 * clusters)
+        self.model_tag = struct.pack("<I", model_frame)
 
-    def on_model_query(q: zenoh.Query) -> None:
-        if model_bytes:
-            q.reply(topics.model(cfg.site), model_bytes[0])
+    def pop(self) -> Message | None:
+        """The oldest queued capture message, the model frame's first."""
+        box = self.model_frame or self.captures
+        return box.popleft() if box else None
 
-    ctl_sub = session.declare_subscriber(topics.control(cfg.site), on_control)
-    model_q = session.declare_queryable(topics.model(cfg.site), on_model_query)
-    model_pub = session.declare_publisher(topics.model(cfg.site))
-    # Frames BLOCK (a few KB each; DROP lost the frames right behind the 0.7 MB model packet in
-    # the same queue), the cameras' side DROPs; a blocked put only delays the newest-step logic.
-    frame_pub = session.declare_publisher(
-        topics.frame(cfg.site), congestion_control=zenoh.CongestionControl.BLOCK, express=True
-    )
-    stats_pub = session.declare_publisher(
-        topics.stats(cfg.site), congestion_control=zenoh.CongestionControl.DROP
-    )
 
-    # Packed frames come back from the worker on its reader thread: published there at once, then
-    # handed to the main thread for the books.
-    done: collections.deque[tuple[Packed, float, float, float, float]] = collections.deque()
-    failed: collections.deque[tuple[int, str]] = collections.deque()
+@dataclass(frozen=True)
+class _Rig:
+    """What the encoder learnt from the replay's rig, and the assembler of its clusters."""
 
-    def on_packed(p: Packed) -> None:
-        t = time.perf_counter()
-        frame_pub.put(p.data)
-        t2 = time.perf_counter()
-        done.append((p, 1e3 * (t2 - t), t2, time.monotonic(), time.time()))
-        wake.set()
+    info: RigInfo
+    skeleton: Skeleton
+    fuser: Fuser
+    names: list[str]
+    shapes: dict[str, tuple[int, int]]  # (height, width) of each cluster's images
+    raw_bytes: int  # of one time step's raw depth and colour
+    assembler: StepAssembler
 
-    def on_pack_error(seq_: int, why: str) -> None:
-        failed.append((seq_, why))
-        wake.set()
-
-    worker = PackWorker(on_packed, on_pack_error, log) if cfg.pipeline else None
-    if worker is not None and not worker.wait_ready(60.0, runner.should_stop):
-        if not runner.should_stop():
-            log.warning("the packing worker did not start; packing in the encoder process")
-        worker.close(timeout_s=1.0)
-        worker = None
-    # Live only now, kernels loaded here and in the worker: the cameras' frames (a replay starts
-    # with frame 0 once someone subscribes), then the token.
-    sub = session.declare_subscriber(topics.capture_all(cfg.site), on_capture)
-    token = session.liveliness().declare_token(topics.alive(cfg.site, "encoder"))
-
-    epoch = int(time.time() * 1000) % U32
-    level = cfg.residuals
-    live = True
-    enc: StreamEncoder | None = None
-    waiting_logged = False
-    last_frame = -1
-    last_tracked_step = 0  # the publisher's step number of the last tracked time step
-    gaps = 0  # restarts because too many steps passed since the last tracked one
-    steps_sparse = 0  # steps skipped because most of their clusters had not arrived
-    share = ClusterShare()
-    seq = 0
-    frames_encoded = steps_incomplete = steps_waiting = steps_paused = rejected = capture_loops = 0
-    epochs: list[int] = []
-    missing: dict[str, int] = {}
-    stats = _Stats()
-    stats_seq = 0
-    frames_failed = 0
-    packed_by_worker = 0
-    next_stats = time.monotonic() + cfg.stats_period_s
-    raw_bytes = 0
-    assembler: StepAssembler | None = None
-    t_first = t_last = 0.0
-    init_s: list[float] = []
-    dense0: FusedCloud | None = None  # the model frame's fused cloud, from the last start
-    # (epoch, seq, D1 PSNR dB, Y PSNR dB, capture loop) of the frames the worker measured, newest last.
-    quality: collections.deque[tuple[int, int, float, float, int]] = collections.deque(maxlen=2000)
-    next_quality = 0.0
-    publisher_restarts = 0
-    restart = False  # the capture looped: start over from the model frame's pose
-
-    def state(final: bool = False) -> dict[str, Any]:
-        span = t_last - t_first
-        med_bytes = median(list(stats.bytes))
-        out: dict[str, Any] = {
-            "service": "encoder",
-            "running": not final,
-            "site": cfg.site,
-            "frames_encoded": frames_encoded,
-            "steps_received": (assembler.taken + assembler.dropped) if assembler else 0,
-            "publisher_restarts": assembler.restarts if assembler else 0,
-            "steps_dropped": assembler.dropped if assembler else 0,
-            "steps_incomplete": steps_incomplete,
-            "steps_waiting": steps_waiting,
-            "steps_paused": steps_paused,
-            "capture_loops": capture_loops,
-            "gap_restarts": gaps,
-            "steps_sparse": steps_sparse,
-            "missing_cluster_counts": dict(missing),
-            "messages_received": received[0],
-            "rejected": rejected + (assembler.rejected if assembler else 0),
-            "frames_failed": frames_failed,
-            "frames_packed_by_worker": packed_by_worker,
-            "stale_messages": assembler.stale if assembler else 0,
-            "fps": round((frames_encoded - 1) / span, 3) if frames_encoded > 1 and span > 0 else None,
-            "bytes_per_frame_median": med_bytes,
-            "ratio": round(raw_bytes / med_bytes, 1) if med_bytes and raw_bytes else None,
-            "residual_level": level,
-            "live": live,
-            "epoch": epoch if epochs else None,
-            "epochs": epochs,
-            "init_s": [round(v, 3) for v in init_s],
-            "quality_frames": len(quality),
-            "d1_psnr_db_median": rounded(median([q[2] for q in quality])),
-            "y_psnr_db_median": rounded(median([q[3] for q in quality])),
-            "quality_by_loop": _by_loop(quality),
-            "kernels_compiled_live": jit.new_specializations(kernels0),
-        }
-        for k in _Stats.KEYS:
-            out[f"{k}_median"] = rounded(median(list(stats.ms[k])))
-        out["latency_ms_p95"] = rounded(percentile(list(stats.ms["latency_ms"]), 95))
-        return out
-
-    def publish_model(reason: str) -> None:
-        assert enc is not None
-        data = encode(enc.model)
-        model_bytes[:] = [data]
-        model_pub.put(data)
-        log.info(
-            "model of epoch %d (%s): %d points, %d bytes", epoch, reason, len(enc.model.colors), len(data)
+    @staticmethod
+    def learn(info: RigInfo, step_timeout_s: float) -> _Rig:
+        cameras = _cameras(info)
+        names = [c.name for c in cameras]
+        return _Rig(
+            info,
+            _skeleton(info),
+            Fuser(cameras),
+            names,
+            {c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras},
+            sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras),
+            StepAssembler(names, step_timeout_s, keep=STEPS_KEPT),
         )
 
-    def publish_stats() -> None:
-        nonlocal stats_seq
-        s = state()
-        vals = {
-            "fps": stats.recent_fps(max(cfg.stats_period_s, 2.0)),
-            "frames_encoded": float(frames_encoded),
-            "steps_dropped": float(s["steps_dropped"]),
-            "steps_incomplete": float(steps_incomplete),
-            "queue_depth": float(
-                len(box[0]) + (assembler.queued() if assembler else 0) + (worker.in_flight if worker else 0)
-            ),
-            "residual_level": float(level),
-            "live": 1.0 if live else 0.0,
-            "epoch": float(epoch),
-            "rejected": float(s["rejected"]),
-        }
-        if s["bytes_per_frame_median"] is not None:
-            vals["bytes_per_frame"] = float(s["bytes_per_frame_median"])
-        if s["ratio"] is not None:
-            vals["ratio"] = float(s["ratio"])
-        for k in _Stats.KEYS:
-            v = s[f"{k}_median"]
-            if v is not None:
-                vals[k] = float(v)
-        if quality:  # the newest measured frame: the decoder plots it at that frame
-            q_epoch, q_seq, d1, y, _ = quality[-1]
-            vals |= {"quality_epoch": float(q_epoch), "quality_seq": float(q_seq)}
-            vals |= {"d1_psnr_db": d1, "y_psnr_db": y}
-        stats_pub.put(encode(StatsMessage(cfg.site, stats_seq, vals)))
-        stats_seq += 1
+    @property
+    def model_frame(self) -> int:
+        return self.info.skeleton_frame
 
-    def record(size: int, t_done: float, capture_time_s: float, **ms: float) -> None:
-        nonlocal frames_encoded, t_first, t_last
-        frames_encoded += 1
-        t_last = t_done
-        if frames_encoded == 1:
-            t_first = t_last
-        stats.add(size, latency_ms=1e3 * (time.time() - capture_time_s), **ms)
 
-    def drain() -> None:
+class Encoder(Service):
+    """A site's live encoder (see the module docstring): ``Encoder(cfg, log).run()`` -> exit code."""
+
+    # The session's declarations, made by _declare_outputs and _go_live.
+    ctl_sub: zenoh.Subscriber[None]
+    model_q: zenoh.Queryable[None]
+    model_pub: zenoh.Publisher
+    frame_pub: zenoh.Publisher
+    stats_pub: zenoh.Publisher
+    capture_sub: zenoh.Subscriber[None]
+
+    def __init__(self, cfg: EncoderConfig, log: logging.Logger) -> None:
+        super().__init__(cfg.duration_s, cfg.summary, log)
+        self.cfg = cfg
+        self.inbox = _Inbox()
+        self.counts = EncoderCounts()
+        self.stats = _Stats()
+        self.share = ClusterShare()
+        self.worker: PackWorker | None = None
+        self.rig: _Rig | None = None
+        # Frames packed (and published) by the worker's reader thread, for the main thread's books.
+        self.done: collections.deque[tuple[Packed, float, float, float, float]] = collections.deque()
+        self.failed: collections.deque[tuple[int, str]] = collections.deque()
+        # The stream: its model, epoch, residual level, and where the tracker is in the capture.
+        self.enc: StreamEncoder | None = None
+        self.model_bytes: bytes | None = None  # the current model packet, read by the queryable
+        self.epoch = 0
+        self.epochs: list[int] = []
+        self.init_s: list[float] = []
+        self.level = cfg.residuals
+        self.live = True
+        self.seq = 0
+        self.last_frame = -1
+        self.last_tracked_step = 0  # the publisher's step number of the last tracked time step
+        self.publisher_restarts = 0
+        self.restart = False  # the capture looped: start over from the model frame's pose
+        self.waiting_logged = False
+        self.next_stats = 0.0
+        self.stats_seq = 0
+        # (epoch, seq, D1 PSNR dB, Y PSNR dB, capture loop) of the frames the worker measured, newest last.
+        self.quality: collections.deque[tuple[int, int, float, float, int]] = collections.deque(maxlen=2000)
+        self.next_quality = 0.0
+
+    # -- lifecycle -------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        self._load_kernels()
+        cfg = self.cfg
+        session = self.open_client(cfg.connect, cfg.shm)
+        if session is None:  # stopped while waiting for the router
+            self.summary.write(
+                {"service": "encoder", "running": False, "site": cfg.site, "frames_encoded": 0}
+                | {"steps_dropped": 0, "steps_incomplete": 0, "missing_cluster_counts": {}, "fps": None}
+            )
+            return 0
+        self.session = session
+        self._declare_outputs()
+        self._start_worker()
+        self._go_live()
+        try:
+            info = _fetch_rig(session, cfg.site, self.runner, self.log)
+            if info is not None:
+                rig = self._learn_rig(info)
+                while not self.runner.should_stop():
+                    self._tick(rig)
+        finally:
+            self._close()
+        return self._finish()
+
+    def _load_kernels(self) -> None:
+        # The compiled kernels are loaded (or, on a machine's first run, compiled) before the encoder
+        # shows up anywhere: no frame waits for them.
+        self.log.info("kernels ready in %.1f s", self.warm_up())
+        # The kernels release the GIL, but fusing and tracking still run Python between them; a short
+        # switch interval lets the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
+        sys.setswitchinterval(0.001)
+
+    def _declare_outputs(self) -> None:
+        s, site = self.session, self.cfg.site
+        self.ctl_sub = s.declare_subscriber(topics.control(site), self.inbox.on_control)
+        self.model_q = s.declare_queryable(topics.model(site), self._on_model_query)
+        self.model_pub = s.declare_publisher(topics.model(site))
+        # Frames BLOCK (a few KB each; DROP lost the frames right behind the 0.7 MB model packet in
+        # the same queue), the cameras' side DROPs; a blocked put only delays the newest-step logic.
+        self.frame_pub = s.declare_publisher(
+            topics.frame(site), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+        )
+        self.stats_pub = s.declare_publisher(
+            topics.stats(site), congestion_control=zenoh.CongestionControl.DROP
+        )
+
+    def _start_worker(self) -> None:
+        """The packing worker (unless --no-pipeline), its kernels loaded; None if it did not start."""
+        if not self.cfg.pipeline:
+            return
+        worker = PackWorker(self._on_packed, self._on_pack_error, self.log)
+        if worker.wait_ready(60.0, self.runner.should_stop):
+            self.worker = worker
+            return
+        if not self.runner.should_stop():
+            self.log.warning("the packing worker did not start; packing in the encoder process")
+        worker.close(timeout_s=1.0)
+
+    def _go_live(self) -> None:
+        # Live only now, kernels loaded here and in the worker: the cameras' frames (a replay starts
+        # with frame 0 once someone subscribes), then the token.
+        site = self.cfg.site
+        self.capture_sub = self.session.declare_subscriber(topics.capture_all(site), self.inbox.on_capture)
+        self.token = self.session.liveliness().declare_token(topics.alive(site, "encoder"))
+        self.epoch = int(time.time() * 1000) % U32
+        self.next_stats = time.monotonic() + self.cfg.stats_period_s
+
+    def _learn_rig(self, info: RigInfo) -> _Rig:
+        rig = self.rig = _Rig.learn(info, self.cfg.step_timeout_ms / 1e3)
+        self.inbox.fit(len(rig.names), rig.model_frame)
+        self.log.info(
+            "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
+            self.cfg.site,
+            len(rig.names),
+            info.fps,
+            rig.model_frame,
+        )
+        return rig
+
+    def _close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()  # publishes the frames it still holds
+        self._book_packed()
+        self.capture_sub.undeclare()
+        self.ctl_sub.undeclare()
+        self.model_q.undeclare()
+        self.model_pub.undeclare()
+        self.frame_pub.undeclare()
+        self.stats_pub.undeclare()
+
+    def _finish(self) -> int:
+        self.token.undeclare()
+        self.session.close()
+        final = self.state(final=True)
+        self.summary.write(final)
+        print(
+            f"encoder {self.cfg.site}: {self.counts.frames_encoded} frames at {final['fps']} fps, "
+            f"{final['steps_dropped']} steps dropped, {final['steps_incomplete']} incomplete, "
+            f"step {final['step_ms_median']} ms median",
+            file=sys.stderr,
+        )
+        return 0
+
+    # -- the main loop ---------------------------------------------------------------------------
+
+    def _tick(self, rig: _Rig) -> None:
+        """One pass: book packed frames, ingest messages, apply controls, stats, then one time step."""
+        self.inbox.wake.wait(0.05)
+        self.inbox.wake.clear()
+        self._book_packed()
+        now = time.monotonic()
+        self._ingest(rig, now)
+        self._apply_controls()
+        if now >= self.next_stats:
+            self._publish_stats()
+            self.next_stats = now + self.cfg.stats_period_s
+        self.summary.maybe_write(self.state)
+        step = self._take(rig, now)
+        if step is not None:
+            self._handle(rig, step)
+
+    def _ingest(self, rig: _Rig, now: float) -> None:
+        while (msg := self.inbox.pop()) is not None:
+            part = part_of(*msg)
+            if isinstance(part, ProtocolError):
+                self.counts.rejected += 1
+                self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, part)
+                continue
+            rig.assembler.add(part, now, rig.model_frame)
+
+    def _apply_controls(self) -> None:
+        while self.inbox.controls:
+            packet = self.inbox.controls.popleft()
+            self.level, self.live, want_model = _apply_control(
+                packet, self.cfg.site, self.level, self.live, self.log
+            )
+            if self.enc is not None:
+                self.enc.level = self.level
+                if want_model:
+                    self._publish_model("requested")
+
+    def _take(self, rig: _Rig, now: float) -> Step | None:
+        need_init = self.enc is None
+        # The model frame's step is awaited (its clusters all in, or its timeout) whenever the
+        # tracker must start there: to build the model, after a loop, or as a loop begins.
+        loop_begins = (
+            self.enc is not None
+            and self.last_frame > rig.model_frame
+            and rig.assembler.holds(rig.model_frame)
+        )
+        behind = (self.last_tracked_step, MAX_TRACK_GAP, CATCH_UP_STRIDE)
+        return rig.assembler.take(
+            now,
+            rig.model_frame,
+            wait_for_priority=need_init or self.restart or loop_begins,
+            patient=need_init,
+            catch_up=None if need_init or self.restart else behind,
+        )
+
+    def _handle(self, rig: _Rig, step: Step) -> None:
+        """A taken time step: skipped, waited past, the model built from it, or encoded."""
+        frames, bad = materialize(step, rig.shapes)
+        self.counts.rejected += len(bad)
+        for e in bad:
+            self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, e)
+        if not frames:
+            return
+        miss = tuple(n for n in rig.names if n not in frames)
+        if self.share.sparse(len(frames)) and self.enc is not None and not self.restart:
+            # A step the timeout closed with most of its clusters still out (a stalled machine):
+            # a fit to a small part of the body goes astray; the next step is better.
+            self.counts.steps_sparse += 1
+            return
+        need_init = self._follow(rig, step)
+        self.last_frame = step.frame
+        if not self.live:
+            self.counts.steps_paused += 1
+            return
+        if self._ready(rig, step, frames, miss, need_init):
+            self._encode(rig, step, frames, miss)
+
+    def _follow(self, rig: _Rig, step: Step) -> bool:
+        """Notice a restarted replay, a capture that looped back, or a long gap since the last
+        tracked step; True if the model must be (re)built."""
+        new_publisher = rig.assembler.restarts != self.publisher_restarts
+        self.publisher_restarts = rig.assembler.restarts
+        if self.enc is None:
+            return True
+        if new_publisher:
+            # Perhaps another capture: its model must come from its own model frame.
+            self.log.info("the replay restarted: waiting for frame %d", rig.model_frame)
+            self.enc = None
+            return True
+        if step.frame < self.last_frame:
+            self.counts.capture_loops += 1
+            self.log.info(
+                "the capture went back from frame %d to %d: tracking starts over at frame %d",
+                self.last_frame,
+                step.frame,
+                rig.model_frame,
+            )
+            self.restart = True  # kept until done (a paused encoder restarts once it is live again)
+        elif not self.restart and step.step - self.last_tracked_step > MAX_TRACK_GAP:
+            # Too long since the last tracked step (a pause, a stalled machine, a slow start):
+            # its pose no longer belongs near this frame, so start over at the model frame.
+            self.counts.gap_restarts += 1
+            self.log.info(
+                "%d steps since the last tracked one (> %d): tracking starts over at frame %d",
+                step.step - self.last_tracked_step,
+                MAX_TRACK_GAP,
+                rig.model_frame,
+            )
+            self.restart = True
+        return False
+
+    def _ready(
+        self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...], need_init: bool
+    ) -> bool:
+        """Can this step be tracked? Builds the model from it, or starts the tracker over at it,
+        when the tracker must start at the model frame; False while waiting for that frame."""
+        t_init = time.perf_counter()
+        if need_init:
+            if step.frame != rig.model_frame or miss:
+                self.counts.steps_waiting += 1
+                if not self.waiting_logged:
+                    self.log.info(
+                        "waiting for a complete step of frame %d to build the model", rig.model_frame
+                    )
+                    self.waiting_logged = True
+                return False
+            self._build_model(rig, frames, t_init)
+        elif self.restart:
+            # After a loop the tracker starts over at the model frame, the one frame whose pose
+            # it knows: no other frame may be tracked from that pose (the assembler hands out
+            # that frame's step first; its clusters wait in a box of their own).
+            if step.frame != rig.model_frame:
+                self.counts.steps_waiting += 1
+                return False
+            assert self.enc is not None
+            self.enc.tracker.restart()
+            self.restart = False
+        return True
+
+    def _build_model(self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float) -> None:
+        """A new stream encoder from the model frame's complete step; a new epoch if its model
+        differs from the last one sent."""
+        self.restart = False
+        cfg = self.cfg
+        dense0 = rig.fuser.fuse(
+            [frames[n].depth_mm for n in rig.names],
+            [frames[n].color_rgb for n in rig.names],
+            cfg.model_stride,
+            normals=True,
+        )
+        ccfg = CompressConfig(
+            level=self.level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
+        )
+        new = StreamEncoder(
+            rig.skeleton,
+            dense0,
+            raw_bytes_per_frame=rig.raw_bytes,
+            fps=rig.info.fps,
+            cfg=ccfg,
+            epoch=self.epoch,
+        )
+        same = self.model_bytes is not None and encode(new.model) == self.model_bytes
+        if self.model_bytes is not None and not same:
+            self.epoch = (self.epoch + 1) % U32
+            new.set_epoch(self.epoch)
+        self.enc = new
+        t_built = time.perf_counter()
+        if self.worker is not None:
+            self.worker.set_model(new.model, ccfg)
+        self.init_s.append(time.perf_counter() - t_init)
+        self.log.info(
+            "model built in %.2f s (%.2f s of it the encoder, %.2f s handing it to the worker)",
+            self.init_s[-1], t_built - t_init, time.perf_counter() - t_built,
+        )  # fmt: skip
+        if not same:
+            self.seq = 0
+            self.epochs.append(self.epoch)
+            self._publish_model("new" if len(self.epochs) == 1 else "changed")
+        self.waiting_logged = False
+
+    def _encode(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> None:
+        """Fuse and track one time step, then hand it to the packing worker (or pack it here)."""
+        enc = self.enc
+        assert enc is not None
+        if miss:
+            self.counts.steps_incomplete += 1
+            for n in miss:
+                self.counts.missing_cluster_counts[n] = self.counts.missing_cluster_counts.get(n, 0) + 1
+        t0 = time.perf_counter()
+        depths = [frames[n].depth_mm if n in frames else None for n in rig.names]
+        colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
+        capture_time_s = next(iter(frames.values())).capture_time_s
+        # The residual grids are sampled from a denser fuse than the tracker reads (+2 dB).
+        dense_i = None
+        if enc.level > 0:
+            cloud, dense_i = rig.fuser.fuse_pair(
+                depths, colors, self.cfg.input_stride, enc.cfg.residual_stride
+            )
+        else:
+            cloud = rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
+        t1 = time.perf_counter()
+        res = enc.tracker.track(cloud, miss)
+        self.last_tracked_step = step.step
+        t2 = time.perf_counter()
+        src, labels = (cloud, res.labels) if dense_i is None else (dense_i, None)
+        # About once a second the worker also measures the frame as the remote site rebuilds it.
+        want_quality = t0 >= self.next_quality
+        if want_quality:
+            self.next_quality = t0 + QUALITY_PERIOD_S
+        job = PackJob(
+            self.seq, res.T_world_link, capture_time_s, enc.level, res.degraded, src.points_world,
+            src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0, want_quality, self.counts.capture_loops,
+        )  # fmt: skip
+        if self.worker is None or not self.worker.alive or not self.worker.submit(job):
+            self._pack_here(enc, cloud, res, job, dense_i)
+        self.log.debug("frame %d (step %d, capture frame %d) tracked", self.seq, step.step, step.frame)
+        self.seq = (self.seq + 1) % U32
+        if res.degraded:
+            self.log.debug("frame %d degraded: %s", step.frame, res.reason)
+
+    def _pack_here(
+        self,
+        enc: StreamEncoder,
+        cloud: FusedCloud,
+        res: TrackResult,
+        job: PackJob,
+        dense_i: FusedCloud | None,
+    ) -> None:
+        """Pack and publish a tracked frame in this process (no packing worker)."""
+        fp, residual_ms = enc.pack(cloud, res, job.seq, job.capture_time_s, residual_cloud=dense_i)
+        t3 = time.perf_counter()
+        data = encode(fp)
+        t4 = time.perf_counter()
+        self.frame_pub.put(data)
+        t5 = time.perf_counter()
+        self._record(
+            len(data),
+            time.monotonic(),
+            job.capture_time_s,
+            fuse_ms=job.fuse_ms,
+            track_ms=job.track_ms,
+            residual_ms=residual_ms,
+            pack_ms=1e3 * (t4 - t3),
+            publish_ms=1e3 * (t5 - t4),
+            step_ms=1e3 * (t5 - job.t_start),
+        )
+
+    # -- publishing and books --------------------------------------------------------------------
+
+    def _on_model_query(self, q: zenoh.Query) -> None:
+        if self.model_bytes is not None:
+            q.reply(topics.model(self.cfg.site), self.model_bytes)
+
+    def _on_packed(self, p: Packed) -> None:
+        """On the worker's reader thread: publish at once, then hand it to the main thread."""
+        t = time.perf_counter()
+        self.frame_pub.put(p.data)
+        t2 = time.perf_counter()
+        self.done.append((p, 1e3 * (t2 - t), t2, time.monotonic(), time.time()))
+        self.inbox.wake.set()
+
+    def _on_pack_error(self, seq: int, why: str) -> None:
+        self.failed.append((seq, why))
+        self.inbox.wake.set()
+
+    def _publish_model(self, reason: str) -> None:
+        assert self.enc is not None
+        data = encode(self.enc.model)
+        self.model_bytes = data
+        self.model_pub.put(data)
+        self.log.info(
+            "model of epoch %d (%s): %d points, %d bytes",
+            self.epoch,
+            reason,
+            len(self.enc.model.colors),
+            len(data),
+        )
+
+    def _record(self, size: int, t_done: float, capture_time_s: float, **ms: float) -> None:
+        c = self.counts
+        c.frames_encoded += 1
+        c.t_last = t_done
+        if c.frames_encoded == 1:
+            c.t_first = c.t_last
+        self.stats.add(size, latency_ms=1e3 * (time.time() - capture_time_s), **ms)
+
+    def _book_packed(self) -> None:
         """Book the frames the worker packed (and published) since the last call."""
-        nonlocal frames_failed, packed_by_worker
-        while done:
-            p, publish_ms, t_perf, t_done, wall = done.popleft()
-            packed_by_worker += 1
+        while self.done:
+            p, publish_ms, t_perf, t_done, wall = self.done.popleft()
+            self.counts.frames_packed_by_worker += 1
             j = p.job
             if p.quality is not None and all(math.isfinite(v) for v in p.quality[1:]):
-                quality.append((p.quality[0], j.seq, p.quality[1], p.quality[2], j.loop))
-            record(
+                self.quality.append((p.quality[0], j.seq, p.quality[1], p.quality[2], j.loop))
+            self._record(
                 len(p.data),
                 t_done,
                 j.capture_time_s + (time.time() - wall),  # latency as of the publish
@@ -451,249 +762,85 @@ def run(cfg: EncoderConfig, log: logging.Logger) -> int:
                 publish_ms=publish_ms,
                 step_ms=1e3 * (t_perf - j.t_start),
             )
-        while failed:
-            seq_, why = failed.popleft()
-            frames_failed += 1
-            log.warning("frame %d was not packed (%d so far): %s", seq_, frames_failed, why)
+        while self.failed:
+            seq, why = self.failed.popleft()
+            self.counts.frames_failed += 1
+            self.log.warning("frame %d was not packed (%d so far): %s", seq, self.counts.frames_failed, why)
 
-    try:
-        rig = _fetch_rig(session, cfg.site, runner, log)
-        if rig is None:
-            return _finish(cfg, summary, state, log, session, token, frames_encoded)
-        cameras = _cameras(rig)
-        fuser = Fuser(cameras)
-        skel = _skeleton(rig)
-        names = [c.name for c in cameras]
-        assembler = StepAssembler(names, cfg.step_timeout_ms / 1e3, keep=STEPS_KEPT)
-        shapes = {c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras}
-        # Hold the assembler's STEPS_KEPT time steps of payloads (copies: zenoh's shared-memory pool
-        # of the publisher is not pinned by them): the steps that arrive while the model is built
-        # are there to catch up on.
-        box[0] = collections.deque(box[0], maxlen=STEPS_KEPT * len(names))
-        prio[1] = collections.deque(prio[1], maxlen=2 * len(names))
-        prio[0] = struct.pack("<I", rig.skeleton_frame)  # the frame field of a capture tag
-        raw_bytes = sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras)
-        log.info(
-            "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
-            cfg.site,
-            len(names),
-            rig.fps,
-            rig.skeleton_frame,
-        )
+    def _publish_stats(self) -> None:
+        s = self.state()
+        asm = self.rig.assembler if self.rig is not None else None
+        queued = len(self.inbox.captures) + (asm.queued() if asm else 0)
+        vals = {
+            "fps": self.stats.recent_fps(max(self.cfg.stats_period_s, 2.0)),
+            "frames_encoded": float(self.counts.frames_encoded),
+            "steps_dropped": float(s["steps_dropped"]),
+            "steps_incomplete": float(self.counts.steps_incomplete),
+            "queue_depth": float(queued + (self.worker.in_flight if self.worker else 0)),
+            "residual_level": float(self.level),
+            "live": 1.0 if self.live else 0.0,
+            "epoch": float(self.epoch),
+            "rejected": float(s["rejected"]),
+        }
+        if s["bytes_per_frame_median"] is not None:
+            vals["bytes_per_frame"] = float(s["bytes_per_frame_median"])
+        if s["ratio"] is not None:
+            vals["ratio"] = float(s["ratio"])
+        for k in _Stats.KEYS:
+            v = s[f"{k}_median"]
+            if v is not None:
+                vals[k] = float(v)
+        if self.quality:  # the newest measured frame: the decoder plots it at that frame
+            q_epoch, q_seq, d1, y, _ = self.quality[-1]
+            vals |= {"quality_epoch": float(q_epoch), "quality_seq": float(q_seq)}
+            vals |= {"d1_psnr_db": d1, "y_psnr_db": y}
+        self.stats_pub.put(encode(StatsMessage(self.cfg.site, self.stats_seq, vals)))
+        self.stats_seq += 1
 
-        while not runner.should_stop():
-            wake.wait(0.05)
-            wake.clear()
-            drain()
-            now = time.monotonic()
-            while prio[1] or box[0]:
-                part = part_of(*(prio[1] or box[0]).popleft())
-                if isinstance(part, ProtocolError):
-                    rejected += 1
-                    log.warning("rejected a capture packet (%d so far): %s", rejected, part)
-                    continue
-                assembler.add(part, now, rig.skeleton_frame)
-            while controls:
-                level, live, want_model = _apply_control(controls.popleft(), cfg.site, level, live, log)
-                if enc is not None:
-                    enc.level = level
-                    if want_model:
-                        publish_model("requested")
-            if now >= next_stats:
-                publish_stats()
-                next_stats = now + cfg.stats_period_s
-            summary.maybe_write(state)
-
-            need_init = enc is None
-            # The model frame's step is awaited (its clusters all in, or its timeout) whenever the
-            # tracker must start there: to build the model, after a loop, or as a loop begins.
-            loop_begins = (
-                enc is not None and last_frame > rig.skeleton_frame and assembler.holds(rig.skeleton_frame)
-            )
-            behind = (last_tracked_step, MAX_TRACK_GAP, CATCH_UP_STRIDE)
-            step = assembler.take(
-                now,
-                rig.skeleton_frame,
-                wait_for_priority=need_init or restart or loop_begins,
-                patient=need_init,
-                catch_up=None if need_init or restart else behind,
-            )
-            if step is None:
-                continue
-            frames, bad = materialize(step, shapes)
-            rejected += len(bad)
-            for e in bad:
-                log.warning("rejected a capture packet (%d so far): %s", rejected, e)
-            if not frames:
-                continue
-            miss = tuple(n for n in names if n not in frames)
-            if share.sparse(len(frames)) and enc is not None and not restart:
-                # A step the timeout closed with most of its clusters still out (a stalled machine):
-                # a fit to a small part of the body goes astray; the next step is better.
-                steps_sparse += 1
-                continue
-            new_publisher, publisher_restarts = assembler.restarts != publisher_restarts, assembler.restarts
-            if enc is not None and new_publisher:
-                # Perhaps another capture: its model must come from its own model frame.
-                log.info("the replay restarted: waiting for frame %d", rig.skeleton_frame)
-                enc = None
-                need_init = True
-            elif enc is not None and step.frame < last_frame:
-                capture_loops += 1
-                log.info(
-                    "the capture went back from frame %d to %d: tracking starts over at frame %d",
-                    last_frame,
-                    step.frame,
-                    rig.skeleton_frame,
-                )
-                restart = True  # kept until done (a paused encoder restarts once it is live again)
-            elif enc is not None and not restart and step.step - last_tracked_step > MAX_TRACK_GAP:
-                # Too long since the last tracked step (a pause, a stalled machine, a slow start):
-                # its pose no longer belongs near this frame, so start over at the model frame.
-                gaps += 1
-                log.info(
-                    "%d steps since the last tracked one (> %d): tracking starts over at frame %d",
-                    step.step - last_tracked_step,
-                    MAX_TRACK_GAP,
-                    rig.skeleton_frame,
-                )
-                restart = True
-            last_frame = step.frame
-            if not live:
-                steps_paused += 1
-                continue
-            t_init = time.perf_counter()
-            if need_init:
-                if step.frame != rig.skeleton_frame or miss:
-                    steps_waiting += 1
-                    if not waiting_logged:
-                        log.info(
-                            "waiting for a complete step of frame %d to build the model", rig.skeleton_frame
-                        )
-                        waiting_logged = True
-                    continue
-                dense0 = fuser.fuse(
-                    [frames[n].depth_mm for n in names],
-                    [frames[n].color_rgb for n in names],
-                    cfg.model_stride,
-                    normals=True,
-                )
-            elif restart:
-                # After a loop the tracker starts over at the model frame, the one frame whose pose
-                # it knows: no other frame may be tracked from that pose (the assembler hands out
-                # that frame's step first; its clusters wait in a box of their own).
-                if step.frame != rig.skeleton_frame:
-                    steps_waiting += 1
-                    continue
-                assert enc is not None
-                enc.tracker.restart()
-                restart = False
-            if need_init:
-                restart = False
-                assert dense0 is not None
-                ccfg = CompressConfig(
-                    level=level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
-                )
-                new = StreamEncoder(
-                    skel, dense0, raw_bytes_per_frame=raw_bytes, fps=rig.fps, cfg=ccfg, epoch=epoch
-                )
-                same = bool(model_bytes) and encode(new.model) == model_bytes[0]
-                if model_bytes and not same:
-                    epoch = (epoch + 1) % U32
-                    new.set_epoch(epoch)
-                enc = new
-                t_built = time.perf_counter()
-                if worker is not None:
-                    worker.set_model(enc.model, ccfg)
-                init_s.append(time.perf_counter() - t_init)
-                log.info(
-                    "model built in %.2f s (%.2f s of it the encoder, %.2f s handing it to the worker)",
-                    init_s[-1], t_built - t_init, time.perf_counter() - t_built,
-                )  # fmt: skip
-                if not same:
-                    seq = 0
-                    epochs.append(epoch)
-                    publish_model("new" if len(epochs) == 1 else "changed")
-                waiting_logged = False
-            if miss:
-                steps_incomplete += 1
-                for n in miss:
-                    missing[n] = missing.get(n, 0) + 1
-            assert enc is not None
-            t0 = time.perf_counter()
-            depths = [frames[n].depth_mm if n in frames else None for n in names]
-            colors = [frames[n].color_rgb if n in frames else None for n in names]
-            capture_time_s = next(iter(frames.values())).capture_time_s
-            # The residual grids are sampled from a denser fuse than the tracker reads (+2 dB).
-            dense_i = None
-            if enc.level > 0:
-                cloud, dense_i = fuser.fuse_pair(depths, colors, cfg.input_stride, enc.cfg.residual_stride)
-            else:
-                cloud = fuser.fuse(depths, colors, cfg.input_stride, normals=True)
-            t1 = time.perf_counter()
-            res = enc.tracker.track(cloud, miss)
-            last_tracked_step = step.step
-            t2 = time.perf_counter()
-            src, labels = (cloud, res.labels) if dense_i is None else (dense_i, None)
-            # About once a second the worker also measures the frame as the remote site rebuilds it.
-            want_quality = t0 >= next_quality
-            if want_quality:
-                next_quality = t0 + QUALITY_PERIOD_S
-            job = PackJob(
-                seq, res.T_world_link, capture_time_s, enc.level, res.degraded, src.points_world,
-                src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0, want_quality, capture_loops,
-            )  # fmt: skip
-            if worker is None or not worker.alive or not worker.submit(job):
-                fp, residual_ms = enc.pack(cloud, res, seq, capture_time_s, residual_cloud=dense_i)
-                t3 = time.perf_counter()
-                data = encode(fp)
-                t4 = time.perf_counter()
-                frame_pub.put(data)
-                t5 = time.perf_counter()
-                record(
-                    len(data),
-                    time.monotonic(),
-                    capture_time_s,
-                    fuse_ms=job.fuse_ms,
-                    track_ms=job.track_ms,
-                    residual_ms=residual_ms,
-                    pack_ms=1e3 * (t4 - t3),
-                    publish_ms=1e3 * (t5 - t4),
-                    step_ms=1e3 * (t5 - t0),
-                )
-            log.debug("frame %d (step %d, capture frame %d) tracked", seq, step.step, step.frame)
-            seq = (seq + 1) % U32
-            if res.degraded:
-                log.debug("frame %d degraded: %s", step.frame, res.reason)
-    finally:
-        if worker is not None:
-            worker.close()  # publishes the frames it still holds
-        drain()
-        for ent in (sub, ctl_sub, model_q, model_pub, frame_pub, stats_pub):
-            ent.undeclare()
-    return _finish(cfg, summary, state, log, session, token, frames_encoded)
-
-
-def _finish(
-    cfg: EncoderConfig,
-    summary: SummaryFile,
-    state: Any,
-    log: logging.Logger,
-    session: zenoh.Session,
-    token: zenoh.LivelinessToken,
-    frames_encoded: int,
-) -> int:
-    token.undeclare()
-    session.close()
-    final = state(final=True)
-    summary.write(final)
-    print(
-        f"encoder {cfg.site}: {frames_encoded} frames at {final['fps']} fps, "
-        f"{final['steps_dropped']} steps dropped, {final['steps_incomplete']} incomplete, "
-        f"step {final['step_ms_median']} ms median",
-        file=sys.stderr,
-    )
-    return 0
+    def state(self, final: bool = False) -> dict[str, Any]:
+        """The summary (the same keys running and final)."""
+        c, asm = self.counts, self.rig.assembler if self.rig is not None else None
+        span = c.t_last - c.t_first
+        med_bytes = median(list(self.stats.bytes))
+        raw_bytes = self.rig.raw_bytes if self.rig is not None else 0
+        out: dict[str, Any] = {
+            "service": "encoder",
+            "running": not final,
+            "site": self.cfg.site,
+            "frames_encoded": c.frames_encoded,
+            "steps_received": (asm.taken + asm.dropped) if asm else 0,
+            "publisher_restarts": asm.restarts if asm else 0,
+            "steps_dropped": asm.dropped if asm else 0,
+            "steps_incomplete": c.steps_incomplete,
+            "steps_waiting": c.steps_waiting,
+            "steps_paused": c.steps_paused,
+            "capture_loops": c.capture_loops,
+            "gap_restarts": c.gap_restarts,
+            "steps_sparse": c.steps_sparse,
+            "missing_cluster_counts": dict(c.missing_cluster_counts),
+            "messages_received": self.inbox.received,
+            "rejected": c.rejected + (asm.rejected if asm else 0),
+            "frames_failed": c.frames_failed,
+            "frames_packed_by_worker": c.frames_packed_by_worker,
+            "stale_messages": asm.stale if asm else 0,
+            "fps": round((c.frames_encoded - 1) / span, 3) if c.frames_encoded > 1 and span > 0 else None,
+            "bytes_per_frame_median": med_bytes,
+            "ratio": round(raw_bytes / med_bytes, 1) if med_bytes and raw_bytes else None,
+            "residual_level": self.level,
+            "live": self.live,
+            "epoch": self.epoch if self.epochs else None,
+            "epochs": self.epochs,
+            "init_s": [round(v, 3) for v in self.init_s],
+            "quality_frames": len(self.quality),
+            "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),
+            "y_psnr_db_median": rounded(median([q[3] for q in self.quality])),
+            "quality_by_loop": _by_loop(self.quality),
+            "kernels_compiled_live": self.kernels_compiled_live(),
+        }
+        for k in _Stats.KEYS:
+            out[f"{k}_median"] = rounded(median(list(self.stats.ms[k])))
+        out["latency_ms_p95"] = rounded(percentile(list(self.stats.ms["latency_ms"]), 95))
+        return out
 
 
 def _by_loop(quality: collections.deque[tuple[int, int, float, float, int]]) -> list[dict[str, Any]]:

@@ -25,7 +25,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ from protocol import CaptureFrame, LinkSpec, RigCamera, RigInfo, capture_tag, en
 from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float, positive_float, positive_int
 from services.errors import ServiceError
 from services.live import topics
-from services.runtime import Runner, SummaryFile, open_session, setup_logging
+from services.runtime import Service, SummaryFile, setup_logging
 from skelcomp_core.capture import Capture, load_initial_skeleton
 
 #: Time steps of raw frames the replay's shared-memory pool holds by default: the encoder keeps up
@@ -132,7 +132,7 @@ def _cmd(a: argparse.Namespace) -> int:
         duration_s=a.duration,
         summary=a.summary,
     )
-    return run(cfg, setup_logging("replay", a.log_level))
+    return Replay(cfg, setup_logging("replay", a.log_level)).run()
 
 
 def rig_info(cap: Capture, site: str) -> RigInfo:
@@ -155,6 +155,13 @@ def rig_info(cap: Capture, site: str) -> RigInfo:
         LinkSpec(lk.name, lk.parent, lk.joint_m, lk.axis, lk.length_m, lk.radius_m) for lk in skel.links
     )
     return RigInfo(site, cap.fps, cap.frame_count, cams, links, 0)
+
+
+def _matching(pub: zenoh.Publisher) -> bool:
+    """Does anything subscribe to `pub`? (zenoh 1.10's stub types `matching_status` as a bool; it is
+    an object, always truthy, whose `.matching` says.)"""
+    status: Any = pub.matching_status
+    return bool(status.matching)
 
 
 def _shm_free_bytes(path: str = "/dev/shm") -> int | None:
@@ -190,156 +197,205 @@ def shm_pool_mb(asked: int | None, step_bytes: int, free_bytes: int | None, log:
     return cut
 
 
-def run(cfg: ReplayConfig, log: logging.Logger) -> int:
-    cap = Capture(cfg.capture)
-    names = cap.cluster_names
-    for n in names:
-        topics.check_name("cluster", n)
-    if cfg.drop_cluster is not None and cfg.drop_cluster not in names:
-        raise ServiceError(f"--drop-cluster {cfg.drop_cluster!r} is not a cluster of {cfg.capture} {names}")
-    n_frames = cap.frame_count if cfg.frames is None else min(cfg.frames, cap.frame_count)
-    fps = cfg.fps or cap.fps
-    rig_bytes = encode(rig_info(cap, cfg.site))
-    runner = Runner(cfg.duration_s)
-    summary = SummaryFile(cfg.summary)
+@dataclass
+class ReplayCounts:
+    """What the replay counts (its summary's keys of the same names, mostly)."""
 
-    raw = cap.raw_bytes_per_frame()
-    pool_bytes = None
-    if cfg.shm:
-        pool_mb = shm_pool_mb(cfg.shm_pool_mb, raw, _shm_free_bytes(), log)
-        log.info("shared-memory pool of %d MiB (%.1f time steps)", pool_mb, (pool_mb << 20) / max(raw, 1))
-        pool_bytes = pool_mb << 20
-    zcfg = topics.zenoh_config("client", connect=cfg.connect, shm=cfg.shm, shm_pool_bytes=pool_bytes)
-    session = open_session(zcfg, runner, log, ", ".join(cfg.connect))
-    if session is None:  # stopped while waiting for the router
-        summary.write(
-            {"service": "replay", "running": False, "site": cfg.site, "frames_published": 0}
-            | {"achieved_fps": None, "mb_s": None, "late_frames": 0}
-        )
-        return 0
-    token = session.liveliness().declare_token(topics.alive(cfg.site, "replay"))
-    rig_queries = [0]
+    frames_published: int = 0  # time steps
+    late_frames: int = 0  # time steps skipped because the replay was a period or more late
+    bytes_out: int = 0
+    rig_queries: int = 0
+    t_first: float = 0.0  # monotonic seconds of the first and the last published step
+    t_last: float = 0.0
+    put_ms: list[float] = field(default_factory=list)  # a step's puts, the newest up to 1000
 
-    def on_rig_query(q: zenoh.Query) -> None:
-        q.reply(topics.rig(cfg.site), rig_bytes)
-        rig_queries[0] += 1
 
-    queryable = session.declare_queryable(topics.rig(cfg.site), on_rig_query)
-    pubs = [
-        session.declare_publisher(
-            topics.capture(cfg.site, n), congestion_control=zenoh.CongestionControl.DROP, express=True
-        )
-        for n in names
-    ]
-    published = late = 0
-    bytes_out = 0
-    t_first = t_last = 0.0
-    put_ms: list[float] = []
-    steps_log: dict[str, list[float]] = {"step": [], "frame": [], "capture_time_s": []}
+class Replay(Service):
+    """A capture played back as a live site's cameras (see the module docstring):
+    ``Replay(cfg, log).run()`` -> exit code."""
 
-    def state(final: bool = False) -> dict[str, Any]:
-        span = t_last - t_first
-        return {
-            "service": "replay",
-            "running": not final,
-            "site": cfg.site,
-            "capture": str(cfg.capture),
-            "clusters": len(names),
-            "fps_target": fps,
-            "frames_published": published,
-            "achieved_fps": round((published - 1) / span, 3) if published > 1 and span > 0 else None,
-            "mb_s": round(bytes_out / span / 1e6, 2) if published > 1 and span > 0 else None,
-            "late_frames": late,
-            "put_ms_median": round(sorted(put_ms)[len(put_ms) // 2], 3) if put_ms else None,
-            "raw_bytes_per_frame": raw,
-            "rig_queries": rig_queries[0],
-        }
+    queryable: zenoh.Queryable[None]  # made by _declare
+    pubs: list[zenoh.Publisher]
 
-    try:
+    def __init__(self, cfg: ReplayConfig, log: logging.Logger) -> None:
+        self.cfg = cfg
+        self.cap = Capture(cfg.capture)
+        self.names = self.cap.cluster_names
+        for n in self.names:
+            topics.check_name("cluster", n)
+        if cfg.drop_cluster is not None and cfg.drop_cluster not in self.names:
+            raise ServiceError(
+                f"--drop-cluster {cfg.drop_cluster!r} is not a cluster of {cfg.capture} {self.names}"
+            )
+        cap = self.cap
+        self.n_frames = cap.frame_count if cfg.frames is None else min(cfg.frames, cap.frame_count)
+        self.fps = cfg.fps or cap.fps
+        self.rig_bytes = encode(rig_info(cap, cfg.site))
+        super().__init__(cfg.duration_s, cfg.summary, log)
+        self.raw = cap.raw_bytes_per_frame()
+        self.counts = ReplayCounts()
+        self.steps_log: dict[str, list[float]] = {"step": [], "frame": [], "capture_time_s": []}
+
+    def run(self) -> int:
+        session = self._open()
+        if session is None:  # stopped while waiting for the router
+            self.summary.write(
+                {"service": "replay", "running": False, "site": self.cfg.site, "frames_published": 0}
+                | {"achieved_fps": None, "mb_s": None, "late_frames": 0}
+            )
+            return 0
+        self.session = session
+        self._declare()
+        try:
+            self._wait_for_subscriber()
+            self._stream()
+        finally:
+            for p in self.pubs:
+                p.undeclare()
+            self.queryable.undeclare()
+            self.token.undeclare()
+            session.close()
+        return self._finish()
+
+    def _open(self) -> zenoh.Session | None:
+        cfg = self.cfg
+        pool_bytes = None
+        if cfg.shm:
+            pool_mb = shm_pool_mb(cfg.shm_pool_mb, self.raw, _shm_free_bytes(), self.log)
+            steps = (pool_mb << 20) / max(self.raw, 1)
+            self.log.info("shared-memory pool of %d MiB (%.1f time steps)", pool_mb, steps)
+            pool_bytes = pool_mb << 20
+        return self.open_client(cfg.connect, cfg.shm, pool_bytes)
+
+    def _declare(self) -> None:
+        s, site = self.session, self.cfg.site
+        self.token = s.liveliness().declare_token(topics.alive(site, "replay"))
+        self.queryable = s.declare_queryable(topics.rig(site), self._on_rig_query)
+        self.pubs = [
+            s.declare_publisher(
+                topics.capture(site, n), congestion_control=zenoh.CongestionControl.DROP, express=True
+            )
+            for n in self.names
+        ]
+
+    def _on_rig_query(self, q: zenoh.Query) -> None:
+        q.reply(topics.rig(self.cfg.site), self.rig_bytes)
+        self.counts.rig_queries += 1
+
+    def _wait_for_subscriber(self) -> None:
+        cfg = self.cfg
         if cfg.wait_s > 0:
-            log.info("waiting up to %.0f s for a subscriber of %s", cfg.wait_s, topics.capture_all(cfg.site))
+            self.log.info(
+                "waiting up to %.0f s for a subscriber of %s", cfg.wait_s, topics.capture_all(cfg.site)
+            )
             t_wait = time.monotonic() + cfg.wait_s
-            while not any(p.matching_status.matching for p in pubs) and time.monotonic() < t_wait:
-                if runner.wait(0.05):
+            while not any(_matching(p) for p in self.pubs) and time.monotonic() < t_wait:
+                if self.runner.wait(0.05):
                     break
-        log.info(
+        self.log.info(
             "replaying %d frames of %s at %.2f fps%s",
-            n_frames,
+            self.n_frames,
             cfg.capture,
-            fps,
+            self.fps,
             " (loop)" if cfg.loop else "",
         )
+
+    def _stream(self) -> None:
+        """Publish a time step every 1/fps s against the monotonic clock, skipping the late ones."""
         t0 = time.monotonic()
         tick = 0
         next_report = t0 + 10.0
         # Steps count on from the wall clock's milliseconds, so a restarted replay's steps are newer.
         step_base = time.time_ns() // 1_000_000
-        while not runner.should_stop():
-            due = t0 + tick / fps
+        while not self.runner.should_stop():
+            due = t0 + tick / self.fps
             now = time.monotonic()
             if now < due:
-                runner.wait(due - now)
+                self.runner.wait(due - now)
                 continue
-            behind = int((now - due) * fps)
+            behind = int((now - due) * self.fps)
             if behind:  # a whole period or more late: skip ahead, never queue
-                late += behind
+                self.counts.late_frames += behind
                 tick += behind
-            if not cfg.loop and tick >= n_frames:
+            if not self.cfg.loop and tick >= self.n_frames:
                 break
-            frame = tick % n_frames
-            images = cap.frame(frame)  # memory-mapped views, no copy
-            stamp = time.time()
-            t_pub = time.perf_counter()
-            for k, (name, pub) in enumerate(zip(names, pubs, strict=True)):
-                if cfg.drop_cluster == name and published >= cfg.drop_after:
-                    continue
-                msg = CaptureFrame(
-                    name, frame, step_base + published, stamp, images.depth_mm[k], images.color_rgb[k]
-                )
-                data = encode(msg)
-                if frame == 0:
-                    # Frame 0 is what encoders build their model from: never drop it under load.
-                    session.put(
-                        topics.capture(cfg.site, name),
-                        data,
-                        attachment=capture_tag(msg),
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                        express=True,
-                    )
-                else:
-                    pub.put(data, attachment=capture_tag(msg))
-                bytes_out += len(data)
-            put_ms.append(1e3 * (time.perf_counter() - t_pub))
-            if len(put_ms) > 1000:
-                del put_ms[:500]
-            if cfg.steps_out is not None and len(steps_log["step"]) < 10_000_000:
-                for k, v in (("step", step_base + published), ("frame", frame), ("capture_time_s", stamp)):
-                    steps_log[k].append(v)
-            t_last = time.monotonic()
-            if published == 0:
-                t_first = t_last
-            published += 1
+            self._publish_step(tick % self.n_frames, step_base + self.counts.frames_published)
             tick += 1
-            summary.maybe_write(state)
-            if t_last >= next_report:
-                st = state()
-                log.info(
-                    "%d steps, %s fps, %s MB/s, %d late", published, st["achieved_fps"], st["mb_s"], late
+            self.summary.maybe_write(self.state)
+            if self.counts.t_last >= next_report:
+                st = self.state()
+                self.log.info(
+                    "%d steps, %s fps, %s MB/s, %d late",
+                    self.counts.frames_published,
+                    st["achieved_fps"],
+                    st["mb_s"],
+                    self.counts.late_frames,
                 )
-                next_report = t_last + 10.0
-    finally:
-        for p in pubs:
-            p.undeclare()
-        queryable.undeclare()
-        token.undeclare()
-        session.close()
-    final = state(final=True)
-    summary.write(final)
-    if cfg.steps_out is not None:
-        SummaryFile(cfg.steps_out).write(steps_log)
-    print(
-        f"replay {cfg.site}: {published} time steps at {final['achieved_fps']} fps "
-        f"(target {fps:g}), {final['mb_s']} MB/s, {late} late steps skipped",
-        file=sys.stderr,
-    )
-    return 0
+                next_report = self.counts.t_last + 10.0
+
+    def _publish_step(self, frame: int, step: int) -> None:
+        """Every cluster's images of capture frame `frame` as time step `step`."""
+        c, cfg = self.counts, self.cfg
+        images = self.cap.frame(frame)  # memory-mapped views, no copy
+        stamp = time.time()
+        t_pub = time.perf_counter()
+        for k, (name, pub) in enumerate(zip(self.names, self.pubs, strict=True)):
+            if cfg.drop_cluster == name and c.frames_published >= cfg.drop_after:
+                continue
+            msg = CaptureFrame(name, frame, step, stamp, images.depth_mm[k], images.color_rgb[k])
+            data = encode(msg)
+            if frame == 0:
+                # Frame 0 is what encoders build their model from: never drop it under load.
+                self.session.put(
+                    topics.capture(cfg.site, name),
+                    data,
+                    attachment=capture_tag(msg),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    express=True,
+                )
+            else:
+                pub.put(data, attachment=capture_tag(msg))
+            c.bytes_out += len(data)
+        c.put_ms.append(1e3 * (time.perf_counter() - t_pub))
+        if len(c.put_ms) > 1000:
+            del c.put_ms[:500]
+        if cfg.steps_out is not None and len(self.steps_log["step"]) < 10_000_000:
+            for key, v in (("step", step), ("frame", frame), ("capture_time_s", stamp)):
+                self.steps_log[key].append(v)
+        c.t_last = time.monotonic()
+        if c.frames_published == 0:
+            c.t_first = c.t_last
+        c.frames_published += 1
+
+    def _finish(self) -> int:
+        final = self.state(final=True)
+        self.summary.write(final)
+        if self.cfg.steps_out is not None:
+            SummaryFile(self.cfg.steps_out).write(self.steps_log)
+        print(
+            f"replay {self.cfg.site}: {self.counts.frames_published} time steps at {final['achieved_fps']} "
+            f"fps (target {self.fps:g}), {final['mb_s']} MB/s, {self.counts.late_frames} late steps skipped",
+            file=sys.stderr,
+        )
+        return 0
+
+    def state(self, final: bool = False) -> dict[str, Any]:
+        """The summary (the same keys running and final)."""
+        c = self.counts
+        span = c.t_last - c.t_first
+        published = c.frames_published
+        return {
+            "service": "replay",
+            "running": not final,
+            "site": self.cfg.site,
+            "capture": str(self.cfg.capture),
+            "clusters": len(self.names),
+            "fps_target": self.fps,
+            "frames_published": published,
+            "achieved_fps": round((published - 1) / span, 3) if published > 1 and span > 0 else None,
+            "mb_s": round(c.bytes_out / span / 1e6, 2) if published > 1 and span > 0 else None,
+            "late_frames": c.late_frames,
+            "put_ms_median": round(sorted(c.put_ms)[len(c.put_ms) // 2], 3) if c.put_ms else None,
+            "raw_bytes_per_frame": self.raw,
+            "rig_queries": c.rig_queries,
+        }

@@ -16,7 +16,7 @@ import socket
 import subprocess
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import numpy as np
@@ -25,6 +25,9 @@ from protocol import ModelPacket
 from services.args import parse_sink
 from services.errors import ServiceError
 from services.runtime import die_with_parent
+
+if TYPE_CHECKING:
+    import rerun.blueprint as rrb
 
 
 def viewer_url(web_port: int, grpc_port: int) -> str:
@@ -85,31 +88,37 @@ class RerunSink:
             else:
                 self.rec.connect_grpc(default_blueprint=bp)
         else:  # serve: the bundled web viewer and a gRPC proxy, on 127.0.0.1 only
-            # rr.serve_grpc / serve_web_viewer bind 0.0.0.0 and take no address in Rerun 0.41, so
-            # the real rerun binary (not the Python wrapper, which orphans it on SIGTERM) serves.
-            import rerun_cli
-
-            for flag, port in (("--grpc-port", grpc_port), ("--web-port", web_port)):
-                _require_free_port(flag, port)
-            exe = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
-            args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port)]
-            args += ["--web-viewer-port", str(web_port), "--server-memory-limit", "1GB"]
-            self.server = subprocess.Popen(
-                [exe, *args],
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                start_new_session=True,
-                preexec_fn=die_with_parent,
-            )
-            url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-            if self.path is None:
-                self.rec.connect_grpc(url, default_blueprint=bp)
-            else:  # and a recording of it, as `save` writes
-                Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-                self.rec.set_sinks(rr.GrpcSink(url), rr.FileSink(self.path), default_blueprint=bp)
-            log.info("watch live: %s", viewer_url(web_port, grpc_port))
+            self._serve(bp, web_port, grpc_port, log)
         self.rec.send_blueprint(bp)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    def _serve(self, bp: rrb.Blueprint, web_port: int, grpc_port: int, log: logging.Logger) -> None:
+        """Start the rerun binary serving a web viewer and a gRPC proxy on 127.0.0.1, and stream
+        (and, with a path, record) to it."""
+        # rr.serve_grpc / serve_web_viewer bind 0.0.0.0 and take no address in Rerun 0.41, so
+        # the real rerun binary (not the Python wrapper, which orphans it on SIGTERM) serves.
+        # rerun_cli (part of rerun-sdk) is loaded only to find that binary.
+        import rerun_cli
+
+        for flag, port in (("--grpc-port", grpc_port), ("--web-port", web_port)):
+            _require_free_port(flag, port)
+        exe = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
+        args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port)]
+        args += ["--web-viewer-port", str(web_port), "--server-memory-limit", "1GB"]
+        self.server = subprocess.Popen(
+            [exe, *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            start_new_session=True,
+            preexec_fn=die_with_parent,
+        )
+        url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        if self.path is None:
+            self.rec.connect_grpc(url, default_blueprint=bp)
+        else:  # and a recording of it, as `save` writes
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            self.rec.set_sinks(self.rr.GrpcSink(url), self.rr.FileSink(self.path), default_blueprint=bp)
+        log.info("watch live: %s", viewer_url(web_port, grpc_port))
 
     def log_frame(
         self,
