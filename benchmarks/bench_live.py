@@ -22,6 +22,7 @@ import signal
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -214,7 +215,7 @@ def _direction(enc: dict[str, Any], rep: dict[str, Any], dec: dict[str, Any]) ->
     }
 
 
-def main() -> int:
+def _args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--capture", type=Path, default=Path("data/captures/default-a"))
     ap.add_argument("--capture-b", type=Path, default=Path("data/captures/default-b"))
@@ -223,13 +224,11 @@ def main() -> int:
     ap.add_argument("--residuals", type=float, default=None, help="encoder residual level, percent")
     ap.add_argument("--input-stride", type=int, default=None, help="encoder input stride (4; 2 is slower)")
     ap.add_argument("--workdir", type=Path, default=None, help="logs and summaries (a temp dir)")
-    a = ap.parse_args()
-    for cap in [a.capture] + ([a.capture_b] if a.both else []):
-        if not (cap / "capture.json").is_file():
-            print(f"bench_live: no capture at {cap} (run `skelcomp captures`)", file=sys.stderr)
-            return 2
-    wd = a.workdir or Path(tempfile.mkdtemp(prefix="skelcomp-bench-live-"))
-    wd.mkdir(parents=True, exist_ok=True)
+    return ap.parse_args()
+
+
+def _children(a: argparse.Namespace, wd: Path) -> list[Child]:
+    """Routers first (B dials A), then the encoders and decoders, the replays last."""
     pa, pb = free_port(), free_port()
     ea, eb = f"tcp/127.0.0.1:{pa}", f"tcp/127.0.0.1:{pb}"
     res = [] if a.residuals is None else ["--residuals", f"{a.residuals:g}"]
@@ -257,6 +256,23 @@ def main() -> int:
         child("replay-A", "replay", str(a.capture), "--site", "A", "--connect", ea, "--loop",
               "--steps-out", str(wd / "steps-A.json"))
     )  # fmt: skip
+    return children
+
+
+def _cores(children: list[Child], cpu: Callable[[int], float | None], before: dict[str, float | None],
+           ran_s: float) -> dict[str, float | None]:  # fmt: skip
+    """Cores each process used since `before` (1.0 = one core), by `cpu(pid)` seconds."""
+    out: dict[str, float | None] = {}
+    for c in children:
+        c1 = cpu(c.proc.pid) if c.proc is not None else None
+        c0 = before.get(c.name)
+        out[c.name] = round((c1 - c0) / ran_s, 2) if c1 is not None and c0 is not None else None
+    return out
+
+
+def _run(children: list[Child], duration_s: float) -> dict[str, Any]:
+    """Start everything, stream for `duration_s` (or until a child dies or a signal), stop
+    everything; the run's timings and where the two cores went."""
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.update(flag=True))
     signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
@@ -266,7 +282,7 @@ def main() -> int:
         t_run = time.monotonic()
         cpu0 = {c.name: _cpu_s(c.proc.pid) for c in children if c.proc is not None}
         tree0 = {c.name: _cpu_tree_s(c.proc.pid) for c in children if c.proc is not None}
-        while time.monotonic() - t_run < a.duration and not stop["flag"]:
+        while time.monotonic() - t_run < duration_s and not stop["flag"]:
             dead = [c for c in children if not c.alive()]
             if dead:
                 print(f"bench_live: {dead[0].name} exited: {dead[0].last_log_line()}", file=sys.stderr)
@@ -274,32 +290,38 @@ def main() -> int:
             time.sleep(0.2)
         ran_s = time.monotonic() - t_run
         # Where the two cores went during the run: cores used by each process (1.0 = one core).
-        cores: dict[str, float | None] = {}
-        tree: dict[str, float | None] = {}
-        for c in children:
-            c1 = _cpu_s(c.proc.pid) if c.proc is not None else None
-            c0 = cpu0.get(c.name)
-            cores[c.name] = round((c1 - c0) / ran_s, 2) if c1 is not None and c0 is not None else None
-            t1 = _cpu_tree_s(c.proc.pid) if c.proc is not None else None
-            t0 = tree0.get(c.name)
-            tree[c.name] = round((t1 - t0) / ran_s, 2) if t1 is not None and t0 is not None else None
+        cores = _cores(children, _cpu_s, cpu0, ran_s)
+        tree = _cores(children, _cpu_tree_s, tree0, ran_s)
         load = os.getloadavg()
     finally:
         _stop(children)
+    return {"ran_s": ran_s, "startup_s": t_run - t_start, "cores": cores, "tree": tree, "load": load}
+
+
+def main() -> int:
+    a = _args()
+    for cap in [a.capture] + ([a.capture_b] if a.both else []):
+        if not (cap / "capture.json").is_file():
+            print(f"bench_live: no capture at {cap} (run `skelcomp captures`)", file=sys.stderr)
+            return 2
+    wd = a.workdir or Path(tempfile.mkdtemp(prefix="skelcomp-bench-live-"))
+    wd.mkdir(parents=True, exist_ok=True)
+    children = _children(a, wd)
+    r = _run(children, a.duration)
     s = {c.name: _summary(c) for c in children}
     out: dict[str, Any] = {
         "benchmark": "live",
         "mode": "both" if a.both else "one",
-        "duration_s": round(ran_s, 1),
-        "startup_s": round(t_run - t_start, 1),
+        "duration_s": round(r["ran_s"], 1),
+        "startup_s": round(r["startup_s"], 1),
         "capture": str(a.capture),
         "residuals": a.residuals,
         "workdir": str(wd),
         "exit_codes": {c.name: c.runs[-1]["exit_code"] for c in children if c.runs},
-        "cores_used": cores,
-        "cores_used_with_children": tree,
+        "cores_used": r["cores"],
+        "cores_used_with_children": r["tree"],
         "machine_cores": os.cpu_count(),
-        "load_avg_1_5_15_at_end": [round(v, 2) for v in load],
+        "load_avg_1_5_15_at_end": [round(v, 2) for v in r["load"]],
         "A_to_B": _direction(s["encoder-A"], s["replay-A"], s["decoder-B"]),
     }
     out["A_to_B"]["live_e_t"] = live_e_t(a.capture, wd / "steps-A.json", wd / "poses-B.npz")

@@ -28,7 +28,7 @@ from protocol import ProtocolError, StatsMessage, decode
 from services.args import Subcommands, level, positive_float
 from services.live import topics
 from services.live.rerun_sink import viewer_url
-from services.runtime import die_with_parent
+from services.runtime import die_with_parent, on_stop_signals
 from services.sites.site import format_view, free_port, wait_for_port
 from services.tools.captures import DEFAULT_CAPTURE_DIR, DEFAULT_CAPTURES, cached_capture, default_capture
 
@@ -204,92 +204,118 @@ def _cmd(a: argparse.Namespace) -> int:
     return 0 if all(s["error"] is None and s["frames_decoded"] > 0 for s in r["sites"]) else 1
 
 
-def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
-    """Run both sites for cfg.duration_s; returns {"sites": [...], ...} (see README, "Two sites")."""
+class Demo:
+    """Both sites, each a `skelcomp site` child process, for cfg.duration_s: ``Demo(cfg).run()``
+    returns {"sites": [...], ...} (see README, "Two sites")."""
 
-    def say(msg: str) -> None:
-        if cfg.progress:
-            print(f"demo: {msg}", file=out, flush=True)
+    def __init__(self, cfg: DemoConfig, out: TextIO = sys.stderr) -> None:
+        self.cfg, self.out = cfg, out
+        self.wd = cfg.workdir or Path(tempfile.mkdtemp(prefix="skelcomp-demo-"))
+        self.wd.mkdir(parents=True, exist_ok=True)
+        cfg.rerun_dir.mkdir(parents=True, exist_ok=True)
+        port_a, port_b = free_port(), free_port()
+        while port_b == port_a:
+            port_b = free_port()
+        self.port_a = port_a
+        self.ends = {"A": f"tcp/127.0.0.1:{port_a}", "B": f"tcp/127.0.0.1:{port_b}"}
+        # (site, the site it watches, its capture, the router it dials): B's router dials A's.
+        self.plan = [("A", "B", cfg.captures[0], None), ("B", "A", cfg.captures[1], self.ends["A"])]
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.logs: dict[str, Path] = {}
+        self.stop_requested = False  # by SIGINT/SIGTERM, or because a site stopped early
+        self.watch: StatusWatch | None = None
 
-    wd = cfg.workdir or Path(tempfile.mkdtemp(prefix="skelcomp-demo-"))
-    wd.mkdir(parents=True, exist_ok=True)
-    cfg.rerun_dir.mkdir(parents=True, exist_ok=True)
-    port_a, port_b = free_port(), free_port()
-    while port_b == port_a:
-        port_b = free_port()
-    ends = {"A": f"tcp/127.0.0.1:{port_a}", "B": f"tcp/127.0.0.1:{port_b}"}
-    plan = [("A", "B", cfg.captures[0], None), ("B", "A", cfg.captures[1], ends["A"])]
-    procs: dict[str, subprocess.Popen[bytes]] = {}
-    logs: dict[str, Path] = {}
-    stop = {"flag": False}
+    def say(self, msg: str) -> None:
+        if self.cfg.progress:
+            print(f"demo: {msg}", file=self.out, flush=True)
 
-    def on_signal(*_: object) -> None:
-        stop["flag"] = True
+    def run(self) -> dict[str, Any]:
+        with on_stop_signals(self._request_stop):
+            t0 = time.monotonic()
+            try:
+                for name, other, capture, connect in self.plan:
+                    self._start_site(name, other, capture, connect)
+                self.say(f"running both sites for {self.cfg.duration_s:g} s (logs in {self.wd})")
+                self._watch_status()
+                self._supervise(t0)
+            finally:
+                self._stop()
+        return self._report()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    watch: StatusWatch | None = None
-    t0 = time.monotonic()
-    try:
-        for name, other, capture, connect in plan:
-            rerun = f"{cfg.rerun}:{rrd_path(cfg, name, other)}"  # serve saves the recording too
-            argv = _site_argv(name, other, capture, ends[name], connect, rerun, cfg, wd)
-            if cfg.rerun == "serve":
-                web, grpc = SERVE_PORTS[name]
-                argv += ["--web-port", str(web), "--grpc-port", str(grpc)]
-                say(f"site {name}'s view of {other}, live: {viewer_url(web, grpc)}")
-            logs[name] = wd / f"site-{name}.log"
-            with logs[name].open("wb") as log:
-                procs[name] = subprocess.Popen(
-                    [sys.executable, "-m", "services.cli", *argv],
-                    stdin=subprocess.DEVNULL,
-                    stdout=log,
-                    stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                    preexec_fn=die_with_parent,
-                )
-            say(
-                f"site {name} (capture {capture.name}, router {ends[name]}) watching {other}: "
-                f"pid {procs[name].pid}"
+    def _request_stop(self) -> None:
+        self.stop_requested = True
+
+    def _start_site(self, name: str, other: str, capture: Path, connect: str | None) -> None:
+        cfg = self.cfg
+        rerun = f"{cfg.rerun}:{rrd_path(cfg, name, other)}"  # serve saves the recording too
+        argv = _site_argv(name, other, capture, self.ends[name], connect, rerun, cfg, self.wd)
+        if cfg.rerun == "serve":
+            web, grpc = SERVE_PORTS[name]
+            argv += ["--web-port", str(web), "--grpc-port", str(grpc)]
+            self.say(f"site {name}'s view of {other}, live: {viewer_url(web, grpc)}")
+        self.logs[name] = self.wd / f"site-{name}.log"
+        with self.logs[name].open("wb") as log:
+            self.procs[name] = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", *argv],
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                preexec_fn=die_with_parent,
             )
-        say(f"running both sites for {cfg.duration_s:g} s (logs in {wd})")
+        self.say(
+            f"site {name} (capture {capture.name}, router {self.ends[name]}) watching {other}: "
+            f"pid {self.procs[name].pid}"
+        )
+
+    def _watch_status(self) -> None:
+        """Progress lines show what site A's router sees, once it is up (the run does not depend on it)."""
+        a = self.procs["A"]
+        if self.cfg.progress and wait_for_port("127.0.0.1", self.port_a, 20.0, lambda: a.poll() is None):
+            with contextlib.suppress(Exception):
+                self.watch = StatusWatch(self.ends["A"])
+
+    def _supervise(self, t0: float) -> None:
+        """Until both sites have exited: stop both if one stops early or on a signal; SIGTERM
+        again past the time limit; a progress line every 5 s."""
+        cfg = self.cfg
         limit = cfg.duration_s + cfg.startup_timeout_s
         last = 0.0
-        if cfg.progress and wait_for_port("127.0.0.1", port_a, 20.0, lambda: procs["A"].poll() is None):
-            with contextlib.suppress(Exception):  # progress only; the run does not depend on it
-                watch = StatusWatch(ends["A"])
         early = stopping = False
-        while any(p.poll() is None for p in procs.values()):
-            gone = [n for n, p in procs.items() if p.poll() is not None]
+        while any(p.poll() is None for p in self.procs.values()):
+            gone = [n for n, p in self.procs.items() if p.poll() is not None]
             if gone and not early and not stopping and time.monotonic() - t0 < cfg.duration_s:
                 # A site that ends before its time failed (it says why in its summary): stop the other.
                 early = True
-                rc = procs[gone[0]].returncode
-                say(f"site {gone[0]} stopped early (exit code {rc}): stopping the other")
-                stop["flag"] = True
-            if stop["flag"]:
+                rc = self.procs[gone[0]].returncode
+                self.say(f"site {gone[0]} stopped early (exit code {rc}): stopping the other")
+                self.stop_requested = True
+            if self.stop_requested:
                 if not early:
-                    say("interrupted: stopping both sites")
+                    self.say("interrupted: stopping both sites")
                 stopping = True
-                for p in procs.values():
-                    with contextlib.suppress(ProcessLookupError):
-                        p.send_signal(signal.SIGTERM)
-                stop["flag"] = False
+                self._terminate_all()
+                self.stop_requested = False
                 limit = time.monotonic() - t0 + 30.0
             elapsed = time.monotonic() - t0
             if elapsed > limit:
-                say("sites did not stop in time: stopping them")
-                for p in procs.values():
-                    with contextlib.suppress(ProcessLookupError):
-                        p.send_signal(signal.SIGTERM)
+                self.say("sites did not stop in time: stopping them")
+                self._terminate_all()
                 limit = elapsed + 30.0
             if elapsed - last >= 5.0:
                 last = elapsed
-                say(f"{elapsed:3.0f} s  " + (watch.line() if watch is not None else "running"))
+                self.say(f"{elapsed:3.0f} s  " + (self.watch.line() if self.watch is not None else "running"))
             time.sleep(0.2)
-    finally:
-        if watch is not None:
-            watch.close()
-        for p in procs.values():
+
+    def _terminate_all(self) -> None:
+        for p in self.procs.values():
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+
+    def _stop(self) -> None:
+        if self.watch is not None:
+            self.watch.close()
+        for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
                 try:
@@ -297,13 +323,20 @@ def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
 
-    sites = []
-    for name, other, _, _ in plan:
-        sites.append(_site_entry(name, other, wd / f"site-{name}.json", procs[name].returncode, logs[name]))
-    return {"duration_s": cfg.duration_s, "workdir": str(wd), "sites": sites}
+    def _report(self) -> dict[str, Any]:
+        sites = [
+            _site_entry(
+                name, other, self.wd / f"site-{name}.json", self.procs[name].returncode, self.logs[name]
+            )
+            for name, other, _, _ in self.plan
+        ]
+        return {"duration_s": self.cfg.duration_s, "workdir": str(self.wd), "sites": sites}
+
+
+def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:
+    """Run both sites for cfg.duration_s; returns {"sites": [...], ...} (see README, "Two sites")."""
+    return Demo(cfg, out).run()
 
 
 def _site_entry(name: str, other: str, summary: Path, rc: int | None, log: Path) -> dict[str, Any]:

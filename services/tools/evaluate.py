@@ -32,7 +32,7 @@ from protocol import FramePacket, ModelPacket, decode_as, encode
 from services.args import Subcommands, crf, positive_int, subset_of
 from services.stream import CompressConfig, StreamDecoder, StreamEncoder
 from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
-from skelcomp_core.capture import Capture, CaptureError, load_initial_skeleton
+from skelcomp_core.capture import Capture, CaptureError, Frame, load_initial_skeleton
 from skelcomp_core.metrics import d1_y_psnr, psnr, ring_views, splat
 
 LEVELS = (0.0, 25.0, 50.0, 100.0)
@@ -92,69 +92,87 @@ class _Reference:
         s.y.append(y)
 
 
-def evaluate(
-    capture: Capture,
-    frames: int | None = None,
-    stride: int = 2,
-    methods: tuple[str, ...] = METHODS,
-    progress: bool = False,
-    h264_crf: int = H264_COLOR_CRF,
-) -> dict[str, Any]:
-    """Run every method over the first ``frames`` frames; returns the summary (see module doc)."""
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
-    n = capture.frame_count if frames is None else min(frames, capture.frame_count)
-    levels = [float(m.split("-")[1]) for m in methods if m.startswith("skelcomp-")]
-    peer_names = [m for m in methods if not m.startswith("skelcomp-")]
-    cfg = CompressConfig(level=0.0)
-    raw = capture.raw_bytes_per_frame()
-    series = {m: _Series(m) for m in methods}
+class Evaluation:
+    """One pass over a capture scoring every method on the same frames (see the module doc):
+    ``Evaluation(capture, ...).run()`` -> the summary."""
 
-    enc: StreamEncoder | None = None
-    decoders: dict[float, StreamDecoder] = {}
-    if levels:
-        dense = capture.fuse(0, stride=cfg.model_stride, normals=True)
-        enc = StreamEncoder(
-            load_initial_skeleton(capture.path), dense, raw_bytes_per_frame=raw, fps=capture.fps, cfg=cfg
+    def __init__(
+        self,
+        capture: Capture,
+        frames: int | None = None,
+        stride: int = 2,
+        methods: tuple[str, ...] = METHODS,
+        h264_crf: int = H264_COLOR_CRF,
+    ) -> None:
+        unknown = [m for m in methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+        self.capture, self.stride, self.methods = capture, stride, methods
+        self.n = capture.frame_count if frames is None else min(frames, capture.frame_count)
+        self.levels = [float(m.split("-")[1]) for m in methods if m.startswith("skelcomp-")]
+        self.cfg = CompressConfig(level=0.0)
+        self.raw = capture.raw_bytes_per_frame()
+        self.series = {m: _Series(m) for m in methods}
+        self.enc: StreamEncoder | None = None
+        self.decoders: dict[float, StreamDecoder] = {}
+        if self.levels:
+            self._start_skelcomp()
+        peer_names = [m for m in methods if not m.startswith("skelcomp-")]
+        self.peers = {name: make_peer(name, capture.fuser, stride, h264_crf) for name in peer_names}
+        self.track_ms: list[float] = []
+        self.ref_points: list[int] = []
+
+    def _start_skelcomp(self) -> None:
+        """The encoder (its model from frame 0) and one decoder per level, sharing that model."""
+        cap = self.capture
+        dense = cap.fuse(0, stride=self.cfg.model_stride, normals=True)
+        self.enc = StreamEncoder(
+            load_initial_skeleton(cap.path), dense, raw_bytes_per_frame=self.raw, fps=cap.fps, cfg=self.cfg
         )
-        model_bytes = encode(enc.model)
-        for lv in levels:
-            decoders[lv] = StreamDecoder()
-            decoders[lv].set_model(decode_as(model_bytes, ModelPacket))
-            series[f"skelcomp-{int(lv)}"].fixed_bytes = len(model_bytes)
-    peers = {name: make_peer(name, capture.fuser, stride, h264_crf) for name in peer_names}
-    track_ms: list[float] = []
-    ref_points: list[int] = []
+        model_bytes = encode(self.enc.model)
+        for lv in self.levels:
+            self.decoders[lv] = StreamDecoder()
+            self.decoders[lv].set_model(decode_as(model_bytes, ModelPacket))
+            self.series[f"skelcomp-{int(lv)}"].fixed_bytes = len(model_bytes)
 
-    for i in tqdm(range(n), desc="evaluating", unit="frame", disable=not progress, leave=False):
-        frame = capture.frame(i)
-        ref_cloud = capture.fuse(frame, stride=stride)
-        ref = _Reference(ref_cloud.points_world, ref_cloud.colors)
-        ref_points.append(len(ref_cloud))
-        if enc is not None:
-            cloud = capture.fuse(frame, stride=cfg.input_stride, normals=True)
+    def run(self, progress: bool = False) -> dict[str, Any]:
+        for i in tqdm(range(self.n), desc="evaluating", unit="frame", disable=not progress, leave=False):
+            frame = self.capture.frame(i)
+            ref_cloud = self.capture.fuse(frame, stride=self.stride)
+            ref = _Reference(ref_cloud.points_world, ref_cloud.colors)
+            self.ref_points.append(len(ref_cloud))
+            if self.enc is not None:
+                self._skelcomp_frame(self.enc, i, frame, ref)
+            self._peer_frame(frame, ref)
+        return self.summary()
+
+    def _skelcomp_frame(self, enc: StreamEncoder, i: int, frame: Frame, ref: _Reference) -> None:
+        """Track frame i once, then pack, decode and score it at every level."""
+        cfg = self.cfg
+        cloud = self.capture.fuse(frame, stride=cfg.input_stride, normals=True)
+        t0 = time.perf_counter()
+        res = enc.tracker.track(cloud)
+        self.track_ms.append(1e3 * (time.perf_counter() - t0))
+        # The residuals' denser cloud: fused once per frame, its cost charged to every level > 0.
+        t0 = time.perf_counter()
+        dense_i = self.capture.fuse(frame, stride=cfg.residual_stride)
+        fuse_ms = 1e3 * (time.perf_counter() - t0)
+        for lv in self.levels:
+            s = self.series[f"skelcomp-{int(lv)}"]
             t0 = time.perf_counter()
-            res = enc.tracker.track(cloud)
-            track_ms.append(1e3 * (time.perf_counter() - t0))
-            # The residuals' denser cloud: fused once per frame, its cost charged to every level > 0.
-            t0 = time.perf_counter()
-            dense_i = capture.fuse(frame, stride=cfg.residual_stride)
-            fuse_ms = 1e3 * (time.perf_counter() - t0)
-            for lv in levels:
-                s = series[f"skelcomp-{int(lv)}"]
-                t0 = time.perf_counter()
-                fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv, residual_cloud=dense_i)
-                data = encode(fp)
-                t1 = time.perf_counter()
-                pts, col = decoders[lv].decode(decode_as(data, FramePacket))
-                t2 = time.perf_counter()
-                s.bytes.append(len(data))
-                s.encode_ms.append(1e3 * (t1 - t0) + (fuse_ms if lv > 0 else 0.0))
-                s.decode_ms.append(1e3 * (t2 - t1))
-                ref.score(s, Decoded(pts, col))
-        for name, peer in peers.items():
-            s = series[name]
+            fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv, residual_cloud=dense_i)
+            data = encode(fp)
+            t1 = time.perf_counter()
+            pts, col = self.decoders[lv].decode(decode_as(data, FramePacket))
+            t2 = time.perf_counter()
+            s.bytes.append(len(data))
+            s.encode_ms.append(1e3 * (t1 - t0) + (fuse_ms if lv > 0 else 0.0))
+            s.decode_ms.append(1e3 * (t2 - t1))
+            ref.score(s, Decoded(pts, col))
+
+    def _peer_frame(self, frame: Frame, ref: _Reference) -> None:
+        for name, peer in self.peers.items():
+            s = self.series[name]
             t0 = time.perf_counter()
             payloads = peer.encode(frame.depth_mm, frame.color_rgb)
             t1 = time.perf_counter()
@@ -165,17 +183,30 @@ def evaluate(
             s.decode_ms.append(1e3 * (t2 - t1))
             ref.score(s, out)
 
-    seconds = n / capture.fps
-    total_points = sum(ref_points)
-    entries = []
-    for m in methods:
-        s = series[m]
+    def summary(self) -> dict[str, Any]:
+        cap = self.capture
+        return {
+            "frames": self.n,
+            "capture": str(cap.path),
+            "fps": cap.fps,
+            "raw_bytes_per_frame": self.raw,
+            "reference": f"all clusters fused at pixel stride {self.stride}",
+            "reference_points_median": int(np.median(self.ref_points)),
+            "d1_peak": "bounding-box diagonal of the reference, metres",
+            "timing": "median ms per frame; encode excludes tracking (track_ms_median)",
+            "track_ms_median": float(np.median(self.track_ms)) if self.track_ms else None,
+            "methods": [self._entry(self.series[m]) for m in self.methods],
+        }
+
+    def _entry(self, s: _Series) -> dict[str, Any]:
+        """One method's figures: totals and medians, means in dB, and per frame."""
+        raw, n = self.raw, self.n
         total = s.fixed_bytes + sum(s.bytes)
-        entry: dict[str, Any] = {
-            "name": m,
+        return {
+            "name": s.name,
             "ratio": raw * n / total,
-            "bits_per_point": 8.0 * total / total_points,
-            "mbit_s": 8.0 * total / seconds / 1e6,
+            "bits_per_point": 8.0 * total / sum(self.ref_points),
+            "mbit_s": 8.0 * total / (n / self.capture.fps) / 1e6,
             "encode_ms": float(np.median(s.encode_ms)),
             "decode_ms": float(np.median(s.decode_ms)),
             "render_psnr_db": _db(_mean_db(s.render)),
@@ -195,19 +226,18 @@ def evaluate(
                 "y_psnr_db": [_db(v) for v in s.y],
             },
         }
-        entries.append(entry)
-    return {
-        "frames": n,
-        "capture": str(capture.path),
-        "fps": capture.fps,
-        "raw_bytes_per_frame": raw,
-        "reference": f"all clusters fused at pixel stride {stride}",
-        "reference_points_median": int(np.median(ref_points)),
-        "d1_peak": "bounding-box diagonal of the reference, metres",
-        "timing": "median ms per frame; encode excludes tracking (track_ms_median)",
-        "track_ms_median": float(np.median(track_ms)) if track_ms else None,
-        "methods": entries,
-    }
+
+
+def evaluate(
+    capture: Capture,
+    frames: int | None = None,
+    stride: int = 2,
+    methods: tuple[str, ...] = METHODS,
+    progress: bool = False,
+    h264_crf: int = H264_COLOR_CRF,
+) -> dict[str, Any]:
+    """Run every method over the first ``frames`` frames; returns the summary (see module doc)."""
+    return Evaluation(capture, frames, stride, methods, h264_crf).run(progress)
 
 
 def add_parser(sub: Subcommands) -> None:
