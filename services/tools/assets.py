@@ -77,7 +77,7 @@ def load_body() -> BodyMesh:
         raise AssetError(f"{whl} is not a usable anny wheel ({e}); delete it and retry") from None
     body = body_from_makehuman(obj, rig, weights)
     tmp = cache.with_suffix(".tmp.npz")
-    np.savez(tmp, **_to_npz(body))
+    np.savez(tmp, allow_pickle=True, **_to_npz(body))  # allow_pickle: numpy's default, named for mypy
     tmp.replace(cache)
     return body
 

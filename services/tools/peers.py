@@ -21,6 +21,7 @@ stride, so every method is compared against the same reference cloud.  No I/O, n
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, Protocol
@@ -81,7 +82,8 @@ def _vle_nibbles(values: npt.NDArray[np.int64]) -> U8:
     j = np.arange(int(count.sum())) - np.repeat(start, count)
     nib = (values[idx] >> (3 * j)) & 7
     nib |= np.where(j < count[idx] - 1, 8, 0)
-    return nib.astype(np.uint8)
+    out: U8 = nib.astype(np.uint8)
+    return out
 
 
 def rvl_encode(depth: npt.ArrayLike) -> bytes:
@@ -126,7 +128,8 @@ def rvl_encode(depth: npt.ArrayLike) -> bytes:
     pad = (-len(nib)) % 8
     nib = np.concatenate([nib, np.zeros(pad, np.uint8)]).reshape(-1, 8).astype(np.uint32)
     words = (nib << (4 * np.arange(7, -1, -1, dtype=np.uint32))).sum(axis=1, dtype=np.uint32)
-    return words.astype("<u4").tobytes()
+    data: bytes = words.astype("<u4").tobytes()
+    return data
 
 
 def rvl_decode(data: bytes, shape: tuple[int, ...]) -> U16:
@@ -221,8 +224,7 @@ def _unjpeg(data: bytes) -> U8:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("corrupt JPEG")
-    out: U8 = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return out
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
 class _MapPeer:
@@ -272,8 +274,7 @@ class YangPeer(_MapPeer):
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None or img.dtype != np.uint16 or img.shape != shape:
             raise ValueError("corrupt 16-bit PNG depth map")
-        out: U16 = img
-        return out
+        return np.asarray(img, dtype=np.uint16)
 
 
 class RvlPeer(_MapPeer):
@@ -373,7 +374,12 @@ class DracoPeer:
         return Decoded(pts, col)
 
 
-PEERS = {"yang": YangPeer, "rvl-jpeg": RvlPeer, "h264": H264Peer, "draco": DracoPeer}
+PEERS: dict[str, Callable[[Fuser, int], Peer]] = {
+    "yang": YangPeer,
+    "rvl-jpeg": RvlPeer,
+    "h264": H264Peer,
+    "draco": DracoPeer,
+}
 
 
 def make_peer(name: str, fuser: Fuser, stride: int, h264_crf: int = H264_COLOR_CRF) -> Peer:

@@ -99,7 +99,8 @@ def track_capture(
         refits += int(bool(res.refitted))
         if truth is not None and pairs and len(cloud):
             _, radius = bounding_ball(cloud.points_world)
-            e_t.append(normalized_joint_error(res.points_m[est_idx], truth.joints_m[i, gt_idx], radius))
+            gt = truth.joints_m[i, gt_idx].astype(np.float64)  # what `est - truth` upcasts it to anyway
+            e_t.append(normalized_joint_error(res.points_m[est_idx], gt, radius))
     med = float(np.median(ms))
     out: dict[str, Any] = {
         "capture": str(capture.path),
