@@ -40,6 +40,7 @@ def walk():  # type: ignore[no-untyped-def]
     return scene
 
 
+@pytest.mark.slow  # about 50 s
 def test_recovers_known_articulated_motion_with_75_percent_dropped(walk) -> None:  # type: ignore[no-untyped-def]
     """Real CMU motion skinned onto the body; each frame keeps a fresh random 25% of the points, so
     no point has its exact correspondence (as in the paper). Joints within 3 cm mean, 8 cm worst."""
@@ -375,6 +376,7 @@ def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool
         assert errs[-1] > 0.2, errs  # lost without it
 
 
+@pytest.mark.slow  # tracks 30 frames twice
 def test_compiled_tracker_fits_what_the_numpy_reference_fits(capture_30) -> None:  # type: ignore[no-untyped-def]
     """On real noisy frames (the 10-cluster rig, ti noise) the compiled kernels give the numpy
     tracker's poses, frame after frame, with the forearm starts and global fitting in play (a low

@@ -16,6 +16,7 @@ from skelcomp_core.codec.codec import Atlas, Codec
 from skelcomp_core.codec.residuals import NO_DATA
 
 
+@pytest.mark.slow  # about 8 s
 def test_stream_file_reconstruction_equals_in_memory(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
     """With lossless map codecs, decoding the file gives exactly what the encoder's own codec
     reconstructs from the residuals it computed."""
@@ -63,6 +64,7 @@ def test_motion_only_frames_are_small_and_residuals_resample_the_frame(tmp_path:
         assert 0.4 * n0[0] < seen < n0[0]
 
 
+@pytest.mark.slow  # about 5 s
 def test_decompress_writes_ply_and_rejects_a_corrupt_stream(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
     _, cap = capture_30
     stream = tmp_path / "s.skc"

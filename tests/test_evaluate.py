@@ -29,6 +29,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.slow  # about 10 s
 def test_evaluate_json_schema_numbers_and_plot(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
     _, cap = capture_30
     plot = tmp_path / "rd.png"

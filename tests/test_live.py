@@ -30,6 +30,9 @@ FRAMES = 24
 CLUSTERS = 4
 DROPPED = "c01"
 
+# Whole sites of processes on loopback: seconds to tens of seconds a test.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def live_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:

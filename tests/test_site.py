@@ -24,6 +24,9 @@ from tests.conftest import require_cmu
 
 CMU_01_03 = Path("/usr/share/assimp/models/BVH/01_03.bvh")
 
+# Whole sites of processes on loopback: seconds to tens of seconds a test.
+pytestmark = pytest.mark.slow
+
 
 def _tiny_capture(out: Path, motion: Path) -> Path:
     """A small capture (4 clusters, 320x240, 12 frames) that a 2-core machine tracks in real time."""
