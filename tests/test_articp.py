@@ -41,13 +41,14 @@ def _cloud(scene, frame: int, keep: float, rng: np.random.Generator) -> FusedClo
 
 @pytest.fixture(scope="module")
 def walk():  # type: ignore[no-untyped-def]
-    from services.synth import SynthConfig, build_scene
+    from services.tools.synth import SynthConfig, build_scene
 
     cfg = SynthConfig(motion=str(require_cmu()), out=Path("unused"), frames=8, noise="none")
     scene, _ = build_scene(cfg)
     return scene
 
 
+@pytest.mark.slow  # about 50 s
 def test_recovers_known_articulated_motion_with_75_percent_dropped(walk) -> None:  # type: ignore[no-untyped-def]
     """Real CMU motion skinned onto the body; each frame keeps a fresh random 25% of the points, so
     no point has its exact correspondence (as in the paper). Joints within 3 cm mean, 8 cm worst."""
@@ -396,6 +397,7 @@ def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool
         assert errs[-1] > 0.2, errs  # lost without it
 
 
+@pytest.mark.slow  # tracks 30 frames twice
 def test_compiled_tracker_fits_what_the_numpy_reference_fits(capture_30) -> None:  # type: ignore[no-untyped-def]
     """On real noisy frames (the 10-cluster rig, ti noise) the compiled kernels give the numpy
     tracker's poses, frame after frame, with the forearm starts and global fitting in play (a low

@@ -1,0 +1,878 @@
+"""`skelcomp encoder`: a site's live compressor, from cluster frames to model and frame packets.
+
+Threads: zenoh callbacks only append the raw payload to a bounded deque (the newest few time steps'
+worth; older ones fall off) and set an event.  The main thread does everything else:
+
+1. decode the queued :class:`protocol.CaptureFrame` s into a :class:`services.live.assembler.StepAssembler`;
+2. take the *newest* closed time step (complete: every cluster reported; or incomplete: the step
+   timeout passed, or a newer step is complete) and drop every older one (``steps_dropped``): latency
+   beats completeness, and nothing ever queues behind a slow tracker;
+3. fuse it with the rig's calibration (learnt from the replay's ``ti/<site>/rig`` queryable) and
+   track it with :class:`services.stream.StreamEncoder`'s tracker;
+4. hand the tracked frame to the packing worker (:mod:`services.live.packer`, a child process: residual
+   grids, map codecs, packet bytes) and go on with the next step; the worker's reader thread
+   publishes each packet as it comes back. Without the worker (``--no-pipeline``, or after it
+   died) the frame is packed and published here.
+
+The model is built from the time step of the capture frame the rig's initial skeleton describes
+(frame 0): the tracker can only start from a pose it knows.  An encoder that starts late waits for
+the next such step, counting ``steps_waiting``. When the replay loops back, the tracker starts over
+from that pose at that frame of the new loop (steps before it count as waiting; the model stays
+the one built from frame 0): no frame is ever tracked from a pose that belongs to another frame.
+Each encoder process uses a new epoch (milliseconds of the wall clock, mod 2^32), so a restarted
+encoder's frames never mix with a previous model; re-initializing on a loop keeps the epoch when the
+model is the same bytes.  The model is put on ``ti/<site>/skc/model`` and answered to queries there.
+
+ControlMessages on ``ti/<site>/skc/control``: ``set_residual_level``, ``set_live`` (off: steps are
+taken and discarded, ``steps_paused``), ``request_model`` (re-put the model).  A StatsMessage goes to
+``ti/<site>/skc/stats`` about once a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import math
+import struct
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
+from services import args
+from services.args import DEFAULT_ROUTER, Subcommands, add_common
+from services.live import topics
+from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
+from services.live.packer import Packed, PackJob, PackWorker
+from services.runtime import (
+    Runner,
+    Service,
+    median,
+    percentile,
+    rounded,
+    setup_logging,
+)
+from services.stream import CompressConfig, StreamEncoder
+from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
+from skelcomp_core.skeleton import Link, Skeleton
+from skelcomp_core.track.articp import TrackResult
+
+U32 = 2**32
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    site: str
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    residuals: float = 100.0
+    step_timeout_ms: float = 60.0
+    input_stride: int = 4
+    model_stride: int = 2
+    stats_period_s: float = 1.0
+    shm: bool = True
+    pipeline: bool = True  # pack frames in a worker process while the next one is tracked
+    duration_s: float = 0.0
+    summary: Path | None = None
+
+
+def add_parser(sub: Subcommands) -> None:
+    p = sub.add_parser(
+        "encoder",
+        help="track and compress a site's live cluster frames into model/frame packets",
+        description=(
+            "Subscribe to ti/SITE/capture/*, assemble time steps (newest first, stale ones dropped), "
+            "fuse, track and encode them, and publish the model (also as a queryable) and one frame "
+            "packet per encoded step on ti/SITE/skc/."
+        ),
+    )
+    p.add_argument("--site", required=True, help="site whose capture to encode")
+    p.add_argument(
+        "--residuals", type=args.level, default=100.0, help="residual level in percent, 0-100 (default 100)"
+    )
+    p.add_argument(
+        "--step-timeout-ms",
+        type=args.positive_float,
+        default=60.0,
+        help="close an incomplete time step this long after its first cluster arrived (default 60)",
+    )
+    p.add_argument(
+        "--input-stride", type=args.positive_int, default=4, help="pixel stride of tracked input (4)"
+    )
+    p.add_argument("--model-stride", type=args.positive_int, default=2, help="pixel stride of the model (2)")
+    p.add_argument(
+        "--stats-period", type=args.positive_float, default=1.0, help="seconds between stats messages (1)"
+    )
+    p.add_argument(
+        "--no-pipeline",
+        action="store_true",
+        help="pack each frame (residual grids, map codecs) in this process after tracking it, instead "
+        "of in a worker process while the next frame is tracked (uses one core instead of two)",
+    )
+    add_common(p)
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    topics.check_name("site", a.site)
+    cfg = EncoderConfig(
+        site=a.site,
+        connect=tuple(a.connect or [DEFAULT_ROUTER]),
+        residuals=a.residuals,
+        step_timeout_ms=a.step_timeout_ms,
+        input_stride=a.input_stride,
+        model_stride=a.model_stride,
+        stats_period_s=a.stats_period,
+        shm=not a.no_shm,
+        pipeline=not a.no_pipeline,
+        duration_s=a.duration,
+        summary=a.summary,
+    )
+    return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
+
+
+#: More time steps than this since the last tracked one, and the tracker starts over at the model
+#: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
+#: followed, every 4th loses the person).
+MAX_TRACK_GAP = 4
+#: Steps the assembler holds (~15 MB each for a 10-cluster VGA rig): enough for the tracker to
+#: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
+STEPS_KEPT = 12
+CATCH_UP_STRIDE = 2
+#: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
+QUALITY_PERIOD_S = 1.0
+
+
+# --------------------------------------------------------------------------------------------------
+# The service
+# --------------------------------------------------------------------------------------------------
+
+
+def _skeleton(rig: RigInfo) -> Skeleton:
+    return Skeleton(
+        tuple(
+            Link(lk.name, lk.parent, np.asarray(lk.joint_m), np.asarray(lk.axis), lk.length_m, lk.radius_m)
+            for lk in rig.skeleton
+        )
+    )
+
+
+def _cameras(rig: RigInfo) -> list[Camera]:
+    return [
+        Camera(c.name, Intrinsics(c.fx, c.fy, c.cx, c.cy, c.width, c.height), np.asarray(c.T_world_camera))
+        for c in rig.cameras
+    ]
+
+
+def _fetch_rig(session: zenoh.Session, site: str, runner: Runner, log: logging.Logger) -> RigInfo | None:
+    """Query ti/<site>/rig until a valid RigInfo answers (None if asked to stop first)."""
+    said = False
+    while not runner.should_stop():
+        for reply in session.get(topics.rig(site), timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                msg = decode(reply.ok.payload.to_bytes())
+            except ProtocolError as e:
+                log.warning("rejected a rig reply: %s", e)
+                continue
+            if isinstance(msg, RigInfo):
+                return msg
+        if not said:
+            log.info("waiting for the rig of site %s on %s", site, topics.rig(site))
+            said = True
+        runner.wait(0.2)
+    return None
+
+
+class _Stats:
+    """Per-stage timings and sizes of the encoded steps (bounded history for medians)."""
+
+    KEYS = ("fuse_ms", "track_ms", "residual_ms", "pack_ms", "publish_ms", "step_ms", "latency_ms")
+
+    def __init__(self) -> None:
+        self.ms: dict[str, collections.deque[float]] = {k: collections.deque(maxlen=2000) for k in self.KEYS}
+        self.bytes: collections.deque[int] = collections.deque(maxlen=2000)
+        self.times: collections.deque[float] = collections.deque(maxlen=2000)
+
+    def add(self, sizes: int, **ms: float) -> None:
+        self.bytes.append(sizes)
+        self.times.append(time.monotonic())
+        for k, v in ms.items():
+            self.ms[k].append(v)
+
+    def recent_fps(self, window_s: float) -> float:
+        now = time.monotonic()
+        n = sum(1 for t in self.times if now - t <= window_s)
+        return n / window_s
+
+
+@dataclass
+class EncoderCounts:
+    """What the encoder counts (its summary's keys of the same names)."""
+
+    frames_encoded: int = 0
+    steps_incomplete: int = 0  # encoded without some of their clusters
+    steps_waiting: int = 0  # not the model frame's step while the tracker must start there
+    steps_paused: int = 0  # taken and discarded while not live
+    steps_sparse: int = 0  # skipped: most of their clusters had not arrived
+    capture_loops: int = 0
+    gap_restarts: int = 0  # restarts because too many steps passed since the last tracked one
+    rejected: int = 0  # capture packets that did not decode or fit the rig
+    frames_failed: int = 0  # frames the packing worker could not pack
+    frames_packed_by_worker: int = 0
+    missing_cluster_counts: dict[str, int] = field(default_factory=dict)
+    t_first: float = 0.0  # monotonic seconds of the first and the last encoded frame
+    t_last: float = 0.0
+
+
+Message = tuple[str, bytes | None, bytes]  # (key, capture tag, packet) of a capture message
+
+
+class _Inbox:
+    """What the zenoh callbacks hand the main thread; they only enqueue and wake it."""
+
+    def __init__(self) -> None:
+        self.wake = threading.Event()
+        self.captures: collections.deque[Message] = collections.deque(maxlen=64)
+        # The frame the model is built from must survive a burst that overflows the box, or a start
+        # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
+        # which frame that is, it is taken to be frame 0 (what the replay's rigs say).
+        self.model_tag = struct.pack("<I", 0)  # the frame field of that frame's capture tags
+        self.model_frame: collections.deque[Message] = collections.deque(maxlen=64)
+        self.controls: collections.deque[bytes] = collections.deque(maxlen=64)
+        self.received = 0
+
+    def on_capture(self, sample: zenoh.Sample) -> None:
+        att = sample.attachment
+        tag = None if att is None else att.to_bytes()
+        q = self.model_frame if tag is not None and tag[12:] == self.model_tag else self.captures
+        # Copied here (~0.2 ms a cluster): a payload of the replay's shared memory kept past its
+        # callback was seen to block the encoder's later to_bytes() for good (zenoh 1.10).
+        q.append((str(sample.key_expr), tag, sample.payload.to_bytes()))
+        self.received += 1
+        self.wake.set()
+
+    def on_control(self, sample: zenoh.Sample) -> None:
+        self.controls.append(sample.payload.to_bytes())
+        self.wake.set()
+
+    def fit(self, clusters: int, model_frame: int) -> None:
+        """Size the boxes for the rig. They hold the assembler's STEPS_KEPT time steps of payloads
+        (copies: zenoh's shared-memory pool of the publisher is not pinned by them): the steps that
+        arrive while the model is built are there to catch up on."""
+        self.captures = collections.deque(self.captures, maxlen=STEPS_KEPT * clusters)
+        self.model_frame = collections.deque(self.model_frame, maxlen=2 * clusters)
+        self.model_tag = struct.pack("<I", model_frame)
+
+    def pop(self) -> Message | None:
+        """The oldest queued capture message, the model frame's first."""
+        box = self.model_frame or self.captures
+        return box.popleft() if box else None
+
+
+@dataclass(frozen=True)
+class _Rig:
+    """What the encoder learnt from the replay's rig, and the assembler of its clusters."""
+
+    info: RigInfo
+    skeleton: Skeleton
+    fuser: Fuser
+    names: list[str]
+    shapes: dict[str, tuple[int, int]]  # (height, width) of each cluster's images
+    raw_bytes: int  # of one time step's raw depth and colour
+    assembler: StepAssembler
+
+    @staticmethod
+    def learn(info: RigInfo, step_timeout_s: float) -> _Rig:
+        cameras = _cameras(info)
+        names = [c.name for c in cameras]
+        return _Rig(
+            info,
+            _skeleton(info),
+            Fuser(cameras),
+            names,
+            {c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras},
+            sum(c.intrinsics.width * c.intrinsics.height * 5 for c in cameras),
+            StepAssembler(names, step_timeout_s, keep=STEPS_KEPT),
+        )
+
+    @property
+    def model_frame(self) -> int:
+        return self.info.skeleton_frame
+
+
+class Encoder(Service):
+    """A site's live encoder (see the module docstring): ``Encoder(cfg, log).run()`` -> exit code."""
+
+    # The session's declarations, made by _declare_outputs and _go_live.
+    ctl_sub: zenoh.Subscriber[None]
+    model_q: zenoh.Queryable[None]
+    model_pub: zenoh.Publisher
+    frame_pub: zenoh.Publisher
+    stats_pub: zenoh.Publisher
+    capture_sub: zenoh.Subscriber[None]
+
+    def __init__(self, cfg: EncoderConfig, log: logging.Logger) -> None:
+        super().__init__(cfg.duration_s, cfg.summary, log)
+        self.cfg = cfg
+        self.inbox = _Inbox()
+        self.counts = EncoderCounts()
+        self.stats = _Stats()
+        self.share = ClusterShare()
+        self.worker: PackWorker | None = None
+        self.rig: _Rig | None = None
+        # Frames packed (and published) by the worker's reader thread, for the main thread's books.
+        self.done: collections.deque[tuple[Packed, float, float, float, float]] = collections.deque()
+        self.failed: collections.deque[tuple[int, str]] = collections.deque()
+        # The stream: its model, epoch, residual level, and where the tracker is in the capture.
+        self.enc: StreamEncoder | None = None
+        self.model_bytes: bytes | None = None  # the current model packet, read by the queryable
+        self.epoch = 0
+        self.epochs: list[int] = []
+        self.init_s: list[float] = []
+        self.level = cfg.residuals
+        self.live = True
+        self.seq = 0
+        self.last_frame = -1
+        self.last_tracked_step = 0  # the publisher's step number of the last tracked time step
+        self.publisher_restarts = 0
+        self.restart = False  # the capture looped: start over from the model frame's pose
+        self.waiting_logged = False
+        self.next_stats = 0.0
+        self.stats_seq = 0
+        # (epoch, seq, D1 PSNR dB, Y PSNR dB, capture loop) of the frames the worker measured, newest last.
+        self.quality: collections.deque[tuple[int, int, float, float, int]] = collections.deque(maxlen=2000)
+        self.next_quality = 0.0
+
+    # -- lifecycle -------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        self._load_kernels()
+        cfg = self.cfg
+        session = self.open_client(cfg.connect, cfg.shm)
+        if session is None:  # stopped while waiting for the router
+            self.summary.write(
+                {"service": "encoder", "running": False, "site": cfg.site, "frames_encoded": 0}
+                | {"steps_dropped": 0, "steps_incomplete": 0, "missing_cluster_counts": {}, "fps": None}
+            )
+            return 0
+        self.session = session
+        self._declare_outputs()
+        self._start_worker()
+        self._go_live()
+        try:
+            info = _fetch_rig(session, cfg.site, self.runner, self.log)
+            if info is not None:
+                rig = self._learn_rig(info)
+                while not self.runner.should_stop():
+                    self._tick(rig)
+        finally:
+            self._close()
+        return self._finish()
+
+    def _load_kernels(self) -> None:
+        # The compiled kernels are loaded (or, on a machine's first run, compiled) before the encoder
+        # shows up anywhere: no frame waits for them.
+        self.log.info("kernels ready in %.1f s", self.warm_up())
+        # The kernels release the GIL, but fusing and tracking still run Python between them; a short
+        # switch interval lets the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
+        sys.setswitchinterval(0.001)
+
+    def _declare_outputs(self) -> None:
+        s, site = self.session, self.cfg.site
+        self.ctl_sub = s.declare_subscriber(topics.control(site), self.inbox.on_control)
+        self.model_q = s.declare_queryable(topics.model(site), self._on_model_query)
+        self.model_pub = s.declare_publisher(topics.model(site))
+        # Frames BLOCK (a few KB each; DROP lost the frames right behind the 0.7 MB model packet in
+        # the same queue), the cameras' side DROPs; a blocked put only delays the newest-step logic.
+        self.frame_pub = s.declare_publisher(
+            topics.frame(site), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+        )
+        self.stats_pub = s.declare_publisher(
+            topics.stats(site), congestion_control=zenoh.CongestionControl.DROP
+        )
+
+    def _start_worker(self) -> None:
+        """The packing worker (unless --no-pipeline), its kernels loaded; None if it did not start."""
+        if not self.cfg.pipeline:
+            return
+        worker = PackWorker(self._on_packed, self._on_pack_error, self.log)
+        if worker.wait_ready(60.0, self.runner.should_stop):
+            self.worker = worker
+            return
+        if not self.runner.should_stop():
+            self.log.warning("the packing worker did not start; packing in the encoder process")
+        worker.close(timeout_s=1.0)
+
+    def _go_live(self) -> None:
+        # Live only now, kernels loaded here and in the worker: the cameras' frames (a replay starts
+        # with frame 0 once someone subscribes), then the token.
+        site = self.cfg.site
+        self.capture_sub = self.session.declare_subscriber(topics.capture_all(site), self.inbox.on_capture)
+        self.token = self.session.liveliness().declare_token(topics.alive(site, "encoder"))
+        self.epoch = int(time.time() * 1000) % U32
+        self.next_stats = time.monotonic() + self.cfg.stats_period_s
+
+    def _learn_rig(self, info: RigInfo) -> _Rig:
+        rig = self.rig = _Rig.learn(info, self.cfg.step_timeout_ms / 1e3)
+        self.inbox.fit(len(rig.names), rig.model_frame)
+        self.log.info(
+            "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
+            self.cfg.site,
+            len(rig.names),
+            info.fps,
+            rig.model_frame,
+        )
+        return rig
+
+    def _close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()  # publishes the frames it still holds
+        self._book_packed()
+        self.capture_sub.undeclare()
+        self.ctl_sub.undeclare()
+        self.model_q.undeclare()
+        self.model_pub.undeclare()
+        self.frame_pub.undeclare()
+        self.stats_pub.undeclare()
+
+    def _finish(self) -> int:
+        self.token.undeclare()
+        self.session.close()
+        final = self.state(final=True)
+        self.summary.write(final)
+        print(
+            f"encoder {self.cfg.site}: {self.counts.frames_encoded} frames at {final['fps']} fps, "
+            f"{final['steps_dropped']} steps dropped, {final['steps_incomplete']} incomplete, "
+            f"step {final['step_ms_median']} ms median",
+            file=sys.stderr,
+        )
+        return 0
+
+    # -- the main loop ---------------------------------------------------------------------------
+
+    def _tick(self, rig: _Rig) -> None:
+        """One pass: book packed frames, ingest messages, apply controls, stats, then one time step."""
+        self.inbox.wake.wait(0.05)
+        self.inbox.wake.clear()
+        self._book_packed()
+        now = time.monotonic()
+        self._ingest(rig, now)
+        self._apply_controls()
+        if now >= self.next_stats:
+            self._publish_stats()
+            self.next_stats = now + self.cfg.stats_period_s
+        self.summary.maybe_write(self.state)
+        step = self._take(rig, now)
+        if step is not None:
+            self._handle(rig, step)
+
+    def _ingest(self, rig: _Rig, now: float) -> None:
+        while (msg := self.inbox.pop()) is not None:
+            part = part_of(*msg)
+            if isinstance(part, ProtocolError):
+                self.counts.rejected += 1
+                self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, part)
+                continue
+            rig.assembler.add(part, now, rig.model_frame)
+
+    def _apply_controls(self) -> None:
+        while self.inbox.controls:
+            packet = self.inbox.controls.popleft()
+            self.level, self.live, want_model = _apply_control(
+                packet, self.cfg.site, self.level, self.live, self.log
+            )
+            if self.enc is not None:
+                self.enc.level = self.level
+                if want_model:
+                    self._publish_model("requested")
+
+    def _take(self, rig: _Rig, now: float) -> Step | None:
+        need_init = self.enc is None
+        # The model frame's step is awaited (its clusters all in, or its timeout) whenever the
+        # tracker must start there: to build the model, after a loop, or as a loop begins.
+        loop_begins = (
+            self.enc is not None
+            and self.last_frame > rig.model_frame
+            and rig.assembler.holds(rig.model_frame)
+        )
+        behind = (self.last_tracked_step, MAX_TRACK_GAP, CATCH_UP_STRIDE)
+        return rig.assembler.take(
+            now,
+            rig.model_frame,
+            wait_for_priority=need_init or self.restart or loop_begins,
+            patient=need_init,
+            catch_up=None if need_init or self.restart else behind,
+        )
+
+    def _handle(self, rig: _Rig, step: Step) -> None:
+        """A taken time step: skipped, waited past, the model built from it, or encoded."""
+        frames, bad = materialize(step, rig.shapes)
+        self.counts.rejected += len(bad)
+        for e in bad:
+            self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, e)
+        if not frames:
+            return
+        miss = tuple(n for n in rig.names if n not in frames)
+        if self.share.sparse(len(frames)) and self.enc is not None and not self.restart:
+            # A step the timeout closed with most of its clusters still out (a stalled machine):
+            # a fit to a small part of the body goes astray; the next step is better.
+            self.counts.steps_sparse += 1
+            return
+        need_init = self._follow(rig, step)
+        self.last_frame = step.frame
+        if not self.live:
+            self.counts.steps_paused += 1
+            return
+        if self._ready(rig, step, frames, miss, need_init):
+            self._encode(rig, step, frames, miss)
+
+    def _follow(self, rig: _Rig, step: Step) -> bool:
+        """Notice a restarted replay, a capture that looped back, or a long gap since the last
+        tracked step; True if the model must be (re)built."""
+        new_publisher = rig.assembler.restarts != self.publisher_restarts
+        self.publisher_restarts = rig.assembler.restarts
+        if self.enc is None:
+            return True
+        if new_publisher:
+            # Perhaps another capture: its model must come from its own model frame.
+            self.log.info("the replay restarted: waiting for frame %d", rig.model_frame)
+            self.enc = None
+            return True
+        if step.frame < self.last_frame:
+            self.counts.capture_loops += 1
+            self.log.info(
+                "the capture went back from frame %d to %d: tracking starts over at frame %d",
+                self.last_frame,
+                step.frame,
+                rig.model_frame,
+            )
+            self.restart = True  # kept until done (a paused encoder restarts once it is live again)
+        elif not self.restart and step.step - self.last_tracked_step > MAX_TRACK_GAP:
+            # Too long since the last tracked step (a pause, a stalled machine, a slow start):
+            # its pose no longer belongs near this frame, so start over at the model frame.
+            self.counts.gap_restarts += 1
+            self.log.info(
+                "%d steps since the last tracked one (> %d): tracking starts over at frame %d",
+                step.step - self.last_tracked_step,
+                MAX_TRACK_GAP,
+                rig.model_frame,
+            )
+            self.restart = True
+        return False
+
+    def _ready(
+        self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...], need_init: bool
+    ) -> bool:
+        """Can this step be tracked? Builds the model from it, or starts the tracker over at it,
+        when the tracker must start at the model frame; False while waiting for that frame."""
+        t_init = time.perf_counter()
+        if need_init:
+            if step.frame != rig.model_frame or miss:
+                self.counts.steps_waiting += 1
+                if not self.waiting_logged:
+                    self.log.info(
+                        "waiting for a complete step of frame %d to build the model", rig.model_frame
+                    )
+                    self.waiting_logged = True
+                return False
+            self._build_model(rig, frames, t_init)
+        elif self.restart:
+            # After a loop the tracker starts over at the model frame, the one frame whose pose
+            # it knows: no other frame may be tracked from that pose (the assembler hands out
+            # that frame's step first; its clusters wait in a box of their own).
+            if step.frame != rig.model_frame:
+                self.counts.steps_waiting += 1
+                return False
+            assert self.enc is not None
+            self.enc.tracker.restart()
+            self.restart = False
+        return True
+
+    def _build_model(self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float) -> None:
+        """A new stream encoder from the model frame's complete step; a new epoch if its model
+        differs from the last one sent."""
+        self.restart = False
+        cfg = self.cfg
+        dense0 = rig.fuser.fuse(
+            [frames[n].depth_mm for n in rig.names],
+            [frames[n].color_rgb for n in rig.names],
+            cfg.model_stride,
+            normals=True,
+        )
+        ccfg = CompressConfig(
+            level=self.level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
+        )
+        new = StreamEncoder(
+            rig.skeleton,
+            dense0,
+            raw_bytes_per_frame=rig.raw_bytes,
+            fps=rig.info.fps,
+            cfg=ccfg,
+            epoch=self.epoch,
+        )
+        same = self.model_bytes is not None and encode(new.model) == self.model_bytes
+        if self.model_bytes is not None and not same:
+            self.epoch = (self.epoch + 1) % U32
+            new.set_epoch(self.epoch)
+        self.enc = new
+        t_built = time.perf_counter()
+        if self.worker is not None:
+            self.worker.set_model(new.model, ccfg)
+        self.init_s.append(time.perf_counter() - t_init)
+        self.log.info(
+            "model built in %.2f s (%.2f s of it the encoder, %.2f s handing it to the worker)",
+            self.init_s[-1], t_built - t_init, time.perf_counter() - t_built,
+        )  # fmt: skip
+        if not same:
+            self.seq = 0
+            self.epochs.append(self.epoch)
+            self._publish_model("new" if len(self.epochs) == 1 else "changed")
+        self.waiting_logged = False
+
+    def _encode(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> None:
+        """Fuse and track one time step, then hand it to the packing worker (or pack it here)."""
+        enc = self.enc
+        assert enc is not None
+        if miss:
+            self.counts.steps_incomplete += 1
+            for n in miss:
+                self.counts.missing_cluster_counts[n] = self.counts.missing_cluster_counts.get(n, 0) + 1
+        t0 = time.perf_counter()
+        depths = [frames[n].depth_mm if n in frames else None for n in rig.names]
+        colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
+        capture_time_s = next(iter(frames.values())).capture_time_s
+        # The residual grids are sampled from a denser fuse than the tracker reads (+2 dB).
+        dense_i = None
+        if enc.level > 0:
+            cloud, dense_i = rig.fuser.fuse_pair(
+                depths, colors, self.cfg.input_stride, enc.cfg.residual_stride
+            )
+        else:
+            cloud = rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
+        t1 = time.perf_counter()
+        res = enc.tracker.track(cloud, miss)
+        self.last_tracked_step = step.step
+        t2 = time.perf_counter()
+        src, labels = (cloud, res.labels) if dense_i is None else (dense_i, None)
+        # About once a second the worker also measures the frame as the remote site rebuilds it.
+        want_quality = t0 >= self.next_quality
+        if want_quality:
+            self.next_quality = t0 + QUALITY_PERIOD_S
+        job = PackJob(
+            self.seq, res.T_world_link, capture_time_s, enc.level, res.degraded, src.points_world,
+            src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0, want_quality, self.counts.capture_loops,
+        )  # fmt: skip
+        if self.worker is None or not self.worker.alive or not self.worker.submit(job):
+            self._pack_here(enc, cloud, res, job, dense_i)
+        self.log.debug("frame %d (step %d, capture frame %d) tracked", self.seq, step.step, step.frame)
+        self.seq = (self.seq + 1) % U32
+        if res.degraded:
+            self.log.debug("frame %d degraded: %s", step.frame, res.reason)
+
+    def _pack_here(
+        self,
+        enc: StreamEncoder,
+        cloud: FusedCloud,
+        res: TrackResult,
+        job: PackJob,
+        dense_i: FusedCloud | None,
+    ) -> None:
+        """Pack and publish a tracked frame in this process (no packing worker)."""
+        fp, residual_ms = enc.pack(cloud, res, job.seq, job.capture_time_s, residual_cloud=dense_i)
+        t3 = time.perf_counter()
+        data = encode(fp)
+        t4 = time.perf_counter()
+        self.frame_pub.put(data)
+        t5 = time.perf_counter()
+        self._record(
+            len(data),
+            time.monotonic(),
+            job.capture_time_s,
+            fuse_ms=job.fuse_ms,
+            track_ms=job.track_ms,
+            residual_ms=residual_ms,
+            pack_ms=1e3 * (t4 - t3),
+            publish_ms=1e3 * (t5 - t4),
+            step_ms=1e3 * (t5 - job.t_start),
+        )
+
+    # -- publishing and books --------------------------------------------------------------------
+
+    def _on_model_query(self, q: zenoh.Query) -> None:
+        if self.model_bytes is not None:
+            q.reply(topics.model(self.cfg.site), self.model_bytes)
+
+    def _on_packed(self, p: Packed) -> None:
+        """On the worker's reader thread: publish at once, then hand it to the main thread."""
+        t = time.perf_counter()
+        self.frame_pub.put(p.data)
+        t2 = time.perf_counter()
+        self.done.append((p, 1e3 * (t2 - t), t2, time.monotonic(), time.time()))
+        self.inbox.wake.set()
+
+    def _on_pack_error(self, seq: int, why: str) -> None:
+        self.failed.append((seq, why))
+        self.inbox.wake.set()
+
+    def _publish_model(self, reason: str) -> None:
+        assert self.enc is not None
+        data = encode(self.enc.model)
+        self.model_bytes = data
+        self.model_pub.put(data)
+        self.log.info(
+            "model of epoch %d (%s): %d points, %d bytes",
+            self.epoch,
+            reason,
+            len(self.enc.model.colors),
+            len(data),
+        )
+
+    def _record(self, size: int, t_done: float, capture_time_s: float, **ms: float) -> None:
+        c = self.counts
+        c.frames_encoded += 1
+        c.t_last = t_done
+        if c.frames_encoded == 1:
+            c.t_first = c.t_last
+        self.stats.add(size, latency_ms=1e3 * (time.time() - capture_time_s), **ms)
+
+    def _book_packed(self) -> None:
+        """Book the frames the worker packed (and published) since the last call."""
+        while self.done:
+            p, publish_ms, t_perf, t_done, wall = self.done.popleft()
+            self.counts.frames_packed_by_worker += 1
+            j = p.job
+            if p.quality is not None and all(math.isfinite(v) for v in p.quality[1:]):
+                self.quality.append((p.quality[0], j.seq, p.quality[1], p.quality[2], j.loop))
+            self._record(
+                len(p.data),
+                t_done,
+                j.capture_time_s + (time.time() - wall),  # latency as of the publish
+                fuse_ms=j.fuse_ms,
+                track_ms=j.track_ms,
+                residual_ms=p.residual_ms,
+                pack_ms=p.pack_ms,
+                publish_ms=publish_ms,
+                step_ms=1e3 * (t_perf - j.t_start),
+            )
+        while self.failed:
+            seq, why = self.failed.popleft()
+            self.counts.frames_failed += 1
+            self.log.warning("frame %d was not packed (%d so far): %s", seq, self.counts.frames_failed, why)
+
+    def _publish_stats(self) -> None:
+        s = self.state()
+        asm = self.rig.assembler if self.rig is not None else None
+        queued = len(self.inbox.captures) + (asm.queued() if asm else 0)
+        vals = {
+            "fps": self.stats.recent_fps(max(self.cfg.stats_period_s, 2.0)),
+            "frames_encoded": float(self.counts.frames_encoded),
+            "steps_dropped": float(s["steps_dropped"]),
+            "steps_incomplete": float(self.counts.steps_incomplete),
+            "queue_depth": float(queued + (self.worker.in_flight if self.worker else 0)),
+            "residual_level": float(self.level),
+            "live": 1.0 if self.live else 0.0,
+            "epoch": float(self.epoch),
+            "rejected": float(s["rejected"]),
+        }
+        if s["bytes_per_frame_median"] is not None:
+            vals["bytes_per_frame"] = float(s["bytes_per_frame_median"])
+        if s["ratio"] is not None:
+            vals["ratio"] = float(s["ratio"])
+        for k in _Stats.KEYS:
+            v = s[f"{k}_median"]
+            if v is not None:
+                vals[k] = float(v)
+        if self.quality:  # the newest measured frame: the decoder plots it at that frame
+            q_epoch, q_seq, d1, y, _ = self.quality[-1]
+            vals |= {"quality_epoch": float(q_epoch), "quality_seq": float(q_seq)}
+            vals |= {"d1_psnr_db": d1, "y_psnr_db": y}
+        self.stats_pub.put(encode(StatsMessage(self.cfg.site, self.stats_seq, vals)))
+        self.stats_seq += 1
+
+    def state(self, final: bool = False) -> dict[str, Any]:
+        """The summary (the same keys running and final)."""
+        c, asm = self.counts, self.rig.assembler if self.rig is not None else None
+        span = c.t_last - c.t_first
+        med_bytes = median(list(self.stats.bytes))
+        raw_bytes = self.rig.raw_bytes if self.rig is not None else 0
+        out: dict[str, Any] = {
+            "service": "encoder",
+            "running": not final,
+            "site": self.cfg.site,
+            "frames_encoded": c.frames_encoded,
+            "steps_received": (asm.taken + asm.dropped) if asm else 0,
+            "publisher_restarts": asm.restarts if asm else 0,
+            "steps_dropped": asm.dropped if asm else 0,
+            "steps_incomplete": c.steps_incomplete,
+            "steps_waiting": c.steps_waiting,
+            "steps_paused": c.steps_paused,
+            "capture_loops": c.capture_loops,
+            "gap_restarts": c.gap_restarts,
+            "steps_sparse": c.steps_sparse,
+            "missing_cluster_counts": dict(c.missing_cluster_counts),
+            "messages_received": self.inbox.received,
+            "rejected": c.rejected + (asm.rejected if asm else 0),
+            "frames_failed": c.frames_failed,
+            "frames_packed_by_worker": c.frames_packed_by_worker,
+            "stale_messages": asm.stale if asm else 0,
+            "fps": round((c.frames_encoded - 1) / span, 3) if c.frames_encoded > 1 and span > 0 else None,
+            "bytes_per_frame_median": med_bytes,
+            "ratio": round(raw_bytes / med_bytes, 1) if med_bytes and raw_bytes else None,
+            "residual_level": self.level,
+            "live": self.live,
+            "epoch": self.epoch if self.epochs else None,
+            "epochs": self.epochs,
+            "init_s": [round(v, 3) for v in self.init_s],
+            "quality_frames": len(self.quality),
+            "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),
+            "y_psnr_db_median": rounded(median([q[3] for q in self.quality])),
+            "quality_by_loop": _by_loop(self.quality),
+            "kernels_compiled_live": self.kernels_compiled_live(),
+        }
+        for k in _Stats.KEYS:
+            out[f"{k}_median"] = rounded(median(list(self.stats.ms[k])))
+        out["latency_ms_p95"] = rounded(percentile(list(self.stats.ms["latency_ms"]), 95))
+        return out
+
+
+def _by_loop(quality: collections.deque[tuple[int, int, float, float, int]]) -> list[dict[str, Any]]:
+    """The measured frames' D1 PSNR per loop of the capture: frames, median and minimum (dB)."""
+    loops: dict[int, list[float]] = {}
+    for _, _, d1, _, loop in quality:
+        loops.setdefault(loop, []).append(d1)
+    return [
+        {
+            "loop": k,
+            "frames": len(v),
+            "d1_psnr_db_median": rounded(median(v)),
+            "d1_psnr_db_min": rounded(min(v)),
+        }
+        for k, v in sorted(loops.items())
+    ]
+
+
+def _apply_control(
+    data: bytes, site: str, level: float, live: bool, log: logging.Logger
+) -> tuple[float, bool, bool]:
+    """(residual level, live, model requested) after one control packet."""
+    try:
+        msg = decode(data)
+    except ProtocolError as e:
+        log.warning("rejected a control packet: %s", e)
+        return level, live, False
+    if not isinstance(msg, ControlMessage) or msg.site not in ("", site):
+        return level, live, False
+    log.info("control: %s %s", msg.command, msg.value)
+    if msg.command == "set_residual_level" and isinstance(msg.value, float):
+        return msg.value, live, False
+    if msg.command == "set_live" and isinstance(msg.value, bool):
+        return level, msg.value, False
+    return level, live, msg.command == "request_model"

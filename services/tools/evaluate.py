@@ -1,0 +1,341 @@
+"""`skelcomp evaluate`: skelcomp at several residual levels against peer codecs, on the same frames.
+
+One pass over the capture.  Per frame: the tracker runs once (the motion does not depend on the
+residual level) and its result is packed at every level; each peer codes the frame's raw maps.  Every
+method's output cloud is scored against the same **reference**: the frame's clusters fused at the
+evaluation stride (2 by default: the density skelcomp's display model has, and the one the splat
+renderer's 320x240 views resolve).
+
+Per method and frame: bytes on the wire (skelcomp: the encoded FramePacket, with the ModelPacket
+counted once in the totals; peers: their payloads, no container), encode and decode ms (skelcomp:
+fusing the frame at the residual stride (levels > 0), segmenting it onto the fitted skeleton,
+residual grids, map codecs, packing and protocol encode, not tracking; decode = protocol decode +
+reconstruction;
+map peers' decode includes fusing the decoded maps into the cloud), render-PSNR (six splat views 60
+degrees apart), D1 PSNR (peak = the reference's bounding-box diagonal) and Y PSNR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from protocol import FramePacket, ModelPacket, decode_as, encode
+from services.args import Subcommands, crf, positive_int, subset_of
+from services.stream import CompressConfig, StreamDecoder, StreamEncoder
+from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
+from skelcomp_core.capture import Capture, CaptureError, Frame, load_initial_skeleton
+from skelcomp_core.metrics import d1_y_psnr, psnr, ring_views, splat
+
+LEVELS = (0.0, 25.0, 50.0, 100.0)
+METHODS = (*(f"skelcomp-{int(x)}" for x in LEVELS), *PEERS)
+
+
+@dataclass
+class _Series:
+    name: str
+    bytes: list[int] = field(default_factory=list)
+    encode_ms: list[float] = field(default_factory=list)
+    decode_ms: list[float] = field(default_factory=list)
+    render: list[float] = field(default_factory=list)
+    d1: list[float] = field(default_factory=list)
+    y: list[float] = field(default_factory=list)
+    points_out: list[int] = field(default_factory=list)
+    fixed_bytes: int = 0  # sent once (the model packet)
+
+
+def _db(v: float) -> float | None:
+    # JSON has no infinity: identical outputs (lossless geometry) report null.
+    return None if math.isinf(v) else round(v, 3)
+
+
+def _mean_db(values: list[float]) -> float:
+    """Mean in dB over frames; +inf only if every frame was identical (else the finite frames' mean)."""
+    finite = [v for v in values if not math.isinf(v)]
+    return float(np.mean(finite)) if finite else float("inf")
+
+
+class _Reference:
+    """The reference cloud of one frame and its six splat views, rendered once for all methods."""
+
+    def __init__(self, points: np.ndarray, colors: np.ndarray) -> None:
+        self.points = points
+        self.colors = colors
+        lo, hi = points.min(axis=0).astype(np.float64), points.max(axis=0).astype(np.float64)
+        self.peak_m = float(np.linalg.norm(hi - lo))
+        self.views = ring_views((lo + hi) / 2, 6)
+        self.images = [splat(points, colors, T).astype(np.float64) for T in self.views]
+
+    def render_psnr(self, points: np.ndarray, colors: np.ndarray) -> float:
+        """Exactly :func:`skelcomp_core.metrics.render_psnr` with the reference's renders cached."""
+        vals = [
+            psnr(float(np.mean((ref - splat(points, colors, T).astype(np.float64)) ** 2)), 255.0)
+            for ref, T in zip(self.images, self.views, strict=True)
+        ]
+        return float(np.mean(vals))
+
+    def score(self, s: _Series, out: Decoded) -> None:
+        s.points_out.append(len(out.points_world))
+        if len(out.points_world) == 0:
+            raise ValueError(f"{s.name} decoded an empty cloud")
+        s.render.append(self.render_psnr(out.points_world, out.colors))
+        d1, y = d1_y_psnr(self.points, self.colors, out.points_world, out.colors, self.peak_m)
+        s.d1.append(d1)
+        s.y.append(y)
+
+
+class Evaluation:
+    """One pass over a capture scoring every method on the same frames (see the module doc):
+    ``Evaluation(capture, ...).run()`` -> the summary."""
+
+    def __init__(
+        self,
+        capture: Capture,
+        frames: int | None = None,
+        stride: int = 2,
+        methods: tuple[str, ...] = METHODS,
+        h264_crf: int = H264_COLOR_CRF,
+    ) -> None:
+        unknown = [m for m in methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+        self.capture, self.stride, self.methods = capture, stride, methods
+        self.n = capture.frame_count if frames is None else min(frames, capture.frame_count)
+        self.levels = [float(m.split("-")[1]) for m in methods if m.startswith("skelcomp-")]
+        self.cfg = CompressConfig(level=0.0)
+        self.raw = capture.raw_bytes_per_frame()
+        self.series = {m: _Series(m) for m in methods}
+        self.enc: StreamEncoder | None = None
+        self.decoders: dict[float, StreamDecoder] = {}
+        if self.levels:
+            self._start_skelcomp()
+        peer_names = [m for m in methods if not m.startswith("skelcomp-")]
+        self.peers = {name: make_peer(name, capture.fuser, stride, h264_crf) for name in peer_names}
+        self.track_ms: list[float] = []
+        self.ref_points: list[int] = []
+
+    def _start_skelcomp(self) -> None:
+        """The encoder (its model from frame 0) and one decoder per level, sharing that model."""
+        cap = self.capture
+        dense = cap.fuse(0, stride=self.cfg.model_stride, normals=True)
+        self.enc = StreamEncoder(
+            load_initial_skeleton(cap.path), dense, raw_bytes_per_frame=self.raw, fps=cap.fps, cfg=self.cfg
+        )
+        model_bytes = encode(self.enc.model)
+        for lv in self.levels:
+            self.decoders[lv] = StreamDecoder()
+            self.decoders[lv].set_model(decode_as(model_bytes, ModelPacket))
+            self.series[f"skelcomp-{int(lv)}"].fixed_bytes = len(model_bytes)
+
+    def run(self, progress: bool = False) -> dict[str, Any]:
+        for i in tqdm(range(self.n), desc="evaluating", unit="frame", disable=not progress, leave=False):
+            frame = self.capture.frame(i)
+            ref_cloud = self.capture.fuse(frame, stride=self.stride)
+            ref = _Reference(ref_cloud.points_world, ref_cloud.colors)
+            self.ref_points.append(len(ref_cloud))
+            if self.enc is not None:
+                self._skelcomp_frame(self.enc, i, frame, ref)
+            self._peer_frame(frame, ref)
+        return self.summary()
+
+    def _skelcomp_frame(self, enc: StreamEncoder, i: int, frame: Frame, ref: _Reference) -> None:
+        """Track frame i once, then pack, decode and score it at every level."""
+        cfg = self.cfg
+        cloud = self.capture.fuse(frame, stride=cfg.input_stride, normals=True)
+        t0 = time.perf_counter()
+        res = enc.tracker.track(cloud)
+        self.track_ms.append(1e3 * (time.perf_counter() - t0))
+        # The residuals' denser cloud: fused once per frame, its cost charged to every level > 0.
+        t0 = time.perf_counter()
+        dense_i = self.capture.fuse(frame, stride=cfg.residual_stride)
+        fuse_ms = 1e3 * (time.perf_counter() - t0)
+        for lv in self.levels:
+            s = self.series[f"skelcomp-{int(lv)}"]
+            t0 = time.perf_counter()
+            fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv, residual_cloud=dense_i)
+            data = encode(fp)
+            t1 = time.perf_counter()
+            pts, col = self.decoders[lv].decode(decode_as(data, FramePacket))
+            t2 = time.perf_counter()
+            s.bytes.append(len(data))
+            s.encode_ms.append(1e3 * (t1 - t0) + (fuse_ms if lv > 0 else 0.0))
+            s.decode_ms.append(1e3 * (t2 - t1))
+            ref.score(s, Decoded(pts, col))
+
+    def _peer_frame(self, frame: Frame, ref: _Reference) -> None:
+        for name, peer in self.peers.items():
+            s = self.series[name]
+            t0 = time.perf_counter()
+            payloads = peer.encode(frame.depth_mm, frame.color_rgb)
+            t1 = time.perf_counter()
+            out = peer.decode(payloads)
+            t2 = time.perf_counter()
+            s.bytes.append(sum(len(p) for p in payloads))
+            s.encode_ms.append(1e3 * (t1 - t0))
+            s.decode_ms.append(1e3 * (t2 - t1))
+            ref.score(s, out)
+
+    def summary(self) -> dict[str, Any]:
+        cap = self.capture
+        return {
+            "frames": self.n,
+            "capture": str(cap.path),
+            "fps": cap.fps,
+            "raw_bytes_per_frame": self.raw,
+            "reference": f"all clusters fused at pixel stride {self.stride}",
+            "reference_points_median": int(np.median(self.ref_points)),
+            "d1_peak": "bounding-box diagonal of the reference, metres",
+            "timing": "median ms per frame; encode excludes tracking (track_ms_median)",
+            "track_ms_median": float(np.median(self.track_ms)) if self.track_ms else None,
+            "methods": [self._entry(self.series[m]) for m in self.methods],
+        }
+
+    def _entry(self, s: _Series) -> dict[str, Any]:
+        """One method's figures: totals and medians, means in dB, and per frame."""
+        raw, n = self.raw, self.n
+        total = s.fixed_bytes + sum(s.bytes)
+        return {
+            "name": s.name,
+            "ratio": raw * n / total,
+            "bits_per_point": 8.0 * total / sum(self.ref_points),
+            "mbit_s": 8.0 * total / (n / self.capture.fps) / 1e6,
+            "encode_ms": float(np.median(s.encode_ms)),
+            "decode_ms": float(np.median(s.decode_ms)),
+            "render_psnr_db": _db(_mean_db(s.render)),
+            "d1_psnr_db": _db(_mean_db(s.d1)),
+            "y_psnr_db": _db(_mean_db(s.y)),
+            "bytes_total": total,
+            "model_bytes": s.fixed_bytes,
+            "frame_bytes_median": int(np.median(s.bytes)),
+            "points_out_median": int(np.median(s.points_out)),
+            "per_frame": {
+                "bytes": s.bytes,
+                "ratio": [round(raw / b, 2) for b in s.bytes],
+                "encode_ms": [round(v, 2) for v in s.encode_ms],
+                "decode_ms": [round(v, 2) for v in s.decode_ms],
+                "render_psnr_db": [_db(v) for v in s.render],
+                "d1_psnr_db": [_db(v) for v in s.d1],
+                "y_psnr_db": [_db(v) for v in s.y],
+            },
+        }
+
+
+def evaluate(
+    capture: Capture,
+    frames: int | None = None,
+    stride: int = 2,
+    methods: tuple[str, ...] = METHODS,
+    progress: bool = False,
+    h264_crf: int = H264_COLOR_CRF,
+) -> dict[str, Any]:
+    """Run every method over the first ``frames`` frames; returns the summary (see module doc)."""
+    return Evaluation(capture, frames, stride, methods, h264_crf).run(progress)
+
+
+def add_parser(sub: Subcommands) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="measure skelcomp at residual levels 0/25/50/100 against yang, rvl-jpeg, h264 and draco",
+        description=(
+            "Track the capture once, pack every frame at residual levels 0, 25, 50 and 100, run the peer "
+            "codecs on the same frames, and report ratio, bits per point, Mbit/s, encode/decode ms, "
+            "render-PSNR, D1 PSNR and Y PSNR per method (means; per frame with --json)."
+        ),
+    )
+    p.add_argument("capture", type=Path, help="capture directory")
+    p.add_argument("--frames", type=positive_int, default=None, help="evaluate only the first N frames")
+    p.add_argument("--stride", type=positive_int, default=2, help="pixel stride of the reference cloud (2)")
+    p.add_argument("--plot", type=Path, default=None, help="write a rate-distortion PNG here")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument(
+        "--methods",
+        type=subset_of(METHODS, "method"),
+        default=None,
+        help="comma-separated subset, e.g. skelcomp-100,h264 (default: all eight)",
+    )
+    p.add_argument(
+        "--h264-crf",
+        type=crf,
+        default=13,
+        help="CRF of the h264 peer's colour streams, 0 (best) .. 51 (default 13; depth stays lossless)",
+    )
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a: argparse.Namespace) -> int:
+    cap = Capture(a.capture)
+    if a.plot is not None and not a.plot.parent.is_dir():
+        raise CaptureError(f"--plot: directory {a.plot.parent} does not exist")
+    methods = a.methods if a.methods is not None else METHODS
+    s = evaluate(cap, frames=a.frames, stride=a.stride, methods=methods, progress=True, h264_crf=a.h264_crf)
+    if a.plot is not None:
+        plot_rd(s, a.plot)
+    print(json.dumps(s) if a.json else format_table(s))
+    return 0
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """The summary as a plain-text table (means over the frames; null dB = identical, infinite)."""
+
+    def db(v: float | None) -> str:
+        return "inf" if v is None else f"{v:.2f}"
+
+    head = (
+        f"{'method':<13} {'ratio':>9} {'bits/pt':>8} {'Mbit/s':>8} {'enc ms':>7} {'dec ms':>7} "
+        f"{'render dB':>9} {'D1 dB':>7} {'Y dB':>7}"
+    )
+    lines = [f"{summary['frames']} frames, reference: {summary['reference']}", head]
+    lines.extend(
+        f"{e['name']:<13} {e['ratio']:>9.1f} {e['bits_per_point']:>8.3f} {e['mbit_s']:>8.3f} "
+        f"{e['encode_ms']:>7.1f} {e['decode_ms']:>7.1f} {db(e['render_psnr_db']):>9} "
+        f"{db(e['d1_psnr_db']):>7} {db(e['y_psnr_db']):>7}"
+        for e in summary["methods"]
+    )
+    return "\n".join(lines)
+
+
+def plot_rd(summary: dict[str, Any], path: Path) -> None:
+    """Rate-distortion PNG: bits per point (log) against render-PSNR, one marker per method."""
+    # matplotlib takes about half a second to import, and only the plot needs it.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+    sk = [e for e in summary["methods"] if e["name"].startswith("skelcomp-")]
+    if sk:
+        ax.plot(
+            [e["bits_per_point"] for e in sk],
+            [e["render_psnr_db"] for e in sk],
+            "o-",
+            color="tab:blue",
+            label="skelcomp (residual level)",
+        )
+        for j, e in enumerate(sk):
+            ax.annotate(e["name"].split("-")[1] + "%", (e["bits_per_point"], e["render_psnr_db"]),
+                        textcoords="offset points", xytext=(4, 7 if j % 2 else -13), fontsize=8)  # fmt: skip
+    ax.axhline(30.0, color="grey", linestyle="--", linewidth=1, label="issue 4 target at 100%: 30 dB")
+    markers = {"yang": "s", "rvl-jpeg": "D", "h264": "^", "draco": "v"}
+    for e in summary["methods"]:
+        if e["name"] in markers and e["render_psnr_db"] is not None:
+            ax.plot(
+                e["bits_per_point"], e["render_psnr_db"], markers[e["name"]], label=e["name"], markersize=8
+            )
+    ax.set_xscale("log")
+    ax.set_xlabel("bits per reference point (log)")
+    ax.set_ylabel("render-PSNR (dB, six views)")
+    ax.set_title(f"rate-distortion, {summary['frames']} frames ({summary['reference']})", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
