@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NoReturn, TypeAlias
+from typing import Any, NoReturn, TypeAlias
 
 from services.errors import ServiceError
 
@@ -67,22 +67,23 @@ def tcp_host_port(s: str) -> tuple[str, int]:
     return ep.host, ep.port
 
 
-def endpoint(s: str) -> str:
-    """argparse type: a zenoh endpoint (`parse_endpoint`)."""
+def _checked(check: Callable[[str], object], s: str) -> str:
+    """`s` if `check(s)` passes, else its ValueError as an argparse error."""
     try:
-        parse_endpoint(s)
+        check(s)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
     return s
+
+
+def endpoint(s: str) -> str:
+    """argparse type: a zenoh endpoint (`parse_endpoint`)."""
+    return _checked(parse_endpoint, s)
 
 
 def tcp_endpoint(s: str) -> str:
     """argparse type: a ``tcp/HOST:PORT`` endpoint (a site's routers)."""
-    try:
-        tcp_host_port(s)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    return s
+    return _checked(tcp_host_port, s)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -90,63 +91,55 @@ def tcp_endpoint(s: str) -> str:
 # --------------------------------------------------------------------------------------------------
 
 
-def positive_int(s: str) -> int:
+def _number(s: str, kind: Callable[[str], Any], expected: str) -> Any:
+    """`kind(s)` (int or float), or the argparse error "expected <expected>, got 's'"."""
     try:
-        v = int(s)
+        return kind(s)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {s!r}") from None
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise argparse.ArgumentTypeError(message)
+
+
+def positive_int(s: str) -> int:
+    v: int = _number(s, int, "a whole number")
+    _require(v >= 1, f"must be at least 1, got {v}")
     return v
 
 
 def positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {v}")
+    v: float = _number(s, float, "a number")
+    _require(v > 0, f"must be positive, got {v}")
     return v
 
 
 def nonneg_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {s!r}")
+    v: float = _number(s, float, "a number")
+    _require(math.isfinite(v) and v >= 0, f"must be a finite number >= 0, got {s!r}")
     return v
 
 
 def fraction(s: str) -> float:
     """A share within (0, 1]."""
     v = positive_float(s)
-    if v > 1.0:
-        raise argparse.ArgumentTypeError(f"must be within (0, 1], got {v}")
+    _require(v <= 1.0, f"must be within (0, 1], got {v}")
     return v
 
 
 def level(s: str) -> float:
     """A residual level, percent within 0..100."""
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a percentage, got {s!r}") from None
-    if not 0.0 <= v <= 100.0:
-        raise argparse.ArgumentTypeError(f"must be within 0..100, got {v}")
+    v: float = _number(s, float, "a percentage")
+    _require(0.0 <= v <= 100.0, f"must be within 0..100, got {v}")
     return v
 
 
 def crf(s: str) -> int:
     """An x264 constant rate factor, 0..51."""
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer 0..51, got {s!r}") from None
-    if not 0 <= v <= 51:
-        raise argparse.ArgumentTypeError(f"expected an integer 0..51, got {v}")
+    v: int = _number(s, int, "an integer 0..51")
+    _require(0 <= v <= 51, f"expected an integer 0..51, got {v}")
     return v
 
 

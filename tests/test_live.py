@@ -192,6 +192,7 @@ def field(svc: Service, key: str, default: Any = 0) -> Any:
 ENCODER_ARGS = ("--input-stride", "2", "--model-stride", "1")
 
 
+# One long scenario on purpose: the five processes start once, and every check reads that one run.
 def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: Path) -> None:
     pa, pb = free_port(), free_port()
     ra = site.start("router-a", "router", "--listen", ep(pa), "--site", "A")

@@ -167,6 +167,7 @@ def _decoded(summary: Path) -> int:
         return 0
 
 
+# One long scenario on purpose: a site starts once; the restart and the stop are checked on it.
 def test_site_supervises_and_stops_all_children_on_sigterm(tiny_data: Path, tmp_path: Path) -> None:
     port = free_port()
     rrd, summary, wd = tmp_path / "a.rrd", tmp_path / "site.json", tmp_path / "wd"
