@@ -90,7 +90,6 @@ from .quant import (
     dequantize_poses,
     quantize_normals,
     quantize_points,
-    quantize_poses,
 )
 
 __all__ = ["CAPTURE_TAG_SIZE", "capture_tag", "decode", "encode", "parse_capture_tag", "peek_kind"]
@@ -204,7 +203,7 @@ def _enc_residual(rmap: ResidualMap) -> dict[str, Any]:
 
 
 def _enc_frame(msg: FramePacket) -> dict[str, Any]:
-    rot_q, trans_q = quantize_poses("FramePacket.poses", msg.poses)
+    rot_q, trans_q = msg.pose_codes()
     return {
         "epoch": msg.epoch,
         "seq": msg.seq,

@@ -56,10 +56,10 @@ from .limits import (
 from .quant import (
     dequantize_normals,
     dequantize_points,
+    dequantize_poses,
     quantize_normals,
     quantize_points,
     quantize_poses,
-    snap_poses,
 )
 
 __all__ = [
@@ -547,7 +547,19 @@ class FramePacket(_NumpyEq):
         if isinstance(self.residuals, list):
             _set(self, "residuals", tuple(self.residuals))
         self.validate()
-        _set(self, "poses", _readonly(snap_poses("FramePacket.poses", self.poses)))
+        codes = self.pose_codes()
+        _set(self, "poses", _readonly(dequantize_poses("FramePacket.poses", *codes)))
+        _set(self, "_codes", (self.poses, codes))  # the snapped poses quantize to the same codes
+
+    def pose_codes(self) -> tuple[NDArray[np.int16], NDArray[np.int32]]:
+        """The poses' wire codes (quantize_poses), computed once for these poses: the message is
+        frozen, so a validation or an encoding reuses them."""
+        cached = self.__dict__.get("_codes")
+        if cached is not None and cached[0] is self.poses:
+            return cast(tuple[NDArray[np.int16], NDArray[np.int32]], cached[1])
+        codes = quantize_poses("FramePacket.poses", self.poses)
+        _set(self, "_codes", (self.poses, codes))
+        return codes
 
     def validate(self) -> None:
         """Raise :class:`InvalidField`/:class:`LimitExceeded` unless every field is valid."""
@@ -564,7 +576,7 @@ class FramePacket(_NumpyEq):
             raise InvalidField("FramePacket.poses: at least one pose is required")
         if not bool((poses[:, 3, :] == np.array([0, 0, 0, 1], dtype=F32)).all()):
             raise InvalidField("FramePacket.poses: last row of every pose must be exactly [0, 0, 0, 1]")
-        quantize_poses("FramePacket.poses", poses)  # rigidity and range check
+        self.pose_codes()  # rigidity and range check
         _check_float("FramePacket.residual_level", self.residual_level, 0.0, 100.0)
         _check_int("FramePacket.flags", self.flags, 0, U32_MAX)
         if not isinstance(self.residuals, tuple):

@@ -20,6 +20,7 @@ Only numpy; every failure is an :class:`InvalidField` naming ``field``.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Final
 
 import numpy as np
@@ -97,25 +98,27 @@ def dequantize_normals(q: NDArray[np.int8]) -> NDArray[np.float32]:
 
 
 def _quaternions(R: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(L, 3, 3) rotations -> (L, 4) quaternions (w, x, y, z), Shepperd's method (stable everywhere)."""
-    tr = np.trace(R, axis1=1, axis2=2)
-    diag = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
-    case = np.argmax(diag, axis=1)
+    """(L, 3, 3) rotations -> (L, 4) quaternions (w, x, y, z), Shepperd's method (stable everywhere).
+
+    In plain floats, a link at a time: for the ~15 links of a frame that is several times faster
+    than numpy's per-call overhead on (L,) arrays, with the same operations."""
     q = np.empty((len(R), 4))
-    for i, c in enumerate(case):
-        m = R[i]
+    for i, m in enumerate(R.tolist()):
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+        tr = m00 + m11 + m22
+        c = max(range(4), key=(tr, m00, m11, m22).__getitem__)  # the first largest, as np.argmax
         if c == 0:
-            s = 2.0 * np.sqrt(max(1.0 + tr[i], 1e-300))
-            q[i] = (0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+            s = 2.0 * math.sqrt(max(1.0 + tr, 1e-300))
+            q[i] = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
         elif c == 1:
-            s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
-            q[i] = ((m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s)
+            s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 1e-300))
+            q[i] = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
         elif c == 2:
-            s = 2.0 * np.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
-            q[i] = ((m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s)
+            s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 1e-300))
+            q[i] = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
         else:
-            s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
-            q[i] = ((m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s)
+            s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 1e-300))
+            q[i] = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
     return q
 
 

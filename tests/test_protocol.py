@@ -246,6 +246,11 @@ def test_pose_round_trip_within_the_quantization_step() -> None:
     out = decode(encode(frame))
     assert_messages_equal(out, frame)
     assert encode(out) == encode(frame)
+    # A FramePacket keeps the codes of the poses it was given for its snapped poses: the code must
+    # be a fixed point (quantize(dequantize(c)) == c), here on 20,000 random poses.
+    codes = q.quantize_poses("T", _random_poses(20_000, seed=5))
+    again = q.quantize_poses("T", q.dequantize_poses("T", *codes))
+    assert np.array_equal(again[0], codes[0]) and np.array_equal(again[1], codes[1])
 
 
 def test_model_round_trip_within_the_quantization_step() -> None:
