@@ -161,6 +161,7 @@ class Codec:
         self.reach = reach
         self.compiled = compiled
         self._grids: dict[float, GridSet] = {}
+        self._angles: dict[float, tuple[I64, F64, F64]] = {}  # level -> the rebuild's angle table
         # The model's points link by link (each link's in their model order), for the rebuild.
         self._by_link = np.argsort(model.link, kind="stable").astype(np.int64)
         self._link_start = np.searchsorted(model.link[self._by_link], np.arange(len(model.skeleton) + 1))
@@ -253,7 +254,7 @@ class Codec:
                 if isinstance(residuals, Atlas) or residuals is None
                 else Atlas.of(residuals, gs.table)
             )
-            return self._rebuild(gs, T_world_link, atlas)
+            return self._rebuild(level, gs, T_world_link, atlas)
         if isinstance(residuals, Atlas):
             residuals = residuals.per_link(gs.table)
         pts_all: list[F64] = []
@@ -274,7 +275,7 @@ class Codec:
         pts = np.concatenate(pts_all).astype(np.float32)
         return pts, np.concatenate(col_all)
 
-    def _rebuild(self, gs: GridSet, T_world_link: F64, atlas: Atlas | None) -> tuple[F32, U8]:
+    def _rebuild(self, level: float, gs: GridSet, T_world_link: F64, atlas: Atlas | None) -> tuple[F32, U8]:
         """`reconstruct` with reach -1 in one compiled pass (`_rebuild`): the same points and colours."""
         t = gs.table
         L = len(self.model.skeleton)
@@ -292,10 +293,13 @@ class Codec:
             use, depth, color, step = t.has, atlas.depth, atlas.color, atlas.depth_step_m
             offset = atlas.offset if atlas.offset is not None else np.full(t.shape, 255, np.uint8)
         m = self.model
+        if level not in self._angles:
+            self._angles[level] = _angle_table(np.ascontiguousarray(t.width, np.int64))
+        col0, cos_t, sin_t = self._angles[level]
         return _rebuild(
             readonly(m.points_link), readonly(m.colors), self._by_link, self._link_start.astype(np.int64),
             np.ascontiguousarray(T_world_link, np.float64), np.ascontiguousarray(use), t.height, t.width,
-            t.z_min_m, t.z_max_m, t.base, t.atlas_width, t.ref_radial_m,
+            t.z_min_m, t.z_max_m, t.base, t.atlas_width, t.ref_radial_m, col0, cos_t, sin_t,
             readonly(np.ascontiguousarray(depth, np.int16).reshape(-1)),
             readonly(np.ascontiguousarray(color, np.uint8).reshape(-1, 3)),
             readonly(np.ascontiguousarray(offset, np.uint8).reshape(-1)),
@@ -342,10 +346,31 @@ class Atlas:
 
 
 @kernel
+def _angle_table(W: I64) -> tuple[I64, F64, F64]:
+    """Where each link's columns start in the table, and the cosine and sine of the angle of every
+    (column, sub-cell offset) of every link's grid: the rebuild looks them up instead of computing
+    two transcendentals per seen cell. The same expression as the rebuild had, so the same values."""
+    col0 = np.zeros(len(W) + 1, np.int64)
+    for i in range(len(W)):
+        col0[i + 1] = col0[i] + W[i] * OFFSET_LEVELS
+    cos_t = np.empty(col0[-1])
+    sin_t = np.empty(col0[-1])
+    for i in range(len(W)):
+        w = W[i]
+        for col in range(w):
+            for k in range(OFFSET_LEVELS):
+                fu = (k + 0.5) / OFFSET_LEVELS
+                theta = (col + fu) / w * 2 * math.pi - math.pi
+                cos_t[col0[i] + col * OFFSET_LEVELS + k] = math.cos(theta)
+                sin_t[col0[i] + col * OFFSET_LEVELS + k] = math.sin(theta)
+    return col0, cos_t, sin_t
+
+
+@kernel
 def _rebuild(
     pts: F64, cols: U8, by_link: I64, link_start: I64, T: F64, use: npt.NDArray[np.bool_], H: I64, W: I64,
-    zmin: F64, zmax: F64, base: I64, aw: int, ref: F64, depth: npt.NDArray[np.int16], color: U8,
-    offset: U8, has_offsets: bool, step: float,
+    zmin: F64, zmax: F64, base: I64, aw: int, ref: F64, col0: I64, cos_t: F64, sin_t: F64,
+    depth: npt.NDArray[np.int16], color: U8, offset: U8, has_offsets: bool, step: float,
 ) -> tuple[F32, U8]:  # fmt: skip
     """Model points of the links without residuals moved by their poses, and one point per seen cell
     of the links with them (`residuals.resample_residual`), in the world; model points first in
@@ -380,14 +405,15 @@ def _rebuild(
                 c = base[i] + row * aw + col
                 if depth[c] == NO_DATA:
                     continue
-                fu = fz = 0.5
+                ku = OFFSET_LEVELS // 2  # the cell's centre: (7 + 0.5) / 15 is exactly 0.5
+                fz = 0.5
                 if has_offsets:
                     o = offset[c]
-                    fu = (min(o >> 4, top) + 0.5) / OFFSET_LEVELS
+                    ku = min(np.int64(o >> 4), top)
                     fz = (min(o & 0x0F, top) + 0.5) / OFFSET_LEVELS
                 r = ref[c] + depth[c] * step
-                theta = (col + fu) / w * 2 * math.pi - math.pi
-                x, y = r * math.cos(theta), r * math.sin(theta)
+                a = col0[i] + col * OFFSET_LEVELS + ku
+                x, y = r * cos_t[a], r * sin_t[a]
                 z = zmin[i] + (row + fz) / h * (zmax[i] - zmin[i])
                 for j in range(3):
                     out[k, j] = R[j, 0] * x + R[j, 1] * y + R[j, 2] * z + R[j, 3]
