@@ -22,6 +22,7 @@ TLS goes there and in :func:`link_endpoint`).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import signal
@@ -136,7 +137,8 @@ def _children(a: argparse.Namespace, wd: Path, pa: int, pb: int, proxy_port: int
         child("encoder-A", ["encoder", "--site", "A", "--connect", link_endpoint(pa), *res]),
         child("decoder-B", ["decoder", "--watch", "A", "--site", "B", "--connect", link_endpoint(pb),
                             "--rerun", "none"]),
-        child("replay-A", ["replay", str(a.capture), "--site", "A", "--connect", link_endpoint(pa), "--loop"]),
+        child("replay-A", ["replay", str(a.capture), "--site", "A", "--connect", link_endpoint(pa),
+                           "--loop"]),
     ]  # fmt: skip
 
 
@@ -189,7 +191,7 @@ def resume_figures(probe: Probe, t_back: float, t_down: float) -> dict[str, Any]
     first = after[0][0] - t_back if after else None
     fresh = next((f[0] - t_back for f in after if f[3] >= t_back), None)
     gap = probe.since(t_down - 5.0, t_back + 30.0)
-    worst_gap = max((b[0] - a[0] for a, b in zip(gap, gap[1:], strict=False)), default=None)
+    worst_gap = max((b[0] - a[0] for a, b in itertools.pairwise(gap)), default=None)
     return {
         "resume_s": None if first is None else round(first, 2),
         "fresh_s": None if fresh is None else round(fresh, 2),
@@ -265,10 +267,18 @@ def run_scenario(name: str, a: argparse.Namespace, wd: Path) -> dict[str, Any]:
         proxy.close()
     s = {c.name: _summary(c) for c in children}
     dec, enc = s["decoder-B"], s["encoder-A"]
-    out["decoder"] = {k: dec.get(k) for k in ("frames_decoded", "fps", "mbit_s", "latency_ms_p50",
-                                              "latency_ms_p95", "frames_lost", "epochs", "queue_overflow")}  # fmt: skip
-    out["encoder"] = {k: enc.get(k) for k in ("frames_encoded", "fps", "steps_dropped", "epochs",
-                                              "residual_level", "publish_ms_median", "adapt")}  # fmt: skip
+    dec_keys = (
+        "frames_decoded",
+        "fps",
+        "mbit_s",
+        "latency_ms_p50",
+        "latency_ms_p95",
+        "frames_lost",
+        "epochs",
+    )
+    enc_keys = ("frames_encoded", "fps", "steps_dropped", "epochs", "residual_level", "publish_ms_median")
+    out["decoder"] = {k: dec.get(k) for k in (*dec_keys, "queue_overflow")}
+    out["encoder"] = {k: enc.get(k) for k in (*enc_keys, "adapt")}
     out["runs"] = {c.name: len(c.runs) for c in children}
     out["exit_codes"] = {c.name: [r["exit_code"] for r in c.runs] for c in children}
     restarted = [

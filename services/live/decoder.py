@@ -39,6 +39,7 @@ import zenoh
 from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, StatsMessage, decode_as
 from services.args import DEFAULT_ROUTER, Subcommands, add_common, parse_sink, positive_int
 from services.live import topics
+from services.live.adapt import FeedbackReporter, feedback_key
 from services.live.rerun_sink import RerunSink, skeleton_strips
 from services.runtime import Service, percentile, rounded, setup_logging
 from services.stream import StreamDecoder
@@ -200,6 +201,7 @@ class Decoder(Service):
         self.rebuilt: collections.OrderedDict[tuple[int, int], tuple[int, float]] = collections.OrderedDict()
         self.quality_wait: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=8)
         self.quality: dict[tuple[int, int], tuple[float, float]] = {}
+        self.feedback = FeedbackReporter(cfg.site or "viewer")  # what the sender adapts its level to
 
     def run(self) -> int:
         cfg = self.cfg
@@ -228,12 +230,16 @@ class Decoder(Service):
             s.declare_subscriber(topics.model(watch), self.inbox.on_model),
             s.declare_subscriber(topics.stats(watch), self.inbox.on_stats),
         ]
+        self.feedback_pub = s.declare_publisher(
+            feedback_key(self.feedback.watcher, watch), congestion_control=zenoh.CongestionControl.DROP
+        )
         # Declared after the subscribers: whoever sees the token also sees (is routed to) them.
         self.token = s.liveliness().declare_token(topics.alive(self.cfg.site or watch, f"decoder-{watch}"))
 
     def _close(self) -> None:
         for sub in self.subs:
             sub.undeclare()
+        self.feedback_pub.undeclare()
         self.token.undeclare()
         self.session.close()
         self.sink.close()
@@ -268,6 +274,11 @@ class Decoder(Service):
         for _, st in self._drain(self.inbox.stats, StatsMessage, "stats"):
             self._add_quality(st)
         self._log_quality()
+        c = self.counts
+        if (
+            fb := self.feedback.maybe(time.monotonic(), c.frames_decoded, c.frames_lost, self.latencies)
+        ) is not None:
+            self.feedback_pub.put(fb)
         self.summary.maybe_write(self.state)
 
     def _drain(self, queue: collections.deque[bytes], cls: type[M], what: str) -> Iterator[tuple[bytes, M]]:

@@ -49,6 +49,7 @@ from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, Stats
 from services import args
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
 from services.live import topics
+from services.live.adapt import EncoderAdaptation, feedback_all
 from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
 from services.live.packer import Packed, PackJob, PackWorker
 from services.runtime import (
@@ -78,6 +79,7 @@ class EncoderConfig:
     stats_period_s: float = 1.0
     shm: bool = True
     pipeline: bool = True  # pack frames in a worker process while the next one is tracked
+    adapt: bool = True  # lower the residual level while the receivers report a congested link
     duration_s: float = 0.0
     summary: Path | None = None
 
@@ -115,6 +117,11 @@ def add_parser(sub: Subcommands) -> None:
         help="pack each frame (residual grids, map codecs) in this process after tracking it, instead "
         "of in a worker process while the next frame is tracked (uses one core instead of two)",
     )
+    p.add_argument(
+        "--no-adapt",
+        action="store_true",
+        help="keep the residual level whatever the receivers report (see services/live/adapt.py)",
+    )
     add_common(p)
     p.set_defaults(func=_cmd)
 
@@ -131,6 +138,7 @@ def _cmd(a: argparse.Namespace) -> int:
         stats_period_s=a.stats_period,
         shm=not a.no_shm,
         pipeline=not a.no_pipeline,
+        adapt=not a.no_adapt,
         duration_s=a.duration,
         summary=a.summary,
     )
@@ -313,6 +321,7 @@ class Encoder(Service):
 
     # The session's declarations, made by _declare_outputs and _go_live.
     ctl_sub: zenoh.Subscriber[None]
+    fb_sub: zenoh.Subscriber[None]
     model_q: zenoh.Queryable[None]
     model_pub: zenoh.Publisher
     frame_pub: zenoh.Publisher
@@ -337,7 +346,8 @@ class Encoder(Service):
         self.epoch = 0
         self.epochs: list[int] = []
         self.init_s: list[float] = []
-        self.level = cfg.residuals
+        self.level = cfg.residuals  # the user's level: the adaptation's ceiling
+        self.adapt = EncoderAdaptation(cfg.residuals, cfg.adapt)
         self.live = True
         self.seq = 0
         self.last_frame = -1
@@ -388,12 +398,19 @@ class Encoder(Service):
     def _declare_outputs(self) -> None:
         s, site = self.session, self.cfg.site
         self.ctl_sub = s.declare_subscriber(topics.control(site), self.inbox.on_control)
+        self.fb_sub = s.declare_subscriber(
+            feedback_all(site), lambda x: self.adapt.on_feedback(str(x.key_expr), x.payload.to_bytes())
+        )
         self.model_q = s.declare_queryable(topics.model(site), self._on_model_query)
         self.model_pub = s.declare_publisher(topics.model(site))
-        # Frames BLOCK (a few KB each; DROP lost the frames right behind the 0.7 MB model packet in
-        # the same queue), the cameras' side DROPs; a blocked put only delays the newest-step logic.
+        # Frames DROP, so a queue that the site link cannot drain keeps the newest frames instead of
+        # growing (under BLOCK a 5 s stall delivered 5 s-old frames after it). They go at DATA_HIGH,
+        # a queue of their own: behind the 0.7 MB model packet in one queue, DROP lost them.
         self.frame_pub = s.declare_publisher(
-            topics.frame(site), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            topics.frame(site),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.DATA_HIGH,
+            express=True,
         )
         self.stats_pub = s.declare_publisher(
             topics.stats(site), congestion_control=zenoh.CongestionControl.DROP
@@ -438,6 +455,7 @@ class Encoder(Service):
         self._book_packed()
         self.capture_sub.undeclare()
         self.ctl_sub.undeclare()
+        self.fb_sub.undeclare()
         self.model_q.undeclare()
         self.model_pub.undeclare()
         self.frame_pub.undeclare()
@@ -466,6 +484,8 @@ class Encoder(Service):
         now = time.monotonic()
         self._ingest(rig, now)
         self._apply_controls()
+        if self.enc is not None:  # the user's level, lowered while the link is congested
+            self.enc.level = self.adapt.level(now, self.level)
         if now >= self.next_stats:
             self._publish_stats()
             self.next_stats = now + self.cfg.stats_period_s
@@ -777,7 +797,7 @@ class Encoder(Service):
             "steps_dropped": float(s["steps_dropped"]),
             "steps_incomplete": float(self.counts.steps_incomplete),
             "queue_depth": float(queued + (self.worker.in_flight if self.worker else 0)),
-            "residual_level": float(self.level),
+            "residual_level": float(self.enc.level if self.enc else self.level),
             "live": 1.0 if self.live else 0.0,
             "epoch": float(self.epoch),
             "rejected": float(s["rejected"]),
@@ -836,6 +856,7 @@ class Encoder(Service):
             "y_psnr_db_median": rounded(median([q[3] for q in self.quality])),
             "quality_by_loop": _by_loop(self.quality),
             "kernels_compiled_live": self.kernels_compiled_live(),
+            "adapt": self.adapt.summary(),
         }
         for k in _Stats.KEYS:
             out[f"{k}_median"] = rounded(median(list(self.stats.ms[k])))
