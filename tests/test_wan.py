@@ -56,7 +56,8 @@ def test_stream_resumes_after_a_stall_same_epoch_no_restart(wan_capture: Path, t
     try:
         site.start("router-a", "router", "--listen", ep(pa), "--site", "A")
         site.start("router-b", "router", "--listen", ep(pb), "--connect", ep(pp), "--site", "B", "--no-shm")
-        site.start("encoder", "encoder", "--site", "A", "--connect", ep(pa), "--residuals", "50", *ENCODER_ARGS)
+        enc_args = ("--residuals", "50", *ENCODER_ARGS)
+        site.start("encoder", "encoder", "--site", "A", "--connect", ep(pa), *enc_args)
         dec = site.start("decoder", "decoder", "--watch", "A", "--site", "B", "--connect", ep(pb))
         site.start("replay", "replay", str(wan_capture), "--site", "A", "--connect", ep(pa), "--loop")
         probe = zenoh.open(topics.zenoh_config("client", connect=[ep(pb)]))
