@@ -409,7 +409,9 @@ def _rebuild(
                 fz = 0.5
                 if has_offsets:
                     o = offset[c]
-                    ku = min(int(o >> 4), top)
+                    ku = int(np.int64(o)) >> 4
+                    if ku > top:
+                        ku = top
                     fz = (min(o & 0x0F, top) + 0.5) / OFFSET_LEVELS
                 r = ref[c] + depth[c] * step
                 a = col0[i] + col * OFFSET_LEVELS + ku
