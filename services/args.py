@@ -42,8 +42,8 @@ class Endpoint:
 
     protocol: str
     address: str  # everything after "PROTO/"
-    host: str | None = None  # tcp and udp: the host, without an IPv6 address's brackets
-    port: int | None = None  # tcp and udp
+    host: str | None = None  # tcp, udp and tls: the host, without an IPv6 address's brackets
+    port: int | None = None  # tcp, udp and tls
 
 
 def parse_endpoint(s: str) -> Endpoint:
@@ -51,7 +51,7 @@ def parse_endpoint(s: str) -> Endpoint:
     if not _ENDPOINT.match(s):
         raise ValueError(f"endpoint {s!r} must look like tcp/HOST:PORT")
     protocol, _, address = s.partition("/")
-    if protocol not in ("tcp", "udp"):
+    if protocol not in ("tcp", "udp", "tls"):
         return Endpoint(protocol, address)
     host, sep, port = address.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -67,6 +67,14 @@ def tcp_host_port(s: str) -> tuple[str, int]:
     return ep.host, ep.port
 
 
+def site_host_port(s: str) -> tuple[str, str, int]:
+    """``tcp/HOST:PORT`` or ``tls/HOST:PORT`` -> (protocol, host, port): a site router's link."""
+    ep = parse_endpoint(s)
+    if ep.protocol not in ("tcp", "tls") or ep.host is None or ep.port is None:
+        raise ValueError(f"endpoint {s!r} must look like tls/HOST:PORT (tcp/HOST:PORT with --insecure)")
+    return ep.protocol, ep.host, ep.port
+
+
 def _checked(check: Callable[[str], object], s: str) -> str:
     """`s` if `check(s)` passes, else its ValueError as an argparse error."""
     try:
@@ -79,6 +87,11 @@ def _checked(check: Callable[[str], object], s: str) -> str:
 def endpoint(s: str) -> str:
     """argparse type: a zenoh endpoint (`parse_endpoint`)."""
     return _checked(parse_endpoint, s)
+
+
+def site_endpoint(s: str) -> str:
+    """argparse type: a ``tls/HOST:PORT`` or ``tcp/HOST:PORT`` endpoint (a site router's link)."""
+    return _checked(site_host_port, s)
 
 
 def tcp_endpoint(s: str) -> str:

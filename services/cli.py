@@ -13,13 +13,27 @@ from services.args import Parser
 from services.errors import UserError
 from services.live import decoder, encoder, replay, router
 from services.sites import demo, site
-from services.tools import captures, compress, evaluate, kernels, synth, track
+from services.tools import captures, certs, compress, evaluate, kernels, synth, track
 from skelcomp_core.capture import CaptureError
 from skelcomp_core.jit import KernelError
 
 # In the order `skelcomp --help` lists them: synth and inspect, track, compress and decompress,
-# evaluate, site, captures, demo, the live services (router, replay, encoder, decoder), kernels.
-COMMANDS = (synth, track, compress, evaluate, site, captures, demo, router, replay, encoder, decoder, kernels)
+# evaluate, site, captures, demo, certs, the live services (router, replay, encoder, decoder), kernels.
+COMMANDS = (
+    synth,
+    track,
+    compress,
+    evaluate,
+    site,
+    captures,
+    demo,
+    certs,
+    router,
+    replay,
+    encoder,
+    decoder,
+    kernels,
+)
 
 
 def build_parser() -> Parser:

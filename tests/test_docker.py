@@ -79,34 +79,69 @@ def test_a_bad_command_would_be_caught() -> None:
         _parse(["routr", "--listen", "tcp/0.0.0.0:7447"])
 
 
+def _router_ends(a: Any) -> tuple[int, int]:
+    """A compose router's (tls/ port for other sites, loopback tcp/ port for its own services)."""
+    tls = [int(ep.rpartition(":")[2]) for ep in a.listen if ep.startswith("tls/")]
+    tcp = [ep for ep in a.listen if ep.startswith("tcp/")]
+    assert len(tls) == 1 and len(tcp) == 1, a.listen
+    assert tcp[0].startswith("tcp/127.0.0.1:"), f"plain TCP only on loopback, got {tcp[0]}"
+    return tls[0], int(tcp[0].rpartition(":")[2])
+
+
 def test_sites_are_wired_router_to_router() -> None:
     services = _compose()["services"]
     parsed = {n: _parse(_command(s)) for n, s in services.items()}
     routers = {n: a for n, a in parsed.items() if a.command == "router"}
-    listen_port = {n: int(a.listen[0].rpartition(":")[2]) for n, a in routers.items()}
-    # Exactly one router dials the other, by its compose service name and listening port.
+    ends = {n: _router_ends(a) for n, a in routers.items()}
+    # Exactly one router dials the other, over tls/, by its compose service name and TLS port.
     links = [(n, ep) for n, a in routers.items() for ep in a.connect]
     assert len(links) == 1
     src, ep = links[0]
+    assert ep.startswith("tls/")
     host, _, port = ep[4:].rpartition(":")
-    assert host in routers and host != src and int(port) == listen_port[host]
-    # Every other service dials a router of the compose file, and of its own site.
+    assert host in routers and host != src and int(port) == ends[host][0]
+    # Every other service is in the network namespace of a router of its own site and dials it on
+    # that router's loopback endpoint.
     site_of_router: dict[str, str] = {}
     for n, a in parsed.items():
         if a.command in ("replay", "encoder"):
-            host, _, port = a.connect[0][4:].rpartition(":")
-            assert host in routers and int(port) == listen_port[host], n
+            host = services[n]["network_mode"].partition(":")[2]
+            assert host in routers and a.connect == [f"tcp/127.0.0.1:{ends[host][1]}"], n
             site_of_router.setdefault(host, a.site)
             assert site_of_router[host] == a.site, f"{n} is on {host} with another site's services"
     assert sorted(site_of_router.values()) == ["A", "B"]
     for n, a in parsed.items():
         if a.command == "decoder":
-            host = a.connect[0][4:].rpartition(":")[0]
+            host = services[n]["network_mode"].partition(":")[2]
+            assert a.connect == [f"tcp/127.0.0.1:{ends[host][1]}"], n
             # A site's decoder watches the other site.
             assert a.watch != site_of_router[host] and a.watch in site_of_router.values(), n
             assert a.site == site_of_router[host], n
         if a.command == "router":
             assert a.site == site_of_router[n], n
+
+
+def test_routers_link_over_mtls_with_the_certs_service() -> None:
+    services = _compose()["services"]
+    parsed = {n: _parse(_command(s)) for n, s in services.items()}
+    routers = {n: a for n, a in parsed.items() if a.command == "router"}
+    (certs_name,) = [n for n, a in parsed.items() if a.command == "certs"]
+    made = dict(parsed[certs_name].sites)  # site -> SANs
+    certs_vol = next(v.split(":") for v in services[certs_name]["volumes"])
+    for n, a in routers.items():
+        svc = services[n]
+        assert not a.insecure, n
+        # The certificate directory is the certs service's volume, read-only.
+        mount = [v.split(":") for v in svc["volumes"] if v.split(":")[0] == certs_vol[0]]
+        assert mount == [[certs_vol[0], str(a.certs), "ro"]], n
+        assert svc["depends_on"][certs_name]["condition"] == "service_completed_successfully", n
+        assert a.site in made and set(a.peer) == set(made) - {a.site}, n
+        # Only the TLS port is published.
+        tls_port, _ = _router_ends(a)
+        assert [p.rpartition(":")[2] for p in svc["ports"]] == [str(tls_port)], n
+        for ep in a.connect:  # the dialled router's certificate names the name it is dialled by
+            host = ep[4:].rpartition(":")[0]
+            assert host in made[routers[host].site], (n, ep)
 
 
 def test_shared_memory_and_volumes() -> None:

@@ -194,9 +194,22 @@ ENCODER_ARGS = ("--input-stride", "2", "--model-stride", "1")
 
 # One long scenario on purpose: the five processes start once, and every check reads that one run.
 def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: Path) -> None:
-    pa, pb = free_port(), free_port()
-    ra = site.start("router-a", "router", "--listen", ep(pa), "--site", "A")
-    rb = site.start("router-b", "router", "--listen", ep(pb), "--connect", ep(pa), "--site", "B")
+    from services.tools.certs import create_federation
+
+    pa, pb, ta = free_port(), free_port(), free_port()
+    # The sites link over mTLS (B's router dials A's tls/ endpoint), under both routers' access
+    # control: the whole stream below crosses it.
+    certs = tmp_path / "certs"
+    create_federation(certs, [("A", ["127.0.0.1"]), ("B", ["127.0.0.1"])])
+    tls = f"tls/127.0.0.1:{ta}"
+    ra = site.start(
+        "router-a", "router", "--listen", tls, "--listen", ep(pa), "--site", "A", "--peer", "B",
+        "--certs", str(certs),
+    )  # fmt: skip
+    rb = site.start(
+        "router-b", "router", "--listen", ep(pb), "--connect", tls, "--site", "B", "--peer", "A",
+        "--certs", str(certs),
+    )  # fmt: skip
     # A generous step timeout: every step must close complete even when a loaded machine delays
     # the replay between two clusters of a step (the missing-cluster test covers the timeout).
     enc = site.start(

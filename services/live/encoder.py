@@ -23,9 +23,10 @@ Each encoder process uses a new epoch (milliseconds of the wall clock, mod 2^32)
 encoder's frames never mix with a previous model; re-initializing on a loop keeps the epoch when the
 model is the same bytes.  The model is put on ``ti/<site>/skc/model`` and answered to queries there.
 
-ControlMessages on ``ti/<site>/skc/control``: ``set_residual_level``, ``set_live`` (off: steps are
-taken and discarded, ``steps_paused``), ``request_model`` (re-put the model).  A StatsMessage goes to
-``ti/<site>/skc/stats`` about once a second.
+ControlMessages on ``ti/<site>/skc/control`` (and from other sites, rate-limited and without
+``set_live``, on ``.../control/remote/<site>``: controls.py): ``set_residual_level``, ``set_live``
+(off: steps are taken and discarded, ``steps_paused``), ``request_model`` (re-put the model).
+A StatsMessage goes to ``ti/<site>/skc/stats`` about once a second.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ import zenoh
 from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
 from services import args
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
-from services.live import topics
+from services.live import controls, topics
 from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
 from services.live.packer import Packed, PackJob, PackWorker
 from services.runtime import (
@@ -246,7 +247,6 @@ class _Inbox:
         # which frame that is, it is taken to be frame 0 (what the replay's rigs say).
         self.model_tag = struct.pack("<I", 0)  # the frame field of that frame's capture tags
         self.model_frame: collections.deque[Message] = collections.deque(maxlen=64)
-        self.controls: collections.deque[bytes] = collections.deque(maxlen=64)
         self.received = 0
 
     def on_capture(self, sample: zenoh.Sample) -> None:
@@ -257,10 +257,6 @@ class _Inbox:
         # callback was seen to block the encoder's later to_bytes() for good (zenoh 1.10).
         q.append((str(sample.key_expr), tag, sample.payload.to_bytes()))
         self.received += 1
-        self.wake.set()
-
-    def on_control(self, sample: zenoh.Sample) -> None:
-        self.controls.append(sample.payload.to_bytes())
         self.wake.set()
 
     def fit(self, clusters: int, model_frame: int) -> None:
@@ -312,7 +308,7 @@ class Encoder(Service):
     """A site's live encoder (see the module docstring): ``Encoder(cfg, log).run()`` -> exit code."""
 
     # The session's declarations, made by _declare_outputs and _go_live.
-    ctl_sub: zenoh.Subscriber[None]
+    ctl_subs: list[zenoh.Subscriber[None]]
     model_q: zenoh.Queryable[None]
     model_pub: zenoh.Publisher
     frame_pub: zenoh.Publisher
@@ -323,6 +319,7 @@ class Encoder(Service):
         super().__init__(cfg.duration_s, cfg.summary, log)
         self.cfg = cfg
         self.inbox = _Inbox()
+        self.gate = controls.ControlGate(cfg.site, log=log)  # rate limits; set_live from this site only
         self.counts = EncoderCounts()
         self.stats = _Stats()
         self.share = ClusterShare()
@@ -387,7 +384,7 @@ class Encoder(Service):
 
     def _declare_outputs(self) -> None:
         s, site = self.session, self.cfg.site
-        self.ctl_sub = s.declare_subscriber(topics.control(site), self.inbox.on_control)
+        self.ctl_subs = self.gate.declare(s, self.inbox.wake)
         self.model_q = s.declare_queryable(topics.model(site), self._on_model_query)
         self.model_pub = s.declare_publisher(topics.model(site))
         # Frames BLOCK (a few KB each; DROP lost the frames right behind the 0.7 MB model packet in
@@ -437,7 +434,8 @@ class Encoder(Service):
             self.worker.close()  # publishes the frames it still holds
         self._book_packed()
         self.capture_sub.undeclare()
-        self.ctl_sub.undeclare()
+        for sub in self.ctl_subs:
+            sub.undeclare()
         self.model_q.undeclare()
         self.model_pub.undeclare()
         self.frame_pub.undeclare()
@@ -484,8 +482,7 @@ class Encoder(Service):
             rig.assembler.add(part, now, rig.model_frame)
 
     def _apply_controls(self) -> None:
-        while self.inbox.controls:
-            packet = self.inbox.controls.popleft()
+        for packet in self.gate.drain():
             self.level, self.live, want_model = _apply_control(
                 packet, self.cfg.site, self.level, self.live, self.log
             )
@@ -781,6 +778,7 @@ class Encoder(Service):
             "live": 1.0 if self.live else 0.0,
             "epoch": float(self.epoch),
             "rejected": float(s["rejected"]),
+            "controls_dropped": float(s["controls_dropped"]),
         }
         if s["bytes_per_frame_median"] is not None:
             vals["bytes_per_frame"] = float(s["bytes_per_frame_median"])
@@ -836,6 +834,7 @@ class Encoder(Service):
             "y_psnr_db_median": rounded(median([q[3] for q in self.quality])),
             "quality_by_loop": _by_loop(self.quality),
             "kernels_compiled_live": self.kernels_compiled_live(),
+            **self.gate.summary(),
         }
         for k in _Stats.KEYS:
             out[f"{k}_median"] = rounded(median(list(self.stats.ms[k])))

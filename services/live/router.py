@@ -10,15 +10,15 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from services.args import Subcommands, add_common, endpoint
+from services.args import Subcommands, add_common, endpoint, site_name
 from services.errors import ServiceError
-from services.live import topics
+from services.live import security, topics
 from services.runtime import Runner, SummaryFile, setup_logging
 
 
@@ -26,7 +26,8 @@ from services.runtime import Runner, SummaryFile, setup_logging
 class RouterConfig:
     listen: tuple[str, ...]
     connect: tuple[str, ...] = ()
-    site: str | None = None  # only names the liveliness token ti/<site>/alive/router
+    site: str | None = None  # names the token ti/<site>/alive/router; with tls/, the certificate's CN
+    sec: security.Security = field(default_factory=security.Security)
     shm: bool = True
     duration_s: float = 0.0
     summary: Path | None = None
@@ -42,7 +43,12 @@ def add_parser(sub: Subcommands) -> None:
         ),
     )
     p.add_argument(
-        "--listen", type=endpoint, action="append", required=True, metavar="ENDPOINT", help="tcp/HOST:PORT"
+        "--listen",
+        type=endpoint,
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help="tls/HOST:PORT for other sites, tcp/127.0.0.1:PORT for this site's services (repeatable)",
     )
     p.add_argument(
         "--connect",
@@ -50,12 +56,42 @@ def add_parser(sub: Subcommands) -> None:
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="the other site's router, tcp/HOST:PORT (repeatable)",
+        help="another site's router, tls/HOST:PORT (tcp/ with --insecure; repeatable)",
     )
-    p.add_argument("--site", default=None, help="site name for the liveliness token ti/<site>/alive/router")
+    p.add_argument(
+        "--site", default=None, help="site name (liveliness token ti/<site>/alive/router; the CN with tls/)"
+    )
+    add_security(p)
     p.add_argument("--no-shm", action="store_true", help="turn zenoh's shared-memory transport off")
     add_common(p, connect=False)
     p.set_defaults(func=_cmd)
+
+
+def add_security(p: argparse.ArgumentParser) -> None:
+    """The flags of a router's site links (`skelcomp router` and `skelcomp site`)."""
+    p.add_argument(
+        "--certs",
+        type=Path,
+        default=Path("certs"),
+        help="certificate directory: ca.pem, <site>.pem, <site>.key (skelcomp certs; default certs)",
+    )
+    p.add_argument(
+        "--peer",
+        action="append",
+        default=[],
+        type=site_name,
+        metavar="SITE",
+        help="another site whose router may link to this one (its certificate's CN; repeatable)",
+    )
+    p.add_argument(
+        "--insecure", action="store_true", help="plain TCP between sites: no TLS, no access control"
+    )
+
+
+def security_of(a: argparse.Namespace, site: str | None, peers: tuple[str, ...] = ()) -> security.Security:
+    return security.Security(
+        site=site, certs=a.certs, peers=tuple(dict.fromkeys((*a.peer, *peers))), insecure=a.insecure
+    )
 
 
 def _cmd(a: argparse.Namespace) -> int:
@@ -65,6 +101,7 @@ def _cmd(a: argparse.Namespace) -> int:
         listen=tuple(a.listen),
         connect=tuple(a.connect),
         site=a.site,
+        sec=security_of(a, a.site),
         shm=not a.no_shm,
         duration_s=a.duration,
         summary=a.summary,
@@ -75,8 +112,11 @@ def _cmd(a: argparse.Namespace) -> int:
 def run(cfg: RouterConfig, log: logging.Logger) -> int:
     runner = Runner(cfg.duration_s)
     summary = SummaryFile(cfg.summary)
+    security.warn_if_insecure(cfg.sec, log)
+    zcfg = topics.zenoh_config("router", cfg.listen, cfg.connect, shm=cfg.shm)
+    security.apply(zcfg, cfg.listen, cfg.connect, cfg.sec)
     try:
-        session = zenoh.open(topics.zenoh_config("router", cfg.listen, cfg.connect, shm=cfg.shm))
+        session = zenoh.open(zcfg)
     except zenoh.ZError as e:
         raise ServiceError(f"cannot start the router on {', '.join(cfg.listen)}: {e}") from None
     log.info("router %s listening on %s, linking to %s", session.zid(), cfg.listen, cfg.connect or "-")
@@ -91,6 +131,7 @@ def run(cfg: RouterConfig, log: logging.Logger) -> int:
             "zid": str(session.zid()),
             "listen": list(cfg.listen),
             "connect": list(cfg.connect),
+            "tls": security.uses_tls(cfg.listen, cfg.connect),
             "routers_linked": len(routers_seen),
             "uptime_s": round(runner.elapsed(), 2),
         }

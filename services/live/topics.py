@@ -6,7 +6,8 @@ One namespace per site, ``ti/<site>/``::
     ti/<site>/rig                 queryable, RigInfo: cameras, calibration, initial skeleton (replay)
     ti/<site>/skc/model           ModelPacket: put once per epoch, and a queryable for late joiners (encoder)
     ti/<site>/skc/frame           FramePacket: one per encoded time step (encoder)
-    ti/<site>/skc/control         ControlMessage to the site's encoder (anyone)
+    ti/<site>/skc/control         ControlMessage to the site's encoder from its own site's processes
+    ti/<site>/skc/control/remote/<other>  ControlMessage from another site (controls.py, security.py)
     ti/<site>/skc/stats           StatsMessage: the encoder's figures, about once a second (encoder)
     ti/<site>/alive/<service>     liveliness token of each running service (router, replay, encoder,
                                   decoder-<watched site>)
@@ -66,6 +67,12 @@ def frame(site: str) -> str:
 
 def control(site: str) -> str:
     return f"{ROOT}/{site}/skc/control"
+
+
+def control_remote(site: str, sender: str) -> str:
+    """Where site `sender`'s processes put ControlMessages for `site`'s encoder (only `sender`'s
+    certificate may put there: see security.py)."""
+    return f"{ROOT}/{site}/skc/control/remote/{sender}"
 
 
 def stats(site: str) -> str:

@@ -30,6 +30,7 @@ from services.live import topics
 from services.live.rerun_sink import viewer_url
 from services.runtime import die_with_parent, on_stop_signals
 from services.sites.site import format_view, free_port, wait_for_port
+from services.tools import certs
 from services.tools.captures import DEFAULT_CAPTURE_DIR, DEFAULT_CAPTURES, cached_capture, default_capture
 
 VIEW_KEYS = (
@@ -55,18 +56,20 @@ class DemoConfig:
     workdir: Path | None = None
     startup_timeout_s: float = 90.0  # routers up, models built, before the clock starts being generous
     progress: bool = True
+    insecure: bool = False  # plain TCP between the sites instead of mTLS with throw-away certificates
 
 
 def _site_argv(
     name: str,
     other: str,
     capture: Path,
-    listen: str,
+    ends: tuple[str, str],
     connect: str | None,
     rerun: str,
     cfg: DemoConfig,
     wd: Path,
 ) -> list[str]:
+    listen, local = ends
     argv = [
         "site",
         "--name",
@@ -75,6 +78,8 @@ def _site_argv(
         str(capture),
         "--listen",
         listen,
+        "--local",
+        local,
         "--watch",
         other,
         "--rerun",
@@ -88,6 +93,7 @@ def _site_argv(
     ]
     if connect is not None:
         argv += ["--connect", connect]
+    argv += ["--insecure"] if cfg.insecure else ["--certs", str(wd / "certs")]
     if cfg.residuals is not None:
         argv += ["--residuals", f"{cfg.residuals:g}"]
     return argv
@@ -97,15 +103,18 @@ class StatusWatch:
     """What the demo shows while it runs: which services are up (liveliness tokens) and each
     encoder's latest stats, seen through a zenoh client of site A's router (linked to B's)."""
 
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, sites: tuple[str, ...] = ("A", "B")) -> None:
         self._lock = threading.Lock()
         self.alive: dict[str, set[str]] = {}
         self.stats: dict[str, dict[str, float]] = {}
         self.session = zenoh.open(topics.zenoh_config("client", connect=[endpoint]))
-        self._subs = [
-            self.session.liveliness().declare_subscriber(topics.alive_all("*"), self._on_alive, history=True),
-            self.session.declare_subscriber(topics.stats("*"), self._on_stats),
-        ]
+        # One subscription per site, not ti/*/...: a router's access control lets another site's
+        # link carry subscriptions to that site's own keys only.
+        self._subs: list[Any] = []
+        for site in sites:
+            live = self.session.liveliness()
+            self._subs.append(live.declare_subscriber(topics.alive_all(site), self._on_alive, history=True))
+            self._subs.append(self.session.declare_subscriber(topics.stats(site), self._on_stats))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")  # ti/<site>/alive/<service>
@@ -178,6 +187,11 @@ def add_parser(sub: Subcommands) -> None:
     )
     p.add_argument("--residuals", type=level, default=None, help="encoder residual level, percent")
     p.add_argument("--workdir", type=Path, default=None, help="the sites' logs and summaries (a temp dir)")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="link the sites over plain TCP (default: mTLS with a throw-away CA in the work dir)",
+    )
     p.set_defaults(func=_cmd)
 
 
@@ -198,6 +212,7 @@ def _cmd(a: argparse.Namespace) -> int:
         rerun=a.rerun,
         residuals=a.residuals,
         workdir=a.workdir,
+        insecure=a.insecure,
     )
     r = run_demo(cfg)
     print(json.dumps(r) if a.json else format_demo(r))
@@ -213,13 +228,22 @@ class Demo:
         self.wd = cfg.workdir or Path(tempfile.mkdtemp(prefix="skelcomp-demo-"))
         self.wd.mkdir(parents=True, exist_ok=True)
         cfg.rerun_dir.mkdir(parents=True, exist_ok=True)
-        port_a, port_b = free_port(), free_port()
-        while port_b == port_a:
-            port_b = free_port()
-        self.port_a = port_a
-        self.ends = {"A": f"tcp/127.0.0.1:{port_a}", "B": f"tcp/127.0.0.1:{port_b}"}
+        ports: set[int] = set()
+        while len(ports) < 4:
+            ports.add(free_port())
+        pa, la, pb, lb = sorted(ports)
+        self.port_a = la
+        link = "tcp" if cfg.insecure else "tls"
+        # Each site's router: its link to the other site (tls/, or tcp/ when insecure) and the
+        # loopback endpoint its own services dial.
+        self.ends = {
+            "A": (f"{link}/127.0.0.1:{pa}", f"tcp/127.0.0.1:{la}"),
+            "B": (f"{link}/127.0.0.1:{pb}", f"tcp/127.0.0.1:{lb}"),
+        }
+        if not cfg.insecure:
+            make_demo_certs(self.wd / "certs")
         # (site, the site it watches, its capture, the router it dials): B's router dials A's.
-        self.plan = [("A", "B", cfg.captures[0], None), ("B", "A", cfg.captures[1], self.ends["A"])]
+        self.plan = [("A", "B", cfg.captures[0], None), ("B", "A", cfg.captures[1], self.ends["A"][0])]
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.logs: dict[str, Path] = {}
         self.stop_requested = False  # by SIGINT/SIGTERM, or because a site stopped early
@@ -264,7 +288,7 @@ class Demo:
                 preexec_fn=die_with_parent,
             )
         self.say(
-            f"site {name} (capture {capture.name}, router {self.ends[name]}) watching {other}: "
+            f"site {name} (capture {capture.name}, router {self.ends[name][0]}) watching {other}: "
             f"pid {self.procs[name].pid}"
         )
 
@@ -273,7 +297,7 @@ class Demo:
         a = self.procs["A"]
         if self.cfg.progress and wait_for_port("127.0.0.1", self.port_a, 20.0, lambda: a.poll() is None):
             with contextlib.suppress(Exception):
-                self.watch = StatusWatch(self.ends["A"])
+                self.watch = StatusWatch(self.ends["A"][1])
 
     def _supervise(self, t0: float) -> None:
         """Until both sites have exited: stop both if one stops early or on a signal; SIGTERM
@@ -332,6 +356,11 @@ class Demo:
             for name, other, _, _ in self.plan
         ]
         return {"duration_s": self.cfg.duration_s, "workdir": str(self.wd), "sites": sites}
+
+
+def make_demo_certs(d: Path) -> None:
+    """A throw-away CA and certificates for sites A and B (SAN 127.0.0.1), in `d` (the work dir)."""
+    certs.create_federation(d, [(name, ["127.0.0.1", "localhost"]) for name in ("A", "B")], force=True)
 
 
 def run_demo(cfg: DemoConfig, out: TextIO = sys.stderr) -> dict[str, Any]:

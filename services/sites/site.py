@@ -39,9 +39,12 @@ from pathlib import Path
 from typing import Any
 
 from services import args
-from services.args import Subcommands, tcp_host_port
+from services.args import Subcommands, site_host_port, tcp_host_port
 from services.errors import UserError
+from services.live import router as router_cmd
+from services.live import security
 from services.runtime import die_with_parent, on_stop_signals
+from services.tools.certs import check_site_files
 
 SERVICES = ("router", "encoder", "decoder", "replay")  # start order; stop order is replay-first
 
@@ -50,10 +53,12 @@ SERVICES = ("router", "encoder", "decoder", "replay")  # start order; stop order
 class SiteConfig:
     name: str
     capture: Path
-    listen: str  # tcp/HOST:PORT of this site's router
+    listen: str  # tls/HOST:PORT of this site's router for other sites (tcp/ when insecure)
     watch: str  # the site whose stream this site's decoder shows
     rerun: str = "none"  # save:PATH.rrd | connect:URL | serve[:PATH.rrd] | none
     connect: tuple[str, ...] = ()  # other sites' routers
+    local: str | None = None  # tcp/127.0.0.1:PORT for the site's own services (see local_of)
+    sec: security.Security = field(default_factory=security.Security)  # .site is this site's name
     residuals: float | None = None  # encoder residual level, percent (None: the encoder's default)
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
     summary: Path | None = None
@@ -75,6 +80,27 @@ def local_endpoint(listen: str) -> str:
     elif host == "::":
         return f"tcp/[::1]:{port}"
     return f"tcp/{host}:{port}" if ":" not in host else f"tcp/[{host}]:{port}"
+
+
+def local_of(cfg: SiteConfig) -> str:
+    """Where the site's own services dial its router: ``--local``, else beside a ``tls/HOST:PORT``
+    listener ``tcp/127.0.0.1:PORT+1``, else (a tcp/ listener) the listener itself."""
+    if cfg.local is not None:
+        return cfg.local
+    proto, _, port = site_host_port(cfg.listen)
+    if proto == "tls":
+        return f"tcp/127.0.0.1:{port + 1}"
+    return local_endpoint(cfg.listen)
+
+
+def router_listen(cfg: SiteConfig) -> list[str]:
+    """The router's listen endpoints: the site link, and the local one when it is apart."""
+    local = local_of(cfg)
+    return [cfg.listen] if local == local_endpoint_or_none(cfg.listen) else [cfg.listen, local]
+
+
+def local_endpoint_or_none(listen: str) -> str | None:
+    return local_endpoint(listen) if listen.startswith("tcp/") else None
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -188,10 +214,17 @@ class Site:
 
     def _children(self) -> dict[str, Child]:
         c = self.cfg
-        local = local_endpoint(c.listen)
-        router = ["router", "--listen", c.listen, "--site", c.name]
+        local = local_of(c)
+        router = ["router", "--site", c.name]
+        for ep in router_listen(c):
+            router += ["--listen", ep]
         for ep in c.connect:
             router += ["--connect", ep]
+        router += ["--certs", str(c.sec.certs)]
+        for peer in c.sec.peers:
+            router += ["--peer", peer]
+        if c.sec.insecure:
+            router += ["--insecure"]
         encoder = ["encoder", "--site", c.name, "--connect", local]
         if c.residuals is not None:
             encoder += ["--residuals", f"{c.residuals:g}"]
@@ -225,7 +258,7 @@ class Site:
         self.log(f"starting (logs and summaries in {self.workdir})")
         router = self.children["router"]
         router.start()
-        host, port = tcp_host_port(local_endpoint(self.cfg.listen))
+        host, port = tcp_host_port(local_of(self.cfg))
         if not wait_for_port(host, port, self.cfg.router_timeout_s, router.alive):
             router.reap()
             self.fatal = (
@@ -337,15 +370,26 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument("--name", required=True, type=args.site_name, help="this site's name, e.g. A")
     p.add_argument("--capture", required=True, type=Path, help="capture directory to replay")
     p.add_argument(
-        "--listen", required=True, type=args.tcp_endpoint, help="this site's router, tcp/HOST:PORT"
+        "--listen",
+        required=True,
+        type=args.site_endpoint,
+        help="this site's router for other sites, tls/HOST:PORT (tcp/HOST:PORT with --insecure)",
+    )
+    p.add_argument(
+        "--local",
+        type=args.tcp_endpoint,
+        default=None,
+        help="where the site's own services reach its router, tcp/127.0.0.1:PORT (default: the "
+        "--listen port + 1 beside a tls/ listener, else the listener itself)",
     )
     p.add_argument(
         "--connect",
         action="append",
         default=[],
-        type=args.tcp_endpoint,
-        help="another site's router (repeatable)",
+        type=args.site_endpoint,
+        help="another site's router, tls/HOST:PORT (repeatable)",
     )
+    router_cmd.add_security(p)
     p.add_argument("--watch", required=True, type=args.site_name, help="the site whose person to show")
     p.add_argument(
         "--rerun",
@@ -378,6 +422,8 @@ def _cmd(a: argparse.Namespace) -> int:
         capture=a.capture,
         listen=a.listen,
         connect=tuple(a.connect),
+        local=a.local,
+        sec=router_cmd.security_of(a, a.name, (a.watch,)),
         watch=a.watch,
         rerun=a.rerun,
         residuals=a.residuals,
@@ -399,8 +445,15 @@ def run_site(cfg: SiteConfig) -> tuple[int, dict[str, Any]]:
     if not cfg.capture.is_dir():
         raise UserError(f"capture directory not found: {cfg.capture}")
     for ep in (cfg.listen, *cfg.connect):
-        tcp_host_port(ep)
+        site_host_port(ep)
+    # What the router would refuse (exit 2), refused here before anything starts: one line.
+    listen = router_listen(cfg)
+    security.check_endpoints(listen, cfg.connect, cfg.sec)
+    if security.uses_tls(listen, cfg.connect):
+        check_site_files(cfg.sec.files(), cfg.name)
     site = Site(cfg)
+    if cfg.sec.insecure:
+        site.log(f"warning: {security.INSECURE_WARNING}")
     with on_stop_signals(site.request_stop):
         s = site.run()
     if cfg.summary is not None:
