@@ -27,9 +27,11 @@ from services.live import controls, topics
 from services.live.security import acl_block
 from services.sites.site import free_port, wait_for_port
 from services.tools import certs
+from tests import test_live
 
 ROOT = Path(__file__).resolve().parents[1]
 STRANGER = Path(__file__).with_name("stranger.py")
+live_capture = test_live.live_capture  # the small capture (a module fixture), for the encoder test
 
 
 def _cli(*args: str) -> list[str]:
@@ -492,3 +494,86 @@ def test_refused_identities_get_no_link(fed: Path, tmp_path: Path, routers: list
         a.close()
     assert g["opened"] and g["got"][topics.frame("A")] >= 10, g
     assert not r["opened"] or (r["routers"] == 0 and r["got"][topics.frame("A")] == 0), r
+    # The refused peer retried for 3 s (a handshake every 200 ms or so): no log line per attempt.
+    lines = ra.log.read_text().strip().splitlines()
+    assert len(lines) <= 3 and not any("WARN" in x for x in lines), lines
+
+
+@pytest.mark.slow
+def test_encoder_obeys_another_sites_viewer_controls_but_not_set_live_and_rate_limits(
+    fed: Path, tmp_path: Path, routers: list[Router], live_capture: Path
+) -> None:
+    ra, tls_a = start_router("A", fed, tmp_path)
+    routers.append(ra)
+    local = f"tcp/127.0.0.1:{ra.local}"
+    summary = tmp_path / "encoder.json"
+    procs = []
+    for argv in (
+        ["encoder", "--site", "A", "--connect", local, "--input-stride", "2", "--summary", str(summary)],
+        ["replay", str(live_capture), "--site", "A", "--connect", local, "--loop"],
+    ):
+        with (tmp_path / f"{argv[0]}.log").open("wb") as log:
+            procs.append(
+                subprocess.Popen(
+                    _cli(*argv), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
+            )  # fmt: skip
+    a = local_client(ra.local)
+
+    def enc() -> dict[str, Any]:
+        try:
+            d: dict[str, Any] = json.loads(summary.read_text())
+        except (OSError, ValueError):
+            return {}
+        return d
+
+    def wait(what: str, cond: Any, timeout_s: float = 90.0) -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if cond():
+                return
+            assert all(p.poll() is None for p in procs), (tmp_path / "encoder.log").read_text()[-2000:]
+            time.sleep(0.3)
+        raise AssertionError(f"timed out waiting for {what}: {enc()}")
+
+    try:
+        wait("frames encoded", lambda: (enc().get("frames_encoded") or 0) >= 2)
+        pause, level = _ctl("set_live", False).hex(), _ctl("set_residual_level", 37.0).hex()
+        flood = _ctl("request_model", None).hex()
+        # B's viewer: set_live refused, the level obeyed; then a flood of 300 controls.
+        Stranger(
+            {"connect": tls_a, **identity(fed, "B"), "puts": [[topics.control_remote("A", "B"), pause, 3]]}
+        ).result()
+        Stranger(
+            {"connect": tls_a, **identity(fed, "B"), "puts": [[topics.control_remote("A", "B"), level, 1]]}
+        ).result()
+        wait("the level from B", lambda: enc().get("residual_level") == 37.0)
+        assert enc()["live"] is True and enc()["controls_refused"] == 3
+        plan = {
+            "connect": tls_a,
+            **identity(fed, "B"),
+            "puts": [[topics.control_remote("A", "B"), flood, 300]],
+        }
+        Stranger(plan).result()
+        wait("dropped controls counted", lambda: (enc().get("controls_dropped") or 0) > 0)
+        # The same set_live from A's own processes is obeyed: the refusal is about the sender.
+        a.put(topics.control("A"), _ctl("set_live", False))
+        wait("paused by its own site", lambda: enc().get("live") is False)
+    finally:
+        a.close()
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+    e = enc()
+    assert e["controls_by_site"]["B"] >= 2 and e["controls_dropped"] >= 200, e
+    log = (tmp_path / "encoder.log").read_text()
+    # Logged once each (a minute's window), not once per packet.
+    assert log.count("refused set_live from site B") == 1, log
+    assert log.count("controls from B over") == 1, log
