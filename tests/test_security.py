@@ -229,6 +229,40 @@ def test_control_gate_rate_limits_each_sender_and_counts_drops() -> None:
     assert len(list(gate.drain())) <= 64  # the queue is bounded too
 
 
+def test_zenoh_log_digest_says_each_reason_once_a_minute(capsys: pytest.CaptureFixture[str]) -> None:
+    import logging
+
+    from services.live.security import ZenohLogDigest
+
+    t = [0.0]
+    records: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record.getMessage())
+
+    log = logging.getLogger("test.digest")
+    log.addHandler(Keep())
+    d = ZenohLogDigest(log, clock=lambda: t[0], capture=False)
+    line = (
+        "\x1b[2m2026-12-17T23:42:51.035289Z\x1b[0m \x1b[33m WARN\x1b[0m acc-0 ThreadId(05) "
+        "\x1b[2mzenoh_link_tls::unicast\x1b[0m\x1b[2m:\x1b[0m invalid peer certificate: UnknownIssuer. "
+        "Hint: increase the system open file limit."
+    )
+    for _ in range(50):
+        d.feed(line)
+    t[0] = 61.0
+    d.feed(line)
+    d.feed("our own line")
+    assert d.lines == 51
+    assert records == [
+        "zenoh warn: zenoh_link_tls::unicast: invalid peer certificate: UnknownIssuer",
+        "zenoh warn: zenoh_link_tls::unicast: invalid peer certificate: UnknownIssuer"
+        " (49 more in the last 60 s)",
+    ]
+    assert capsys.readouterr().out == "our own line\n"
+
+
 def test_acl_names_each_peer_and_nothing_for_unknown_sites() -> None:
     acl = acl_block("A", ["B", "C", "A"])
     assert acl["default_permission"] == "deny" and acl["enabled"]
@@ -494,9 +528,14 @@ def test_refused_identities_get_no_link(fed: Path, tmp_path: Path, routers: list
         a.close()
     assert g["opened"] and g["got"][topics.frame("A")] >= 10, g
     assert not r["opened"] or (r["routers"] == 0 and r["got"][topics.frame("A")] == 0), r
-    # The refused peer retried for 3 s (a handshake every 200 ms or so): no log line per attempt.
+    # The refused peer retried for 3 s (a handshake every 200 ms or so): zenoh's line per attempt
+    # is said once (a minute), not per attempt.
+    ra.stop()
     lines = ra.log.read_text().strip().splitlines()
-    assert len(lines) <= 3 and not any("WARN" in x for x in lines), lines
+    assert not any("ThreadId" in x for x in lines), lines  # none of zenoh's own lines
+    reasons = [x for x in lines if "WARNING zenoh warn: zenoh_link_tls" in x]
+    assert 1 <= len(reasons) <= 2 and len(lines) <= 5, lines  # a reason once (two: one changed)
+    assert lines[-1].startswith("router: stopped"), lines  # our own stderr still reaches the log
 
 
 @pytest.mark.slow

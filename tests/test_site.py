@@ -271,6 +271,8 @@ def test_demo_json_two_sites(tiny_data: Path, tmp_path: Path) -> None:
         timeout=150,
         check=False,
         cwd=tmp_path,
+        # This checkout's packages, not whichever the venv has installed (cwd is not the checkout).
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])},
     )
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr

@@ -3,6 +3,11 @@
 No zenohd binary is needed: ``zenoh.open`` with ``mode: router`` is the router.  ``--connect`` names
 the other site's router; the link is retried forever in the background, so the two routers may start
 in any order and a lost site link comes back by itself (about 2 s after the other side returns).
+
+Other sites link over ``tls/`` with mutual TLS (``--certs DIR``: ca.pem, <site>.pem, <site>.key) and
+get only what security.py's access control lets another site do; the site's own services dial a
+loopback ``tcp/127.0.0.1`` endpoint.  A non-loopback ``tcp/`` listener or a ``tcp/`` site link needs
+``--insecure`` (plain TCP, no access control, a warning at every start).
 """
 
 from __future__ import annotations
@@ -38,8 +43,9 @@ def add_parser(sub: Subcommands) -> None:
         "router",
         help="run one site's Zenoh router (linked to the other site's router)",
         description=(
-            "A Zenoh router in router mode. Services of the site connect to its --listen endpoint; "
-            "--connect links it to the other site's router, retried until it answers and after any loss."
+            "A Zenoh router in router mode. Services of the site connect to its loopback tcp/ --listen "
+            "endpoint, other sites' routers to its tls/ one (mTLS, access control); --connect links it "
+            "to another site's router, retried until it answers and after any loss."
         ),
     )
     p.add_argument(
@@ -115,6 +121,9 @@ def run(cfg: RouterConfig, log: logging.Logger) -> int:
     security.warn_if_insecure(cfg.sec, log)
     zcfg = topics.zenoh_config("router", cfg.listen, cfg.connect, shm=cfg.shm)
     security.apply(zcfg, cfg.listen, cfg.connect, cfg.sec)
+    if security.uses_tls(cfg.listen, cfg.connect):
+        # Refused handshakes: zenoh logs one line per attempt; ours says each reason once a minute.
+        security.ZenohLogDigest(log)
     try:
         session = zenoh.open(zcfg)
     except zenoh.ZError as e:

@@ -37,6 +37,11 @@ from __future__ import annotations
 import ipaddress
 import json
 import logging
+import os
+import re
+import sys
+import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -198,3 +203,67 @@ def apply(cfg: zenoh.Config, listen: Sequence[str], connect: Sequence[str], sec:
 def warn_if_insecure(sec: Security, logger: logging.Logger) -> None:
     if sec.insecure:
         logger.warning(INSECURE_WARNING)
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+# zenoh's (tracing's) lines: "2026-12-17T23:42:41.530179Z  WARN acc-0 ThreadId(05) TARGET: MESSAGE"
+_ZENOH_LINE = re.compile(
+    r"^\d{4}-\d\d-\d\dT\S+\s+(?P<level>[A-Z]+)\s.*?\s(?P<target>[a-z_0-9]+(?:::[a-z_0-9]+)*):\s(?P<msg>.*)$"
+)
+# Numbers vary between repeats of one reason (times, counts): the digest's key ignores them.
+_NUMBERS = re.compile(r"\d+")
+
+
+class ZenohLogDigest:
+    """zenoh's own warnings (a refused TLS handshake is one, a line per attempt) into our log: each
+    distinct reason once per `window_s`, with the count of repeats since.
+
+    zenoh's Rust log writes to file descriptor 1 (stdout), so with ``capture=True`` fd 1 becomes a
+    pipe that a thread here reads (Python's ``sys.stdout`` moves to a copy of the original), and
+    zenoh's log is turned on at warning level.  zenoh names no peer address in these lines, so the
+    digest is per reason (no certificate, unknown issuer, expired...), not per peer.
+    """
+
+    def __init__(
+        self,
+        logger: logging.Logger,
+        window_s: float = 60.0,
+        clock: Any = time.monotonic,
+        capture: bool = True,
+    ) -> None:
+        self.log, self.window_s, self.clock = logger, window_s, clock
+        self.seen: dict[str, tuple[float, int]] = {}  # reason -> (last logged, repeats since)
+        self.lines = 0
+        self._lock = threading.Lock()
+        self._out = sys.stdout
+        if capture:
+            read_fd, write_fd = os.pipe()
+            sys.stdout.flush()
+            self._out = sys.stdout = open(os.dup(1), "w", buffering=1)  # noqa: SIM115 (for the process)
+            os.dup2(write_fd, 1)
+            os.close(write_fd)
+            threading.Thread(target=self._pump, args=(read_fd,), daemon=True, name="zenoh-log").start()
+            zenoh.init_log_from_env_or("warn")
+
+    def _pump(self, fd: int) -> None:
+        with open(fd, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                self.feed(line.rstrip("\n"))
+
+    def feed(self, line: str) -> None:
+        m = _ZENOH_LINE.match(_ANSI.sub("", line))
+        if m is None:  # something else written to fd 1: where stdout went
+            self._out.write(line + "\n")
+            return
+        msg = f"{m['target']}: {m['msg']}".replace(". Hint: increase the system open file limit.", "")
+        key = _NUMBERS.sub("#", msg)
+        now = self.clock()
+        with self._lock:
+            self.lines += 1
+            last = self.seen.get(key)
+            if last is not None and now - last[0] < self.window_s:
+                self.seen[key] = (last[0], last[1] + 1)
+                return
+            self.seen[key] = (now, 0)
+        more = f" ({last[1]} more in the last {self.window_s:g} s)" if last is not None and last[1] else ""
+        self.log.warning("zenoh %s: %s%s", m["level"].lower(), msg, more)
