@@ -395,20 +395,27 @@ def test_raw_capture_and_rig_never_reach_another_site(
         plan = {
             "connect": tls_a,
             **identity(fed, "B"),
-            "subs": ["ti/A/capture/**", topics.rig("A"), topics.frame("A"), topics.stats("A")],
+            "subs": [
+                "ti/A/capture/**",
+                topics.rig("A"),
+                topics.frame("A"),
+                topics.stats("A"),
+                topics.model("A"),
+            ],
             "queries": [topics.rig("A"), topics.model("A"), "ti/A/**"],
             "wait_s": 2.0,
         }
         b = Stranger(plan)
         assert b.first == "ready"
-        pump(a, {topics.capture("A", "c00"): b"raw", topics.frame("A"): b"f", topics.stats("A"): b"s"}, 2.5)
+        stream = {topics.frame("A"): b"f", topics.stats("A"): b"s", topics.model("A"): b"m"}
+        pump(a, {topics.capture("A", "c00"): b"raw", **stream}, 2.5)
         r = b.result()
         rig_q.undeclare()
         model_q.undeclare()
     finally:
         a.close()
     # The compressed stream and the model reach B ...
-    assert r["got"][topics.frame("A")] >= 10 and r["got"][topics.stats("A")] >= 10, r
+    assert all(r["got"][k] >= 10 for k in stream), r
     assert r["queried"][topics.model("A")] == 1, r
     # ... raw frames and the rig never do, by subscription or by query.
     assert r["got"]["ti/A/capture/**"] == 0 and r["got"][topics.rig("A")] == 0, r
