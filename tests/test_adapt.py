@@ -136,7 +136,7 @@ def test_reporter_reports_each_second_on_the_frames_of_that_second() -> None:
 def test_encoder_side_decodes_reports_and_counts_bad_ones() -> None:
     a = EncoderAdaptation(100.0)
     key = feedback_key("B", "A")
-    assert key == "ti/B/skc/feedback/A" and feedback_all("A") == "ti/*/skc/feedback/A"
+    assert key == "ti/A/skc/feedback/B" and feedback_all("A") == "ti/A/skc/feedback/*"
     for t in (0.0, 1.0):
         a.on_feedback(
             key, encode(StatsMessage("B", 0, {"frames": 15, "frames_lost": 0, "latency_ms_p50": 500}))

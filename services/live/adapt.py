@@ -1,10 +1,10 @@
 """Bandwidth adaptation: the sender lowers its residual level when the link cannot carry the stream.
 
 The signal is the receivers' own measure. About once a second each watching decoder publishes a
-:class:`protocol.StatsMessage` on ``ti/<watcher>/skc/feedback/<watched>`` (the watcher's own
+:class:`protocol.StatsMessage` on ``ti/<watched>/skc/feedback/<watcher>`` (the watcher's own
 namespace: a site puts only on its own keys) with its latency p50 over the frames of that second
 (capture to rebuilt, ms), the frames it rebuilt and the frames it found lost (sequence gaps). The
-encoder of the watched site subscribes to ``ti/*/skc/feedback/<site>`` and feeds the worst fresh
+encoder of the watched site subscribes to ``ti/<site>/skc/feedback/*`` and feeds the worst fresh
 report into a :class:`LevelController`. The encoder's own side shows nothing: its ``put()`` goes to
 its site's router on loopback and returns in ~0.1 ms while the queue builds at that router's link to
 the other site (measured through a 10 Mbit/s cap: publish 0.08 ms median, latency p50 274 ms).
@@ -36,13 +36,15 @@ from services.live import topics
 
 
 def feedback_key(watcher: str, watched: str) -> str:
-    """Where a decoder at `watcher` reports on the stream of `watched`."""
-    return f"{topics.ROOT}/{watcher}/skc/feedback/{watched}"
+    """Where a decoder at `watcher` reports on the stream of `watched`: under the watched site's
+    keys, named by the watcher, as its remote controls are (only `watcher`'s certificate may put
+    there: see security.py)."""
+    return f"{topics.ROOT}/{watched}/skc/feedback/{watcher}"
 
 
 def feedback_all(watched: str) -> str:
     """Every watcher's reports on the stream of `watched`."""
-    return f"{topics.ROOT}/*/skc/feedback/{watched}"
+    return f"{topics.ROOT}/{watched}/skc/feedback/*"
 
 
 @dataclass(frozen=True)

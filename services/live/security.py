@@ -21,9 +21,12 @@ ingress     declare_subscriber                            ti/S/skc/{model,frame,
 ingress     query                                         ti/S/skc/model
 ingress     declare_liveliness_subscriber,                ti/S/alive/**
             liveliness_query
-ingress     put                                           ti/S/skc/control/remote/P (its controls)
-egress      the mirror image: S's stream and tokens to P, S's subscriptions, queries and
-            controls (ti/P/skc/control/remote/S) towards P
+ingress     put                                           ti/S/skc/control/remote/P (its controls),
+                                                          ti/S/skc/feedback/P (its decoders' reports)
+ingress     declare_subscriber                            ti/P/skc/control/remote/*,
+                                                          ti/P/skc/feedback/* (P's encoder's inbound)
+egress      the mirror image: S's stream and tokens to P, S's subscriptions, queries,
+            controls (ti/P/skc/control/remote/S) and feedback (ti/P/skc/feedback/S) towards P
 ==========  ============================================  ========================================
 
 So ``ti/S/capture/**`` and ``ti/S/rig`` never cross (a subscription to them is refused at
@@ -52,6 +55,7 @@ import zenoh
 from services.args import parse_endpoint
 from services.errors import UserError
 from services.live import topics
+from services.live.adapt import feedback_all, feedback_key
 from services.tools.certs import SiteFiles, check_site_files
 
 log = logging.getLogger("skelcomp.security")
@@ -145,6 +149,12 @@ def _stream(site: str) -> list[str]:
     return [f"ti/{site}/skc/{t}" for t in STREAM]
 
 
+def _inbound(site: str) -> list[str]:
+    """What `site`'s encoder subscribes to from other sites: their controls and their decoders'
+    feedback (the subscriptions must reach the other router for their puts to be routed back)."""
+    return [topics.control_remote(site, "*"), feedback_all(site)]
+
+
 def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
     return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": keys}
 
@@ -166,15 +176,15 @@ def acl_block(site: str, peers: Sequence[str]) -> dict[str, Any]:
         alive_sub = ["declare_liveliness_subscriber", "liveliness_query"]
         rules += [
             _rule(ids[0], "ingress", own_out, [*_stream(p), f"ti/{p}/alive/**"]),
-            _rule(ids[1], "ingress", ["declare_subscriber"], _stream(site)),
+            _rule(ids[1], "ingress", ["declare_subscriber"], [*_stream(site), *_inbound(p)]),
             _rule(ids[2], "ingress", ["query"], [f"ti/{site}/skc/model"]),
             _rule(ids[3], "ingress", alive_sub, [f"ti/{site}/alive/**"]),
-            _rule(ids[4], "ingress", ["put"], [topics.control_remote(site, p)]),
+            _rule(ids[4], "ingress", ["put"], [topics.control_remote(site, p), feedback_key(p, site)]),
             _rule(ids[5], "egress", own_out, [*_stream(site), f"ti/{site}/alive/**"]),
-            _rule(ids[6], "egress", ["declare_subscriber"], _stream(p)),
+            _rule(ids[6], "egress", ["declare_subscriber"], [*_stream(p), *_inbound(site)]),
             _rule(ids[7], "egress", ["query"], [f"ti/{p}/skc/model"]),
             _rule(ids[8], "egress", alive_sub, [f"ti/{p}/alive/**"]),
-            _rule(ids[9], "egress", ["put"], [topics.control_remote(p, site)]),
+            _rule(ids[9], "egress", ["put"], [topics.control_remote(p, site), feedback_key(site, p)]),
         ]
         subjects.append({"id": f"site-{p}", "cert_common_names": [p], "link_protocols": ["tls"]})
         policies.append({"id": f"site-{p}", "rules": ids, "subjects": [f"site-{p}"]})
