@@ -4,10 +4,18 @@ A codec turns a (H, W) or (H, W, 3) integer grid into bytes and back. Depth resi
 (shifted to uint16 for PNG, which is lossless); colour residuals are uint8 (JPEG, lossy, with a
 quality). New codecs register in `CODECS` under a short name; the name travels in
 `ResidualMap.codec`, so a decoder knows how to read each map.
+
+A corrupt map is one `InvalidField`, and never a line on stderr: OpenCV's own log is silenced once
+here, and libpng and libjpeg, which print their complaints to file descriptor 2 themselves (OpenCV's
+log level does not reach them), decode with that descriptor pointed at a scratch file; a complaint
+there makes the map invalid even when the library returned an image (libjpeg's "Corrupt JPEG data"
+is a warning).
 """
 
 from __future__ import annotations
 
+import os
+import threading
 import zlib
 from dataclasses import dataclass
 from typing import Protocol
@@ -19,6 +27,39 @@ import numpy.typing as npt
 from .errors import InvalidField
 
 Grid = npt.NDArray[np.integer]
+
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
+_FD2_LOCK = threading.Lock()
+_scratch: list[int] = []  # the scratch file's descriptor, opened on first use
+
+
+def _imdecode(data: bytes, flags: int, what: str) -> npt.NDArray[np.uint8]:
+    """`cv2.imdecode` with whatever the image library prints to fd 2 caught: InvalidField if it
+    returned nothing or complained. While it runs, the process's other threads' stderr goes to the
+    scratch file too (and would make this map invalid): the services log from their main thread,
+    which is this one."""
+    buf = np.frombuffer(data, np.uint8)
+    with _FD2_LOCK:
+        if not _scratch:
+            _scratch.append(os.memfd_create("skelcomp-imdecode", os.MFD_CLOEXEC))
+        scratch = _scratch[0]
+        saved = os.dup(2)
+        try:
+            os.dup2(scratch, 2)
+            img = cv2.imdecode(buf, flags)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        said = b""
+        if os.fstat(scratch).st_size:
+            said = os.pread(scratch, 200, 0)
+            os.ftruncate(scratch, 0)
+            os.lseek(scratch, 0, os.SEEK_SET)
+    if img is None or said:
+        detail = said.decode("utf-8", "replace").strip().splitlines()
+        raise InvalidField(f"{what} map does not decode" + (f" ({detail[0]})" if detail else ""))
+    return np.asarray(img)
 
 
 class MapCodec(Protocol):
@@ -71,10 +112,7 @@ class PngCodec:
         return bytes(buf.tobytes())
 
     def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise InvalidField("PNG map does not decode")
-        img = np.asarray(img)
+        img = _imdecode(data, cv2.IMREAD_UNCHANGED, "PNG")
         if img.ndim == 3:
             img = img[..., ::-1]
         out: Grid = (
@@ -106,10 +144,7 @@ class JpegCodec:
 
     def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid:
         flags = cv2.IMREAD_COLOR if len(shape) == 3 else cv2.IMREAD_GRAYSCALE
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-        if img is None:
-            raise InvalidField("JPEG map does not decode")
-        arr = np.asarray(img, dtype=np.uint8)
+        arr = np.asarray(_imdecode(data, flags, "JPEG"), dtype=np.uint8)
         out: Grid = arr[..., ::-1] if len(shape) == 3 else arr
         _check_shape(out, shape, "JPEG")
         return np.ascontiguousarray(out)

@@ -41,3 +41,55 @@ def test_bad_data_and_unknown_codec_raise_invalid_field() -> None:
         codec("webp2077")
     with pytest.raises(InvalidField, match="uint8"):
         JpegCodec().encode(np.zeros((4, 4), np.int16))
+
+
+_CORRUPT_MAPS = r"""
+import numpy as np
+from protocol.errors import InvalidField
+from protocol.mapcodec import JpegCodec, PngCodec
+
+rng = np.random.default_rng(7)
+color = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+depth = rng.integers(-300, 300, (48, 64), dtype=np.int16)
+j, p = JpegCodec(), PngCodec()
+jpg, png = j.encode(color), p.encode(depth)
+flipped = bytearray(jpg)
+for k in rng.integers(len(jpg) // 2, len(jpg) - 2, 6):
+    flipped[k] ^= 0xFF
+cases = [
+    (j, jpg[: len(jpg) // 2], color.shape, "|u1"),          # truncated JPEG
+    (j, jpg[:-200] + b"\xff\xd9", color.shape, "|u1"),      # "extraneous bytes before marker"
+    (j, bytes(flipped), color.shape, "|u1"),                # flipped entropy-coded bytes
+    (p, png[: len(png) // 2], depth.shape, "<i2"),          # "PNG input buffer is incomplete"
+    (p, png[:40] + b"\xff" * 20 + png[60:], depth.shape, "<i2"),  # a broken chunk
+]
+rejected = 0
+for c, data, shape, dtype in cases:
+    try:
+        c.decode(data, shape, dtype)
+    except InvalidField:
+        rejected += 1
+# The good maps still decode, and print nothing either.
+assert j.decode(jpg, color.shape, "|u1").shape == color.shape
+assert (p.decode(png, depth.shape, "<i2") == depth).all()
+print(rejected)
+"""
+
+
+def test_corrupt_maps_are_invalid_and_print_nothing_to_stderr() -> None:
+    """libpng and libjpeg write their complaints to fd 2 themselves (OpenCV's log level does not
+    reach them); a fresh process decoding corrupt maps must leave stderr empty."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    r = subprocess.run(
+        [sys.executable, "-c", _CORRUPT_MAPS],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""
+    assert r.stdout.strip() == "5"

@@ -3,7 +3,9 @@
 Subscribes to ``ti/<watched>/skc/frame`` and ``.../model``; queries ``.../model`` at start and whenever
 a frame of an unknown epoch arrives, so a late, restarted or re-epoched stream is followed at once.
 Frames of an epoch whose model has not arrived yet are counted (``frames_no_model``) and skipped;
-corrupt packets are counted (``rejected``) and logged, never fatal.
+corrupt packets are counted (``rejected``), never fatal, and logged as one summary line about once a
+second however many arrive (a flood of garbage on the frame topic is one line a second, not one a
+packet).
 
 End-to-end latency is ``time.time()`` once a frame is rebuilt minus the frame's ``capture_time_s``,
 which the replay stamps with the wall clock when it publishes that time step: exact on one machine,
@@ -200,6 +202,9 @@ class Decoder(Service):
         self.rebuilt: collections.OrderedDict[tuple[int, int], tuple[int, float]] = collections.OrderedDict()
         self.quality_wait: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=8)
         self.quality: dict[tuple[int, int], tuple[float, float]] = {}
+        self.rejects_unlogged: collections.Counter[str] = collections.Counter()  # since the last line
+        self.reject_last = ""  # the newest rejection's reason, for that line
+        self.reject_logged_at = -1e9
 
     def run(self) -> int:
         cfg = self.cfg
@@ -239,6 +244,7 @@ class Decoder(Service):
         self.sink.close()
 
     def _finish(self) -> int:
+        self._log_rejects(force=True)
         final = self.state(final=True)
         self.summary.write(final)
         if self.cfg.poses_out is not None:
@@ -268,6 +274,7 @@ class Decoder(Service):
         for _, st in self._drain(self.inbox.stats, StatsMessage, "stats"):
             self._add_quality(st)
         self._log_quality()
+        self._log_rejects()
         self.summary.maybe_write(self.state)
 
     def _drain(self, queue: collections.deque[bytes], cls: type[M], what: str) -> Iterator[tuple[bytes, M]]:
@@ -283,9 +290,23 @@ class Decoder(Service):
 
     def _reject(self, what: str, e: Exception) -> None:
         self.counts.rejected += 1
-        n = self.counts.rejected
-        if n <= 10 or n % 100 == 0:
-            self.log.warning("rejected a %s packet (%d so far): %s", what, n, e)
+        self.rejects_unlogged[what] += 1
+        self.reject_last = f"{what}: {e}"
+        self._log_rejects()
+
+    def _log_rejects(self, force: bool = False) -> None:
+        """One line for the rejections since the last one, at most about once a second."""
+        now = time.monotonic()
+        if not self.rejects_unlogged or (not force and now - self.reject_logged_at < 1.0):
+            return
+        n = sum(self.rejects_unlogged.values())
+        kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.rejects_unlogged.items()))
+        self.log.warning(
+            "rejected %d packet%s (%s; %d so far), the last: %s",
+            n, "" if n == 1 else "s", kinds, self.counts.rejected, self.reject_last[:200],
+        )  # fmt: skip
+        self.rejects_unlogged.clear()
+        self.reject_logged_at = now
 
     def _query_model(self) -> None:
         if time.monotonic() - self.last_query >= 0.5:
