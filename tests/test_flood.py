@@ -67,8 +67,10 @@ def test_a_flood_on_the_frame_topic_is_counted_and_the_real_frames_all_decoded(
         site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == FRAMES, 90)
         site.wait(
             "the decoder to rebuild every encoded frame",
-            lambda: field(enc, "frames_encoded") >= 2
-            and field(dec, "frames_decoded") == field(enc, "frames_encoded"),
+            lambda: (
+                field(enc, "frames_encoded") >= 2
+                and field(dec, "frames_decoded") == field(enc, "frames_encoded")
+            ),
             90,
         )
         # The flood goes on a little after the stream: the decoder still up and rejecting.
