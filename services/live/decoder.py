@@ -46,6 +46,21 @@ from services.runtime import Service, percentile, rounded, setup_logging
 from services.stream import StreamDecoder
 
 M = TypeVar("M", ModelPacket, FramePacket, StatsMessage)  # the messages the decoder reads
+#: What the rebuild of a decoded frame raises for a valid packet its model cannot use (maps of the
+#: wrong size, corrupt map data, a mismatched epoch): a counted rejection, never fatal.
+REBUILD_REJECTS = (ValueError, KeyError, IndexError)
+
+
+def rebuild_frame(dec: StreamDecoder, fp: FramePacket) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) float32 world points, (N, 3) uint8 colours and (L, 2, 3) skeleton strips of a frame of
+    `dec`'s model; one of REBUILD_REJECTS if the model cannot use it."""
+    model = dec.model
+    if model is None or len(fp.poses) != len(model.links):
+        raise ValueError(
+            f"{len(fp.poses)} poses for the model's {0 if model is None else len(model.links)} links"
+        )
+    pts, col = dec.decode(fp)
+    return pts, col, skeleton_strips(model, fp.poses)
 
 
 @dataclass(frozen=True)
@@ -338,8 +353,8 @@ class Decoder(Service):
         self.last_seq[fp.epoch] = fp.seq if prev is None else max(prev, fp.seq)
         t0 = time.perf_counter()
         try:
-            pts, col = self.dec.decode(fp)
-        except (ValueError, KeyError, IndexError) as e:  # a valid packet the model cannot use
+            pts, col, strips = rebuild_frame(self.dec, fp)
+        except REBUILD_REJECTS as e:  # a valid packet the model cannot use
             self._reject("frame", e)
             return
         self.decode_ms.append(1e3 * (time.perf_counter() - t0))
@@ -350,7 +365,6 @@ class Decoder(Service):
         c = self.counts
         if fp.flags & FrameFlags.DEGRADED:
             c.frames_degraded += 1
-        strips = skeleton_strips(model, fp.poses)
         self.sink.log_frame(
             c.frames_decoded, fp.capture_time_s, pts, col, strips, len(data), latency_ms, fp.residual_level
         )

@@ -76,6 +76,10 @@ class _LinkGrids:
     cells: I64  # their cells
 
 
+#: Residual levels whose grids a Codec keeps (each is a few hundred KB to a few MB on the full rig).
+GRID_LEVELS = 8
+
+
 class GridSet:
     """Every link's grid and reference maps at one residual level (derived, never sent)."""
 
@@ -166,9 +170,16 @@ class Codec:
         self._link_start = np.searchsorted(model.link[self._by_link], np.arange(len(model.skeleton) + 1))
 
     def grids(self, level: float) -> GridSet:
-        if level not in self._grids:
-            self._grids[level] = GridSet(self.model, level)
-        return self._grids[level]
+        """The grids at `level`, kept for the GRID_LEVELS levels used last: a stream whose level
+        changes every frame (a hostile one, or one adapting to its link) costs a rebuild of the grids
+        a frame, never unbounded memory."""
+        gs = self._grids.pop(level, None)
+        if gs is None:
+            gs = GridSet(self.model, level)
+            if len(self._grids) >= GRID_LEVELS:
+                del self._grids[next(iter(self._grids))]  # the least recently used
+        self._grids[level] = gs
+        return gs
 
     def residuals(
         self,
