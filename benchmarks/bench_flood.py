@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np
-from bench_live import _children, _cpu_s, _start, _stop, _summary
+from bench_live import _children, _cores, _cpu_s, _cpu_tree_s, _start, _stop, _summary
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_RATIO = 0.9
@@ -61,6 +61,8 @@ def one_run(a: argparse.Namespace, wd: Path, flood: bool) -> dict[str, Any]:
         dec = next(c for c in children if c.name == "decoder-B")
         assert dec.proc is not None
         cpu0 = _cpu_s(dec.proc.pid)
+        tree0 = {c.name: _cpu_tree_s(c.proc.pid) for c in children if c.proc is not None}
+        flood0 = _cpu_s(flood_proc.pid) if flood_proc is not None else None
         while time.monotonic() - t_run < a.duration:
             dead = [c for c in children if not c.alive()]
             if dead:
@@ -69,6 +71,11 @@ def one_run(a: argparse.Namespace, wd: Path, flood: bool) -> dict[str, Any]:
             time.sleep(0.2)
         ran_s = time.monotonic() - t_run
         cpu1 = _cpu_s(dec.proc.pid)
+        cores = _cores(children, _cpu_tree_s, tree0, ran_s)
+        flood1 = _cpu_s(flood_proc.pid) if flood_proc is not None else None
+        if flood0 is not None and flood1 is not None:
+            cores["flood"] = round((flood1 - flood0) / ran_s, 2)
+        load = [round(v, 2) for v in os.getloadavg()]
     finally:
         if flood_proc is not None:
             flood_proc.terminate()
@@ -90,6 +97,8 @@ def one_run(a: argparse.Namespace, wd: Path, flood: bool) -> dict[str, Any]:
         "decoder_reject_log_lines": _reject_lines(Path(dec.runs[-1]["log"])),
         "decoder_cores": round((cpu1 - cpu0) / ran_s, 2) if cpu0 is not None and cpu1 is not None else None,
         "latency_ms_p95": d.get("latency_ms_p95"),
+        "cores_used_with_children": cores,
+        "load_avg_1_5_15_at_end": load,
         "flood_sent": f.get("sent"),
         "flood_rate": f.get("rate"),
         "exit_codes": {c.name: c.runs[-1]["exit_code"] for c in children if c.runs},

@@ -21,6 +21,7 @@ import sys
 import tempfile
 import time
 import traceback
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +110,9 @@ def main() -> int:
     if not (a.capture / "capture.json").is_file():
         print(f"fuzz: no capture at {a.capture} (run `skelcomp captures`)", file=sys.stderr)
         return 2
+    # As the test suite does: a numpy warning (overflow, invalid value) is a crash too, since a
+    # service would print it on stderr for a hostile packet.
+    warnings.simplefilter("error")
     out = a.out or Path(tempfile.mkdtemp(prefix="skelcomp-fuzz-"))
     out.mkdir(parents=True, exist_ok=True)
     from skelcomp_core import jit

@@ -774,7 +774,14 @@ class RigCamera(_NumpyEq):
         if not bool((T[3] == np.array([0.0, 0.0, 0.0, 1.0])).all()):
             raise InvalidField("RigCamera.T_world_camera: last row must be exactly [0, 0, 0, 1]")
         R = T[:3, :3]
-        if float(np.abs(R @ R.T - np.eye(3)).max()) > ROTATION_TOL or float(np.linalg.det(R)) <= 0.0:
+        # A rotation's entries lie in [-1, 1]: checked first, so that R R^T of a hostile 1e300 cannot
+        # overflow (a numpy warning on stderr, per packet).
+        if (
+            float(np.abs(R).max()) > 1.0 + ROTATION_TOL
+            or float(np.abs(R @ R.T - np.eye(3)).max()) > ROTATION_TOL
+        ):
+            raise InvalidField(f"RigCamera {self.name!r}: T_world_camera rotation is not a proper rotation")
+        if float(np.linalg.det(R)) <= 0.0:
             raise InvalidField(f"RigCamera {self.name!r}: T_world_camera rotation is not a proper rotation")
 
 
