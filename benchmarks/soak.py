@@ -1,13 +1,15 @@
 """Soak: one direction for --minutes, watching every process's memory and file descriptors.
 
-    python benchmarks/soak.py [--minutes 10] [--capture data/captures/default-a] [--rerun-save]
+    python benchmarks/soak.py [--minutes 10] [--capture data/captures/default-a] [--rerun save|none]
 
 bench_live.py's one-direction set-up (its helpers, imported): routers A and B, site A's replay
-(looping) and encoder, a decoder on B watching A, recording to an .rrd with ``--rerun-save`` (the
-default) or ``--rerun none``. Every 5 s it samples each process's RSS and open file descriptors
-(with its children: the encoder's packing worker). Prints one JSON object: per process the RSS at
-1 minute and at the end and its growth (target <= 20 MB), the fd counts then (target: no growth),
-frames encoded, decoded, dropped (counted) and lost, and the recording's size. Never run by CI.
+(looping) and encoder, a decoder on B watching A (without bench_live's ``--poses-out``),
+recording to an .rrd with ``--rerun save`` (the default) or not (``--rerun none``). Every 5 s it
+samples each process's RSS (VmRSS, and RssAnon: the heap, without mapped capture files and
+shared-memory pools) and open file descriptors, each with its children's (the encoder's packing
+worker). Prints one JSON object: per process the RSS at 1 minute and at the end and its growth
+(target <= 20 MB), the fd counts then (target: no growth), frames encoded, decoded, dropped
+(counted) and lost, and the recording's size. Never run by CI.
 """
 
 from __future__ import annotations
@@ -30,10 +32,12 @@ from bench_live import _children, _children_of, _direction, _start, _stop, _summ
 TARGET_RSS_GROWTH_MB = 20.0
 
 
-def _rss_mb(pid: int) -> float | None:
+def _rss_mb(pid: int, field: str = "VmRSS") -> float | None:
+    """VmRSS (all resident pages), or RssAnon (the heap: what a leak grows; not the capture's
+    memory-mapped files, RssFile, nor the shared-memory pools, RssShmem) of /proc/PID/status."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith(f"{field}:"):
                 return int(line.split()[1]) / 1024
     except OSError:
         return None
@@ -50,11 +54,12 @@ def _fds(pid: int) -> int | None:
 def _sample(pid: int) -> dict[str, Any]:
     """RSS (MB) and fds of a process, and the same summed over it and its descendants."""
     kids = _children_of(pid)
-    rss, fds = _rss_mb(pid), _fds(pid)
+    rss, anon, fds = _rss_mb(pid), _rss_mb(pid, "RssAnon"), _fds(pid)
     tree_rss = sum(v for v in (_rss_mb(k) for k in kids) if v is not None) + (rss or 0.0)
+    tree_anon = sum(v for v in (_rss_mb(k, "RssAnon") for k in kids) if v is not None) + (anon or 0.0)
     tree_fds = sum(v for v in (_fds(k) for k in kids) if v is not None) + (fds or 0)
-    return {"rss_mb": rss, "fds": fds, "tree_rss_mb": round(tree_rss, 1), "tree_fds": tree_fds,
-            "children": len(kids)}  # fmt: skip
+    return {"rss_mb": rss, "fds": fds, "tree_rss_mb": round(tree_rss, 1), "tree_anon_mb": round(tree_anon, 1),
+            "tree_fds": tree_fds, "children": len(kids)}  # fmt: skip
 
 
 def main() -> int:
@@ -73,8 +78,12 @@ def main() -> int:
     ns = argparse.Namespace(capture=a.capture, residuals=a.residuals, input_stride=None, both=False)
     children = _children(ns, wd)
     rrd = wd / "soak-B-watching-A.rrd"
+    dec = next(c for c in children if c.name == "decoder-B")
+    # The decoder as a site runs it: without bench_live's --poses-out, which keeps every frame's
+    # poses (about 1 KB a frame) for the benchmark's e_t.
+    i = dec.argv.index("--poses-out")
+    del dec.argv[i : i + 2]
     if a.rerun == "save":
-        dec = next(c for c in children if c.name == "decoder-B")
         dec.argv[dec.argv.index("--rerun") + 1] = f"save:{rrd}"
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.update(flag=True))
@@ -111,13 +120,17 @@ def main() -> int:
     per_process: dict[str, Any] = {}
     for name, e in end.items():
         first = (at_1min or samples[0])[name] if samples else None
-        growth = None
+        growth = anon_growth = None
         if first and first["tree_rss_mb"] is not None and e["tree_rss_mb"] is not None:
             growth = round(e["tree_rss_mb"] - first["tree_rss_mb"], 1)
+            anon_growth = round(e["tree_anon_mb"] - first["tree_anon_mb"], 1)
         per_process[name] = {
             "rss_mb_at_1min": first and first["tree_rss_mb"],
             "rss_mb_end": e["tree_rss_mb"],
             "rss_growth_mb": growth,
+            "anon_mb_at_1min": first and first["tree_anon_mb"],
+            "anon_mb_end": e["tree_anon_mb"],
+            "anon_growth_mb": anon_growth,
             "fds_at_1min": first and first["tree_fds"],
             "fds_end": e["tree_fds"],
             "with_children": e["children"],
