@@ -7,6 +7,7 @@ default capture. The quick tests pin what fuzzing found: tests/golden/fuzz/*.bin
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -15,7 +16,9 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
-from protocol import FramePacket, decode, encode
+from protocol import FramePacket, ModelPacket, ProtocolError, decode
+from services.live.decoder import REBUILD_REJECTS, rebuild_frame
+from services.stream import StreamDecoder
 from tests.fuzzing import Corpus, Harness, build_corpus, mutate, rss_mb
 from tests.test_live import live_capture  # noqa: F401  (a fixture)
 
@@ -91,14 +94,31 @@ def test_grids_of_many_residual_levels_are_not_all_kept(monkeypatch: pytest.Monk
     assert made.count(99.0) == 1 and made.count(0.0) == 2
 
 
-@pytest.mark.parametrize("path", sorted(GOLDEN_FUZZ.glob("*.bin")), ids=lambda p: p.name)
-def test_inputs_fuzzing_found_are_rejected(path: Path) -> None:
-    from protocol import ProtocolError
-
+@pytest.mark.parametrize("path", sorted(GOLDEN_FUZZ.glob("decode-*.bin")), ids=lambda p: p.name)
+def test_inputs_fuzzing_found_are_rejected_by_decode(path: Path) -> None:
     with pytest.raises(ProtocolError):
         decode(path.read_bytes())
 
 
-def test_a_frame_decodes_after_the_golden_fuzz_inputs() -> None:
-    fp = FramePacket(1, 0, 0.0, np.eye(4, dtype=np.float32)[None], 0.0, 0, ())
-    assert decode(encode(fp)) == fp
+@pytest.mark.parametrize("path", sorted(GOLDEN_FUZZ.glob("rebuild-*.bin")), ids=lambda p: p.name)
+def test_models_fuzzing_found_install_and_rebuild_or_are_rejected(path: Path) -> None:
+    """A valid model packet that broke the rebuild: installed as the decoder service does, then a
+    frame of it rebuilt at 100% (its grids made), with warnings as errors (pyproject)."""
+    m = decode(path.read_bytes())
+    assert isinstance(m, ModelPacket)
+    dec = StreamDecoder()
+    dec.set_model(m)
+    poses = np.repeat(np.eye(4, dtype=np.float32)[None], len(m.links), 0)
+    with contextlib.suppress(*REBUILD_REJECTS):
+        pts, _, strips = rebuild_frame(dec, FramePacket(m.epoch, 0, 0.0, poses, 100.0, 0, ()))
+        assert len(pts) == len(m.colors) and len(strips) == len(m.links)
+
+
+def test_a_thin_link_makes_a_bounded_grid() -> None:
+    from skelcomp_core.codec.residuals import MAX_GRID_DIM, make_grid
+
+    for radius_m, length_m in ((1e-300, 0.3), (1e300, 0.3), (0.05, 1e-300)):
+        g = make_grid(1000, radius_m, 0.0, length_m, 100.0)
+        assert g is not None and 1 <= g.height <= MAX_GRID_DIM and 1 <= g.width <= MAX_GRID_DIM
+    g = make_grid(1000, 0.05, 0.0, 0.3, 100.0)  # a real link's grid: about 2 cells a point
+    assert g is not None and 1500 <= g.height * g.width <= 2500

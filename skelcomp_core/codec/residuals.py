@@ -59,6 +59,10 @@ class LinkGrid:
         return np.stack([radial * np.cos(theta), radial * np.sin(theta), z], axis=1)
 
 
+#: Largest side of a link's grid, in cells (the wire's MAX_MAP_DIM of a residual map).
+MAX_GRID_DIM = 4096
+
+
 def make_grid(
     n_points: int, radius_m: float, z_min_m: float, z_max_m: float, level: float
 ) -> LinkGrid | None:
@@ -72,9 +76,11 @@ def make_grid(
     if level == 0.0 or n_points == 0:
         return None
     s = np.sqrt(n_points / (np.pi * radius_m * length)) * np.sqrt(level / 100.0)
+    # height x width is about 2 n_points x level / 100, unless one side rounds to 1: a link 1e-300 m
+    # thin (a hostile model: fuzzing found it) would ask for 1e150 rows. Real grids are far smaller.
     return LinkGrid(
-        height=max(1, round(length * s)),
-        width=max(1, round(2 * np.pi * radius_m * s)),
+        height=int(min(MAX_GRID_DIM, max(1, round(length * s)))),
+        width=int(min(MAX_GRID_DIM, max(1, round(2 * np.pi * radius_m * s)))),
         z_min_m=z_min_m,
         z_max_m=z_max_m,
         radius_m=radius_m,
