@@ -19,6 +19,7 @@ __all__ = [
     "MAX_CODEC_LEN",
     "MAX_LINKS",
     "MAX_LINK_NAME_LEN",
+    "MAX_LINK_SIZE_M",
     "MAX_MAPS",
     "MAX_MAP_BYTES",
     "MAX_MAP_CELLS",
@@ -65,6 +66,8 @@ MAX_MAP_DIM: Final = 4096
 MAX_MAP_CELLS: Final = 4 * 1024 * 1024
 MAX_SITE_LEN: Final = 64
 MAX_LINK_NAME_LEN: Final = 64
+#: Largest link length and radius, metres: the span of the model's quantized points (+-8 m).
+MAX_LINK_SIZE_M: Final = 16.0
 MAX_CODEC_LEN: Final = 16
 MAX_STATS_KEYS: Final = 64
 MAX_STATS_KEY_LEN: Final = 64

@@ -37,6 +37,7 @@ from .limits import (
     MAX_CODEC_LEN,
     MAX_IMAGE_DIM,
     MAX_LINK_NAME_LEN,
+    MAX_LINK_SIZE_M,
     MAX_LINKS,
     MAX_MAP_BYTES,
     MAX_MAP_CELLS,
@@ -282,8 +283,8 @@ class LinkSpec(_NumpyEq):
             smaller than the link's own index (checked by :class:`ModelPacket`).
         joint_m: (3,) float64, joint position in metres (in the rest pose, world frame).
         axis: (3,) float64 unit vector, the link's long axis.
-        length_m: link length in metres, > 0.
-        radius_m: link radius in metres, > 0.
+        length_m: link length in metres, in (0, MAX_LINK_SIZE_M].
+        radius_m: link radius in metres, in (0, MAX_LINK_SIZE_M].
     """
 
     name: str
@@ -308,8 +309,10 @@ class LinkSpec(_NumpyEq):
         _check_array("LinkSpec.joint_m", self.joint_m, F64, (3,), finite=True)
         _check_array("LinkSpec.axis", self.axis, F64, (3,), finite=True)
         _check_unit_rows("LinkSpec.axis", self.axis, AXIS_UNIT_TOL)
-        _check_float("LinkSpec.length_m", self.length_m, 0.0)
-        _check_float("LinkSpec.radius_m", self.radius_m, 0.0)
+        # At most the span of the model's points (int16 at 2^-12 m): a 1e308 m link (fuzzing found
+        # it) would overflow the skeleton a viewer draws.
+        _check_float("LinkSpec.length_m", self.length_m, 0.0, MAX_LINK_SIZE_M)
+        _check_float("LinkSpec.radius_m", self.radius_m, 0.0, MAX_LINK_SIZE_M)
         if self.length_m <= 0.0 or self.radius_m <= 0.0:
             raise InvalidField(f"LinkSpec {self.name!r}: length_m and radius_m must be > 0")
 
