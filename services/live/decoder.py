@@ -3,7 +3,9 @@
 Subscribes to ``ti/<watched>/skc/frame`` and ``.../model``; queries ``.../model`` at start and whenever
 a frame of an unknown epoch arrives, so a late, restarted or re-epoched stream is followed at once.
 Frames of an epoch whose model has not arrived yet are counted (``frames_no_model``) and skipped;
-corrupt packets are counted (``rejected``) and logged, never fatal.
+corrupt packets are counted (``rejected``), never fatal, and logged as one summary line about once a
+second however many arrive (a flood of garbage on the frame topic is one line a second, not one a
+packet).
 
 End-to-end latency is ``time.time()`` once a frame is rebuilt minus the frame's ``capture_time_s``,
 which the replay stamps with the wall clock when it publishes that time step: exact on one machine,
@@ -45,6 +47,21 @@ from services.runtime import Service, percentile, rounded, setup_logging
 from services.stream import StreamDecoder
 
 M = TypeVar("M", ModelPacket, FramePacket, StatsMessage)  # the messages the decoder reads
+#: What the rebuild of a decoded frame raises for a valid packet its model cannot use (maps of the
+#: wrong size, corrupt map data, a mismatched epoch): a counted rejection, never fatal.
+REBUILD_REJECTS = (ValueError, KeyError, IndexError)
+
+
+def rebuild_frame(dec: StreamDecoder, fp: FramePacket) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) float32 world points, (N, 3) uint8 colours and (L, 2, 3) skeleton strips of a frame of
+    `dec`'s model; one of REBUILD_REJECTS if the model cannot use it."""
+    model = dec.model
+    if model is None or len(fp.poses) != len(model.links):
+        raise ValueError(
+            f"{len(fp.poses)} poses for the model's {0 if model is None else len(model.links)} links"
+        )
+    pts, col = dec.decode(fp)
+    return pts, col, skeleton_strips(model, fp.poses)
 
 
 @dataclass(frozen=True)
@@ -202,6 +219,9 @@ class Decoder(Service):
         self.quality_wait: collections.deque[tuple[int, int, float, float]] = collections.deque(maxlen=8)
         self.quality: dict[tuple[int, int], tuple[float, float]] = {}
         self.feedback = FeedbackReporter(cfg.site or "viewer")  # what the sender adapts its level to
+        self.rejects_unlogged: collections.Counter[str] = collections.Counter()  # since the last line
+        self.reject_last = ""  # the newest rejection's reason, for that line
+        self.reject_logged_at = -1e9
 
     def run(self) -> int:
         cfg = self.cfg
@@ -245,6 +265,7 @@ class Decoder(Service):
         self.sink.close()
 
     def _finish(self) -> int:
+        self._log_rejects(force=True)
         final = self.state(final=True)
         self.summary.write(final)
         if self.cfg.poses_out is not None:
@@ -274,6 +295,7 @@ class Decoder(Service):
         for _, st in self._drain(self.inbox.stats, StatsMessage, "stats"):
             self._add_quality(st)
         self._log_quality()
+        self._log_rejects()
         c = self.counts
         if (
             fb := self.feedback.maybe(time.monotonic(), c.frames_decoded, c.frames_lost, self.latencies)
@@ -294,9 +316,23 @@ class Decoder(Service):
 
     def _reject(self, what: str, e: Exception) -> None:
         self.counts.rejected += 1
-        n = self.counts.rejected
-        if n <= 10 or n % 100 == 0:
-            self.log.warning("rejected a %s packet (%d so far): %s", what, n, e)
+        self.rejects_unlogged[what] += 1
+        self.reject_last = f"{what}: {e}"
+        self._log_rejects()
+
+    def _log_rejects(self, force: bool = False) -> None:
+        """One line for the rejections since the last one, at most about once a second."""
+        now = time.monotonic()
+        if not self.rejects_unlogged or (not force and now - self.reject_logged_at < 1.0):
+            return
+        n = sum(self.rejects_unlogged.values())
+        kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.rejects_unlogged.items()))
+        self.log.warning(
+            "rejected %d packet%s (%s; %d so far), the last: %s",
+            n, "" if n == 1 else "s", kinds, self.counts.rejected, self.reject_last[:200],
+        )  # fmt: skip
+        self.rejects_unlogged.clear()
+        self.reject_logged_at = now
 
     def _query_model(self) -> None:
         if time.monotonic() - self.last_query >= 0.5:
@@ -328,8 +364,8 @@ class Decoder(Service):
         self.last_seq[fp.epoch] = fp.seq if prev is None else max(prev, fp.seq)
         t0 = time.perf_counter()
         try:
-            pts, col = self.dec.decode(fp)
-        except (ValueError, KeyError, IndexError) as e:  # a valid packet the model cannot use
+            pts, col, strips = rebuild_frame(self.dec, fp)
+        except REBUILD_REJECTS as e:  # a valid packet the model cannot use
             self._reject("frame", e)
             return
         self.decode_ms.append(1e3 * (time.perf_counter() - t0))
@@ -340,7 +376,6 @@ class Decoder(Service):
         c = self.counts
         if fp.flags & FrameFlags.DEGRADED:
             c.frames_degraded += 1
-        strips = skeleton_strips(model, fp.poses)
         self.sink.log_frame(
             c.frames_decoded, fp.capture_time_s, pts, col, strips, len(data), latency_ms, fp.residual_level
         )
