@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -224,7 +225,34 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--residuals", type=float, default=None, help="encoder residual level, percent")
     ap.add_argument("--input-stride", type=int, default=None, help="encoder input stride (4; 2 is slower)")
     ap.add_argument("--workdir", type=Path, default=None, help="logs and summaries (a temp dir)")
+    ap.add_argument(
+        "--tls", action="store_true",
+        help="link the routers over mTLS with access control, as sites do by default (throw-away "
+        "certificates in the work dir); without it, plain TCP (--insecure)",
+    )  # fmt: skip
     return ap.parse_args()
+
+
+def _routers(a: argparse.Namespace, wd: Path, ea: str, eb: str, child: Callable[..., Child]) -> list[Child]:
+    """Router A and router B (B dials A): over mTLS with each site's access rules (`--tls`; the
+    services keep their loopback tcp/ endpoints), or plain TCP (`--insecure`)."""
+    if not getattr(a, "tls", False):
+        return [
+            child("router-A", "router", "--site", "A", "--listen", ea, "--insecure"),
+            child("router-B", "router", "--site", "B", "--listen", eb, "--connect", ea, "--insecure"),
+        ]
+    certs = wd / "certs"
+    subprocess.run(
+        [sys.executable, "-m", "services.cli", "certs", "federation", "--dir", str(certs),
+         "--if-missing", "A=127.0.0.1", "B=127.0.0.1"],
+        check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    link = f"tls/127.0.0.1:{free_port()}"
+    sec = ["--certs", str(certs)]
+    return [
+        child("router-A", "router", "--site", "A", "--listen", link, "--listen", ea, *sec, "--peer", "B"),
+        child("router-B", "router", "--site", "B", "--listen", eb, "--connect", link, *sec, "--peer", "A"),
+    ]
 
 
 def _children(a: argparse.Namespace, wd: Path) -> list[Child]:
@@ -237,9 +265,7 @@ def _children(a: argparse.Namespace, wd: Path) -> list[Child]:
     def child(name: str, *argv: str) -> Child:
         return Child(name, list(argv), wd)
 
-    children = [
-        child("router-A", "router", "--listen", ea),
-        child("router-B", "router", "--listen", eb, "--connect", ea),
+    children = [*_routers(a, wd, ea, eb, child),
         child("encoder-A", "encoder", "--site", "A", "--connect", ea, *res),
         child("decoder-B", "decoder", "--watch", "A", "--connect", eb, "--rerun", "none",
               "--poses-out", str(wd / "poses-B.npz")),

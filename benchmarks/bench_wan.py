@@ -74,7 +74,7 @@ def router_argv(site: str, listen_port: int, connect_port: int | None = None) ->
     pass every payload over /dev/shm and only its descriptor through the emulator (measured: 27 KB
     through the proxy for 8 Mbit/s of stream), which no wide-area link can do. A's services keep
     their shared memory with router A."""
-    argv = ["router", "--site", site, "--listen", link_endpoint(listen_port)]
+    argv = ["router", "--site", site, "--listen", link_endpoint(listen_port), "--insecure"]
     if connect_port is not None:
         argv += ["--connect", link_endpoint(connect_port), "--no-shm"]
     return argv

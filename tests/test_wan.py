@@ -54,8 +54,19 @@ def test_stream_resumes_after_a_stall_same_epoch_no_restart(wan_capture: Path, t
 
     probe = None
     try:
-        site.start("router-a", "router", "--listen", ep(pa), "--site", "A")
-        site.start("router-b", "router", "--listen", ep(pb), "--connect", ep(pp), "--site", "B", "--no-shm")
+        site.start("router-a", "router", "--listen", ep(pa), "--site", "A", "--insecure")
+        site.start(
+            "router-b",
+            "router",
+            "--listen",
+            ep(pb),
+            "--connect",
+            ep(pp),
+            "--site",
+            "B",
+            "--no-shm",
+            "--insecure",
+        )
         enc_args = ("--residuals", "50", *ENCODER_ARGS)
         site.start("encoder", "encoder", "--site", "A", "--connect", ep(pa), *enc_args)
         dec = site.start("decoder", "decoder", "--watch", "A", "--site", "B", "--connect", ep(pb))
