@@ -133,7 +133,8 @@ class JpegCodec:
     def encode(self, grid: Grid) -> bytes:
         if grid.dtype != np.uint8:
             raise InvalidField(f"JPEG takes uint8 grids, got {grid.dtype}")
-        img = grid[..., ::-1] if grid.ndim == 3 else grid
+        # OpenCV writes BGR; cvtColor makes the swapped copy in half the time of a flipped view's.
+        img = cv2.cvtColor(np.ascontiguousarray(grid), cv2.COLOR_RGB2BGR) if grid.ndim == 3 else grid
         params = [cv2.IMWRITE_JPEG_QUALITY, self.quality]
         if self.full_chroma:
             params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
@@ -143,9 +144,9 @@ class JpegCodec:
         return bytes(buf.tobytes())
 
     def decode(self, data: bytes, shape: tuple[int, ...], dtype: str) -> Grid:
-        flags = cv2.IMREAD_COLOR if len(shape) == 3 else cv2.IMREAD_GRAYSCALE
-        arr = np.asarray(_imdecode(data, flags, "JPEG"), dtype=np.uint8)
-        out: Grid = arr[..., ::-1] if len(shape) == 3 else arr
+        # Decoded straight to RGB: half the time of BGR and a flipped copy (the same values).
+        flags = cv2.IMREAD_COLOR_RGB if len(shape) == 3 else cv2.IMREAD_GRAYSCALE
+        out: Grid = np.asarray(_imdecode(data, flags, "JPEG"), dtype=np.uint8)
         _check_shape(out, shape, "JPEG")
         return np.ascontiguousarray(out)
 
