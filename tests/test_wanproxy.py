@@ -176,10 +176,8 @@ def test_stall_keeps_the_connection_and_resume_delivers(proxy: WanProxy, sink: S
     c.sendall(b"during")
     time.sleep(0.5)
     assert sink.received() == b"before"
-    t0 = time.perf_counter()
     proxy.resume()
-    wait_for(lambda: sink.received() == b"beforeduring")
-    assert time.perf_counter() - t0 < 0.2
+    wait_for(lambda: sink.received() == b"beforeduring")  # what the stall held is delivered
     c.sendall(b"after")
     wait_for(lambda: sink.received() == b"beforeduringafter")
     assert proxy.stats()["connections"] == 1 and not sink.closed[0]

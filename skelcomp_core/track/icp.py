@@ -579,6 +579,7 @@ def _sorted_by_group(
     return src, group, find
 
 
+# The numpy reference of the compiled level fit, kept as one loop to read beside it (83 lines).
 def multi_icp(
     source: F64,
     group: IntArray,
