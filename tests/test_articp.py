@@ -71,17 +71,32 @@ def test_recovers_known_articulated_motion_with_75_percent_dropped(walk) -> None
     assert np.max(np.linalg.norm(end - start, axis=1)) > 0.05  # the test really moves
 
 
-def test_joints_stay_attached_under_articulation(walk) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("slack_m", [0.05, 0.002])
+def test_joints_stay_attached_under_articulation(walk, slack_m: float) -> None:  # type: ignore[no-untyped-def]
+    """Every joint sits where its parent pins it, but a sliding shoulder's (`joints.slack_m`): that
+    one is at most its slack away, and with a slack of 2 mm (less than the data ask for) it is held
+    at exactly the slack."""
     rng = np.random.default_rng(1)
     skel = initial_skeleton(walk.body, walk.motion, 0)
-    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), TrackerConfig())
-    for f in (2, 4):
+    slack = {"l_upperarm": slack_m, "r_upperarm": slack_m}
+    cfg = TrackerConfig(joints=JointConfig(slack_m=tuple(slack.items())))
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
+    slid = []
+    for f in (2, 4, 6):
         T = tracker.track(_cloud(walk, f, 0.25, rng)).T_world_link
         for i, lk in enumerate(skel.links):
             if lk.parent < 0:
                 continue
             attach = T[lk.parent, :3, :3] @ tracker.joint_in_parent[i] + T[lk.parent, :3, 3]
-            np.testing.assert_allclose(T[i, :3, 3], attach, atol=1e-9)
+            if lk.name in slack:
+                gap = float(np.linalg.norm(T[i, :3, 3] - attach))
+                assert gap <= slack_m + 1e-9, (f, lk.name, gap)
+                slid.append(gap)
+            else:
+                np.testing.assert_allclose(T[i, :3, 3], attach, atol=1e-9)
+    assert max(slid) > 1e-4  # the shoulders did slide: they are fitted free
+    if slack_m < 0.01:
+        np.testing.assert_allclose(slid, slack_m, atol=1e-9)  # the data pull them past 2 mm
 
 
 def test_ablations_run_and_free_links_may_detach(walk) -> None:  # type: ignore[no-untyped-def]
@@ -174,6 +189,8 @@ def test_config_rejects_nonsense() -> None:
         GlobalFitConfig(restarts=("rest", "somewhere"))
     with pytest.raises(ValueError, match=r"global_fit\.threshold"):
         GlobalFitConfig(threshold=0.0)
+    with pytest.raises(ValueError, match=r"joints\.slack_m"):
+        JointConfig(slack_m=(("l_upperarm", -0.01),))
 
 
 def test_the_prediction_follows_the_cloud_not_a_cluster_that_went_missing(walk) -> None:  # type: ignore[no-untyped-def]
@@ -381,7 +398,9 @@ def test_a_start_with_more_pairs_but_a_much_larger_error_does_not_win() -> None:
 @pytest.mark.parametrize("swing", [True, False])
 def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool) -> None:  # type: ignore[no-untyped-def]
     """The elbow folds 30 degrees a frame: ICP from the last pose falls behind and loses the forearm;
-    the start that keeps it swinging as between the last two frames (`hypotheses.swing`) follows."""
+    the start that keeps it swinging as between the last two frames (`hypotheses.swing`) follows,
+    the wrist within 4 cm on every frame (lost: 20+ cm). The first fold, before there is a swing to
+    keep, is the worst: 1.8 cm with the shoulder pinned, 3.2 cm with it sliding (`joints.slack_m`)."""
     rng = np.random.default_rng(11)
     skel = initial_skeleton(walk.body, walk.motion, 0)
     cfg = TrackerConfig(global_fit=GlobalFitConfig(enabled=False), hypotheses=HypothesisConfig(swing=swing))
@@ -392,7 +411,7 @@ def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool
         cloud, truth = _bent_arm_cloud(walk, deg, rng)
         errs.append(float(np.linalg.norm(tracker.track(cloud).points_m[wrist] - truth)))
     if swing:
-        assert max(errs) < 0.03, errs
+        assert max(errs) < 0.04, errs
     else:
         assert errs[-1] > 0.2, errs  # lost without it
 

@@ -268,7 +268,7 @@ class Tracker:
         named_links = {
             "carried": c.carried, "global_fit.no_refit": c.global_fit.no_refit,
             "hypotheses.links": c.hypotheses.links, "joints.bend_limits_deg": tuple(limits),
-            "link_max_iterations": tuple(caps),
+            "link_max_iterations": tuple(caps), "joints.slack_m": tuple(dict(c.joints.slack_m)),
         }  # fmt: skip
         for what, named in named_links.items():
             unknown = sorted(set(named) - known)
@@ -281,6 +281,8 @@ class Tracker:
         self._carried = {i for i, lk in enumerate(links) if lk.name in c.carried}
         self._hyp = {i for i, lk in enumerate(links) if lk.name in c.hypotheses.links}
         self._max_updates = np.array([caps.get(lk.name, c.icp.max_iterations) for lk in links])
+        slack = dict(c.joints.slack_m)
+        self._slack = np.array([slack.get(lk.name, 0.0) if lk.parent >= 0 else 0.0 for lk in links])
         self._fixed = self._carried | {i for i, lk in enumerate(links) if lk.name in c.global_fit.no_refit}
 
     def _subtree(self, i: int) -> I64:
@@ -426,7 +428,7 @@ class Tracker:
         rows = np.concatenate([self._rows[i] for i in gl])
         grp = np.repeat(np.arange(gl.size), sizes)
         is_root = self.parents[gl] < 0
-        articulated = ~is_root & c.articulation
+        articulated = ~is_root & c.articulation & (self._slack[gl] == 0.0)
         dT: F64 | None = None  # the roots' far first match, when there is one
         if is_root.any() and c.matching.coarse_corr_dist_m > c.icp.max_corr_dist_m:
             dT = self._far_match(tree, rows, grp, Ts, available, articulated, is_root)
@@ -449,6 +451,21 @@ class Tracker:
             steps = steps @ dT[ks]
         steps = steps @ pre[ks]
         self._apply(T, lv, steps)
+        self._hold_joints(T, lv)
+
+    def _hold_joints(self, T: F64, lv: I64) -> None:
+        """Pull each free-fitted (slack) link of `lv`, with its subtree, back to within its slack of
+        the joint its parent pins."""
+        for i in lv:
+            s = self._slack[i]
+            if s == 0.0:
+                continue
+            p = self.parents[i]
+            pinned = T[p, :3, :3] @ self.joint_in_parent[i] + T[p, :3, 3]
+            d = T[i, :3, 3] - pinned
+            n = float(np.linalg.norm(d))
+            if n > s:
+                T[self.subtree[i], :3, 3] -= d * (1.0 - s / n)
 
     def _far_match(
         self,

@@ -123,6 +123,14 @@ class JointConfig:
     )  # fmt: skip
     canonical_twist: bool = True  # limbs get the spin of the smallest turn from their start (_untwist)
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
+    # (link, metres): links fitted as free bodies whose joint may then slide up to this far from where
+    # its parent pins it. A shoulder rides on its clavicle, which the skeleton has no link for: pinned
+    # to a rigid chest, raised arms put it 3-4 cm off (docs/tracking-notes.md).
+    slack_m: tuple[tuple[str, float], ...] = (("l_upperarm", 0.05), ("r_upperarm", 0.05))
+
+    def __post_init__(self) -> None:
+        if any(not 0.0 <= s < 1.0 for _, s in self.slack_m):
+            raise ValueError(f"joints.slack_m must be in [0, 1) m, got {self.slack_m}")
 
 
 @dataclass(frozen=True)
