@@ -8,8 +8,9 @@ recording to an .rrd with ``--rerun save`` (the default) or not (``--rerun none`
 samples each process's RSS (VmRSS, and RssAnon: the heap, without mapped capture files and
 shared-memory pools) and open file descriptors, each with its children's (the encoder's packing
 worker). Prints one JSON object: per process the RSS at 1 minute and at the end and its growth
-(target <= 20 MB), the fd counts then (target: no growth), frames encoded, decoded, dropped
-(counted) and lost, and the recording's size. Never run by CI.
+(target <= 20 MB), and the largest growth at any sample after the first minute, the fd counts then
+(target: no growth), frames encoded, decoded, dropped (counted) and lost, and the recording's size
+and parts (the decoder's default: a part every 2 minutes). Never run by CI.
 """
 
 from __future__ import annotations
@@ -118,16 +119,23 @@ def main() -> int:
         _stop(children)
     s = {c.name: _summary(c) for c in children}
     per_process: dict[str, Any] = {}
+    first_t = (at_1min or samples[0])["t_s"] if samples else 0.0
     for name, e in end.items():
         first = (at_1min or samples[0])[name] if samples else None
-        growth = anon_growth = None
+        growth = anon_growth = peak = None
         if first and first["tree_rss_mb"] is not None and e["tree_rss_mb"] is not None:
             growth = round(e["tree_rss_mb"] - first["tree_rss_mb"], 1)
             anon_growth = round(e["tree_anon_mb"] - first["tree_anon_mb"], 1)
+            # The largest growth at any sample after the first minute (the recording's parts make
+            # the decoder's a sawtooth: the end alone could fall just after a part closed).
+            later = [x[name]["tree_rss_mb"] for x in samples if x["t_s"] >= first_t and name in x]
+            top = max([e["tree_rss_mb"], *[v for v in later if v is not None]])
+            peak = round(top - first["tree_rss_mb"], 1)
         per_process[name] = {
             "rss_mb_at_1min": first and first["tree_rss_mb"],
             "rss_mb_end": e["tree_rss_mb"],
             "rss_growth_mb": growth,
+            "rss_peak_growth_mb": peak,
             "anon_mb_at_1min": first and first["tree_anon_mb"],
             "anon_mb_end": e["tree_anon_mb"],
             "anon_growth_mb": anon_growth,
@@ -135,6 +143,7 @@ def main() -> int:
             "fds_end": e["tree_fds"],
             "with_children": e["children"],
         }
+    parts = sorted(rrd.parent.glob(f"{rrd.stem}*.rrd"))
     d = _direction(s["encoder-A"], s["replay-A"], s["decoder-B"])
     encoded, decoded = s["encoder-A"].get("frames_encoded") or 0, s["decoder-B"].get("frames_decoded") or 0
     out = {
@@ -155,10 +164,15 @@ def main() -> int:
         "decoder_fps": d["decoder_fps"],
         "latency_ms_p50": d["latency_ms_p50"],
         "latency_ms_p95": d["latency_ms_p95"],
-        "recording_bytes": rrd.stat().st_size if rrd.is_file() else None,
+        "recording_bytes": sum(p.stat().st_size for p in parts) if parts else None,
+        "recording_parts": [str(p) for p in parts],
         "targets_met": {
             "rss_growth<=20MB": all(
                 p["rss_growth_mb"] is not None and p["rss_growth_mb"] <= TARGET_RSS_GROWTH_MB
+                for p in per_process.values()
+            ),
+            "rss_peak_growth<=20MB": all(
+                p["rss_peak_growth_mb"] is not None and p["rss_peak_growth_mb"] <= TARGET_RSS_GROWTH_MB
                 for p in per_process.values()
             ),
             "no_fd_growth": all(

@@ -39,10 +39,10 @@ import numpy as np
 import zenoh
 
 from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, StatsMessage, decode_as
-from services.args import DEFAULT_ROUTER, Subcommands, add_common, parse_sink, positive_int
+from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float, parse_sink, positive_int
 from services.live import topics
 from services.live.adapt import FeedbackReporter, feedback_key
-from services.live.rerun_sink import RerunSink, skeleton_strips
+from services.live.rerun_sink import PART_S, RerunSink, skeleton_strips
 from services.runtime import Service, percentile, rounded, setup_logging
 from services.stream import StreamDecoder
 
@@ -77,6 +77,7 @@ class DecoderConfig:
     duration_s: float = 0.0
     summary: Path | None = None
     poses_out: Path | None = None  # write every decoded frame's capture time and poses here (.npz)
+    part_s: float = PART_S  # --rerun save: a new part of the recording every this many seconds (0: one)
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -100,6 +101,15 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument("--max-frames", type=positive_int, default=None, help="stop after N decoded frames")
     p.add_argument("--web-port", type=positive_int, default=9090, help="web viewer port for --rerun serve")
     p.add_argument("--grpc-port", type=positive_int, default=9876, help="gRPC port for --rerun serve")
+    p.add_argument(
+        "--part-minutes",
+        type=nonneg_float,
+        default=PART_S / 60,
+        metavar="MIN",
+        help=f"--rerun save: write the recording in parts of MIN minutes, PATH then STEM.part2.rrd... "
+        f"(one recording; Rerun's file sink holds memory for a file until it is closed; 0: one file; "
+        f"default {PART_S / 60:g})",
+    )
     p.add_argument(
         "--poses-out",
         type=Path,
@@ -129,6 +139,7 @@ def _cmd(a: argparse.Namespace) -> int:
         duration_s=a.duration,
         summary=a.summary,
         poses_out=a.poses_out,
+        part_s=60.0 * a.part_minutes,
     )
     return Decoder(cfg, setup_logging("decoder", a.log_level)).run()
 
@@ -226,7 +237,7 @@ class Decoder(Service):
     def run(self) -> int:
         cfg = self.cfg
         self.warm_up()  # the rebuild kernel, before the decoder shows up anywhere
-        self.sink = RerunSink(cfg.rerun, cfg.watch, cfg.web_port, cfg.grpc_port, self.log)
+        self.sink = RerunSink(cfg.rerun, cfg.watch, cfg.web_port, cfg.grpc_port, self.log, cfg.part_s)
         session = self.open_client(cfg.connect, cfg.shm)
         if session is None:  # stopped while waiting for the router
             self.sink.close()
@@ -450,6 +461,7 @@ class Decoder(Service):
             "points_last": c.points_last,
             "decode_ms_median": rounded(percentile(list(self.decode_ms), 50)),
             "rrd": self.sink.path,
+            "rrd_parts": list(self.sink.parts),
             "epochs": len(self.epochs),
             "epoch_ids": list(self.epochs),
             "rejected": c.rejected,

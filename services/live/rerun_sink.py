@@ -6,6 +6,12 @@ the skeleton (LineStrips3D, one strip per link from its joint to its end), on th
 sequence timeline and the ``capture_time`` timestamp timeline; scalar plots ``plots/bytes``,
 ``plots/latency_ms``, ``plots/residual_level``, ``plots/points``, and ``plots/psnr_db/d1`` and
 ``plots/psnr_db/y`` where known.
+
+A saved recording is written in parts of `part_s` seconds: PATH, then PATH's stem + ``.part2``,
+``.part3``... (one recording id; ``rerun PATH-stem*.rrd`` opens them as one recording). Rerun's
+file sink keeps an index entry in memory for every chunk it wrote, until its file is closed (about
+5 MB a minute at 15 fps: measured in docs/benchmarks.md, Soak), so one file for a long session
+grows the decoder without bound.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import logging
 import os
 import socket
 import subprocess
+import time
 import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,14 +54,41 @@ def _require_free_port(flag: str, port: int) -> None:
             raise ServiceError(f"{flag} {port}: 127.0.0.1:{port} is not free ({exc.strerror})") from None
 
 
+PART_S = 120.0  # a saved recording's part length (about 360 MB of a full rig's frames)
+
+
+def part_path(path: str, k: int) -> str:
+    """The k-th part (1-based) of the recording `path`: the first is `path` itself."""
+    if k == 1:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}.part{k}{p.suffix}"))
+
+
 class RerunSink:
     """The decoder's view: a Rerun recording, or nothing at all for ``none`` (a null sink)."""
 
-    def __init__(self, spec: str, watch: str, web_port: int, grpc_port: int, log: logging.Logger) -> None:
+    def __init__(
+        self,
+        spec: str,
+        watch: str,
+        web_port: int,
+        grpc_port: int,
+        log: logging.Logger,
+        part_s: float = PART_S,
+        clock: Any = time.monotonic,
+    ) -> None:
         self.kind, arg = parse_sink(spec)
         self.path: str | None = arg if self.kind in ("save", "serve") else None
+        self.parts: list[str] = [] if self.path is None else [self.path]
         self.rec: Any = None
         self.server: subprocess.Popen[bytes] | None = None
+        # Only `save` is split into parts: serve's file sink shares the recording stream with the
+        # viewer's gRPC sink, and replacing both would reconnect the viewer.
+        self.part_s = part_s if self.kind == "save" else 0.0
+        self.clock = clock
+        self._part_t0 = clock()
+        self._log = log
         if self.kind == "none":
             return
         # Only a sink that logs loads rerun: it takes about a second to import.
@@ -78,6 +112,7 @@ class RerunSink:
             rrb.TimePanel(timeline="frame"),
             collapse_panels=True,
         )
+        self._bp = bp
         if self.kind == "save":
             assert self.path is not None
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
@@ -91,6 +126,18 @@ class RerunSink:
             self._serve(bp, web_port, grpc_port, log)
         self.rec.send_blueprint(bp)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    def _next_part(self) -> None:
+        """Close the current part (Rerun writes its footer and frees its index) and go on in the next
+        one, which gets the blueprint and the static data again: each part opens on its own."""
+        assert self.path is not None
+        self.rec.flush()
+        path = part_path(self.path, len(self.parts) + 1)
+        self.rec.save(path, default_blueprint=self._bp)
+        self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.parts.append(path)
+        self._part_t0 = self.clock()
+        self._log.info("recording: part %d, %s", len(self.parts), path)
 
     def _serve(self, bp: rrb.Blueprint, web_port: int, grpc_port: int, log: logging.Logger) -> None:
         """Start the rerun binary serving a web viewer and a gRPC proxy on 127.0.0.1, and stream
@@ -133,6 +180,8 @@ class RerunSink:
     ) -> None:
         if self.rec is None:
             return
+        if self.part_s and self.clock() - self._part_t0 >= self.part_s:
+            self._next_part()
         rr, rec = self.rr, self.rec
         rec.set_time("frame", sequence=n)
         rec.set_time("capture_time", timestamp=capture_time_s)
