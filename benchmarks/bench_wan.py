@@ -67,16 +67,30 @@ def link_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def router_argv(site: str, listen_port: int, connect_port: int | None = None) -> list[str]:
+def router_argv(
+    site: str, listen_port: int, connect_port: int | None = None, tls: tuple[Path, int] | None = None
+) -> list[str]:
     """`skelcomp router` for a site: the one place router command lines are built.
 
     The dialling router (B) runs without shared memory: two routers on one machine would otherwise
     pass every payload over /dev/shm and only its descriptor through the emulator (measured: 27 KB
     through the proxy for 8 Mbit/s of stream), which no wide-area link can do. A's services keep
-    their shared memory with router A."""
-    argv = ["router", "--site", site, "--listen", link_endpoint(listen_port), "--insecure"]
+    their shared memory with router A.
+
+    `tls` = (certificates directory, router A's tls/ port): the site link runs over mTLS with each
+    site's access rules, as sites do by default; A listens for B on that port (the emulator forwards
+    to it), B dials the emulator with tls/, and the services keep their loopback tcp/ endpoints."""
+    argv = ["router", "--site", site, "--listen", link_endpoint(listen_port)]
+    if tls is None:
+        argv += ["--insecure"]
+    else:
+        certs, tls_port = tls
+        argv += ["--certs", str(certs), "--peer", "B" if site == "A" else "A"]
+        if connect_port is None:
+            argv += ["--listen", f"tls/127.0.0.1:{tls_port}"]
     if connect_port is not None:
-        argv += ["--connect", link_endpoint(connect_port), "--no-shm"]
+        dial = f"tls/127.0.0.1:{connect_port}" if tls is not None else link_endpoint(connect_port)
+        argv += ["--connect", dial, "--no-shm"]
     return argv
 
 
@@ -124,7 +138,9 @@ class Probe:
             return [f for f in self.frames if t0 <= f[0] < t1]
 
 
-def _children(a: argparse.Namespace, wd: Path, pa: int, pb: int, proxy_port: int) -> list[Child]:
+def _children(
+    a: argparse.Namespace, wd: Path, pa: int, pb: int, proxy_port: int, tls: tuple[Path, int] | None
+) -> list[Child]:
     res = ["--residuals", f"{a.residuals:g}"]
     res += [] if a.adapt else ["--no-adapt"]
 
@@ -132,14 +148,27 @@ def _children(a: argparse.Namespace, wd: Path, pa: int, pb: int, proxy_port: int
         return Child(name, argv, wd)
 
     return [
-        child("router-A", router_argv("A", pa)),
-        child("router-B", router_argv("B", pb, proxy_port)),
+        child("router-A", router_argv("A", pa, tls=tls)),
+        child("router-B", router_argv("B", pb, proxy_port, tls=tls)),
         child("encoder-A", ["encoder", "--site", "A", "--connect", link_endpoint(pa), *res]),
         child("decoder-B", ["decoder", "--watch", "A", "--site", "B", "--connect", link_endpoint(pb),
                             "--rerun", "none"]),
         child("replay-A", ["replay", str(a.capture), "--site", "A", "--connect", link_endpoint(pa),
                            "--loop"]),
     ]  # fmt: skip
+
+
+def _certs(wd: Path) -> Path:
+    """A throw-away federation (a CA, sites A and B on 127.0.0.1) in the work dir, made once."""
+    import subprocess
+
+    certs = wd / "certs"
+    subprocess.run(
+        [sys.executable, "-m", "services.cli", "certs", "federation", "--dir", str(certs),
+         "--if-missing", "A=127.0.0.1", "B=127.0.0.1"],
+        check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    return certs
 
 
 def _wait_listening(ch: Child, timeout_s: float = 20.0) -> None:
@@ -214,9 +243,12 @@ def _shape_for(name: str) -> LinkShape | None:
 
 def run_scenario(name: str, a: argparse.Namespace, wd: Path) -> dict[str, Any]:
     pa, pb = free_port(), free_port()
-    proxy = WanProxy(pa, seed=1)
+    tls = None
+    if a.tls:
+        tls = (_certs(wd), free_port())
+    proxy = WanProxy(pa if tls is None else tls[1], seed=1)  # in front of A's site-link endpoint
     proxy_port = proxy.start()
-    children = _children(a, wd / name, pa, pb, proxy_port)
+    children = _children(a, wd / name, pa, pb, proxy_port, tls)
     (wd / name).mkdir(parents=True, exist_ok=True)
     by = {c.name: c for c in children}
     probe = Probe(pb)
@@ -331,6 +363,11 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated, of {SCENARIOS}")
     ap.add_argument("--residuals", type=float, default=100.0, help="encoder residual level (the ceiling)")
     ap.add_argument("--no-adapt", dest="adapt", action="store_false", help="encoder without adaptation")
+    ap.add_argument(
+        "--tls", action="store_true",
+        help="the site link over mTLS with access control, as sites run by default (throw-away "
+        "certificates in the work dir); without it, plain TCP (--insecure)",
+    )  # fmt: skip
     ap.add_argument("--warmup-timeout", type=float, default=120.0)
     ap.add_argument("--workdir", type=Path, default=None)
     return ap.parse_args()
@@ -354,7 +391,7 @@ def main() -> int:
         "capture": str(a.capture),
         "residuals": a.residuals,
         "adapt": a.adapt,
-        "transport": "tcp",
+        "transport": "mtls" if a.tls else "tcp",
         "calibration_sum_range_1e6_ms": round(min(calib) / 10 * 1e3, 1),
         "load_avg_at_start": [round(v, 2) for v in os.getloadavg()],
         "workdir": str(wd),
