@@ -58,9 +58,11 @@ def _sample(pid: int) -> dict[str, Any]:
     rss, anon, fds = _rss_mb(pid), _rss_mb(pid, "RssAnon"), _fds(pid)
     tree_rss = sum(v for v in (_rss_mb(k) for k in kids) if v is not None) + (rss or 0.0)
     tree_anon = sum(v for v in (_rss_mb(k, "RssAnon") for k in kids) if v is not None) + (anon or 0.0)
+    shm = _rss_mb(pid, "RssShmem")
+    tree_shm = sum(v for v in (_rss_mb(k, "RssShmem") for k in kids) if v is not None) + (shm or 0.0)
     tree_fds = sum(v for v in (_fds(k) for k in kids) if v is not None) + (fds or 0)
     return {"rss_mb": rss, "fds": fds, "tree_rss_mb": round(tree_rss, 1), "tree_anon_mb": round(tree_anon, 1),
-            "tree_fds": tree_fds, "children": len(kids)}  # fmt: skip
+            "tree_shmem_mb": round(tree_shm, 1), "tree_fds": tree_fds, "children": len(kids)}  # fmt: skip
 
 
 def main() -> int:
@@ -122,7 +124,7 @@ def main() -> int:
     first_t = (at_1min or samples[0])["t_s"] if samples else 0.0
     for name, e in end.items():
         first = (at_1min or samples[0])[name] if samples else None
-        growth = anon_growth = peak = None
+        growth = anon_growth = peak = private = None
         if first and first["tree_rss_mb"] is not None and e["tree_rss_mb"] is not None:
             growth = round(e["tree_rss_mb"] - first["tree_rss_mb"], 1)
             anon_growth = round(e["tree_anon_mb"] - first["tree_anon_mb"], 1)
@@ -131,11 +133,19 @@ def main() -> int:
             later = [x[name]["tree_rss_mb"] for x in samples if x["t_s"] >= first_t and name in x]
             top = max([e["tree_rss_mb"], *[v for v in later if v is not None]])
             peak = round(top - first["tree_rss_mb"], 1)
+            # Without the shared-memory pages (RssShmem): another process's pool (the replay's
+            # frames, read by the encoder) counts in a reader's RSS as its pages are first read.
+            private = round(
+                (e["tree_rss_mb"] - e["tree_shmem_mb"]) - (first["tree_rss_mb"] - first["tree_shmem_mb"]), 1
+            )
         per_process[name] = {
             "rss_mb_at_1min": first and first["tree_rss_mb"],
             "rss_mb_end": e["tree_rss_mb"],
             "rss_growth_mb": growth,
             "rss_peak_growth_mb": peak,
+            "rss_without_shmem_growth_mb": private,
+            "shmem_mb_at_1min": first and first["tree_shmem_mb"],
+            "shmem_mb_end": e["tree_shmem_mb"],
             "anon_mb_at_1min": first and first["tree_anon_mb"],
             "anon_mb_end": e["tree_anon_mb"],
             "anon_growth_mb": anon_growth,

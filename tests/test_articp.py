@@ -426,7 +426,7 @@ def test_compiled_tracker_fits_what_the_numpy_reference_fits(capture_30) -> None
     _, cap = capture_30
     skel = load_initial_skeleton(cap.path)
     dense = cap.fuse(0, stride=2, normals=True)
-    cfg = TrackerConfig(global_fit=GlobalFitConfig(threshold=0.15))
+    cfg = TrackerConfig(global_fit=GlobalFitConfig(threshold=0.08))
     fast = Tracker(skel, dense, cfg)
     ref = Tracker(skel, dense, replace(cfg, compiled=False))
     refits = 0

@@ -100,14 +100,15 @@ def build_model(
     T0: F64,
     shapes: LinkShapes,
     fraction: float = 1.0,
-    min_link_points: int = 60,
-    max_link_points: int = 100_000,
+    min_link_points: int | npt.NDArray[np.int64] = 60,
+    max_link_points: int | npt.NDArray[np.int64] = 100_000,
     segment_max_dist_m: float = 0.12,
     seed: int = 0,
     shell_m: float = np.inf,
 ) -> Model:
     """Segment a first cloud onto links at poses T0 and keep `fraction` of each link's points (at
-    least min_link_points, at most max_link_points), in link coordinates. The cloud needs normals."""
+    least min_link_points, at most max_link_points; each one for all or (L,) per link), in link
+    coordinates. The cloud needs normals."""
     if cloud.normals_world is None:
         raise ValueError("the first cloud needs normals (fuse it with normals=True)")
     rng = np.random.default_rng(seed)
@@ -122,9 +123,11 @@ def build_model(
     # Keep the same share of every link, but at least min_link_points: a uniform draw would leave a
     # hand with a dozen points.
     keep_parts = []
+    least = np.broadcast_to(np.asarray(min_link_points, dtype=np.int64), (L,))
+    most = np.broadcast_to(np.asarray(max_link_points, dtype=np.int64), (L,))
     for i in range(L):
         members = np.flatnonzero(labels == i)
-        want = min(max(round(fraction * len(members)), min_link_points), max_link_points)
+        want = min(max(round(fraction * len(members)), int(least[i])), int(most[i]))
         keep_parts.append(rng.choice(members, min(want, len(members)), replace=False))
     keep = np.sort(np.concatenate(keep_parts))
     pts, nrm, lab, col = pts_all[keep], nrm_all[keep], labels[keep], cloud.colors[keep]
@@ -189,11 +192,11 @@ class Tracker:
             require_kernels()
         T0 = np.stack([lk.frame() for lk in skeleton.links])
         self._init_rest_pose(T0)
+        self._init_link_settings()
         self.model = self._build_model(first_cloud, T0)
         self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
         clusters = self.cfg.matching.clusters
         self._colour_cells = colour_cells(self.model.colors, clusters) if self.cfg.compiled else None
-        self._init_link_settings()
         self._T0 = T0
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._swing: dict[int, F64] = {}  # this frame's swing starts (_swing_axis), by link
@@ -269,6 +272,8 @@ class Tracker:
             "carried": c.carried, "global_fit.no_refit": c.global_fit.no_refit,
             "hypotheses.links": c.hypotheses.links, "joints.bend_limits_deg": tuple(limits),
             "link_max_iterations": tuple(caps), "joints.slack_m": tuple(dict(c.joints.slack_m)),
+            "model.link_min_points": tuple(dict(c.model.link_min_points)),
+            "model.link_max_points": tuple(dict(c.model.link_max_points)),
         }  # fmt: skip
         for what, named in named_links.items():
             unknown = sorted(set(named) - known)
@@ -281,6 +286,9 @@ class Tracker:
         self._carried = {i for i, lk in enumerate(links) if lk.name in c.carried}
         self._hyp = {i for i, lk in enumerate(links) if lk.name in c.hypotheses.links}
         self._max_updates = np.array([caps.get(lk.name, c.icp.max_iterations) for lk in links])
+        least, most = dict(c.model.link_min_points), dict(c.model.link_max_points)
+        self._min_points = np.array([least.get(lk.name, c.model.min_link_points) for lk in links], np.int64)
+        self._max_points = np.array([most.get(lk.name, c.model.max_link_points) for lk in links], np.int64)
         slack = dict(c.joints.slack_m)
         self._slack = np.array([slack.get(lk.name, 0.0) if lk.parent >= 0 else 0.0 for lk in links])
         self._fixed = self._carried | {i for i, lk in enumerate(links) if lk.name in c.global_fit.no_refit}
@@ -315,8 +323,8 @@ class Tracker:
             T0,
             self.shapes,
             c.model.fraction,
-            c.model.min_link_points,
-            c.model.max_link_points,
+            self._min_points,
+            self._max_points,
             c.segment_max_dist_m,
             c.model.seed,
             c.model.shell_m,
@@ -442,15 +450,15 @@ class Tracker:
         rivals = Rivals(True, rival, self._max_updates[gl], c.hypotheses.patience, c.hypotheses.gain)
         res = self._level_icp(tree, rows, grp, Ts, available, articulated, c.icp, rivals)
         fit = (res.pairs >= c.icp.min_pairs) & np.isfinite(res.T).all(axis=(1, 2))
+        # Each problem's world update: its fit (after the far match) from its start.
+        world = np.where(fit[:, None, None], res.T, np.eye(4))
+        if dT is not None:
+            world = world @ dT
+        world = world @ pre
         ks = self._choose(res, gl, lv, fit)
         np.add.at(iterations, gl, res.iterations)
         errors[lv] = res.error_m[ks]
-        # Each link's world update: its chosen fit (after the far match) from its start.
-        steps = np.where(fit[ks, None, None], res.T[ks], np.eye(4))
-        if dT is not None:
-            steps = steps @ dT[ks]
-        steps = steps @ pre[ks]
-        self._apply(T, lv, steps)
+        self._apply(T, lv, world[ks])
         self._hold_joints(T, lv)
 
     def _hold_joints(self, T: F64, lv: I64) -> None:

@@ -37,7 +37,13 @@ class ModelConfig:
 
     fraction: float = 0.15  # share of each link's first-cloud points kept
     min_link_points: int = 60  # but never fewer than this per link (thin limbs need points to fit)
+    # (link, points): links that keep at least this many instead. A forearm's ~60 noisy points fit a
+    # pose flung the wrong way about as well as the right one (docs/tracking-notes.md).
+    link_min_points: tuple[tuple[str, int], ...] = (("l_forearm", 120), ("r_forearm", 120))
     max_link_points: int = 100_000  # and never more (bounds the ICP cost of big links)
+    # (link, points): links that keep at most this many. The head's ~400 points are a quarter of
+    # the ICP work of a frame, and 200 track it as well.
+    link_max_points: tuple[tuple[str, int], ...] = (("head", 200),)
     shell_m: float = 0.025  # limbs keep only points within this of their cylinder surface
     seed: int = 0  # of the random draw of the kept points
 
@@ -46,6 +52,10 @@ class ModelConfig:
             raise ValueError(f"model.fraction must be in (0, 1], got {self.fraction}")
         if not 1 <= self.min_link_points <= self.max_link_points:
             raise ValueError("need 1 <= model.min_link_points <= model.max_link_points")
+        if any(not 1 <= n <= self.max_link_points for _, n in self.link_min_points):
+            raise ValueError("need 1 <= model.link_min_points <= model.max_link_points")
+        if any(n < 1 for _, n in self.link_max_points):
+            raise ValueError("need model.link_max_points >= 1")
 
 
 @dataclass(frozen=True)
