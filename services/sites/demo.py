@@ -382,6 +382,7 @@ def _site_entry(name: str, other: str, summary: Path, rc: int | None, log: Path)
     if entry["frames_decoded"] is None:
         entry["frames_decoded"] = 0
     entry["rrd"] = dec.get("rrd")
+    entry["rrd_parts"] = dec.get("rrd_parts") or ([entry["rrd"]] if entry["rrd"] else [])
     entry["encoder"] = {k: enc.get(k) for k in ("frames_encoded", "fps", "steps_dropped", "steps_incomplete")}
     entry["replay"] = {k: rep.get(k) for k in ("frames_published", "achieved_fps")}
     error = (s or {}).get("error")
@@ -404,10 +405,10 @@ def format_demo(r: dict[str, Any]) -> str:
             )
         if s.get("error"):
             lines.append(f"  error: {s['error']}")
-    rrds = [s["rrd"] for s in r["sites"] if s.get("rrd")]
+    rrds = [s.get("rrd_parts") or [s["rrd"]] for s in r["sites"] if s.get("rrd")]
     if rrds:
         lines.append("open the recordings with:")
-        lines += [f"  {rerun_command()} {p}" for p in rrds]
+        lines += [f"  {rerun_command()} {' '.join(p)}" for p in rrds]
     if rrds:
         lines.append("or watch live: skelcomp demo --rerun serve (a web viewer per site on 127.0.0.1)")
     return "\n".join(lines)
