@@ -78,7 +78,8 @@ def test_mutated_real_packets_raise_only_protocol_errors_or_counted_rejections(c
 
 def test_grids_of_many_residual_levels_are_not_all_kept(monkeypatch: pytest.MonkeyPatch) -> None:
     """A stream (hostile, or adapting) whose residual level changes every frame keeps a bounded set
-    of grids; fuzzing the residual level found the cache growing by one grid set a level."""
+    of grids and angle tables; fuzzing the residual level found the cache growing by one grid set
+    a level."""
     import skelcomp_core.codec.codec as cc
 
     made: list[float] = []
@@ -86,9 +87,13 @@ def test_grids_of_many_residual_levels_are_not_all_kept(monkeypatch: pytest.Monk
     codec = cc.Codec.__new__(cc.Codec)  # only the grid cache is exercised
     codec.model = None  # type: ignore[assignment]
     codec._grids = {}
+    codec._angles = {}
     for i in range(100):
         codec.grids(float(i))
+        codec._angles[float(i)] = ()  # as the rebuild adds its angle table for the level
     assert len(codec._grids) == cc.GRID_LEVELS
+    # The rebuild's angle tables go with their grids (a 1M-input fuzz run found them kept: +44 MB).
+    assert sorted(codec._angles) == sorted(codec._grids)
     codec.grids(99.0)  # the newest are kept...
     codec.grids(0.0)  # ...the oldest made again
     assert made.count(99.0) == 1 and made.count(0.0) == 2

@@ -178,7 +178,9 @@ class Codec:
         if gs is None:
             gs = GridSet(self.model, level)
             if len(self._grids) >= GRID_LEVELS:
-                del self._grids[next(iter(self._grids))]  # the least recently used
+                old = next(iter(self._grids))  # the least recently used
+                del self._grids[old]
+                self._angles.pop(old, None)  # and its rebuild's angle table
         self._grids[level] = gs
         return gs
 
