@@ -1,9 +1,10 @@
 """A skinned human body driven by motion capture.
 
 The body is the MakeHuman base mesh (CC0) with its CMU-named rig and skin weights: a real human
-surface whose flesh blends smoothly across joints under linear blend skinning. Motion from any clip
-(CMU BVH, DeepMimic) is retargeted onto it by world-frame bone rotations; the rig's bone names are the
-CMU names, so a BVH clip maps joint for joint.
+surface whose flesh blends smoothly across joints under linear blend skinning. Motion from any humanoid
+clip (CMU, Biovision, Mixamo, Biped ... BVH, DeepMimic) is retargeted onto it by world-frame bone
+rotations; `skelcomp_core.synth.humanoid` decides which clip joint drives which rig joint, by names
+where a known convention names them and by the skeleton's structure otherwise.
 
 Frames: the body lives in the skelcomp world frame (Z up, metres, floor at z = 0, the person faces -y
 at rest). Source clips are Y-up and are turned by `Y_UP_TO_Z_UP`.
@@ -20,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.skeleton import Link, Skeleton
+from skelcomp_core.synth.humanoid import JointMap, map_joints
 from skelcomp_core.synth.motion import Motion
 
 F64 = npt.NDArray[np.float64]
@@ -295,21 +297,28 @@ def _min_rotation(a: F64, b: F64) -> F64:
 
 
 def retarget(
-    motion: Motion, body: BodyMesh, center: bool = True, stage_radius_m: float | None = 0.8
+    motion: Motion,
+    body: BodyMesh,
+    center: bool = True,
+    stage_radius_m: float | None = 0.8,
+    joint_map: JointMap | None = None,
 ) -> BodyMotion:
     """Pose the body with a clip's world bone rotations.
 
-    Each body joint takes the world rotation of the clip joint of the same (CMU) name, times a fixed
-    rest alignment (ALIGN_BONES), so bone directions match the clip even where the rest poses differ;
-    joints the clip lacks move rigidly with their parent. Joint positions follow by forward kinematics
-    over the body's own bone lengths; the root moves with the clip's root, scaled by the ratio of leg
-    lengths. With `center`, the clip's mean floor position is moved to the origin and the lowest foot
-    contact over the clip is put on the floor. With `stage_radius_m`, the root's floor position is
-    softly limited to that radius (r -> R tanh(r / R)), so a clip that walks across a playground stays
-    on the TI stage in view of the cameras; well inside the stage the motion is unchanged.
+    Each body joint takes the world rotation of the clip joint that `joint_map` (default:
+    `map_joints(motion)`) says drives it, times a fixed rest alignment (ALIGN_BONES), so bone
+    directions match the clip even where the rest poses differ; joints the clip lacks move rigidly
+    with their parent. Joint positions follow by forward kinematics over the body's own bone lengths;
+    the hips move with the clip's hips, scaled by the ratio of leg lengths. With `center`, the clip's
+    mean floor position is moved to the origin and the lowest foot contact over the clip is put on
+    the floor. With `stage_radius_m`, the root's floor position is softly limited to that radius
+    (r -> R tanh(r / R)), so a clip that walks across a playground stays on the TI stage in view of
+    the cameras; well inside the stage the motion is unchanged.
+
+    Raises `NotHumanoidError` (a `MotionFormatError`) if the clip has no hips, two legs and two arms.
     """
     M = Y_UP_TO_Z_UP
-    src = {n: i for i, n in enumerate(motion.joint_names)}
+    src = dict((joint_map or map_joints(motion)).joints)
     G = motion.global_transforms()  # (F, Js, 4, 4), file units
     Rs = np.einsum("ij,fkjl,ml->fkim", M, G[:, :, :3, :3], M)  # world (Z-up) rotations
     src_rest = motion.rest_positions() @ M.T
@@ -335,7 +344,8 @@ def retarget(
         rot[:, j] = Rs[:, src[name]] @ A
     # Scale the root translation by leg length so stride and jump height fit the body.
     scale = _leg_length(body.rest_joints, body.joint) / max(_leg_length(src_rest, src.__getitem__), 1e-9)
-    root = np.asarray(motion.root_positions, dtype=np.float64) @ M.T * scale
+    # The hips' world position: the root's for CMU and Biovision, but a Biped's pelvis hangs below Bip01.
+    root = G[:, src["Hips"], :3, 3] @ M.T * scale
     pos = np.zeros((F, J, 3))
     pos[:, 0] = root - root[0] + body.rest_joints[0]
     for j in range(1, J):
@@ -367,10 +377,7 @@ def _facing_alignment(body: BodyMesh, src_rest: F64, src: dict[str, int]) -> F64
 
 
 def _leg_length(rest: F64, index: Any) -> float:
-    try:
-        hip, knee, ankle = (rest[index(n)] for n in ("LeftUpLeg", "LeftLeg", "LeftFoot"))
-    except (KeyError, ValueError):
-        raise ValueError("the skeleton has no LeftUpLeg/LeftLeg/LeftFoot chain to scale by") from None
+    hip, knee, ankle = (rest[index(n)] for n in ("LeftUpLeg", "LeftLeg", "LeftFoot"))
     return float(np.linalg.norm(knee - hip) + np.linalg.norm(ankle - knee))
 
 
