@@ -28,6 +28,7 @@ from skelcomp_core.synth.body import (
     tracked_points,
 )
 from skelcomp_core.synth.garment import add_skirt
+from skelcomp_core.synth.humanoid import map_joints
 from skelcomp_core.synth.motion import Motion, MotionFormatError, parse_bvh, parse_deepmimic
 from skelcomp_core.synth.noise import NOISE_LEVELS
 from skelcomp_core.synth.rig import RigConfig, make_ring_rig
@@ -110,6 +111,10 @@ def load_motion(spec: str) -> Motion:
 def build_scene(cfg: SynthConfig) -> tuple[Scene, dict[str, Any]]:
     """Load, retarget and resample the clip; build the rig. Returns the scene and its provenance."""
     motion = load_motion(cfg.motion)
+    try:
+        joint_map = map_joints(motion)
+    except MotionFormatError as e:
+        raise UserError(f"{cfg.motion}: {e}") from None
     start = cfg.start
     if start is None:
         start = 1 if motion.frame_count > 1 and motion.is_rest_pose_frame(0, tol_deg=20.0) else 0
@@ -127,7 +132,7 @@ def build_scene(cfg: SynthConfig) -> tuple[Scene, dict[str, Any]]:
     skirt = None
     if cfg.garment == "skirt":
         body, skirt = add_skirt(body)
-    bm = retarget(clip, body)
+    bm = retarget(clip, body, joint_map=joint_map)
     cams = make_ring_rig(RigConfig(clusters=cfg.clusters, width=cfg.width, height=cfg.height))
     scene = Scene(body, bm, tuple(cams), NOISE_LEVELS[cfg.noise], cfg.fps, cfg.seed, skirt)
     source = {
@@ -136,6 +141,7 @@ def build_scene(cfg: SynthConfig) -> tuple[Scene, dict[str, Any]]:
         "motion_frames": motion.frame_count,
         "motion_fps": motion.fps,
         "start_frame": start,
+        "joint_map": joint_map.method,
         "body": "MakeHuman base mesh, CMU rig (linear blend skinning)",
         "garment": cfg.garment,
         "stage_radius_m": 0.8,
