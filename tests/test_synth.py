@@ -144,3 +144,44 @@ def test_deepmimic_dance_with_skirt(tmp_path: Path) -> None:
     # Feet on the floor, head at a standing person's height, joints inside the cloud.
     assert pts[:, 2].min() < 0.1 and 1.2 < pts[:, 2].max() < 2.0
     assert np.all(gt.joints_m[1] >= pts.min(0) - 0.02) and np.all(gt.joints_m[1] <= pts.max(0) + 0.02)
+
+
+def test_biovision_boxing_clip_synthesizes(tmp_path: Path) -> None:
+    """A Biovision-named BVH (Hips, LeftHip, LeftCollar ...; root ZXY, centimetres) end to end."""
+    from services.tools.synth import SynthConfig, synthesize
+    from tests.conftest import BVH_DIR
+
+    boxing = BVH_DIR / "Boxing_Toes.bvh"
+    if not boxing.exists():
+        pytest.skip("assimp's BVH test models not installed (apt-get install assimp-testmodels)")
+    cfg = SynthConfig(
+        motion=str(boxing), out=tmp_path / "b", frames=8, clusters=4, width=160, height=120, jobs=1
+    )
+    cap = synthesize(cfg, progress=False)
+    assert cap.frame_count == 8 and len(cap.cameras) == 4
+    assert cap.meta["source"]["joint_map"] == "names (Biovision)"
+    gt = load_ground_truth(cfg.out)
+    names = list(gt.joint_names)
+    head = gt.joints_m[:, names.index("head_top"), 2]
+    feet = gt.joints_m[:, [names.index(n) for n in ("l_toe_tip", "r_toe_tip", "LeftFoot", "RightFoot")], 2]
+    assert np.all((head > 1.5) & (head < 2.0)) and 0.0 <= feet.min() < 0.05
+    pts = cap.fuse(4).points_world
+    assert pts[:, 2].min() < 0.1 and 1.5 < pts[:, 2].max() < 2.0
+
+
+def test_non_humanoid_clip_is_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from services.cli import main
+
+    chain = tmp_path / "chain.bvh"
+    chain.write_text(
+        "HIERARCHY\nROOT Base\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition "
+        "Zrotation Xrotation Yrotation\n JOINT Arm\n {\n  OFFSET 10 0 0\n  CHANNELS 3 Zrotation Xrotation "
+        "Yrotation\n  End Site\n  {\n   OFFSET 10 0 0\n  }\n }\n}\nMOTION\nFrames: 2\nFrame Time: 0.1\n"
+        + "0 0 0 0 0 0 0 0 0\n"
+        * 2
+    )
+    rc = main(["synth", "--motion", str(chain), "--out", str(tmp_path / "out"), "--frames", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert err.startswith(f"skelcomp synth: error: {chain}: not a humanoid skeleton: only one chain reaches")
+    assert not (tmp_path / "out").exists()
