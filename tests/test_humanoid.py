@@ -200,6 +200,31 @@ def test_mixamo_namespace_variants_and_spine_count() -> None:
     assert [names[jm.joints[n]] for n in ("LowerBack", "Spine", "Spine1")] == names[1:4]
 
 
+def test_daz_genesis_bend_joints_drive_and_twists_follow() -> None:
+    names = ["hip", "pelvis", "abdomenLower", "abdomenUpper", "chestLower", "chestUpper", "neckLower", "head"]
+    parents = [-1, 0, 0, 2, 3, 4, 5, 6]
+    for s in "lr":
+        names += [
+            f"{s}{p}" for p in ("Collar", "ShldrBend", "ShldrTwist", "ForearmBend", "ForearmTwist", "Hand")
+        ]
+        parents += [5, *range(len(parents), len(parents) + 5)]
+        names += [f"{s}{p}" for p in ("ThighBend", "ThighTwist", "Shin", "Foot", "Toe")]
+        parents += [1, *range(len(parents), len(parents) + 4)]
+    jm = map_by_names(names, np.array(parents))
+    assert jm is not None and jm.method == "names (Poser)"
+    got = {rig: names[i] for rig, i in jm.joints.items()}
+    assert {
+        k: got[k] for k in ("LowerBack", "Spine1", "LeftArm", "LeftForeArm", "RightUpLeg", "RightLeg")
+    } == {
+        "LowerBack": "abdomenLower",
+        "Spine1": "chestUpper",
+        "LeftArm": "lShldrBend",
+        "LeftForeArm": "lForearmBend",
+        "RightUpLeg": "rThighBend",
+        "RightLeg": "rShin",
+    }
+
+
 # -------------------------------------------------------------------------------------------- structure
 @pytest.mark.parametrize("clip", ["cmu", "boxing"])
 def test_structure_maps_meaningless_names_like_the_real_ones(

@@ -251,17 +251,33 @@ CONVENTIONS: Final[tuple[Convention, ...]] = (
             "hand": "{S}Hand",
         },
     ),
-    Convention(  # Poser and DAZ figures' BVH export, "hip", "abdomen", "lThigh", "lShldr"
+    Convention(  # Poser and DAZ figures' BVH export: "hip", "abdomen", "lThigh", "lShldr"; DAZ Genesis
+        # splits limbs into bend and twist joints ("lShldrBend", "lShldrTwist"): the bend joints drive the
+        # rig, the twists follow (their turn reaches the rig through the next joint's world rotation).
         "Poser",
-        {"hip": "Hips", "abdomen": "Spine", "chest": "Spine1", "neck": "Neck", "head": "Head"},
+        {
+            "hip": "Hips",
+            "abdomen": "Spine",
+            "chest": "Spine1",
+            "neck": "Neck",
+            "head": "Head",
+            "abdomenlower": "LowerBack",
+            "abdomenupper": "Spine",
+            "chestupper": "Spine1",
+            "necklower": "Neck",
+            "neckupper": "Neck1",
+        },
         {
             "thigh": "{S}UpLeg",
+            "thighbend": "{S}UpLeg",
             "shin": "{S}Leg",
             "foot": "{S}Foot",
             "toe": "{S}ToeBase",
             "collar": "{S}Shoulder",
             "shldr": "{S}Arm",
+            "shldrbend": "{S}Arm",
             "forearm": "{S}ForeArm",
+            "forearmbend": "{S}ForeArm",
             "hand": "{S}Hand",
         },
     ),
