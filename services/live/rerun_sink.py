@@ -16,6 +16,8 @@ grows the decoder without bound.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
 import socket
@@ -55,6 +57,19 @@ def _require_free_port(flag: str, port: int) -> None:
 
 
 PART_S = 120.0  # a saved recording's part length (about 360 MB of a full rig's frames)
+
+
+def _trim_heap() -> None:
+    """Give the C heap's free pages back to the system (glibc's malloc_trim; nothing elsewhere).
+    The frames' point arrays pass through the heap between long-lived small allocations, and
+    without this the freed space of a closed part stays mapped."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        if libc is not None and hasattr(libc, "malloc_trim"):
+            libc.malloc_trim(0)
+    except OSError:
+        pass
 
 
 def part_path(path: str, k: int) -> str:
@@ -135,6 +150,7 @@ class RerunSink:
         path = part_path(self.path, len(self.parts) + 1)
         self.rec.save(path, default_blueprint=self._bp)
         self.rec.log("world", self.rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        _trim_heap()
         self.parts.append(path)
         self._part_t0 = self.clock()
         self._log.info("recording: part %d, %s", len(self.parts), path)
