@@ -13,7 +13,7 @@ from services.args import Parser
 from services.errors import UserError
 from services.live import decoder, encoder, replay, router
 from services.sites import demo, site
-from services.tools import captures, certs, compress, evaluate, kernels, synth, track
+from services.tools import captures, certs, compress, evaluate, init, kernels, synth, track
 from skelcomp_core.capture import CaptureError
 from skelcomp_core.jit import KernelError
 
@@ -21,6 +21,7 @@ from skelcomp_core.jit import KernelError
 # evaluate, site, captures, demo, certs, the live services (router, replay, encoder, decoder), kernels.
 COMMANDS = (
     synth,
+    init,
     track,
     compress,
     evaluate,

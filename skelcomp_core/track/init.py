@@ -27,30 +27,44 @@ from skelcomp_core.track.config import MatchingConfig, TrackerConfig
 from skelcomp_core.track.segment import LinkShapes, cylinder_distance, segment
 
 F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
 
-ARM_POSES_DEG = {"down": 15.0, "a": 45.0, "t": 88.0}  # arm abduction from the body's side
+# Start poses of each arm: (upper arm, forearm) directions as (outwards, forwards, up) in the body's
+# frame; the hand continues the forearm.
+ARM_POSES: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "down": ((0.26, 0.0, -0.97), (0.26, 0.0, -0.97)),
+    "a": ((0.71, 0.0, -0.71), (0.71, 0.0, -0.71)),
+    "t": ((1.0, 0.0, 0.0), (1.0, 0.0, 0.0)),
+    "forward": ((0.2, 0.98, 0.0), (0.2, 0.98, 0.0)),
+    "up": ((0.34, 0.0, 0.94), (0.34, 0.0, 0.94)),
+    "guard": ((0.3, 0.3, -0.9), (0.1, 0.8, 0.6)),
+}
+LIMBS = (("l_upperarm", "l_forearm", "l_hand"), ("r_upperarm", "r_forearm", "r_hand"),
+         ("l_thigh", "l_shin", "l_foot"), ("r_thigh", "r_shin", "r_foot"))  # fmt: skip
+TORSO = ("pelvis", "chest", "head")
 
 # Standard adult proportions, as fractions of the standing height (top of the head above the soles),
 # in a canonical frame: x to the person's left, y backwards (the person faces -y), z up. The numbers
 # are the MakeHuman base mesh's (an average adult of 1.67 m), rounded to three places.
 # (name, parent, proximal joint, distal end, joint xyz / H, axis (down arm is set by the arm pose),
 #  length / H, radius / H)
-_TEMPLATE: tuple[tuple[str, str, str, str, tuple[float, float, float], tuple[float, float, float], float, float], ...] = (
+V3 = tuple[float, float, float]
+_TEMPLATE: tuple[tuple[str, str, str, str, V3, V3, float, float], ...] = (
     ("pelvis", "", "Hips", "Spine", (0.0, -0.008, 0.524), (0.0, 0.1, 1.0), 0.133, 0.083),
     ("chest", "pelvis", "Spine", "Neck", (0.0, 0.005, 0.657), (0.0, -0.04, 1.0), 0.191, 0.086),
     ("head", "chest", "Neck", "head_top", (0.0, -0.003, 0.848), (0.0, -0.15, 0.99), 0.154, 0.065),
-    ("l_upperarm", "chest", "LeftArm", "LeftForeArm", (0.102, -0.011, 0.792), (1.0, 0.0, -1.0), 0.145, 0.025),
-    ("l_forearm", "l_upperarm", "LeftForeArm", "LeftHand", (0.0, 0.0, 0.0), (1.0, 0.0, -1.0), 0.143, 0.020),
-    ("l_hand", "l_forearm", "LeftHand", "l_hand_tip", (0.0, 0.0, 0.0), (1.0, 0.0, -1.0), 0.077, 0.022),
-    ("r_upperarm", "chest", "RightArm", "RightForeArm", (-0.102, -0.011, 0.792), (-1.0, 0.0, -1.0), 0.145, 0.025),
-    ("r_forearm", "r_upperarm", "RightForeArm", "RightHand", (0.0, 0.0, 0.0), (-1.0, 0.0, -1.0), 0.143, 0.020),
-    ("r_hand", "r_forearm", "RightHand", "r_hand_tip", (0.0, 0.0, 0.0), (-1.0, 0.0, -1.0), 0.077, 0.022),
+    ("l_upperarm", "chest", "LeftArm", "LeftForeArm", (0.102, -0.011, 0.792), (1, 0, -1), 0.145, 0.025),
+    ("l_forearm", "l_upperarm", "LeftForeArm", "LeftHand", (0, 0, 0), (1, 0, -1), 0.143, 0.020),
+    ("l_hand", "l_forearm", "LeftHand", "l_hand_tip", (0, 0, 0), (1, 0, -1), 0.077, 0.022),
+    ("r_upperarm", "chest", "RightArm", "RightForeArm", (-0.102, -0.011, 0.792), (-1, 0, -1), 0.145, 0.025),
+    ("r_forearm", "r_upperarm", "RightForeArm", "RightHand", (0, 0, 0), (-1, 0, -1), 0.143, 0.020),
+    ("r_hand", "r_forearm", "RightHand", "r_hand_tip", (0, 0, 0), (-1, 0, -1), 0.077, 0.022),
     ("l_thigh", "pelvis", "LeftUpLeg", "LeftLeg", (0.061, -0.003, 0.519), (0.1, -0.08, -0.99), 0.236, 0.046),
-    ("l_shin", "l_thigh", "LeftLeg", "LeftFoot", (0.0, 0.0, 0.0), (0.09, 0.04, -0.99), 0.245, 0.034),
-    ("l_foot", "l_shin", "LeftFoot", "l_toe_tip", (0.0, 0.0, 0.0), (0.08, -0.96, -0.26), 0.105, 0.031),
-    ("r_thigh", "pelvis", "RightUpLeg", "RightLeg", (-0.061, -0.003, 0.519), (-0.1, -0.08, -0.99), 0.236, 0.046),
-    ("r_shin", "r_thigh", "RightLeg", "RightFoot", (0.0, 0.0, 0.0), (-0.09, 0.04, -0.99), 0.245, 0.034),
-    ("r_foot", "r_shin", "RightFoot", "r_toe_tip", (0.0, 0.0, 0.0), (-0.08, -0.96, -0.26), 0.105, 0.031),
+    ("l_shin", "l_thigh", "LeftLeg", "LeftFoot", (0, 0, 0), (0.09, 0.04, -0.99), 0.245, 0.034),
+    ("l_foot", "l_shin", "LeftFoot", "l_toe_tip", (0, 0, 0), (0.08, -0.96, -0.26), 0.105, 0.031),
+    ("r_thigh", "pelvis", "RightUpLeg", "RightLeg", (-0.061, -0.003, 0.519), (-.1, -.08, -.99), 0.236, 0.046),
+    ("r_shin", "r_thigh", "RightLeg", "RightFoot", (0, 0, 0), (-0.09, 0.04, -0.99), 0.245, 0.034),
+    ("r_foot", "r_shin", "RightFoot", "r_toe_tip", (0, 0, 0), (-0.08, -0.96, -0.26), 0.105, 0.031),
 )  # fmt: skip
 LINK_NAMES = tuple(row[0] for row in _TEMPLATE)
 
@@ -83,23 +97,26 @@ class InitConfig:
     headings: int = 8  # template headings tried, evenly spaced, when the feet give no heading
     heading_spread_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)  # headings tried about the feet's
     min_foot_cue_m: float = 0.004  # a feet offset shorter than this gives no heading
-    arm_poses: tuple[str, ...] = ("down", "a", "t")
+    height_factors: tuple[float, ...] = (1.15, 1.3)  # heights tried besides the cloud's extent
+    heading_arms: str = "a"  # the arm pose the headings are tried with
+    arm_poses: tuple[str, ...] = tuple(ARM_POSES)  # tried at the best heading; each limb picks its best
     passes: int = 3  # ARTICP passes over the cloud per start
-    finalists: int = 2  # best starts given `final_passes` more passes before the choice
-    final_passes: int = 3
+    final_passes: int = 3  # ARTICP passes of the composed skeleton
     max_points: int = 12_000  # the cloud is subsampled to at most this many points
     score_points: int = 4000  # ...and to this many for scoring the starts
     explained_m: float = 0.03  # a point within this of a fitted cylinder is explained by it
     surface_spacing_m: float = 0.02  # the template model's point spacing on its cylinders
     refine_radii: bool = True
+    limb_search: bool = True  # then search each limb's link directions exhaustively (one link at a time)
+    search_directions: int = 50  # directions on the sphere each link tries
     seed: int = 0
     tracker: TrackerConfig = field(default_factory=_init_tracker)
 
     def __post_init__(self) -> None:
-        if unknown := set(self.arm_poses) - set(ARM_POSES_DEG):
-            raise ValueError(f"unknown arm poses {sorted(unknown)}: use down, a, t")
-        if self.headings < 1 or self.passes < 1 or self.finalists < 1 or not self.arm_poses:
-            raise ValueError("headings, passes, finalists and arm_poses must be positive")
+        if unknown := set(self.arm_poses) - set(ARM_POSES):
+            raise ValueError(f"unknown arm poses {sorted(unknown)}: use {', '.join(ARM_POSES)}")
+        if self.headings < 1 or self.passes < 1 or self.final_passes < 0 or not self.arm_poses:
+            raise ValueError("headings and passes must be positive, arm_poses not empty")
 
 
 @dataclass(frozen=True)
@@ -119,23 +136,23 @@ def _rot_z(yaw: float) -> F64:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def template_skeleton(height_m: float, origin_m: F64, heading_rad: float = 0.0, arms: str = "down") -> Skeleton:
+def template_skeleton(
+    height_m: float, origin_m: F64, heading_rad: float = 0.0, arms: str = "down"
+) -> Skeleton:
     """The template at standing height `height_m`, soles at origin_m's z, the pelvis above origin_m's
     xy, turned `heading_rad` about the vertical (0: facing -y), arms abducted as `arms` says."""
-    abd = np.radians(ARM_POSES_DEG[arms])
+    upper, fore = ARM_POSES[arms]
     R = _rot_z(heading_rad)
     names = list(LINK_NAMES)
     links: list[Link] = []
     for name, parent, jname, ename, joint, axis, length, radius in _TEMPLATE:
         a = np.asarray(axis, dtype=np.float64)
         if "arm" in name or "hand" in name:
-            a = np.array([np.sign(a[0]) * np.sin(abd), 0.0, -np.cos(abd)])
+            d = upper if "upper" in name else fore
+            a = np.array([np.sign(a[0]) * d[0], -d[1], d[2]])  # the body faces -y
         a = a / np.linalg.norm(a)
-        p = parents_end = None
-        if parent and not any(joint):
-            parents_end = links[names.index(parent)].end_m
-        if parents_end is not None:
-            p = parents_end
+        if parent and not any(joint):  # attached at the parent's distal end
+            p = links[names.index(parent)].end_m
         else:
             p = origin_m + R @ (np.asarray(joint) * height_m)
         links.append(
@@ -254,12 +271,14 @@ def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
         cloud.points_world[keep], cloud.colors[keep], cloud.cluster[keep], cloud.normals_world[keep]
     )
     q = sub.points_world.astype(np.float64)
-    height, origin = person_extent(q)
+    extent, origin = person_extent(q)
+    height = extent
     width = float(np.max(np.ptp(q[:, :2], axis=0)))
     if not cfg.min_height_m <= height <= cfg.max_height_m or width > cfg.max_width_m:
         raise InitError(
             f"no person to initialize: the cloud is {height:.2f} m tall and {width:.2f} m wide "
-            f"(a person is {cfg.min_height_m:g}-{cfg.max_height_m:g} m tall, under {cfg.max_width_m:g} m wide)"
+            f"(a person is {cfg.min_height_m:g}-{cfg.max_height_m:g} m tall, "
+            f"under {cfg.max_width_m:g} m wide)"
         )
     tree = cKDTree(q)
     scored = q[rng.choice(len(q), cfg.score_points, replace=False)] if len(q) > cfg.score_points else q
@@ -268,33 +287,256 @@ def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
         yaws = [heading + np.radians(d) for d in cfg.heading_spread_deg]
     else:
         yaws = [2 * np.pi * h / cfg.headings for h in range(cfg.headings)]
-    fits: list[tuple[float, str, Tracker, Skeleton, float, str]] = []
     scores: dict[str, float] = {}
-    for yaw in yaws:
-        for arms in cfg.arm_poses:
-            tmpl = template_skeleton(height, origin, yaw, arms)
-            tracker = Tracker(tmpl, surface_cloud(tmpl, cfg.surface_spacing_m), cfg.tracker)
-            for _ in range(cfg.passes):
-                res = tracker.track(sub)
-            fitted = _skeleton_at(tmpl, res.T_world_link)
-            s = explained(scored, fitted, cfg.explained_m, tree)
-            key = f"{np.degrees(yaw):.0f}/{arms}"
-            scores[key] = s
-            fits.append((s, key, tracker, tmpl, float(np.degrees(yaw)), arms))
-    fits.sort(key=lambda f: -f[0])
-    best: tuple[float, Skeleton, float, str] | None = None
-    for _, _, tracker, tmpl, yaw_deg, arms in fits[: cfg.finalists]:
-        for _ in range(cfg.final_passes):
-            res = tracker.track(sub)
-        fitted = _skeleton_at(tmpl, res.T_world_link)
-        s = explained(q, fitted, cfg.explained_m, tree)
-        if best is None or s > best[0]:
-            best = (s, fitted, yaw_deg, arms)
-    assert best is not None
-    score, skel, yaw_deg, arms = best
+
+    def fit(yaw: float, arms: str, h: float) -> tuple[float, F64]:
+        tmpl = template_skeleton(h, origin, yaw, arms)
+        tracker = Tracker(tmpl, surface_cloud(tmpl, cfg.surface_spacing_m), cfg.tracker)
+        for _ in range(cfg.passes):
+            T = tracker.track(sub).T_world_link
+        score = explained(scored, _skeleton_at(tmpl, T), cfg.explained_m, tree)
+        scores[f"{np.degrees(yaw) % 360.0:.0f}/{arms}/{h:.2f}m"] = score
+        return score, T
+
+    # The heading first (it decides the torso), then the height (a crouching person is shorter than
+    # they stand), then every arm pose at the best heading and height.
+    by_yaw = [(*fit(yaw, cfg.heading_arms, extent), yaw) for yaw in yaws]
+    score0, T_base, yaw = max(by_yaw, key=lambda f: f[0])
+    height = extent
+    for f in cfg.height_factors:
+        s, T = fit(yaw, cfg.heading_arms, extent * f)
+        if s > score0:
+            score0, T_base, height = s, T, extent * f
+    candidates = [T_base] + [fit(yaw, arms, height)[1] for arms in cfg.arm_poses if arms != cfg.heading_arms]
+    if height == extent:
+        candidates += [T for _, T, _ in by_yaw]
+    base = template_skeleton(height, origin, yaw, cfg.heading_arms)
+    T = _compose(base, T_base, candidates, scored, tree, cfg.explained_m)
+    if cfg.limb_search:
+        T = _search_limbs(base, T, scored, tree, cfg.explained_m, cfg.search_directions)
+    composed = _skeleton_at(base, T)
+    tracker = Tracker(composed, surface_cloud(composed, cfg.surface_spacing_m), cfg.tracker)
+    for _ in range(cfg.final_passes):
+        T = tracker.track(sub).T_world_link
+    skel = _skeleton_at(base, _attached(base, T))
     if cfg.refine_radii:
         nrm = sub.normals_world.astype(np.float64) if sub.normals_world is not None else None
-        T = np.stack([lk.frame() for lk in skel.links])
         skel = _skeleton_at(skel, T, _refine_radii(q, nrm, skel, cfg.tracker.segment_max_dist_m))
-        score = explained(q, skel, cfg.explained_m, tree)
-    return InitResult(skel, float(score), height, yaw_deg % 360.0, arms, scores)
+    score = explained(q, skel, cfg.explained_m, tree)
+    return InitResult(skel, float(score), height, float(np.degrees(yaw)) % 360.0, "per limb", scores)
+
+
+def _attached(template: Skeleton, T: F64) -> F64:
+    """T with every child's joint put back where the template attaches it to its parent (a slid
+    shoulder, a limb carried over from another start): forward kinematics, root first."""
+    T = T.copy()
+    for i, lk in enumerate(template.links):
+        if lk.parent < 0:
+            continue
+        Tp = template.links[lk.parent].frame()
+        offset = Tp[:3, :3].T @ (lk.joint_m - Tp[:3, 3])  # the joint in the parent's frame
+        T[i, :3, 3] = T[lk.parent, :3, :3] @ offset + T[lk.parent, :3, 3]
+    return T
+
+
+def _shapes(skeleton: Skeleton) -> LinkShapes:
+    return LinkShapes(
+        np.array([lk.length_m for lk in skeleton.links]), np.array([lk.radius_m for lk in skeleton.links])
+    )
+
+
+def limb_score(
+    points_m: F64, tree: cKDTree, skeleton: Skeleton, T: F64, limb: I64, others: I64, tol_m: float
+) -> float:
+    """How well one limb at poses T explains the cloud: the points near its cylinders that no other
+    link (`others`) explains, times the share of its surface near a point."""
+    shapes = _shapes(skeleton)
+    d, _ = cylinder_distance(points_m, T, shapes)
+    own = d[:, limb].min(axis=1) < tol_m
+    taken = d[:, others].min(axis=1) < tol_m
+    claimed = float(np.count_nonzero(own & ~taken))
+    moved = _skeleton_at(skeleton, T)
+    surf = surface_cloud(Skeleton(moved.links), 0.03)
+    on_limb = np.isin(_surface_link(moved, 0.03), limb)
+    dist, _ = tree.query(surf.points_world[on_limb].astype(np.float64), distance_upper_bound=tol_m)
+    return claimed * float(np.mean(np.isfinite(dist)))
+
+
+def _surface_link(skeleton: Skeleton, spacing_m: float) -> I64:
+    """(N,) the link of each of `surface_cloud(skeleton, spacing_m)`'s points."""
+    counts = [
+        max(3, int(np.ceil(lk.length_m / spacing_m)))
+        * max(8, int(np.ceil(2 * np.pi * lk.radius_m / spacing_m)))
+        for lk in skeleton.links
+    ]
+    return np.repeat(np.arange(len(counts)), counts)
+
+
+def _compose(
+    base: Skeleton, T_base: F64, candidates: list[F64], points_m: F64, tree: cKDTree, tol_m: float
+) -> F64:
+    """T_base with each limb replaced by the candidate fit that explains the cloud best with it, the
+    limb carried over relative to its parent (chest or pelvis) so the joints stay attached."""
+    T = T_base.copy()
+    names = list(base.names)
+    torso = np.array([names.index(n) for n in TORSO])
+    limbs = [np.array([names.index(n) for n in limb]) for limb in LIMBS]
+    for k, limb in enumerate(limbs):
+        parent = base.links[int(limb[0])].parent
+        others = np.concatenate([torso] + [lb for j, lb in enumerate(limbs) if j != k])
+        best, best_T = -1.0, T[limb]
+        for C in candidates:
+            trial = T.copy()
+            move = T[parent] @ np.linalg.inv(C[parent])
+            trial[limb] = move @ C[limb]
+            s = limb_score(points_m, tree, base, trial, limb, others, tol_m)
+            if s > best:
+                best, best_T = s, trial[limb]
+        T[limb] = best_T
+    return T
+
+
+def _sphere(n: int) -> F64:
+    """(n, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = np.pi * (1 + 5**0.5) * k
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _segment_distance(points_m: F64, start: F64, dirs: F64, length: float, radius: float) -> F64:
+    """(N, D) distance of each point to the cylinder mantles from `start` along each of `dirs`."""
+    rel = points_m - start
+    t = rel @ dirs.T  # (N, D)
+    radial = np.sqrt(np.maximum((rel * rel).sum(axis=1)[:, None] - t * t, 0.0))
+    over = np.maximum(0.0, np.maximum(-t, t - length))
+    out: F64 = np.hypot(radial - radius, over)
+    return out
+
+
+def _mantle(start: F64, axis: F64, length: float, radius: float, spacing_m: float = 0.03) -> F64:
+    lk = Link("x", -1, start, axis, length, radius)
+    return surface_cloud(Skeleton((lk,)), spacing_m).points_world.astype(np.float64)
+
+
+def _unit_mantle(spacing_m: float, length: float, radius: float) -> F64:
+    """(M, 3) mantle samples of a cylinder along +z from the origin."""
+    lk = Link("x", -1, np.zeros(3), np.array([0.0, 0.0, 1.0]), length, radius)
+    return surface_cloud(Skeleton((lk,)), spacing_m).points_world.astype(np.float64)
+
+
+def _mantles(starts: F64, dirs: F64, unit: F64) -> F64:
+    """(S, D, M, 3) `unit` mantle samples turned onto each of `dirs` from each of `starts` (S, 3)."""
+    R = np.stack([_rotation_between(np.array([0.0, 0.0, 1.0]), d) for d in dirs])  # (D, 3, 3)
+    turned = np.einsum("dij,mj->dmi", R, unit)
+    out: F64 = starts[:, None, None, :] + turned[None]
+    return out
+
+
+def _search_limbs(base: Skeleton, T: F64, points_m: F64, tree: cKDTree, tol_m: float, n_dirs: int) -> F64:
+    """Each limb re-aimed by exhaustive search: every pair of directions (of `n_dirs` on the sphere)
+    for its proximal link and for the rest of it (forearm and hand straight, or the shin; a foot is
+    then aimed on its own). A pose scores the cloud points near it that no other link explains, times
+    the share of its mantle near a cloud point (a limb through the torso or in the air scores low).
+    The current pose competes too; the joints stay attached, the subtree follows."""
+    T = T.copy()
+    names = list(base.names)
+    dirs = _sphere(n_dirs)
+    shapes = _shapes(base)
+    for limb in LIMBS:
+        idx = [names.index(n) for n in limb]
+        others = [i for i in range(len(names)) if i not in idx]
+        d_other, _ = cylinder_distance(
+            points_m, T[others], LinkShapes(shapes.lengths_m[others], shapes.radii_m[others])
+        )
+        # A point counts for the limb where it is near the limb and nearer it than to any other link.
+        pts, bound = points_m, np.minimum(d_other.min(axis=1), tol_m)[:, None]
+        # Only the big links are solid enough to rule out a limb lying inside them.
+        big = [i for i in others if names[i] in (*TORSO, "l_thigh", "r_thigh")]
+        solids = (T[big], LinkShapes(shapes.lengths_m[big], shapes.radii_m[big]))
+        is_arm = "arm" in limb[0]
+        chain = idx if is_arm else idx[:2]
+        L0, r0 = float(shapes.lengths_m[chain[0]]), float(shapes.radii_m[chain[0]])
+        L1 = float(sum(shapes.lengths_m[j] for j in chain[1:]))
+        r1 = float(shapes.radii_m[chain[1]])
+        j0 = T[chain[0], :3, 3].copy()
+        cur0, cur1 = T[chain[0], :3, 2], T[chain[1], :3, 2]
+        d0 = np.vstack([dirs, cur0])  # (D0, 3): the current direction competes
+        d1 = np.vstack([dirs, cur1])
+        elbows = j0 + d0 * L0  # (D0, 3)
+        near0 = _segment_distance(pts, j0, d0, L0, r0) < bound  # (N, D0)
+        # Points near the lower link for every (elbow, direction): (D0, N, D1).
+        near1 = np.stack([_segment_distance(pts, e, d1, L1, r1) < bound for e in elbows])
+        claimed = (near0.T[:, :, None] | near1).sum(axis=1)  # (D0, D1)
+        cov0 = _covered(tree, _mantles(j0[None], d0, _unit_mantle(0.04, L0, r0))[0], tol_m, solids)  # (D0,)
+        cov1 = _covered(tree, _mantles(elbows, d1, _unit_mantle(0.04, L1, r1)), tol_m, solids)  # (D0, D1)
+        w0, w1 = L0 * r0, L1 * r1  # mantle areas, up to 2 pi
+        score = claimed * (w0 * cov0[:, None] + w1 * cov1) / (w0 + w1)
+        a, b = np.unravel_index(int(np.argmax(score)), score.shape)
+        _aim(T, idx, 0, j0, d0[a])
+        _aim(T, idx, 1, elbows[a], d1[b])
+        if not is_arm:
+            _aim_foot(T, idx, base, pts, bound, tree, dirs, tol_m, solids)
+    return T
+
+
+def _covered(tree: cKDTree, samples: F64, tol_m: float, solids: tuple[F64, LinkShapes] | None = None) -> F64:
+    """The share of each sample set (..., M, 3) within tol_m of the cloud in `tree`, not counting
+    samples inside one of the `solids` (T_world_link and shapes of other links): (...)."""
+    flat = samples.reshape(-1, 3)
+    dist, _ = tree.query(flat, distance_upper_bound=tol_m)
+    ok = np.isfinite(dist)
+    if solids is not None:
+        T, shapes = solids
+        for k in range(len(T)):
+            local = (flat - T[k, :3, 3]) @ T[k, :3, :3]
+            inside = (np.hypot(local[:, 0], local[:, 1]) < shapes.radii_m[k]) & (local[:, 2] > 0)
+            ok &= ~(inside & (local[:, 2] < shapes.lengths_m[k]))
+    out: F64 = ok.reshape(samples.shape[:-1]).mean(axis=-1)
+    return out
+
+
+def _aim(T: F64, idx: list[int], k: int, start: F64, axis: F64) -> None:
+    """Turn link idx[k] about `start` (its joint) onto `axis`; the links after it in idx follow."""
+    R = _rotation_between(T[idx[k], :3, 2], axis / np.linalg.norm(axis))
+    for j in idx[k:]:
+        T[j, :3, :3] = R @ T[j, :3, :3]
+        T[j, :3, 3] = start + R @ (T[j, :3, 3] - T[idx[k], :3, 3])
+    T[idx[k], :3, 3] = start
+
+
+def _aim_foot(
+    T: F64,
+    idx: list[int],
+    base: Skeleton,
+    pts: F64,
+    bound: F64,
+    tree: cKDTree,
+    dirs: F64,
+    tol_m: float,
+    solids: tuple[F64, LinkShapes],
+) -> None:
+    i = idx[2]
+    ankle = T[idx[1], :3, 3] + T[idx[1], :3, 2] * base.links[idx[1]].length_m
+    L, r = base.links[i].length_m, base.links[i].radius_m
+    # Toes point forwards: only directions within about 70 degrees of the template's forward count.
+    fwd = base.links[i].axis * np.array([1.0, 1.0, 0.0])
+    fwd /= np.linalg.norm(fwd)
+    d = np.vstack([dirs[dirs @ fwd > 0.35], T[i, :3, 2]])
+    claimed = (_segment_distance(pts, ankle, d, L, r) < bound).sum(axis=0)
+    cover = _covered(tree, _mantles(ankle[None], d, _unit_mantle(0.03, L, r))[0], tol_m, solids)
+    _aim(T, idx, 2, ankle, d[int(np.argmax(claimed * cover))])
+
+
+def _rotation_between(a: F64, b: F64) -> F64:
+    """The smallest rotation taking unit vector a to unit vector b."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1 + 1e-9:
+        p = np.cross(a, [1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.cross(a, [0.0, 1.0, 0.0])
+        p /= np.linalg.norm(p)
+        return 2 * np.outer(p, p) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    out: F64 = np.eye(3) + vx + vx @ vx / (1 + c)
+    return out

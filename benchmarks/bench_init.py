@@ -1,0 +1,111 @@
+"""Benchmark `skelcomp init` against the captures' ground truth: one JSON object on stdout.
+
+    python benchmarks/bench_init.py [CAPTURE ...]
+
+For each capture, and for each variant of the geometric method (ARTICP from several starts alone;
+then also the per-limb direction search), the frame-0 skeleton is estimated from the RGB-D data
+and the calibration, then scored against truth/ (which only this script reads): joint errors (the
+links' proximal joints and distal ends, matched by name), link-length errors relative to the truth
+skeleton's, and the seconds the initialization took (fusion included). Without arguments it runs the
+six issue-16 captures: 01_01 and 01_03 from data/captures (fresh-1..4) and two Boxing_Toes captures,
+synthesized into /tmp/r16b if missing.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.tools.synth import SynthConfig, synthesize  # noqa: E402
+from skelcomp_core.capture import Capture, load_ground_truth, load_initial_skeleton  # noqa: E402
+from skelcomp_core.track.init import InitConfig, initialize  # noqa: E402
+
+BOXING = Path("/usr/share/assimp/models/BVH/Boxing_Toes.bvh")
+DEFAULT = [ROOT / "data/captures" / f"fresh-{i}" for i in (1, 3, 2, 4)] + [
+    Path(f"/tmp/r16b/cap-boxing-{s}") for s in (100, 400)
+]
+VARIANTS = {"multistart": InitConfig(limb_search=False), "multistart+limb_search": InitConfig()}
+
+
+def ensure(path: Path) -> Path:
+    if not (path / "capture.json").exists() and path.name.startswith("cap-boxing-"):
+        start = int(path.name.rsplit("-", 1)[1])
+        synthesize(
+            SynthConfig(motion=str(BOXING), out=path, frames=5, start=start, seed=start), progress=False
+        )
+    return path
+
+
+def score(path: Path, cfg: InitConfig) -> dict[str, Any]:
+    cap = Capture(path)
+    t0 = time.perf_counter()
+    res = initialize(cap.fuse(0, stride=2, normals=True), cfg)
+    seconds = time.perf_counter() - t0
+    gt = load_ground_truth(path)
+    truth = load_initial_skeleton(path)
+    errs = {}
+    for lk in res.skeleton.links:
+        for name, p in ((lk.joint_name, lk.joint_m), (lk.end_name, lk.end_m)):
+            errs[name] = float(np.linalg.norm(p - gt.joints_m[0, gt.joint_names.index(name)]))
+    e = np.array(list(errs.values()))
+    lengths = {
+        a.name: a.length_m / b.length_m - 1 for a, b in zip(res.skeleton.links, truth.links, strict=True)
+    }
+    worst = max(errs, key=lambda k: errs[k])
+    return {
+        "median_joint_error_m": float(np.median(e)),
+        "max_joint_error_m": float(e.max()),
+        "worst_joint": worst,
+        "max_length_error": float(max(abs(v) for v in lengths.values())),
+        "median_length_error": float(np.median(np.abs(list(lengths.values())))),
+        "seconds": seconds,
+        "confidence": res.confidence,
+        "height_m": res.height_m,
+    }
+
+
+def main() -> None:
+    paths = [Path(p) for p in sys.argv[1:]] or DEFAULT
+    out: dict[str, Any] = {"captures": {}, "summary": {}}
+    # Warm the compiled kernels so the first capture's time is not their compilation.
+    initialize(
+        Capture(ensure(paths[0])).fuse(0, stride=2, normals=True), InitConfig(arm_poses=("a",), passes=1)
+    )
+    for p in paths:
+        cap = Capture(ensure(p))
+        src = cap.meta.get("source", {})
+        row: dict[str, Any] = {
+            "clip": Path(str(src.get("motion", "?"))).stem,
+            "start": src.get("start_frame"),
+        }
+        for name, cfg in VARIANTS.items():
+            row[name] = score(p, cfg)
+        out["captures"][p.name] = row
+    for name in VARIANTS:
+        rows = [r[name] for r in out["captures"].values()]
+        out["summary"][name] = {
+            "median_of_median_joint_error_m": float(np.median([r["median_joint_error_m"] for r in rows])),
+            "worst_max_joint_error_m": float(max(r["max_joint_error_m"] for r in rows)),
+            "worst_length_error": float(max(r["max_length_error"] for r in rows)),
+            "max_seconds": float(max(r["seconds"] for r in rows)),
+            "captures_meeting_targets": sum(
+                r["median_joint_error_m"] <= 0.04
+                and r["max_joint_error_m"] <= 0.10
+                and r["max_length_error"] <= 0.10
+                and r["seconds"] <= 5.0
+                for r in rows
+            ),
+        }
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
