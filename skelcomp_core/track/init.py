@@ -451,7 +451,12 @@ def _search_limbs(base: Skeleton, T: F64, points_m: F64, tree: cKDTree, tol_m: f
             points_m, T[others], LinkShapes(shapes.lengths_m[others], shapes.radii_m[others])
         )
         # A point counts for the limb where it is near the limb and nearer it than to any other link.
-        pts, bound = points_m, np.minimum(d_other.min(axis=1), tol_m)[:, None]
+        reach = float(sum(shapes.lengths_m[j] for j in idx)) + 0.1
+        j0 = T[idx[0], :3, 3].copy()
+        near = (np.linalg.norm(points_m - j0, axis=1) < reach) & (d_other.min(axis=1) > 0.003)
+        pts, bound = points_m[near], np.minimum(d_other[near].min(axis=1), tol_m)[:, None]
+        if len(pts) < 10:
+            continue
         # Only the big links are solid enough to rule out a limb lying inside them.
         big = [i for i in others if names[i] in (*TORSO, "l_thigh", "r_thigh")]
         solids = (T[big], LinkShapes(shapes.lengths_m[big], shapes.radii_m[big]))
@@ -460,7 +465,6 @@ def _search_limbs(base: Skeleton, T: F64, points_m: F64, tree: cKDTree, tol_m: f
         L0, r0 = float(shapes.lengths_m[chain[0]]), float(shapes.radii_m[chain[0]])
         L1 = float(sum(shapes.lengths_m[j] for j in chain[1:]))
         r1 = float(shapes.radii_m[chain[1]])
-        j0 = T[chain[0], :3, 3].copy()
         cur0, cur1 = T[chain[0], :3, 2], T[chain[1], :3, 2]
         d0 = np.vstack([dirs, cur0])  # (D0, 3): the current direction competes
         d1 = np.vstack([dirs, cur1])
