@@ -109,6 +109,7 @@ class InitConfig:
     refine_radii: bool = True
     limb_search: bool = True  # then search each limb's link directions exhaustively (one link at a time)
     search_directions: int = 50  # directions on the sphere each link tries
+    search_pairs: int = 12  # the proximal link's best directions (on its own) paired with the rest's
     seed: int = 0
     tracker: TrackerConfig = field(default_factory=_init_tracker)
 
@@ -313,7 +314,7 @@ def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
     base = template_skeleton(height, origin, yaw, cfg.heading_arms)
     T = _compose(base, T_base, candidates, scored, tree, cfg.explained_m)
     if cfg.limb_search:
-        T = _search_limbs(base, T, scored, tree, cfg.explained_m, cfg.search_directions)
+        T = _search_limbs(base, T, scored, tree, cfg.explained_m, cfg.search_directions, cfg.search_pairs)
     composed = _skeleton_at(base, T)
     tracker = Tracker(composed, surface_cloud(composed, cfg.surface_spacing_m), cfg.tracker)
     for _ in range(cfg.final_passes):
@@ -434,7 +435,9 @@ def _mantles(starts: F64, dirs: F64, unit: F64) -> F64:
     return out
 
 
-def _search_limbs(base: Skeleton, T: F64, points_m: F64, tree: cKDTree, tol_m: float, n_dirs: int) -> F64:
+def _search_limbs(
+    base: Skeleton, T: F64, points_m: F64, tree: cKDTree, tol_m: float, n_dirs: int, top_pairs: int = 12
+) -> F64:
     """Each limb re-aimed by exhaustive search: every pair of directions (of `n_dirs` on the sphere)
     for its proximal link and for the rest of it (forearm and hand straight, or the shin; a foot is
     then aimed on its own). A pose scores the cloud points near it that no other link explains, times
@@ -468,12 +471,15 @@ def _search_limbs(base: Skeleton, T: F64, points_m: F64, tree: cKDTree, tol_m: f
         cur0, cur1 = T[chain[0], :3, 2], T[chain[1], :3, 2]
         d0 = np.vstack([dirs, cur0])  # (D0, 3): the current direction competes
         d1 = np.vstack([dirs, cur1])
-        elbows = j0 + d0 * L0  # (D0, 3)
         near0 = _segment_distance(pts, j0, d0, L0, r0) < bound  # (N, D0)
+        cov0 = _covered(tree, _mantles(j0[None], d0, _unit_mantle(0.04, L0, r0))[0], tol_m, solids)  # (D0,)
+        # Only the proximal link's best directions on its own are paired (and the current one).
+        top = np.unique(np.append(np.argsort(-near0.sum(axis=0) * cov0)[:top_pairs], len(d0) - 1))
+        d0, near0, cov0 = d0[top], near0[:, top], cov0[top]
+        elbows = j0 + d0 * L0  # (D0, 3)
         # Points near the lower link for every (elbow, direction): (D0, N, D1).
         near1 = np.stack([_segment_distance(pts, e, d1, L1, r1) < bound for e in elbows])
         claimed = (near0.T[:, :, None] | near1).sum(axis=1)  # (D0, D1)
-        cov0 = _covered(tree, _mantles(j0[None], d0, _unit_mantle(0.04, L0, r0))[0], tol_m, solids)  # (D0,)
         cov1 = _covered(tree, _mantles(elbows, d1, _unit_mantle(0.04, L1, r1)), tol_m, solids)  # (D0, D1)
         w0, w1 = L0 * r0, L1 * r1  # mantle areas, up to 2 pi
         score = claimed * (w0 * cov0[:, None] + w1 * cov1) / (w0 + w1)
