@@ -47,7 +47,9 @@ def ensure(path: Path) -> Path:
 def score(path: Path, cfg: InitConfig) -> dict[str, Any]:
     cap = Capture(path)
     t0 = time.perf_counter()
-    res = initialize(cap.fuse(0, stride=2, normals=True), cfg)
+    cloud = cap.fuse(0, stride=2, normals=True)
+    t1 = time.perf_counter()
+    res = initialize(cloud, cfg)
     seconds = time.perf_counter() - t0
     gt = load_ground_truth(path)
     truth = load_initial_skeleton(path)
@@ -67,6 +69,7 @@ def score(path: Path, cfg: InitConfig) -> dict[str, Any]:
         "max_length_error": float(max(abs(v) for v in lengths.values())),
         "median_length_error": float(np.median(np.abs(list(lengths.values())))),
         "seconds": seconds,
+        "fuse_seconds": t1 - t0,
         "confidence": res.confidence,
         "height_m": res.height_m,
     }

@@ -71,7 +71,6 @@ def test_refuses_a_cloud_that_is_no_person() -> None:
         initialize(_cloud(floor))
 
 
-@pytest.mark.slow
 def test_recovers_a_mid_motion_skeleton_without_truth(one_frame: Path, tmp_path: Path) -> None:
     """Init on a copy without truth/; score against the original's truth. The tolerances are what
     this method reaches on this frame (measured 6.3 cm median, 25 cm max: docs/init.md) with some
@@ -101,7 +100,6 @@ MEDIAN_TOL_M = 0.08
 MAX_TOL_M = 0.35
 
 
-@pytest.mark.slow
 def test_cli_writes_a_skeleton_in_the_truth_format(one_frame: Path, tmp_path: Path) -> None:
     from services.cli import main
 
