@@ -1,6 +1,6 @@
 """Benchmark `skelcomp init` against the captures' ground truth: one JSON object on stdout.
 
-    python benchmarks/bench_init.py [CAPTURE ...]
+    python benchmarks/bench_init.py [--track N] [CAPTURE ...]
 
 For each capture, and for each variant of the geometric method (ARTICP from several starts alone;
 then also the per-limb direction search), the frame-0 skeleton is estimated from the RGB-D data
@@ -8,7 +8,8 @@ and the calibration, then scored against truth/ (which only this script reads): 
 links' proximal joints and distal ends, matched by name), link-length errors relative to the truth
 skeleton's, and the seconds the initialization took (fusion included). Without arguments it runs the
 six issue-16 captures: 01_01 and 01_03 from data/captures (fresh-1..4) and two Boxing_Toes captures,
-synthesized into /tmp/r16b if missing.
+synthesized into /tmp/r16b if missing. `--track N` also tracks the first N frames from the automatic
+skeleton and from the truth's, and reports both runs' e_t (the paper's normalized joint error).
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ sys.path.insert(0, str(ROOT))
 
 from services.tools.synth import SynthConfig, synthesize  # noqa: E402
 from skelcomp_core.capture import Capture, load_ground_truth, load_initial_skeleton  # noqa: E402
+from skelcomp_core.metrics import bounding_ball, normalized_joint_error  # noqa: E402
+from skelcomp_core.skeleton import Skeleton  # noqa: E402
+from skelcomp_core.track.articp import Tracker  # noqa: E402
 from skelcomp_core.track.init import InitConfig, initialize  # noqa: E402
 
 BOXING = Path("/usr/share/assimp/models/BVH/Boxing_Toes.bvh")
@@ -75,8 +79,29 @@ def score(path: Path, cfg: InitConfig) -> dict[str, Any]:
     }
 
 
+def track_e_t(cap: Capture, skel: Skeleton, frames: int) -> dict[str, float]:
+    """Mean and max e_t of ARTICP over the first `frames` frames, started from `skel`."""
+    gt = load_ground_truth(cap.path)
+    tracker = Tracker(skel, cap.fuse(0, stride=2, normals=True))
+    pairs = [(k, gt.joint_names.index(n)) for k, n in enumerate(tracker.point_names) if n in gt.joint_names]
+    e = []
+    for i in range(min(frames, cap.frame_count)):
+        cloud = cap.fuse(i, stride=4, normals=True)
+        res = tracker.track(cloud)
+        _, radius = bounding_ball(cloud.points_world)
+        est = res.points_m[[k for k, _ in pairs]]
+        e.append(
+            normalized_joint_error(est, gt.joints_m[i, [g for _, g in pairs]].astype(np.float64), radius)
+        )
+    return {"mean_e_t": float(np.mean(e)), "max_e_t": float(np.max(e))}
+
+
 def main() -> None:
-    paths = [Path(p) for p in sys.argv[1:]] or DEFAULT
+    args = sys.argv[1:]
+    track = 0
+    if args[:1] == ["--track"]:
+        track, args = int(args[1]), args[2:]
+    paths = [Path(p) for p in args] or DEFAULT
     out: dict[str, Any] = {"captures": {}, "summary": {}}
     # Warm the compiled kernels so the first capture's time is not their compilation.
     initialize(
@@ -91,6 +116,10 @@ def main() -> None:
         }
         for name, cfg in VARIANTS.items():
             row[name] = score(p, cfg)
+        if track:
+            auto = initialize(cap.fuse(0, stride=2, normals=True)).skeleton
+            row["track_from_auto"] = track_e_t(cap, auto, track)
+            row["track_from_truth"] = track_e_t(cap, load_initial_skeleton(p), track)
         out["captures"][p.name] = row
     for name in VARIANTS:
         rows = [r[name] for r in out["captures"].values()]
