@@ -76,7 +76,7 @@ def _cmd(a: argparse.Namespace) -> int:
     else:
         print(
             f"skeleton of a {s['height_m']:.2f} m person, confidence {s['confidence']:.2f} "
-            f"(heading {s['heading_deg']:.0f} deg, start arms {s['arm_pose']}), {seconds:.1f} s"
+            f"(facing {s['heading_deg']:.0f} deg from -y), {seconds:.1f} s"
             + (f"; written to {a.out}" if a.out is not None else "")
         )
     return 0
@@ -89,7 +89,6 @@ def summary(cap: Capture, res: InitResult, seconds: float, frames: int) -> dict[
         "confidence": res.confidence,
         "height_m": res.height_m,
         "heading_deg": res.heading_deg,
-        "arm_pose": res.arm_pose,
         "seconds": seconds,
         "skeleton": res.skeleton.to_dict(),
     }

@@ -128,8 +128,7 @@ class InitResult:
     confidence: float  # in [0, 1]: explained share of the cloud times covered share of the model
     height_m: float  # the height the template was scaled to
     heading_deg: float  # the winning start's heading (0: facing -y)
-    arm_pose: str  # the winning start's arm pose
-    scores: dict[str, float]  # every start's score after its first passes, "heading/arms"
+    scores: dict[str, float]  # every start's explained score, keyed "heading/arms/height"
 
 
 def _rot_z(yaw: float) -> F64:
@@ -324,7 +323,7 @@ def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
         nrm = sub.normals_world.astype(np.float64) if sub.normals_world is not None else None
         skel = _skeleton_at(skel, T, _refine_radii(q, nrm, skel, cfg.tracker.segment_max_dist_m))
     score = explained(q, skel, cfg.explained_m, tree)
-    return InitResult(skel, float(score), height, float(np.degrees(yaw)) % 360.0, "per limb", scores)
+    return InitResult(skel, float(score), height, float(np.degrees(yaw)) % 360.0, scores)
 
 
 def _attached(template: Skeleton, T: F64) -> F64:
