@@ -38,7 +38,17 @@ from typing import Any, TypeVar
 import numpy as np
 import zenoh
 
-from protocol import FrameFlags, FramePacket, ModelPacket, ProtocolError, StatsMessage, decode_as
+from protocol import (
+    FrameFlags,
+    FramePacket,
+    InvalidField,
+    MessageKind,
+    ModelPacket,
+    ProtocolError,
+    StatsMessage,
+    decode_as,
+    peek_kind,
+)
 from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float, parse_sink, positive_int
 from services.live import topics
 from services.live.adapt import FeedbackReporter, feedback_key
@@ -176,7 +186,12 @@ class DecoderCounts:
 
 
 class _Inbox:
-    """What the zenoh callbacks hand the main thread; they only enqueue and wake it."""
+    """What the zenoh callbacks hand the main thread; they only enqueue and wake it.
+
+    A frame's 8-byte header is checked here, before it is queued: a flood of garbage on the frame
+    topic would otherwise fill the bounded queue faster than the main thread can reject it, and push
+    the real frames off its end. What fails is only counted (`header_rejects`, the newest reason)
+    for the main thread to log and add to its rejections."""
 
     def __init__(self) -> None:
         self.wake = threading.Event()
@@ -184,12 +199,32 @@ class _Inbox:
         self.models: collections.deque[bytes] = collections.deque(maxlen=4)
         self.stats: collections.deque[bytes] = collections.deque(maxlen=16)
         self.overflow = 0  # frames that fell off a full queue
+        self._lock = threading.Lock()
+        self._header_rejects = 0
+        self._header_last = ""
 
     def on_frame(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        try:
+            kind = peek_kind(data)
+            if kind != MessageKind.FRAME:
+                raise InvalidField(f"packet: a {getattr(kind, 'name', kind)} message on the frame topic")
+        except ProtocolError as e:
+            with self._lock:
+                self._header_rejects += 1
+                self._header_last = str(e)
+            return
         if len(self.frames) == self.frames.maxlen:
             self.overflow += 1
-        self.frames.append(sample.payload.to_bytes())
+        self.frames.append(data)
         self.wake.set()
+
+    def take_header_rejects(self) -> tuple[int, str]:
+        """The frames refused by their header since the last call, and the newest reason."""
+        with self._lock:
+            n, last = self._header_rejects, self._header_last
+            self._header_rejects = 0
+        return n, last
 
     def on_model(self, sample: zenoh.Sample) -> None:
         self.models.append(sample.payload.to_bytes())
@@ -305,6 +340,11 @@ class Decoder(Service):
                 break
         for _, st in self._drain(self.inbox.stats, StatsMessage, "stats"):
             self._add_quality(st)
+        n, last = self.inbox.take_header_rejects()
+        if n:
+            self.counts.rejected += n
+            self.rejects_unlogged["frame"] += n
+            self.reject_last = f"frame: {last}"
         self._log_quality()
         self._log_rejects()
         c = self.counts
