@@ -233,6 +233,17 @@ def _args() -> argparse.Namespace:
     return ap.parse_args()
 
 
+def make_certs(wd: Path) -> Path:
+    """A throw-away federation (a CA, sites A and B on 127.0.0.1) in the work dir, made once."""
+    certs = wd / "certs"
+    subprocess.run(
+        [sys.executable, "-m", "services.cli", "certs", "federation", "--dir", str(certs),
+         "--if-missing", "A=127.0.0.1", "B=127.0.0.1"],
+        check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    return certs
+
+
 def _routers(a: argparse.Namespace, wd: Path, ea: str, eb: str, child: Callable[..., Child]) -> list[Child]:
     """Router A and router B (B dials A): over mTLS with each site's access rules (`--tls`; the
     services keep their loopback tcp/ endpoints), or plain TCP (`--insecure`)."""
@@ -241,12 +252,7 @@ def _routers(a: argparse.Namespace, wd: Path, ea: str, eb: str, child: Callable[
             child("router-A", "router", "--site", "A", "--listen", ea, "--insecure"),
             child("router-B", "router", "--site", "B", "--listen", eb, "--connect", ea, "--insecure"),
         ]
-    certs = wd / "certs"
-    subprocess.run(
-        [sys.executable, "-m", "services.cli", "certs", "federation", "--dir", str(certs),
-         "--if-missing", "A=127.0.0.1", "B=127.0.0.1"],
-        check=True, stdout=subprocess.DEVNULL,
-    )  # fmt: skip
+    certs = make_certs(wd)
     link = f"tls/127.0.0.1:{free_port()}"
     sec = ["--certs", str(certs)]
     return [

@@ -39,7 +39,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench_live import _stop, _summary  # type: ignore[import-not-found]
+from bench_live import _stop, _summary, make_certs  # type: ignore[import-not-found]
 
 from services.sites.site import Child, free_port, wait_for_port
 from services.tools.wanproxy import LinkShape, WanProxy
@@ -158,19 +158,6 @@ def _children(
     ]  # fmt: skip
 
 
-def _certs(wd: Path) -> Path:
-    """A throw-away federation (a CA, sites A and B on 127.0.0.1) in the work dir, made once."""
-    import subprocess
-
-    certs = wd / "certs"
-    subprocess.run(
-        [sys.executable, "-m", "services.cli", "certs", "federation", "--dir", str(certs),
-         "--if-missing", "A=127.0.0.1", "B=127.0.0.1"],
-        check=True, stdout=subprocess.DEVNULL,
-    )  # fmt: skip
-    return certs
-
-
 def _wait_listening(ch: Child, timeout_s: float = 20.0) -> None:
     port = int(ch.argv[ch.argv.index("--listen") + 1].rpartition(":")[2])
     if not wait_for_port("127.0.0.1", port, timeout_s, ch.alive):
@@ -245,7 +232,7 @@ def run_scenario(name: str, a: argparse.Namespace, wd: Path) -> dict[str, Any]:
     pa, pb = free_port(), free_port()
     tls = None
     if a.tls:
-        tls = (_certs(wd), free_port())
+        tls = (make_certs(wd), free_port())
     proxy = WanProxy(pa if tls is None else tls[1], seed=1)  # in front of A's site-link endpoint
     proxy_port = proxy.start()
     children = _children(a, wd / name, pa, pb, proxy_port, tls)
