@@ -35,7 +35,6 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 B = npt.NDArray[np.bool_]
 
-_FAR = 1e3  # metres: where a missing cache candidate is put (as NeighbourCache does)
 #: A group gets a coarse first pass only with at least this many points per coarse share.
 COARSE_MIN_ROWS = 40
 
@@ -182,33 +181,29 @@ def _bind(
     row: int, x: float, y: float, z: float, qcell: int,
     tpts: F64, sorted_points: F64, order: I64, start: I64, origin: F64, dims: I64, h: float,
     tcell: I64, compat: B, use_cells: bool, avail: B, kc: int, bound: float,
-    anchor: F64, cand: I64, ok: B, rel: F64, rel_sq: F64, reach: F64, d2buf: F64, ibuf: I64,
+    anchor: F64, cand: I64, n_ok: I64, rel: F64, reach: F64, d2buf: F64, ibuf: I64,
 ) -> tuple[float, int]:  # fmt: skip
-    """Bind cache row `row` at (x, y, z): its kc nearest targets within `bound`, nearest first,
-    which of them may be matched, their offsets from (x, y, z) and the reach within which every
-    target is among them. Returns its answer there (distance, target or -1): the nearest allowed one
-    of them."""
+    """Bind cache row `row` at (x, y, z): of its kc nearest targets within `bound`, the ones that may
+    be matched, nearest first (n_ok[row] of them), their offsets from (x, y, z), and the reach within
+    which every target is among the kc. Returns its answer there (distance, target or -1): the
+    nearest of them. (Only allowed candidates can answer, so only they are kept: a lookup scans
+    fewer, in the same order, and finds the same one.)"""
     found = knn_into(x, y, z, sorted_points, order, start, origin, dims, h, kc, bound, d2buf, ibuf)
-    best = -1
+    c = 0
     for j in range(kc):
         i = ibuf[j]
-        cand[row, j] = i
-        if i >= 0:
+        if i >= 0 and avail[i] and (not use_cells or compat[qcell, tcell[i]]):
             rx, ry, rz = tpts[i, 0] - x, tpts[i, 1] - y, tpts[i, 2] - z
-            allowed = avail[i] and (not use_cells or compat[qcell, tcell[i]])
-            if allowed and best < 0:
-                best = j
-        else:
-            rx, ry, rz = _FAR, _FAR, _FAR
-            allowed = False
-        ok[row, j] = allowed
-        rel[row, j, 0], rel[row, j, 1], rel[row, j, 2] = rx, ry, rz
-        rel_sq[row, j] = rx * rx + ry * ry + rz * rz
+            cand[row, c] = i
+            rel[row, c, 0], rel[row, c, 1], rel[row, c, 2] = rx, ry, rz
+            rel[row, c, 3] = rx * rx + ry * ry + rz * rz
+            c += 1
+    n_ok[row] = c
     reach[row] = math.sqrt(d2buf[kc - 1]) if found == kc else bound
     anchor[row, 0], anchor[row, 1], anchor[row, 2] = x, y, z
-    if best < 0:
+    if c == 0:
         return np.inf, -1
-    return math.sqrt(rel_sq[row, best]), cand[row, best]
+    return math.sqrt(rel[row, 0, 3]), cand[row, 0]
 
 
 @kernel
@@ -429,9 +424,8 @@ def _fit_level(
     bound = max_d + margin
     anchor = np.empty((n, 3))
     cand = np.empty((n, kc), np.int64)
-    allowed = np.empty((n, kc), np.bool_)
-    rel = np.empty((n, kc, 3))
-    rel_sq = np.empty((n, kc))
+    n_ok = np.zeros(n, np.int64)
+    rel = np.empty((n, kc, 4))  # offsets from the anchor and their squared length
     reach = np.empty(n)
     d2buf = np.empty(kc)
     ibuf = np.empty(kc, np.int64)
@@ -491,7 +485,7 @@ def _fit_level(
                     y = Ru[1, 0] * x0 + Ru[1, 1] * y0 + Ru[1, 2] * z0 + tu[1]
                     z = Ru[2, 0] * x0 + Ru[2, 1] * y0 + Ru[2, 2] * z0 + tu[2]
                     _bind(r, x, y, z, qcell[r], tpts, sorted_points, order, start, origin, dims, h, tcell,
-                          compat, use_cells, avail, kc, bound, anchor, cand, allowed, rel, rel_sq, reach,
+                          compat, use_cells, avail, kc, bound, anchor, cand, n_ok, rel, reach,
                           d2buf, ibuf)  # fmt: skip
                     bound_at[r] = True
         while True:
@@ -515,11 +509,9 @@ def _fit_level(
                     ox, oy, oz = x - anchor[r, 0], y - anchor[r, 1], z - anchor[r, 2]
                     m2 = ox * ox + oy * oy + oz * oz
                     best, bd = -1, np.inf
-                    for j in range(kc):
-                        if cand[r, j] < 0:
-                            break
-                        d2 = rel_sq[r, j] - 2.0 * (rel[r, j, 0] * ox + rel[r, j, 1] * oy + rel[r, j, 2] * oz)
-                        if allowed[r, j] and d2 < bd:
+                    for j in range(n_ok[r]):
+                        d2 = rel[r, j, 3] - 2.0 * (rel[r, j, 0] * ox + rel[r, j, 1] * oy + rel[r, j, 2] * oz)
+                        if d2 < bd:
                             best, bd = j, d2
                     dd = math.sqrt(max(bd + m2, 0.0)) if best >= 0 else np.inf
                     ii = cand[r, best] if best >= 0 else -1
@@ -529,8 +521,8 @@ def _fit_level(
                     if mv > refresh and min(dd, max_d) > reach[r] - mv:
                         rebinds += 1
                         dd, ii = _bind(r, x, y, z, qcell[r], tpts, sorted_points, order, start, origin, dims,
-                                       h, tcell, compat, use_cells, avail, kc, bound, anchor, cand, allowed,
-                                       rel, rel_sq, reach, d2buf, ibuf)  # fmt: skip
+                                       h, tcell, compat, use_cells, avail, kc, bound, anchor, cand, n_ok,
+                                       rel, reach, d2buf, ibuf)  # fmt: skip
                     if ii < 0 or not dd <= max_d:
                         dd, ii = np.inf, -1
                     dist[r], idx[r] = dd, ii
