@@ -347,3 +347,21 @@ def test_the_view_line_names_the_senders_psnr_only_when_known() -> None:
     assert "PSNR" not in format_view(view)
     line = format_view(view | {"d1_psnr_db_median": 54.56, "y_psnr_db_median": 24.11})
     assert line.endswith("lost 0; PSNR at the sender D1 54.6 dB, Y 24.1 dB"), line
+
+
+def test_demo_names_a_site_that_decoded_nothing(tmp_path: Path) -> None:
+    """A site that ran without error but decoded no frame (e.g. its services spent the run
+    compiling) is reported as an error that names the stream, and the demo exits 1 on it."""
+    from services.sites.demo import _site_entry
+
+    summary = tmp_path / "site-A.json"
+    summary.write_text(
+        json.dumps({"error": None, "services": {"decoder": {"summary": {"frames_decoded": 0}}}})
+    )
+    e = _site_entry("A", "B", summary, 0, tmp_path / "site-A.log")
+    assert e["frames_decoded"] == 0
+    assert e["error"] is not None and "no frame of B's stream" in e["error"]
+    summary.write_text(
+        json.dumps({"error": None, "services": {"decoder": {"summary": {"frames_decoded": 3}}}})
+    )
+    assert _site_entry("A", "B", summary, 0, tmp_path / "site-A.log")["error"] is None

@@ -32,6 +32,7 @@ from services.runtime import die_with_parent, on_stop_signals
 from services.sites.site import format_view, free_port, wait_for_port
 from services.tools import certs
 from services.tools.captures import DEFAULT_CAPTURE_DIR, DEFAULT_CAPTURES, cached_capture, default_capture
+from skelcomp_core import jit
 
 VIEW_KEYS = (
     "frames_decoded",
@@ -214,6 +215,11 @@ def _cmd(a: argparse.Namespace) -> int:
         workdir=a.workdir,
         insecure=a.insecure,
     )
+    try:
+        warm_kernels()
+    except jit.KernelError as e:
+        print(f"demo: {e}", file=sys.stderr)
+        return 2
     r = run_demo(cfg)
     print(json.dumps(r) if a.json else format_demo(r))
     return 0 if all(s["error"] is None and s["frames_decoded"] > 0 for s in r["sites"]) else 1
@@ -358,6 +364,17 @@ class Demo:
         return {"duration_s": self.cfg.duration_s, "workdir": str(self.wd), "sites": sites}
 
 
+def warm_kernels(out: TextIO = sys.stderr) -> None:
+    """Load the compiled kernels here first, compiling them if this version has none cached yet
+    (after an update of the kernels: about a minute). Otherwise four services of the sites would
+    compile them at once and spend the demo's time on it."""
+    cache = jit.cache_dir()
+    if not (cache.exists() and any(cache.rglob("*.nbi"))):
+        msg = f"demo: compiling the kernels once for this version (about a minute; {cache})"
+        print(msg, file=out, flush=True)
+    jit.warm_up()
+
+
 def make_demo_certs(d: Path) -> None:
     """A throw-away CA and certificates for sites A and B (SAN 127.0.0.1), in `d` (the work dir)."""
     certs.create_federation(d, [(name, ["127.0.0.1", "localhost"]) for name in ("A", "B")], force=True)
@@ -389,6 +406,8 @@ def _site_entry(name: str, other: str, summary: Path, rc: int | None, log: Path)
     if s is None:
         tail = log.read_text(errors="replace").strip().splitlines()[-1:] if log.exists() else []
         error = f"site exited with code {rc} without a summary" + (f": {tail[0]}" if tail else "")
+    if error is None and not entry["frames_decoded"]:
+        error = f"decoded no frame of {other}'s stream (logs: {log})"
     entry["error"] = error
     return entry
 
