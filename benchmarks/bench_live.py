@@ -226,6 +226,11 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--input-stride", type=int, default=None, help="encoder input stride (4; 2 is slower)")
     ap.add_argument("--workdir", type=Path, default=None, help="logs and summaries (a temp dir)")
     ap.add_argument(
+        "--init", choices=("truth", "auto"), default="truth",
+        help="the encoders' start skeleton: truth (each replay serves its capture's truth skeleton, "
+        "--skeleton; the default, as issue 13's figures were measured) or auto (estimated by the encoder)",
+    )  # fmt: skip
+    ap.add_argument(
         "--tls", action="store_true",
         help="link the routers over mTLS with access control, as sites do by default (throw-away "
         "certificates in the work dir); without it, plain TCP (--insecure)",
@@ -282,13 +287,20 @@ def _children(a: argparse.Namespace, wd: Path) -> list[Child]:
             child("decoder-A", "decoder", "--watch", "B", "--connect", ea, "--rerun", "none",
                   "--poses-out", str(wd / "poses-A.npz")),
             child("replay-B", "replay", str(a.capture_b), "--site", "B", "--connect", eb, "--loop",
-                  "--steps-out", str(wd / "steps-B.json")),
+                  "--steps-out", str(wd / "steps-B.json"), *given_skeleton(a, a.capture_b)),
         ]  # fmt: skip
     children.append(
         child("replay-A", "replay", str(a.capture), "--site", "A", "--connect", ea, "--loop",
-              "--steps-out", str(wd / "steps-A.json"))
+              "--steps-out", str(wd / "steps-A.json"), *given_skeleton(a, a.capture))
     )  # fmt: skip
     return children
+
+
+def given_skeleton(a: argparse.Namespace, capture: Path) -> list[str]:
+    """A replay's `--skeleton` of its capture's truth (`--init truth`), or none (`--init auto`)."""
+    if getattr(a, "init", "truth") == "auto":
+        return []
+    return ["--skeleton", str(Path(capture) / "truth" / "initial_skeleton.json")]
 
 
 def _cores(children: list[Child], cpu: Callable[[int], float | None], before: dict[str, float | None],

@@ -39,7 +39,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench_live import _stop, _summary, make_certs  # type: ignore[import-not-found]
+from bench_live import _stop, _summary, given_skeleton, make_certs  # type: ignore[import-not-found]
 
 from services.sites.site import Child, free_port, wait_for_port
 from services.tools.wanproxy import LinkShape, WanProxy
@@ -154,7 +154,7 @@ def _children(
         child("decoder-B", ["decoder", "--watch", "A", "--site", "B", "--connect", link_endpoint(pb),
                             "--rerun", "none"]),
         child("replay-A", ["replay", str(a.capture), "--site", "A", "--connect", link_endpoint(pa),
-                           "--loop"]),
+                           "--loop", *given_skeleton(a, a.capture)]),
     ]  # fmt: skip
 
 

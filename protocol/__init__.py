@@ -1,6 +1,6 @@
 """skelcomp wire protocol: the one place that turns messages into bytes and back.
 
-Version 4 (PROTOCOL_VERSION).  Public API::
+Version 5 (PROTOCOL_VERSION; it also reads version 4, the same bytes: READABLE_VERSIONS).  Public API::
 
     encode(msg) -> bytes            decode(data) -> Message          peek_kind(data) -> MessageKind | int
     decode_as(data, FramePacket) -> FramePacket  (InvalidField for a valid packet of another kind)
@@ -44,6 +44,7 @@ from .limits import (
     MAX_STATS_KEY_LEN,
     MAX_STATS_KEYS,
     PROTOCOL_VERSION,
+    READABLE_VERSIONS,
     RESIDUAL_CHANNELS,
     RESIDUAL_DTYPES,
     STREAM_MAGIC,
@@ -84,6 +85,7 @@ __all__ = [
     "MAX_STATS_KEYS",
     "MAX_STATS_KEY_LEN",
     "PROTOCOL_VERSION",
+    "READABLE_VERSIONS",
     "RESIDUAL_CHANNELS",
     "RESIDUAL_DTYPES",
     "STREAM_MAGIC",

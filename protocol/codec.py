@@ -1,6 +1,6 @@
 """Packet encoding and decoding.
 
-Packet layout (protocol version 4)::
+Packet layout (protocol version 5; version 4 is the same bytes)::
 
     offset  size  field
     0       4     magic     b"SKC\\0"
@@ -67,6 +67,7 @@ from .limits import (
     MAX_PACKET_BYTES,
     MAX_POINTS,
     PROTOCOL_VERSION,
+    READABLE_VERSIONS,
 )
 from .messages import (
     F64,
@@ -126,9 +127,10 @@ def _header_kind(data: object) -> int:
     magic, version, kind, reserved = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise BadMagic(f"packet: bad magic {bytes(magic)!r}, expected {MAGIC!r}")
-    if version != PROTOCOL_VERSION:
+    if version not in READABLE_VERSIONS:
         raise UnsupportedVersion(
-            f"packet: protocol version {version} is not supported (this reader speaks {PROTOCOL_VERSION})",
+            f"packet: protocol version {version} is not supported (this reader reads "
+            f"{', '.join(map(str, READABLE_VERSIONS))})",
             version=version,
         )
     if reserved != 0:

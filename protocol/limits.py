@@ -31,6 +31,7 @@ __all__ = [
     "MAX_STATS_KEY_LEN",
     "NORMAL_UNIT_TOL",
     "PROTOCOL_VERSION",
+    "READABLE_VERSIONS",
     "RESIDUAL_CHANNELS",
     "RESIDUAL_DTYPES",
     "STREAM_MAGIC",
@@ -42,8 +43,12 @@ __all__ = [
 MAGIC: Final = b"SKC\0"
 #: Wire protocol version written in every header (u16 little-endian).
 #: 3: the residual map channel "offset"; 4: a CaptureFrame's images travel after its msgpack body,
-#: and a residual map may hold every link's grid (ATLAS_LINK).
-PROTOCOL_VERSION: Final = 4
+#: and a residual map may hold every link's grid (ATLAS_LINK); 5: a RigInfo may come without an
+#: initial skeleton (the encoder estimates one).
+PROTOCOL_VERSION: Final = 5
+#: Versions a reader decodes. Version 4's bytes are version 5's (only a RigInfo's skeleton may now be
+#: empty), so this reader still reads version 4 packets and .skc streams; older ones are refused.
+READABLE_VERSIONS: Final = (4, 5)
 #: magic (4) + version u16 (2) + kind u8 (1) + reserved u8 (1).
 HEADER_SIZE: Final = 8
 #: File magic of a ``.skc`` stream file.

@@ -812,8 +812,10 @@ class RigInfo(_NumpyEq):
         fps: nominal capture rate, finite and > 0.
         frame_count: frames in the capture (u32, >= 1); a live camera sends its ring-buffer length.
         cameras: 1..MAX_CLUSTERS cameras with unique names.
-        skeleton: the initial skeleton (1..MAX_LINKS links; ``skeleton[0]`` the only root, parents
-            precede children, unique names) in the pose of frame ``skeleton_frame``.
+        skeleton: the site's initial skeleton (``--skeleton``) in the pose of frame
+            ``skeleton_frame``: 0..MAX_LINKS links (``skeleton[0]`` the only root, parents precede
+            children, unique names). Empty when the site gives none (from version 5): the encoder
+            then estimates one from the frames themselves.
         skeleton_frame: the capture frame index the initial skeleton describes, < frame_count.
     """
 
@@ -864,8 +866,6 @@ class RigInfo(_NumpyEq):
             raise LimitExceeded(
                 f"RigInfo.skeleton: {len(self.skeleton)} links exceed the maximum {MAX_LINKS}"
             )
-        if not self.skeleton:
-            raise InvalidField("RigInfo.skeleton: at least one link is required")
         link_names: set[str] = set()
         for i, link in enumerate(self.skeleton):
             if not isinstance(link, LinkSpec):

@@ -170,8 +170,18 @@ class Capture:
 
 
 def load_initial_skeleton(path: str | os.PathLike[str]) -> Skeleton:
-    """The frame-0 skeleton a tracker starts from."""
-    p = Path(path) / "truth" / "initial_skeleton.json"
+    """The synthesizer's frame-0 skeleton of a capture (its ground truth, truth/initial_skeleton.json)."""
+    return load_skeleton(Path(path) / "truth" / "initial_skeleton.json")
+
+
+def has_truth_skeleton(path: str | os.PathLike[str]) -> bool:
+    """Does the capture carry the synthesizer's frame-0 skeleton (a real recording does not)?"""
+    return (Path(path) / "truth" / "initial_skeleton.json").is_file()
+
+
+def load_skeleton(path: str | os.PathLike[str]) -> Skeleton:
+    """A skeleton JSON file (the format of truth/initial_skeleton.json and `skelcomp init --out`)."""
+    p = Path(path)
     try:
         return Skeleton.from_dict(_read_json(p))
     except (KeyError, TypeError, ValueError) as e:

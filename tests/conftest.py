@@ -34,3 +34,10 @@ def capture_30(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-unt
     out = tmp_path_factory.mktemp("cap") / "c30"
     cfg = SynthConfig(motion=str(require_cmu()), out=out, frames=30, preview=True)
     return cfg, synthesize(cfg, progress=False)
+
+
+def given_skeleton(capture: Path) -> tuple[str, str]:
+    """`--skeleton PATH` of a synthesized capture's frame-0 skeleton, for a replay: the tests that are
+    not about the initialization give the site's skeleton, as a site with one does, rather than have
+    the encoder estimate it (a few seconds at every start)."""
+    return ("--skeleton", str(capture / "truth" / "initial_skeleton.json"))

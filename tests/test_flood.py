@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import given_skeleton
 from tests.test_live import (  # noqa: F401  (live_capture and site are fixtures)
     ENCODER_ARGS,
     FRAMES,
@@ -62,7 +63,16 @@ def test_a_flood_on_the_frame_topic_is_counted_and_the_real_frames_all_decoded(
     try:
         site.wait("the decoder to reject the flood", lambda: field(dec, "rejected") >= 1000)
         t_flood = time.monotonic()
-        rep = site.start("replay", "replay", str(live_capture), "--site", "F", "--connect", ep(p))
+        rep = site.start(
+            "replay",
+            "replay",
+            str(live_capture),
+            *given_skeleton(live_capture),
+            "--site",
+            "F",
+            "--connect",
+            ep(p),
+        )
         assert rep.proc.wait(90) == 0, rep.tail()
         site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == FRAMES, 90)
         site.wait(

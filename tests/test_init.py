@@ -129,3 +129,36 @@ def test_cli_refuses_an_empty_capture(
     assert err == [
         "skelcomp init: error: frame 0: no person to initialize: 0 points in the cloud (need 1500)"
     ]
+
+
+def test_a_capture_without_truth_tracks_compresses_and_evaluates(
+    one_frame: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """No truth/ (a real recording): track, compress and evaluate start from the estimated skeleton
+    (`--init auto`, their default there), report no e_t, and `--init truth` is one clear error."""
+    from services.cli import main
+
+    blind = tmp_path / "blind"
+    shutil.copytree(one_frame, blind, ignore=shutil.ignore_patterns("truth"))
+
+    def run(*args: str) -> dict[str, object]:
+        assert main([*args, "--json"]) == 0
+        out: dict[str, object] = json.loads(capsys.readouterr().out)
+        return out
+
+    t = run("track", str(blind))
+    assert t["init"] == "auto" and t["frames"] == 1 and "mean_e_t" not in t
+    c = run("compress", str(blind), "-o", str(tmp_path / "s.skc"))
+    assert c["init"] == "auto" and c["frames"] == 1 and float(str(c["ratio"])) > 50
+    e = run("evaluate", str(blind), "--methods", "skelcomp-100")
+    assert e["init"] == "auto"
+    assert main(["track", str(blind), "--init", "truth"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no truth/initial_skeleton.json" in err[0] and "--init auto" in err[0]
+    # A skeleton file from `skelcomp init --out` is an --init PATH; with truth, e_t is scored.
+    skel = tmp_path / "skel.json"
+    assert main(["init", str(blind), "--out", str(skel)]) == 0
+    capsys.readouterr()
+    t2 = run("track", str(one_frame), "--init", str(skel))
+    assert t2["init"] == str(skel) and "mean_e_t" in t2
+    assert run("track", str(one_frame))["init"] == "truth"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -24,6 +25,7 @@ import numpy as np
 import pytest
 
 from protocol import ControlMessage, FramePacket, ModelPacket, StatsMessage, decode, encode
+from tests.conftest import given_skeleton
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 24
@@ -225,7 +227,16 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
         # Both sites' services are routed to each other once router A sees B's decoder token.
         want = {"ti/A/alive/router", "ti/B/alive/router", "ti/A/alive/encoder", "ti/B/alive/decoder-A"}
         site.wait("all liveliness tokens on router A", lambda: want <= tokens(probe))
-        rep = site.start("replay", "replay", str(live_capture), "--site", "A", "--connect", ep(pa))
+        rep = site.start(
+            "replay",
+            "replay",
+            str(live_capture),
+            *given_skeleton(live_capture),
+            "--site",
+            "A",
+            "--connect",
+            ep(pa),
+        )
         assert rep.proc.wait(60) == 0, rep.tail()
         r = rep.state()
         assert r is not None and r["frames_published"] == FRAMES and r["late_frames"] == 0
@@ -311,7 +322,17 @@ def test_late_join_corrupt_packets_and_decoder_kill(live_capture: Path, site: Si
     p = free_port()
     site.start("router", "router", "--listen", ep(p))
     enc = site.start("encoder", "encoder", "--site", "L", "--connect", ep(p), *ENCODER_ARGS)
-    rep = site.start("replay", "replay", str(live_capture), "--site", "L", "--connect", ep(p), "--loop")
+    rep = site.start(
+        "replay",
+        "replay",
+        str(live_capture),
+        *given_skeleton(live_capture),
+        "--site",
+        "L",
+        "--connect",
+        ep(p),
+        "--loop",
+    )
     site.wait("the encoder to encode", lambda: field(enc, "frames_encoded") >= 3, 90)
     # Late join: the stream is well under way; the decoder gets the model by query.
     d1 = site.start("decoder-1", "decoder", "--watch", "L", "--connect", ep(p), "--rerun", "none")
@@ -387,7 +408,17 @@ def test_late_join_corrupt_packets_and_decoder_kill(live_capture: Path, site: Si
 def test_encoder_restart_starts_a_new_epoch_the_decoder_follows(live_capture: Path, site: Site) -> None:
     p = free_port()
     site.start("router", "router", "--listen", ep(p))
-    rep = site.start("replay", "replay", str(live_capture), "--site", "R", "--connect", ep(p), "--loop")
+    rep = site.start(
+        "replay",
+        "replay",
+        str(live_capture),
+        *given_skeleton(live_capture),
+        "--site",
+        "R",
+        "--connect",
+        ep(p),
+        "--loop",
+    )
     e1 = site.start("encoder-1", "encoder", "--site", "R", "--connect", ep(p), *ENCODER_ARGS)
     dec = site.start("decoder", "decoder", "--watch", "R", "--connect", ep(p), "--rerun", "none")
     site.wait("frames of the first epoch", lambda: field(dec, "frames_decoded") >= 3, 90)
@@ -419,6 +450,7 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
         "replay",
         "replay",
         str(live_capture),
+        *given_skeleton(live_capture),
         *("--site", "M", "--connect", ep(p), "--loop", "--drop-cluster", DROPPED, "--after", "12"),
     )
     site.wait(
@@ -449,6 +481,31 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
     assert e["capture_loops"] >= 2 and e["gap_restarts"] == 0
 
 
+def test_without_ground_truth_the_encoder_estimates_the_skeleton(
+    live_capture: Path, site: Site, tmp_path: Path
+) -> None:
+    """A capture with no truth/ (as a real recording): the replay serves a rig without a skeleton,
+    the encoder estimates one from frame 0 by itself, and the stream runs."""
+    bare = tmp_path / "bare"
+    shutil.copytree(live_capture, bare, ignore=shutil.ignore_patterns("truth"))
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start("encoder", "encoder", "--site", "N", "--connect", ep(p))
+    dec = site.start("decoder", "decoder", "--watch", "N", "--connect", ep(p), "--rerun", "none")
+    site.start("replay", "replay", str(bare), "--site", "N", "--connect", ep(p), "--loop")
+    site.wait("frames from the estimated skeleton", lambda: field(dec, "frames_decoded") >= 5, 120)
+    probe = zenoh_client(p)
+    try:
+        model = site.wait("an answer to a model query", lambda: query_model(probe, "N"))
+    finally:
+        probe.close()
+    assert [lk.name for lk in model.links][:2] == ["pelvis", "chest"] and len(model.links) == 15
+    e = enc.state()
+    assert e is not None and e["skeleton"] == "estimated" and e["init_failures"] == 0, e
+    assert 0.3 < e["init_confidence"] <= 1.0
+    assert len(e["epochs"]) == 1  # later loops reuse the estimate: the same model
+
+
 @pytest.mark.parametrize(
     ("args", "text"),
     [
@@ -457,6 +514,7 @@ def test_a_cluster_that_stops_degrades_the_encoder_not_stalls_it(live_capture: P
         (["replay", "/nonexistent", "--site", "a/b"], "site name"),
         (["decoder", "--watch", "A", "--rerun", "nowhere"], "--rerun"),
         (["encoder", "--site", "A", "--residuals", "150"], "0..100"),
+        (["encoder", "--site", "A", "--skeleton", "/nonexistent.json"], "--skeleton"),
     ],
 )
 def test_bad_arguments_are_one_line_exit_2(args: list[str], text: str) -> None:

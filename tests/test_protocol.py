@@ -365,12 +365,22 @@ def test_wrong_magic() -> None:
         peek_kind(bytes(data))
 
 
-@pytest.mark.parametrize("version", [0, 1, 2, 3, 5, 65535])
+@pytest.mark.parametrize("version", [0, 1, 2, 3, 6, 65535])
 def test_wrong_version(version: int) -> None:
     data = raw_packet(MessageKind.CONTROL, body_of(example_control()), version=version)
     with pytest.raises(UnsupportedVersion) as info:
         decode(data)
     assert info.value.version == version
+
+
+def test_version_4_packets_still_decode() -> None:
+    """Version 5 only lets a RigInfo come without a skeleton: a version-4 packet is the same bytes."""
+    assert p.PROTOCOL_VERSION == 5 and p.READABLE_VERSIONS == (4, 5)
+    for msg in examples().values():
+        data = bytearray(encode(msg))
+        assert struct.unpack_from("<H", data, 4) == (5,)
+        data[4:6] = struct.pack("<H", 4)
+        assert_messages_equal(decode(bytes(data)), msg)
 
 
 def test_unknown_kind() -> None:

@@ -199,6 +199,14 @@ def test_rig_rejects_bad_cameras_and_skeletons() -> None:
         RigInfo("a", 0.0, 10, rig.cameras, rig.skeleton, 0)
 
 
+def test_a_rig_may_come_without_a_skeleton() -> None:
+    """Version 5: a site that gives no initial skeleton sends none; the encoder estimates one."""
+    rig = example_rig()
+    bare = RigInfo(rig.site, rig.fps, rig.frame_count, rig.cameras, (), 0)
+    out = decode(encode(bare))
+    assert isinstance(out, RigInfo) and out.skeleton == () and out == bare
+
+
 def _body(data: bytes) -> dict[str, object]:
     out: dict[str, object] = msgpack.unpackb(data[HEADER_SIZE:], raw=False)
     return out

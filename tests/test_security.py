@@ -28,6 +28,7 @@ from services.live.security import acl_block
 from services.sites.site import free_port, wait_for_port
 from services.tools import certs
 from tests import test_live
+from tests.conftest import given_skeleton
 
 ROOT = Path(__file__).resolve().parents[1]
 STRANGER = Path(__file__).with_name("stranger.py")
@@ -556,7 +557,16 @@ def test_encoder_obeys_another_sites_viewer_controls_but_not_set_live_and_rate_l
     procs = []
     for argv in (
         ["encoder", "--site", "A", "--connect", local, "--input-stride", "2", "--summary", str(summary)],
-        ["replay", str(live_capture), "--site", "A", "--connect", local, "--loop"],
+        [
+            "replay",
+            str(live_capture),
+            *given_skeleton(live_capture),
+            "--site",
+            "A",
+            "--connect",
+            local,
+            "--loop",
+        ],
     ):
         with (tmp_path / f"{argv[0]}.log").open("wb") as log:
             procs.append(

@@ -17,6 +17,7 @@ import pytest
 
 from protocol import FramePacket, decode_as
 from services.tools.wanproxy import WanProxy
+from tests.conftest import given_skeleton
 from tests.test_live import CLUSTERS, ENCODER_ARGS, Site, ep, field, free_port
 
 pytestmark = pytest.mark.slow
@@ -70,7 +71,17 @@ def test_stream_resumes_after_a_stall_same_epoch_no_restart(wan_capture: Path, t
         enc_args = ("--residuals", "50", *ENCODER_ARGS)
         site.start("encoder", "encoder", "--site", "A", "--connect", ep(pa), *enc_args)
         dec = site.start("decoder", "decoder", "--watch", "A", "--site", "B", "--connect", ep(pb))
-        site.start("replay", "replay", str(wan_capture), "--site", "A", "--connect", ep(pa), "--loop")
+        site.start(
+            "replay",
+            "replay",
+            str(wan_capture),
+            *given_skeleton(wan_capture),
+            "--site",
+            "A",
+            "--connect",
+            ep(pa),
+            "--loop",
+        )
         probe = zenoh.open(topics.zenoh_config("client", connect=[ep(pb)]))
         sub = probe.declare_subscriber(topics.frame("A"), on_frame)
         site.wait("frames through the emulator", lambda: len(arrivals) >= 10, timeout_s=90.0)

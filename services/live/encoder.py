@@ -15,7 +15,10 @@ worth; older ones fall off) and set an event.  The main thread does everything e
    died) the frame is packed and published here.
 
 The model is built from the time step of the capture frame the rig's initial skeleton describes
-(frame 0): the tracker can only start from a pose it knows.  An encoder that starts late waits for
+(frame 0): the tracker can only start from a pose it knows. That skeleton is `--skeleton PATH`, else
+the one the rig carries (the site's choice, `skelcomp replay --skeleton`), else it is estimated from
+that step's fused cloud (`skelcomp_core.track.init`, a few seconds, once per replay: later loops
+reuse it).  An encoder that starts late waits for
 the next such step, counting ``steps_waiting``. When the replay loops back, the tracker starts over
 from that pose at that frame of the new loop (steps before it count as waiting; the model stays
 the one built from frame 0): no frame is ever tracked from a pose that belongs to another frame.
@@ -49,6 +52,7 @@ import zenoh
 from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
 from services import args
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
+from services.errors import ServiceError
 from services.live import controls, topics
 from services.live.adapt import EncoderAdaptation, feedback_all
 from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
@@ -63,8 +67,10 @@ from services.runtime import (
 )
 from services.stream import CompressConfig, StreamEncoder
 from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
+from skelcomp_core.capture import CaptureError, load_skeleton
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import TrackResult
+from skelcomp_core.track.init import InitError, initialize
 
 U32 = 2**32
 
@@ -83,6 +89,7 @@ class EncoderConfig:
     adapt: bool = True  # lower the residual level while the receivers report a congested link
     duration_s: float = 0.0
     summary: Path | None = None
+    skeleton: Path | None = None  # the initial skeleton; None: the rig's, else estimated
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -119,6 +126,14 @@ def add_parser(sub: Subcommands) -> None:
         "of in a worker process while the next frame is tracked (uses one core instead of two)",
     )
     p.add_argument(
+        "--skeleton",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the initial skeleton (JSON, as `skelcomp init --out` writes); default: the one the rig "
+        "carries, else estimated from the model frame's data (a few seconds, once)",
+    )
+    p.add_argument(
         "--no-adapt",
         action="store_true",
         help="keep the residual level whatever the receivers report (see services/live/adapt.py)",
@@ -142,6 +157,7 @@ def _cmd(a: argparse.Namespace) -> int:
         adapt=not a.no_adapt,
         duration_s=a.duration,
         summary=a.summary,
+        skeleton=a.skeleton,
     )
     return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
 
@@ -163,13 +179,25 @@ QUALITY_PERIOD_S = 1.0
 # --------------------------------------------------------------------------------------------------
 
 
-def _skeleton(rig: RigInfo) -> Skeleton:
+def _skeleton(rig: RigInfo) -> Skeleton | None:
+    if not rig.skeleton:
+        return None  # the site gives none (protocol version 5)
     return Skeleton(
         tuple(
             Link(lk.name, lk.parent, np.asarray(lk.joint_m), np.asarray(lk.axis), lk.length_m, lk.radius_m)
             for lk in rig.skeleton
         )
     )
+
+
+def _load_skeleton(path: Path | None) -> Skeleton | None:
+    """--skeleton's file (a ServiceError, exit 2, if it is not a skeleton)."""
+    if path is None:
+        return None
+    try:
+        return load_skeleton(path)
+    except CaptureError as e:
+        raise ServiceError(f"--skeleton: {e}") from None
 
 
 def _cameras(rig: RigInfo) -> list[Camera]:
@@ -234,6 +262,7 @@ class EncoderCounts:
     capture_loops: int = 0
     gap_restarts: int = 0  # restarts because too many steps passed since the last tracked one
     rejected: int = 0  # capture packets that did not decode or fit the rig
+    init_failures: int = 0  # model frames on which no skeleton could be estimated (no person)
     frames_failed: int = 0  # frames the packing worker could not pack
     frames_packed_by_worker: int = 0
     missing_cluster_counts: dict[str, int] = field(default_factory=dict)
@@ -286,7 +315,7 @@ class _Rig:
     """What the encoder learnt from the replay's rig, and the assembler of its clusters."""
 
     info: RigInfo
-    skeleton: Skeleton
+    skeleton: Skeleton | None  # None: the rig carries none
     fuser: Fuser
     names: list[str]
     shapes: dict[str, tuple[int, int]]  # (height, width) of each cluster's images
@@ -343,6 +372,10 @@ class Encoder(Service):
         self.epoch = 0
         self.epochs: list[int] = []
         self.init_s: list[float] = []
+        self.given = _load_skeleton(cfg.skeleton)  # --skeleton
+        self.estimated: Skeleton | None = None  # estimated from the current replay's model frame
+        self.skeleton_source = "none yet"
+        self.init_confidence: float | None = None
         self.level = cfg.residuals  # the user's level: the adaptation's ceiling
         self.adapt = EncoderAdaptation(cfg.residuals, cfg.adapt)
         self.live = True
@@ -559,9 +592,10 @@ class Encoder(Service):
         if self.enc is None:
             return True
         if new_publisher:
-            # Perhaps another capture: its model must come from its own model frame.
+            # Perhaps another capture: its model (and skeleton) must come from its own model frame.
             self.log.info("the replay restarted: waiting for frame %d", rig.model_frame)
             self.enc = None
+            self.estimated = None
             return True
         if step.frame < self.last_frame:
             self.counts.capture_loops += 1
@@ -600,7 +634,8 @@ class Encoder(Service):
                     )
                     self.waiting_logged = True
                 return False
-            self._build_model(rig, frames, t_init)
+            if not self._build_model(rig, frames, t_init):
+                return False
         elif self.restart:
             # After a loop the tracker starts over at the model frame, the one frame whose pose
             # it knows: no other frame may be tracked from that pose (the assembler hands out
@@ -613,10 +648,9 @@ class Encoder(Service):
             self.restart = False
         return True
 
-    def _build_model(self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float) -> None:
+    def _build_model(self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float) -> bool:
         """A new stream encoder from the model frame's complete step; a new epoch if its model
-        differs from the last one sent."""
-        self.restart = False
+        differs from the last one sent. False if no skeleton could be estimated from it."""
         cfg = self.cfg
         dense0 = rig.fuser.fuse(
             [frames[n].depth_mm for n in rig.names],
@@ -624,11 +658,15 @@ class Encoder(Service):
             cfg.model_stride,
             normals=True,
         )
+        skeleton = self._initial_skeleton(rig, dense0)
+        if skeleton is None:
+            return False
+        self.restart = False
         ccfg = CompressConfig(
             level=self.level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
         )
         new = StreamEncoder(
-            rig.skeleton,
+            skeleton,
             dense0,
             raw_bytes_per_frame=rig.raw_bytes,
             fps=rig.info.fps,
@@ -653,6 +691,34 @@ class Encoder(Service):
             self.epochs.append(self.epoch)
             self._publish_model("new" if len(self.epochs) == 1 else "changed")
         self.waiting_logged = False
+        return True
+
+    def _initial_skeleton(self, rig: _Rig, dense0: FusedCloud) -> Skeleton | None:
+        """--skeleton, else the rig's, else one estimated from the model frame (kept for the
+        replay's later loops); None, counted and logged, when the frame shows no person."""
+        if self.given is not None:
+            self.skeleton_source = "--skeleton"
+            return self.given
+        if rig.skeleton is not None:
+            self.skeleton_source = "rig"
+            return rig.skeleton
+        if self.estimated is None:
+            t0 = time.perf_counter()
+            try:
+                res = initialize(dense0)
+            except InitError as e:
+                self.counts.init_failures += 1
+                self.log.warning(
+                    "no skeleton from frame %d (%s); trying again at its next step", rig.model_frame, e
+                )
+                return None
+            self.estimated, self.init_confidence = res.skeleton, res.confidence
+            self.log.info(
+                "skeleton estimated from frame %d in %.1f s (a %.2f m person, confidence %.2f)",
+                rig.model_frame, time.perf_counter() - t0, res.height_m, res.confidence,
+            )  # fmt: skip
+        self.skeleton_source = "estimated"
+        return self.estimated
 
     def _encode(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> None:
         """Fuse and track one time step, then hand it to the packing worker (or pack it here)."""
@@ -849,6 +915,9 @@ class Encoder(Service):
             "epoch": self.epoch if self.epochs else None,
             "epochs": self.epochs,
             "init_s": [round(v, 3) for v in self.init_s],
+            "skeleton": self.skeleton_source,
+            "init_confidence": rounded(self.init_confidence),
+            "init_failures": c.init_failures,
             "quality_frames": len(self.quality),
             "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),
             "y_psnr_db_median": rounded(median([q[3] for q in self.quality])),

@@ -36,7 +36,8 @@ from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float,
 from services.errors import ServiceError
 from services.live import topics
 from services.runtime import Service, SummaryFile, setup_logging
-from skelcomp_core.capture import Capture, load_initial_skeleton
+from skelcomp_core.capture import Capture, CaptureError, load_skeleton
+from skelcomp_core.skeleton import Skeleton
 
 #: Time steps of raw frames the replay's shared-memory pool holds by default: the encoder keeps up
 #: to five (its newest three, two of the model frame) and the router's queues a few more. A full
@@ -60,6 +61,7 @@ class ReplayConfig:
     steps_out: Path | None = None  # write (step, frame, capture time) of every published step here
     duration_s: float = 0.0
     summary: Path | None = None
+    skeleton: Path | None = None  # the site's initial skeleton, served in the rig; None: none
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -69,7 +71,8 @@ def add_parser(sub: Subcommands) -> None:
         description=(
             "Publish every cluster's depth and colour frames of a capture on ti/SITE/capture/CLUSTER at "
             "the capture's frame rate, paced against a monotonic clock (late steps are skipped, never "
-            "queued), and serve the rig (calibration, initial skeleton) on ti/SITE/rig."
+            "queued), and serve the rig (calibration, and the initial skeleton if --skeleton gives "
+            "one) on ti/SITE/rig. The capture's truth/ is never read."
         ),
     )
     p.add_argument("capture", type=Path, help="capture directory")
@@ -97,6 +100,14 @@ def add_parser(sub: Subcommands) -> None:
             f"shared-memory pool for the frames, MiB (default: {SHM_POOL_STEPS} time steps of the capture, "
             "at least 16; /dev/shm must hold it). Below a few time steps frames are copied through TCP"
         ),
+    )
+    p.add_argument(
+        "--skeleton",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="serve this initial skeleton of frame 0 in the rig (JSON, as `skelcomp init --out` writes); "
+        "default: none, and the encoder estimates one",
     )
     p.add_argument(
         "--steps-out",
@@ -131,13 +142,14 @@ def _cmd(a: argparse.Namespace) -> int:
         steps_out=a.steps_out,
         duration_s=a.duration,
         summary=a.summary,
+        skeleton=a.skeleton,
     )
     return Replay(cfg, setup_logging("replay", a.log_level)).run()
 
 
-def rig_info(cap: Capture, site: str) -> RigInfo:
-    """The capture's cameras and initial skeleton (frame 0) as the protocol's RigInfo."""
-    skel = load_initial_skeleton(cap.path)
+def rig_info(cap: Capture, site: str, skeleton: Skeleton | None = None) -> RigInfo:
+    """The capture's cameras, and the site's initial skeleton of frame 0 if it gives one, as the
+    protocol's RigInfo."""
     cams = tuple(
         RigCamera(
             c.name,
@@ -152,7 +164,8 @@ def rig_info(cap: Capture, site: str) -> RigInfo:
         for c in cap.cameras
     )
     links = tuple(
-        LinkSpec(lk.name, lk.parent, lk.joint_m, lk.axis, lk.length_m, lk.radius_m) for lk in skel.links
+        LinkSpec(lk.name, lk.parent, lk.joint_m, lk.axis, lk.length_m, lk.radius_m)
+        for lk in (skeleton.links if skeleton is not None else ())
     )
     return RigInfo(site, cap.fps, cap.frame_count, cams, links, 0)
 
@@ -230,7 +243,11 @@ class Replay(Service):
         cap = self.cap
         self.n_frames = cap.frame_count if cfg.frames is None else min(cfg.frames, cap.frame_count)
         self.fps = cfg.fps or cap.fps
-        self.rig_bytes = encode(rig_info(cap, cfg.site))
+        try:
+            skeleton = None if cfg.skeleton is None else load_skeleton(cfg.skeleton)
+        except CaptureError as e:
+            raise ServiceError(f"--skeleton: {e}") from None
+        self.rig_bytes = encode(rig_info(cap, cfg.site, skeleton))
         super().__init__(cfg.duration_s, cfg.summary, log)
         self.raw = cap.raw_bytes_per_frame()
         self.counts = ReplayCounts()

@@ -58,6 +58,7 @@ class DemoConfig:
     startup_timeout_s: float = 90.0  # routers up, models built, before the clock starts being generous
     progress: bool = True
     insecure: bool = False  # plain TCP between the sites instead of mTLS with throw-away certificates
+    init: str = "truth"  # truth: each site gives its capture's frame-0 skeleton; auto: estimated
 
 
 def _site_argv(
@@ -95,6 +96,8 @@ def _site_argv(
     if connect is not None:
         argv += ["--connect", connect]
     argv += ["--insecure"] if cfg.insecure else ["--certs", str(wd / "certs")]
+    if cfg.init == "truth":
+        argv += ["--skeleton", str(capture / "truth" / "initial_skeleton.json")]
     if cfg.residuals is not None:
         argv += ["--residuals", f"{cfg.residuals:g}"]
     return argv
@@ -193,6 +196,14 @@ def add_parser(sub: Subcommands) -> None:
         action="store_true",
         help="link the sites over plain TCP (default: mTLS with a throw-away CA in the work dir)",
     )
+    p.add_argument(
+        "--init",
+        choices=["truth", "auto"],
+        default="truth",
+        help="truth (default): each site gives its built-in capture's frame-0 skeleton (the synthesizer's); "
+        "auto: each encoder estimates it from the first frame (as for a real recording; less accurate, "
+        "see docs/init.md)",
+    )
     p.set_defaults(func=_cmd)
 
 
@@ -214,6 +225,7 @@ def _cmd(a: argparse.Namespace) -> int:
         residuals=a.residuals,
         workdir=a.workdir,
         insecure=a.insecure,
+        init=a.init,
     )
     try:
         warm_kernels()

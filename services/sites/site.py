@@ -64,6 +64,7 @@ class SiteConfig:
     summary: Path | None = None
     workdir: Path | None = None  # child logs and summaries (default: a new temporary directory)
     replay_frames: int | None = None  # replay only the first N frames of the capture (looped)
+    skeleton: Path | None = None  # the site's initial skeleton (served in its rig); None: estimated
     web_port: int = 9090  # --rerun serve: the web viewer's port (on 127.0.0.1)
     grpc_port: int = 9876  # --rerun serve: the gRPC port the viewer reads from
     grace_s: float = 8.0
@@ -234,6 +235,8 @@ class Site:
         replay = ["replay", str(c.capture), "--site", c.name, "--connect", local, "--loop"]
         if c.replay_frames is not None:
             replay += ["--frames", str(c.replay_frames)]
+        if c.skeleton is not None:
+            replay += ["--skeleton", str(c.skeleton.resolve())]
         kind, _, path = c.rerun.partition(":")
         rrd = Path(path) if kind in ("save", "serve") and path else None
         argvs = {"router": router, "encoder": encoder, "decoder": decoder, "replay": replay}
@@ -404,6 +407,14 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument("--workdir", type=Path, default=None, help="children's logs and summaries (a temp dir)")
     p.add_argument("--frames", type=args.positive_int, default=None, help="replay only the first N frames")
     p.add_argument(
+        "--skeleton",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the person's initial skeleton of frame 0 (JSON, as `skelcomp init --out` writes); "
+        "default: the encoder estimates it from the first frame (a few seconds)",
+    )
+    p.add_argument(
         "--grace", type=args.positive_float, default=8.0, help="seconds before SIGKILL on stop (8)"
     )
     p.add_argument(
@@ -431,6 +442,7 @@ def _cmd(a: argparse.Namespace) -> int:
         summary=a.summary,
         workdir=a.workdir,
         replay_frames=a.frames,
+        skeleton=a.skeleton,
         grace_s=a.grace,
         web_port=a.web_port,
         grpc_port=a.grpc_port,

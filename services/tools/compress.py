@@ -15,12 +15,16 @@ from tqdm import tqdm
 from protocol import FramePacket, ModelPacket, StreamReader, StreamWriter, encode
 from services.args import Subcommands, level, positive_int
 from services.stream import CompressConfig, StreamDecoder, StreamEncoder
-from skelcomp_core.capture import Capture, CaptureError, load_initial_skeleton
+from services.tools.init import add_init_flag, choose_skeleton, default_init
+from skelcomp_core.capture import Capture, CaptureError
 
 
-def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = False) -> Iterator[Any]:
-    """Yield the model packet, then (FramePacket, encode_ms) per frame."""
-    skel = load_initial_skeleton(capture.path)
+def compress_frames(
+    capture: Capture, cfg: CompressConfig, progress: bool = False, init: str | None = None
+) -> Iterator[Any]:
+    """Yield the model packet, then (FramePacket, encode_ms) per frame. The tracker starts from the
+    skeleton `init` names (`choose_skeleton`: truth where the capture has it, else auto)."""
+    skel, _ = choose_skeleton(capture, init)
     dense = capture.fuse(0, stride=cfg.model_stride, normals=True)
     enc = StreamEncoder(
         skel, dense, raw_bytes_per_frame=capture.raw_bytes_per_frame(), fps=capture.fps, cfg=cfg
@@ -40,13 +44,15 @@ def compress_frames(capture: Capture, cfg: CompressConfig, progress: bool = Fals
         yield fp, ms
 
 
-def compress(capture: Capture, out: Path, cfg: CompressConfig, progress: bool = False) -> dict[str, Any]:
+def compress(
+    capture: Capture, out: Path, cfg: CompressConfig, progress: bool = False, init: str | None = None
+) -> dict[str, Any]:
     """Write a .skc stream; returns its summary."""
     sizes: list[int] = []
     enc_ms: list[float] = []
     model_bytes = 0
     with StreamWriter(out) as w:
-        for item in compress_frames(capture, cfg, progress):
+        for item in compress_frames(capture, cfg, progress, init):
             if isinstance(item, ModelPacket):
                 packet = encode(item)
                 model_bytes = len(packet)
@@ -63,6 +69,7 @@ def compress(capture: Capture, out: Path, cfg: CompressConfig, progress: bool = 
         "stream": str(out),
         "frames": len(sizes),
         "residual_level": cfg.level,
+        "init": init or default_init(capture),
         "model_bytes": model_bytes,
         "frame_bytes_median": int(np.median(sizes)),
         "ratio": raw / total,
@@ -133,6 +140,7 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument(
         "--color-codec", choices=["jpeg444", "jpeg", "png", "raw"], default="jpeg444", help="colour map codec"
     )
+    add_init_flag(p)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_compress)
 
@@ -150,7 +158,7 @@ def add_parser(sub: Subcommands) -> None:
 def _cmd_compress(a: argparse.Namespace) -> int:
     cap = Capture(a.capture)
     cfg = CompressConfig(level=a.residuals, color_codec=a.color_codec, frames=a.frames)
-    s = compress(cap, a.out, cfg, progress=not a.json and sys.stderr.isatty())
+    s = compress(cap, a.out, cfg, progress=not a.json and sys.stderr.isatty(), init=a.init)
     print(json.dumps(s) if a.json else "\n".join(f"{k:<20} {v}" for k, v in s.items()))
     return 0
 

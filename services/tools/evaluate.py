@@ -31,8 +31,9 @@ from tqdm import tqdm
 from protocol import FramePacket, ModelPacket, decode_as, encode
 from services.args import Subcommands, crf, positive_int, subset_of
 from services.stream import CompressConfig, StreamDecoder, StreamEncoder
+from services.tools.init import add_init_flag, choose_skeleton, default_init
 from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
-from skelcomp_core.capture import Capture, CaptureError, Frame, load_initial_skeleton
+from skelcomp_core.capture import Capture, CaptureError, Frame
 from skelcomp_core.metrics import d1_y_psnr, psnr, ring_views, splat
 
 LEVELS = (0.0, 25.0, 50.0, 100.0)
@@ -103,11 +104,13 @@ class Evaluation:
         stride: int = 2,
         methods: tuple[str, ...] = METHODS,
         h264_crf: int = H264_COLOR_CRF,
+        init: str | None = None,
     ) -> None:
         unknown = [m for m in methods if m not in METHODS]
         if unknown:
             raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
         self.capture, self.stride, self.methods = capture, stride, methods
+        self.init = init or default_init(capture)
         self.n = capture.frame_count if frames is None else min(frames, capture.frame_count)
         self.levels = [float(m.split("-")[1]) for m in methods if m.startswith("skelcomp-")]
         self.cfg = CompressConfig(level=0.0)
@@ -126,9 +129,8 @@ class Evaluation:
         """The encoder (its model from frame 0) and one decoder per level, sharing that model."""
         cap = self.capture
         dense = cap.fuse(0, stride=self.cfg.model_stride, normals=True)
-        self.enc = StreamEncoder(
-            load_initial_skeleton(cap.path), dense, raw_bytes_per_frame=self.raw, fps=cap.fps, cfg=self.cfg
-        )
+        skel, _ = choose_skeleton(cap, self.init)
+        self.enc = StreamEncoder(skel, dense, raw_bytes_per_frame=self.raw, fps=cap.fps, cfg=self.cfg)
         model_bytes = encode(self.enc.model)
         for lv in self.levels:
             self.decoders[lv] = StreamDecoder()
@@ -191,6 +193,7 @@ class Evaluation:
             "fps": cap.fps,
             "raw_bytes_per_frame": self.raw,
             "reference": f"all clusters fused at pixel stride {self.stride}",
+            "init": self.init,
             "reference_points_median": int(np.median(self.ref_points)),
             "d1_peak": "bounding-box diagonal of the reference, metres",
             "timing": "median ms per frame; encode excludes tracking (track_ms_median)",
@@ -235,9 +238,11 @@ def evaluate(
     methods: tuple[str, ...] = METHODS,
     progress: bool = False,
     h264_crf: int = H264_COLOR_CRF,
+    init: str | None = None,
 ) -> dict[str, Any]:
-    """Run every method over the first ``frames`` frames; returns the summary (see module doc)."""
-    return Evaluation(capture, frames, stride, methods, h264_crf).run(progress)
+    """Run every method over the first ``frames`` frames; returns the summary (see module doc).
+    skelcomp's tracker starts from the skeleton `init` names (`choose_skeleton`)."""
+    return Evaluation(capture, frames, stride, methods, h264_crf, init).run(progress)
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -267,6 +272,7 @@ def add_parser(sub: Subcommands) -> None:
         default=13,
         help="CRF of the h264 peer's colour streams, 0 (best) .. 51 (default 13; depth stays lossless)",
     )
+    add_init_flag(p)
     p.set_defaults(func=_cmd)
 
 
@@ -275,7 +281,7 @@ def _cmd(a: argparse.Namespace) -> int:
     if a.plot is not None and not a.plot.parent.is_dir():
         raise CaptureError(f"--plot: directory {a.plot.parent} does not exist")
     methods = a.methods if a.methods is not None else METHODS
-    s = evaluate(cap, frames=a.frames, stride=a.stride, methods=methods, progress=True, h264_crf=a.h264_crf)
+    s = evaluate(cap, a.frames, a.stride, methods, progress=True, h264_crf=a.h264_crf, init=a.init)
     if a.plot is not None:
         plot_rd(s, a.plot)
     print(json.dumps(s) if a.json else format_table(s))
@@ -292,7 +298,11 @@ def format_table(summary: dict[str, Any]) -> str:
         f"{'method':<13} {'ratio':>9} {'bits/pt':>8} {'Mbit/s':>8} {'enc ms':>7} {'dec ms':>7} "
         f"{'render dB':>9} {'D1 dB':>7} {'Y dB':>7}"
     )
-    lines = [f"{summary['frames']} frames, reference: {summary['reference']}", head]
+    lines = [
+        f"{summary['frames']} frames, reference: {summary['reference']}; "
+        f"skelcomp's start skeleton: {summary.get('init', 'truth')}",
+        head,
+    ]
     lines.extend(
         f"{e['name']:<13} {e['ratio']:>9.1f} {e['bits_per_point']:>8.3f} {e['mbit_s']:>8.3f} "
         f"{e['encode_ms']:>7.1f} {e['decode_ms']:>7.1f} {db(e['render_psnr_db']):>9} "

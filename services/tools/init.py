@@ -13,7 +13,8 @@ import numpy as np
 
 from services.args import Subcommands, positive_int
 from services.errors import UserError
-from skelcomp_core.capture import Capture
+from skelcomp_core.capture import Capture, has_truth_skeleton, load_initial_skeleton, load_skeleton
+from skelcomp_core.skeleton import Skeleton
 from skelcomp_core.track.init import InitError, InitResult, initialize
 
 MODEL_STRIDE = 2  # the first frames are fused at the tracker's model stride
@@ -37,6 +38,44 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument("--preview", type=Path, default=None, help="write a PNG of the fit over the cloud")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd)
+
+
+INIT_HELP = (
+    "the frame-0 skeleton the tracker starts from: auto (estimated from the data, as `skelcomp init`), "
+    "truth (the synthesizer's truth/initial_skeleton.json) or the path of a skeleton JSON; "
+    "default: truth where the capture has it, else auto"
+)
+
+
+def add_init_flag(p: argparse.ArgumentParser) -> None:
+    """`--init auto|truth|PATH`, for the offline commands (track, compress, evaluate)."""
+    p.add_argument("--init", default=None, metavar="auto|truth|PATH", help=INIT_HELP)
+
+
+def default_init(capture: Capture) -> str:
+    """What `--init` means when it is not given: truth where the capture has it, else auto."""
+    return "truth" if has_truth_skeleton(capture.path) else "auto"
+
+
+def choose_skeleton(capture: Capture, init: str | None = None) -> tuple[Skeleton, str]:
+    """The frame-0 skeleton `--init` names, and where it came from ("truth", "auto" or the path).
+
+    auto runs the initialization on frame 0 (a few seconds) and never reads truth/; truth on a
+    capture without it, or a PATH that is not a skeleton file, is a UserError naming the fix."""
+    spec = default_init(capture) if init is None else init
+    if spec == "truth":
+        if not has_truth_skeleton(capture.path):
+            raise UserError(
+                f"--init truth: {capture.path} has no truth/initial_skeleton.json (not a synthesized "
+                "capture); use --init auto or --init PATH"
+            )
+        return load_initial_skeleton(capture.path), "truth"
+    if spec == "auto":
+        return init_capture(capture)[0].skeleton, "auto"
+    path = Path(spec)
+    if not path.is_file():
+        raise UserError(f"--init: {spec!r} is neither auto, truth nor a skeleton file")
+    return load_skeleton(path), str(path)
 
 
 def init_capture(capture: Capture, frames: int = 1) -> tuple[InitResult, float]:

@@ -14,8 +14,9 @@ import numpy as np
 from tqdm import tqdm
 
 from services.args import Subcommands, fraction, positive_int
+from services.tools.init import add_init_flag, choose_skeleton
 from services.tools.synth import SynthConfig, synthesize
-from skelcomp_core.capture import Capture, GroundTruth, load_ground_truth, load_initial_skeleton
+from skelcomp_core.capture import Capture, GroundTruth, load_ground_truth
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.config import TrackerConfig
@@ -36,9 +37,10 @@ def add_parser(sub: Subcommands) -> None:
         "track",
         help="track the skeleton through a capture (ARTICP) and score it",
         description=(
-            "Fit the articulated skeleton to every frame of a capture, starting from its initial "
-            "skeleton, and report speed and, for synthesized captures, the paper's normalized joint "
-            "error e_t. --sweep reproduces the paper's Figures 5-7 as tables and PNG plots."
+            "Fit the articulated skeleton to every frame of a capture, starting from a frame-0 skeleton "
+            "(--init), and report speed and, for synthesized captures, the paper's normalized joint "
+            "error e_t against their ground truth. --sweep reproduces the paper's Figures 5-7 as tables "
+            "and PNG plots."
         ),
     )
     p.add_argument("capture", type=Path, help="capture directory")
@@ -50,6 +52,7 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument("--no-global", action="store_true", help="ablation: no global fitting (Sec. 3.4)")
     p.add_argument("--no-articulation", action="store_true", help="ablation: links fitted as free bodies")
     p.add_argument("--plain-kdtree", action="store_true", help="ablation: one k-d tree, no (n,c) clusters")
+    add_init_flag(p)
     p.add_argument("--sweep", action="store_true", help="run the Figures 5-7 sweep (slow)")
     p.add_argument("--out", type=Path, default=None, help="sweep output folder (default CAPTURE-sweep)")
     p.set_defaults(func=_cmd)
@@ -60,20 +63,25 @@ def _cmd(a: argparse.Namespace) -> int:
     progress = not a.json and sys.stderr.isatty()
     if a.sweep:
         out = a.out if a.out is not None else a.capture.parent / (a.capture.name + "-sweep")
-        r = sweep(cap, a.frames or 60, out, progress=progress)
+        r = sweep(cap, a.frames or 60, out, progress=progress, init=a.init)
         print(json.dumps(r) if a.json else format_sweep(r))
         return 0
     run = run_from_flags(a.frames, a.downsample, a.no_global, a.no_articulation, a.plain_kdtree)
-    s = track_capture(cap, run, load_truth(a.capture), progress=progress)
+    s = track_capture(cap, run, load_truth(a.capture), progress=progress, init=a.init)
     print(json.dumps(s) if a.json else format_table(s))
     return 0
 
 
 def track_capture(
-    capture: Capture, run: TrackRun, truth: GroundTruth | None = None, progress: bool = False
+    capture: Capture,
+    run: TrackRun,
+    truth: GroundTruth | None = None,
+    progress: bool = False,
+    init: str | None = None,
 ) -> dict[str, Any]:
-    """Track a capture from its initial skeleton; returns the summary `skelcomp track --json` prints."""
-    skel = load_initial_skeleton(capture.path)
+    """Track a capture from the frame-0 skeleton `init` names (`choose_skeleton`); returns the
+    summary `skelcomp track --json` prints. With `truth`, e_t scores the tracked joints against it."""
+    skel, source = choose_skeleton(capture, init)
     n = capture.frame_count if run.frames is None else min(run.frames, capture.frame_count)
     dense = capture.fuse(0, stride=run.model_stride, normals=True)
     tracker = Tracker(skel, dense, run.tracker, clock=time.perf_counter)
@@ -113,6 +121,7 @@ def track_capture(
         "fuse_ms_median": float(np.median(fuse_ms)),
         "degraded_frames": degraded,
         "refits": refits,
+        "init": source,
         "settings": {
             "downsample": run.tracker.model.fraction,
             "global_fitting": run.tracker.global_fit.enabled,
@@ -128,6 +137,7 @@ def track_capture(
                 "mean_e_t": float(arr.mean()),
                 "p95_e_t": float(np.percentile(arr, 95)),
                 "max_e_t": float(arr.max()),
+                "e_t_scored_against": "truth/ (the synthesizer's ground truth)",
                 "e_t": [round(float(x), 5) for x in arr],
             }
         )
@@ -162,12 +172,13 @@ def format_table(s: dict[str, Any]) -> str:
         ("input points (median)", f"{s['input_points_median']}"),
         ("tracking ms/frame (median)", f"{s['ms_per_frame_median']:.1f}  ({s['fps_median']:.1f} fps)"),
         ("fusion ms/frame (median)", f"{s['fuse_ms_median']:.1f}  (not included above)"),
+        ("start skeleton (--init)", f"{s['init']}"),
         ("degraded frames", f"{s['degraded_frames']}"),
         ("frames with global refits", f"{s['refits']}"),
     ]
     if "mean_e_t" in s:
         rows += [
-            ("e_t mean", f"{s['mean_e_t']:.4f}"),
+            ("e_t mean (against truth/)", f"{s['mean_e_t']:.4f}"),
             ("e_t p95", f"{s['p95_e_t']:.4f}"),
             ("e_t max", f"{s['max_e_t']:.4f}"),
         ]
@@ -179,7 +190,9 @@ SWEEP_DOWNSAMPLE = (0.01, 0.05, 0.10, 0.25, 0.50, 1.00)
 SWEEP_NOISE = ("none", "low", "ti", "high")
 
 
-def sweep(capture: Capture, frames: int, out_dir: Path, progress: bool = False) -> dict[str, Any]:
+def sweep(
+    capture: Capture, frames: int, out_dir: Path, progress: bool = False, init: str | None = None
+) -> dict[str, Any]:
     """The paper's Figures 5-7: global constraints on/off, downsampling factors, noise levels.
 
     Noise levels need captures of the same clip at other noise levels: they are synthesized from the
@@ -194,7 +207,7 @@ def sweep(capture: Capture, frames: int, out_dir: Path, progress: bool = False) 
     result: dict[str, Any] = {"capture": str(capture.path), "frames": n}
 
     def run(cap: Capture, tr: TrackerConfig, gt: GroundTruth) -> dict[str, Any]:
-        return track_capture(cap, replace(base, tracker=tr), gt, progress=progress)
+        return track_capture(cap, replace(base, tracker=tr), gt, progress=progress, init=init)
 
     tc = base.tracker
     glob = {
