@@ -70,6 +70,43 @@ def test_evaluate_json_schema_numbers_and_plot(tmp_path: Path, capture_30) -> No
     assert "evaluating" in r.stderr  # progress on stderr, stdout stays one JSON object
 
 
+@pytest.mark.slow  # about 20 s
+def test_curves_run_every_setting_in_one_pass_and_plot_each_metric(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
+    from services.tools.evaluate import CURVE_METHODS, verdicts
+
+    _, cap = capture_30
+    out = tmp_path / "curves"
+    r = _cli(str(cap.path), "--frames", "1", "--json", "--curves", str(out))
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert [m["name"] for m in s["methods"]] == list(CURVE_METHODS)
+    m = {e["name"]: e for e in s["methods"]}
+    # Each peer's curve runs from its cheapest setting to its best.
+    assert m["draco@8"]["bytes_total"] < m["draco@12"]["bytes_total"]
+    assert m["draco@8"]["d1_psnr_db"] < m["draco@12"]["d1_psnr_db"]
+    assert m["h264@51"]["bytes_total"] < m["h264@18"]["bytes_total"]
+    assert m["h264@18"]["d1_psnr_db"] is None  # lossless depth
+    lossy = m["h264-lossy-depth@18"]
+    assert lossy["d1_psnr_db"] is not None and lossy["bytes_total"] < m["h264@18"]["bytes_total"]
+    plots = s["curves"]["plots"]
+    assert sorted(Path(p).name for p in plots) == ["rd_d1.png", "rd_render.png", "rd_y.png"]
+    assert all(Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in plots)
+    assert set(s["curves"]["verdicts"]) == {"draco", "h264", "h264-lossy-depth"}
+    # The verdict rule on a made-up summary: a peer point is dominated when skelcomp at equal or
+    # fewer bits per point scores at least as well.
+    fake = {
+        "methods": [
+            {"name": "skelcomp-0", "bits_per_point": 1.0, "render_psnr_db": 30.0},
+            {"name": "skelcomp-100", "bits_per_point": 5.0, "render_psnr_db": 36.0},
+            {"name": "draco@8", "bits_per_point": 5.0, "render_psnr_db": 35.0},
+            {"name": "draco@9", "bits_per_point": 4.0, "render_psnr_db": 31.0},
+            {"name": "draco@10", "bits_per_point": 0.5, "render_psnr_db": 20.0},
+        ]
+    }
+    v = verdicts(fake)["draco"]
+    assert v.startswith("skelcomp dominates at 1 of 3 points; not at draco@9") and "draco@10" in v
+
+
 @pytest.mark.parametrize(
     ("args", "needle"),
     [

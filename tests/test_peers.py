@@ -7,11 +7,17 @@ import pytest
 from scipy.spatial import cKDTree
 
 from services.tools.peers import (
+    CURVES,
     DRACO_QUANT_BITS,
+    LOSSY_DEPTH,
     DracoPeer,
     H264Peer,
     RvlPeer,
     YangPeer,
+    curve_methods,
+    depth_from_10bit,
+    depth_to_10bit,
+    make_peer,
     rvl_decode,
     rvl_encode,
 )
@@ -199,3 +205,44 @@ def test_h264_crf_trades_colour_bytes_for_quality_depth_stays_exact(capture_30) 
     assert sizes[40] < sizes[13] / 2 and quality[40] < quality[13]
     with pytest.raises(ValueError, match="CRF"):
         H264Peer(cap.fuser, 2, crf=52)
+
+
+def test_lossy_depth_codes_round_trip_within_a_step() -> None:
+    d = np.array([[0, 1500, 1501, 2600, 5336, 9000, 900]], np.uint16)
+    back = depth_from_10bit(depth_to_10bit(d)).astype(np.int64)
+    assert back[0, 0] == 0  # no depth stays no depth
+    step = LOSSY_DEPTH["step_mm"]
+    assert np.all(np.abs(back[0, 1:5] - d[0, 1:5]) <= step / 2)
+    assert back[0, 5] == 1500 + (1023 - LOSSY_DEPTH["first_code"]) * step  # clipped to the far end
+    assert back[0, 6] == 1500  # and to the near one
+    # A decoded code in the smeared band next to no depth is no depth, not a point near the camera.
+    assert depth_from_10bit(np.array([[LOSSY_DEPTH["invalid_below"] - 1]], np.uint16))[0, 0] == 0
+
+
+def test_curve_settings_make_the_peers_they_name(capture_30) -> None:  # type: ignore[no-untyped-def]
+    _, cap = capture_30
+    f = cap.frame(0)
+    d8, d12 = make_peer("draco@8", cap.fuser, 2), make_peer("draco@12", cap.fuser, 2)
+    assert isinstance(d8, DracoPeer) and (d8.quant_bits, d12.quant_bits) == (8, 12)  # type: ignore[attr-defined]
+    assert len(d8.encode(f.depth_mm, f.color_rgb)[0]) < len(d12.encode(f.depth_mm, f.color_rgb)[0])
+    lossy = make_peer("h264-lossy-depth@18", cap.fuser, 2)
+    assert isinstance(lossy, H264Peer) and lossy.lossy_depth and lossy.crf == 18
+    depths, _ = lossy.decode_maps(lossy.encode(f.depth_mm, f.color_rgb))
+    both = [(a > 0) & (b > 0) for a, b in zip(f.depth_mm, depths, strict=True)]
+    err = np.concatenate(
+        [np.abs(a[m].astype(np.int64) - b[m]) for a, b, m in zip(f.depth_mm, depths, both, strict=True)]
+    )
+    # Lossy, but near: 11 mm median at CRF 18 when measured (2026-12-18); the step is 4 mm.
+    assert np.median(err) < 30
+    assert sum(int(m.sum()) for m in both) > 0.95 * sum(int((a > 0).sum()) for a in f.depth_mm)
+    assert len(curve_methods()) == len(CURVES["draco"]) + len(CURVES["h264"]) + len(
+        CURVES["h264-lossy-depth"]
+    )
+    for bad, err_type in (
+        ("draco@x", ValueError),
+        ("yang@3", KeyError),
+        ("zstd", KeyError),
+        ("draco@0", ValueError),
+    ):
+        with pytest.raises(err_type):
+            make_peer(bad, cap.fuser, 2)

@@ -32,12 +32,16 @@ from protocol import FramePacket, ModelPacket, decode_as, encode
 from services.args import Subcommands, crf, positive_int, subset_of
 from services.stream import CompressConfig, StreamDecoder, StreamEncoder
 from services.tools.init import add_init_flag, choose_skeleton, default_init
-from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, make_peer
+from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, curve_methods, make_peer
 from skelcomp_core.capture import Capture, CaptureError, Frame
 from skelcomp_core.metrics import d1_y_psnr, psnr, ring_views, splat
 
 LEVELS = (0.0, 25.0, 50.0, 100.0)
 METHODS = (*(f"skelcomp-{int(x)}" for x in LEVELS), *PEERS)
+#: --curves: skelcomp at these levels, and every peer at the settings of `peers.CURVES`.
+CURVE_LEVELS = (0.0, 10.0, 25.0, 50.0, 75.0, 100.0)
+CURVE_METHODS = (*(f"skelcomp-{int(x)}" for x in CURVE_LEVELS), *curve_methods())
+KNOWN_METHODS = tuple(dict.fromkeys((*METHODS, *CURVE_METHODS)))
 
 
 @dataclass
@@ -106,9 +110,9 @@ class Evaluation:
         h264_crf: int = H264_COLOR_CRF,
         init: str | None = None,
     ) -> None:
-        unknown = [m for m in methods if m not in METHODS]
+        unknown = [m for m in methods if m not in KNOWN_METHODS]
         if unknown:
-            raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+            raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(KNOWN_METHODS)}")
         self.capture, self.stride, self.methods = capture, stride, methods
         self.init = init or default_init(capture)
         self.n = capture.frame_count if frames is None else min(frames, capture.frame_count)
@@ -262,9 +266,18 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument(
         "--methods",
-        type=subset_of(METHODS, "method"),
+        type=subset_of(KNOWN_METHODS, "method"),
         default=None,
-        help="comma-separated subset, e.g. skelcomp-100,h264 (default: all eight)",
+        help="comma-separated subset, e.g. skelcomp-100,h264,draco@9 (default: all eight)",
+    )
+    p.add_argument(
+        "--curves",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="rate-distortion curves: skelcomp at levels 0-100 and each peer at several settings (Draco "
+        "8-12 bits, H.264 CRF 18-51 with lossless and with lossy depth) in one pass; writes "
+        "DIR/rd_render.png, rd_d1.png, rd_y.png and a verdict per peer",
     )
     p.add_argument(
         "--h264-crf",
@@ -280,10 +293,16 @@ def _cmd(a: argparse.Namespace) -> int:
     cap = Capture(a.capture)
     if a.plot is not None and not a.plot.parent.is_dir():
         raise CaptureError(f"--plot: directory {a.plot.parent} does not exist")
-    methods = a.methods if a.methods is not None else METHODS
+    if a.curves is not None:
+        if a.methods is not None:
+            raise CaptureError("--curves runs its own methods: leave out --methods")
+        a.curves.mkdir(parents=True, exist_ok=True)
+    methods = a.methods if a.methods is not None else CURVE_METHODS if a.curves is not None else METHODS
     s = evaluate(cap, a.frames, a.stride, methods, progress=True, h264_crf=a.h264_crf, init=a.init)
     if a.plot is not None:
         plot_rd(s, a.plot)
+    if a.curves is not None:
+        s["curves"] = {"plots": plot_curves(s, a.curves), "verdicts": verdicts(s)}
     print(json.dumps(s) if a.json else format_table(s))
     return 0
 
@@ -294,8 +313,9 @@ def format_table(summary: dict[str, Any]) -> str:
     def db(v: float | None) -> str:
         return "inf" if v is None else f"{v:.2f}"
 
+    w = max([13, *(len(e["name"]) for e in summary["methods"])])
     head = (
-        f"{'method':<13} {'ratio':>9} {'bits/pt':>8} {'Mbit/s':>8} {'enc ms':>7} {'dec ms':>7} "
+        f"{'method':<{w}} {'ratio':>9} {'bits/pt':>8} {'Mbit/s':>8} {'enc ms':>7} {'dec ms':>7} "
         f"{'render dB':>9} {'D1 dB':>7} {'Y dB':>7}"
     )
     lines = [
@@ -304,12 +324,88 @@ def format_table(summary: dict[str, Any]) -> str:
         head,
     ]
     lines.extend(
-        f"{e['name']:<13} {e['ratio']:>9.1f} {e['bits_per_point']:>8.3f} {e['mbit_s']:>8.3f} "
+        f"{e['name']:<{w}} {e['ratio']:>9.1f} {e['bits_per_point']:>8.3f} {e['mbit_s']:>8.3f} "
         f"{e['encode_ms']:>7.1f} {e['decode_ms']:>7.1f} {db(e['render_psnr_db']):>9} "
         f"{db(e['d1_psnr_db']):>7} {db(e['y_psnr_db']):>7}"
         for e in summary["methods"]
     )
+    if "curves" in summary:
+        lines.append("rate-distortion curves: " + ", ".join(summary["curves"]["plots"]))
+        lines += [f"  {peer}: {v}" for peer, v in summary["curves"]["verdicts"].items()]
     return "\n".join(lines)
+
+
+def _family(name: str) -> str:
+    """A method's curve: skelcomp, or the peer's name before its @setting."""
+    return "skelcomp" if name.startswith("skelcomp-") else name.partition("@")[0]
+
+
+def verdicts(summary: dict[str, Any], metric: str = "render_psnr_db") -> dict[str, str]:
+    """Per peer, one line: at how many of its points skelcomp, at equal or fewer bits per point,
+    scores an equal or better `metric`, and the points where it does not."""
+    methods = summary["methods"]
+    sk = [(e["bits_per_point"], e[metric]) for e in methods if _family(e["name"]) == "skelcomp"]
+    out: dict[str, str] = {}
+    for fam in dict.fromkeys(_family(e["name"]) for e in methods):
+        if fam == "skelcomp":
+            continue
+        pts = [e for e in methods if _family(e["name"]) == fam]
+        lost = []
+        for e in pts:
+            best = max((m for b, m in sk if b <= e["bits_per_point"] and m is not None), default=None)
+            peer = e[metric] if e[metric] is not None else float("inf")
+            if best is None or best < peer:
+                got = "nothing" if best is None else f"{best:.2f} dB"
+                lost.append(f"{e['name']} ({e['bits_per_point']:.2f} bits/pt, {peer:.2f} dB; skelcomp {got})")
+        won = len(pts) - len(lost)
+        out[fam] = (
+            f"skelcomp dominates at all {len(pts)} points"
+            if not lost
+            else f"skelcomp dominates at {won} of {len(pts)} points; not at " + ", ".join(lost)
+        )
+    return out
+
+
+def plot_curves(summary: dict[str, Any], out_dir: Path) -> list[str]:
+    """One PNG per metric (render-PSNR, D1, Y) of bits per point (log) against it, a curve per method
+    family (skelcomp's residual levels, each peer's settings)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fams: dict[str, list[dict[str, Any]]] = {}
+    for e in summary["methods"]:
+        fams.setdefault(_family(e["name"]), []).append(e)
+    paths = []
+    for key, label, fname in (
+        ("render_psnr_db", "render-PSNR (dB, six views)", "rd_render.png"),
+        ("d1_psnr_db", "D1 PSNR (dB)", "rd_d1.png"),
+        ("y_psnr_db", "Y PSNR (dB)", "rd_y.png"),
+    ):
+        fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+        for fam, es in fams.items():
+            es = sorted((e for e in es if e[key] is not None), key=lambda e: e["bits_per_point"])
+            if not es:
+                continue
+            style = "o-" if fam == "skelcomp" else "s--"
+            ax.plot([e["bits_per_point"] for e in es], [e[key] for e in es], style, label=fam, markersize=5)
+            for e in es:
+                tag = e["name"].split("-")[1] + "%" if fam == "skelcomp" else e["name"].partition("@")[2]
+                ax.annotate(tag, (e["bits_per_point"], e[key]), textcoords="offset points", xytext=(3, 4),
+                            fontsize=7)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_xlabel("bits per reference point (log)")
+        ax.set_ylabel(label)
+        ax.set_title(f"{summary['capture']}: {summary['frames']} frames", fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / fname
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(str(path))
+    return paths
 
 
 def plot_rd(summary: dict[str, Any], path: Path) -> None:

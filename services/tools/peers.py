@@ -15,6 +15,12 @@ coloured world-space cloud:
   11 bits over the cloud's bounding box (~1 mm on a 2 m person), colours as 8-bit attributes,
   compression level 7.
 
+For rate-distortion curves (`skelcomp evaluate --curves`) a peer takes a setting after ``@``
+(:func:`make_peer`): ``draco@B`` quantizes positions to B bits (8..12 on the curves), ``h264@C``
+codes colour at CRF C with depth lossless, and ``h264-lossy-depth@C`` codes depth lossy too, at the
+same CRF, as the luma of a 10-bit stream (:data:`LOSSY_DEPTH`: 4 mm steps from 1.5 m, 0 = no depth),
+because lossless depth makes H.264's bytes mostly depth.
+
 The map peers' decoded depth maps are fused with the capture's own `Fuser` at the evaluation's
 stride, so every method is compared against the same reference cloud.  No I/O, no printing.
 """
@@ -42,6 +48,9 @@ H264_COLOR_CRF = 13
 H264_PRESET = "veryfast"
 DRACO_QUANT_BITS = 11
 DRACO_LEVEL = 7
+#: h264-lossy-depth: depth d (mm) travels as the 10-bit code 64 + (d - near) / step, 0 where there is
+#: none; a decoded code under `invalid_below` is no depth (lossy coding smears the zeros).
+LOSSY_DEPTH = {"near_mm": 1500, "step_mm": 4, "first_code": 64, "invalid_below": 32}
 
 
 def _av() -> Any:
@@ -301,13 +310,21 @@ class H264Peer(_MapPeer):
 
     name = "h264"
 
-    def __init__(self, fuser: Fuser, stride: int, crf: int = H264_COLOR_CRF) -> None:
+    def __init__(
+        self, fuser: Fuser, stride: int, crf: int = H264_COLOR_CRF, lossy_depth: bool = False
+    ) -> None:
         super().__init__(fuser, stride)
         if not 0 <= crf <= 51:
             raise ValueError(f"h264 CRF must be in 0..51, got {crf}")
         self.crf = crf
+        self.lossy_depth = lossy_depth
         self._enc_color = [_h264_encoder(w, h, "yuv420p", {"crf": str(crf)}) for h, w in self.shapes]
-        self._enc_depth = [_h264_encoder(w, h, "yuv444p", {"qp": "0"}) for h, w in self.shapes]
+        self._enc_depth = [
+            _h264_encoder(w, h, "yuv420p10le", {"crf": str(crf)})
+            if lossy_depth
+            else _h264_encoder(w, h, "yuv444p", {"qp": "0"})
+            for h, w in self.shapes
+        ]
         self._dec = [_av().CodecContext.create("h264", "r") for _ in range(2 * len(self.shapes))]
         self._pts = 0
 
@@ -318,10 +335,18 @@ class H264Peer(_MapPeer):
     def encode(self, depths: list[U16], colors: list[U8]) -> list[bytes]:
         out = []
         for k, (d, c) in enumerate(zip(depths, colors, strict=True)):
-            planes = np.zeros((3, *d.shape), np.uint8)
-            planes[0] = d >> 8
-            planes[1] = d & 0xFF
-            fd = _av().VideoFrame.from_ndarray(planes, format="yuv444p")
+            if self.lossy_depth:
+                # The codes in the luma plane as they are, chroma flat (a gray10 frame would be
+                # converted to limited-range luma and back, off by up to 60 codes).
+                h, w = d.shape
+                planes10 = np.full((h + h // 2, w), 512, np.uint16)
+                planes10[:h] = depth_to_10bit(d)
+                fd = _av().VideoFrame.from_ndarray(planes10, format="yuv420p10le")
+            else:
+                planes = np.zeros((3, *d.shape), np.uint8)
+                planes[0] = d >> 8
+                planes[1] = d & 0xFF
+                fd = _av().VideoFrame.from_ndarray(planes, format="yuv444p")
             fc = (
                 _av()
                 .VideoFrame.from_ndarray(np.ascontiguousarray(c), format="rgb24")
@@ -342,10 +367,35 @@ class H264Peer(_MapPeer):
     def decode_maps(self, payloads: list[bytes]) -> tuple[list[U16], list[U8]]:
         depths, colors = [], []
         for k in range(len(self.shapes)):
-            pl = self._decode_one(2 * k, payloads[2 * k]).to_ndarray(format="yuv444p")
-            depths.append((pl[0].astype(np.uint16) << 8) | pl[1].astype(np.uint16))
+            if self.lossy_depth:
+                depths.append(
+                    depth_from_10bit(
+                        self._decode_one(2 * k, payloads[2 * k]).to_ndarray()[: self.shapes[k][0]]
+                    )
+                )
+            else:
+                pl = self._decode_one(2 * k, payloads[2 * k]).to_ndarray(format="yuv444p")
+                depths.append((pl[0].astype(np.uint16) << 8) | pl[1].astype(np.uint16))
             colors.append(self._decode_one(2 * k + 1, payloads[2 * k + 1]).to_ndarray(format="rgb24"))
         return depths, colors
+
+
+def depth_to_10bit(depth: U16) -> U16:
+    """(H, W) depth in mm as h264-lossy-depth's 10-bit codes (LOSSY_DEPTH); 0 stays 0, depth beyond
+    the codes' range is clipped to their ends."""
+    c = LOSSY_DEPTH
+    d = depth.astype(np.int64)
+    code = c["first_code"] + np.rint((d - c["near_mm"]) / c["step_mm"]).astype(np.int64)
+    out = np.where(d > 0, np.clip(code, c["first_code"], 1023), 0)
+    return np.ascontiguousarray(out, dtype=np.uint16)
+
+
+def depth_from_10bit(code: U16) -> U16:
+    """The inverse of :func:`depth_to_10bit` for decoded (lossy) codes: mm, 0 where no depth."""
+    c = LOSSY_DEPTH
+    v = code.astype(np.int64)
+    d = c["near_mm"] + (v - c["first_code"]) * c["step_mm"]
+    return np.where(v >= c["invalid_below"], np.maximum(d, 1), 0).astype(np.uint16)
 
 
 class DracoPeer:
@@ -353,15 +403,18 @@ class DracoPeer:
 
     name = "draco"
 
-    def __init__(self, fuser: Fuser, stride: int) -> None:
+    def __init__(self, fuser: Fuser, stride: int, quant_bits: int = DRACO_QUANT_BITS) -> None:
+        if not 1 <= quant_bits <= 30:
+            raise ValueError(f"draco quantization bits must be in 1..30, got {quant_bits}")
         self.fuser = fuser
         self.stride = stride
+        self.quant_bits = quant_bits
 
     def encode(self, depths: list[U16], colors: list[U8]) -> list[bytes]:
         cloud = self.fuser.fuse(list(depths), list(colors), self.stride)
         data = _draco().encode(
             cloud.points_world,
-            quantization_bits=DRACO_QUANT_BITS,
+            quantization_bits=self.quant_bits,
             compression_level=DRACO_LEVEL,
             colors=cloud.colors,
         )
@@ -382,9 +435,35 @@ PEERS: dict[str, Callable[[Fuser, int], Peer]] = {
 }
 
 
+#: The curves' settings (`skelcomp evaluate --curves`): each peer at several settings in one pass.
+CURVES: dict[str, tuple[int, ...]] = {
+    "draco": (8, 9, 10, 11, 12),
+    "h264": (18, 24, 30, 36, 42, 51),
+    "h264-lossy-depth": (18, 24, 30, 36, 42, 51),
+}
+
+
 def make_peer(name: str, fuser: Fuser, stride: int, h264_crf: int = H264_COLOR_CRF) -> Peer:
-    """A fresh peer codec (fresh stream state) by name; KeyError names the known ones."""
-    if name not in PEERS:
-        raise KeyError(f"unknown peer {name!r}; known: {', '.join(PEERS)}")
-    peer: Peer = H264Peer(fuser, stride, h264_crf) if name == "h264" else PEERS[name](fuser, stride)
+    """A fresh peer codec (fresh stream state) by name, or by ``name@setting`` (module doc: draco@B,
+    h264@CRF, h264-lossy-depth@CRF); KeyError names the known ones, ValueError a bad setting."""
+    base, _, setting = name.partition("@")
+    if base not in (*PEERS, "h264-lossy-depth") or (base == "h264-lossy-depth" and not setting):
+        raise KeyError(f"unknown peer {name!r}; known: {', '.join(PEERS)} (and NAME@SETTING, see --curves)")
+    if setting and base not in CURVES:
+        raise KeyError(f"peer {base!r} takes no setting (only {', '.join(CURVES)} do)")
+    try:
+        value = int(setting) if setting else None
+    except ValueError:
+        raise ValueError(f"peer {name!r}: the setting after @ must be an integer") from None
+    if base == "draco":
+        return DracoPeer(fuser, stride, DRACO_QUANT_BITS if value is None else value)
+    if base in ("h264", "h264-lossy-depth"):
+        crf = h264_crf if value is None else value
+        return H264Peer(fuser, stride, crf, lossy_depth=base == "h264-lossy-depth")
+    peer: Peer = PEERS[base](fuser, stride)
     return peer
+
+
+def curve_methods() -> tuple[str, ...]:
+    """Every peer setting of the curves, as `make_peer` names."""
+    return tuple(f"{name}@{v}" for name, values in CURVES.items() for v in values)
