@@ -18,8 +18,9 @@ coloured world-space cloud:
 For rate-distortion curves (`skelcomp evaluate --curves`) a peer takes a setting after ``@``
 (:func:`make_peer`): ``draco@B`` quantizes positions to B bits (8..12 on the curves), ``h264@C``
 codes colour at CRF C with depth lossless, and ``h264-lossy-depth@C`` codes depth lossy too, at the
-same CRF, as the luma of a 10-bit stream (:data:`LOSSY_DEPTH`: 4 mm steps from 1.5 m, 0 = no depth),
-because lossless depth makes H.264's bytes mostly depth.
+same CRF, as the luma of a 10-bit stream (:data:`LOSSY_DEPTH`: 4 mm steps from 1.5 m), with which
+pixels have depth beside it as a deflated bit mask (lossless), because lossless depth makes H.264's
+bytes mostly depth.
 
 The map peers' decoded depth maps are fused with the capture's own `Fuser` at the evaluation's
 stride, so every method is compared against the same reference cloud.  No I/O, no printing.
@@ -27,6 +28,8 @@ stride, so every method is compared against the same reference cloud.  No I/O, n
 
 from __future__ import annotations
 
+import struct
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from fractions import Fraction
@@ -337,10 +340,13 @@ class H264Peer(_MapPeer):
         for k, (d, c) in enumerate(zip(depths, colors, strict=True)):
             if self.lossy_depth:
                 # The codes in the luma plane as they are, chroma flat (a gray10 frame would be
-                # converted to limited-range luma and back, off by up to 60 codes).
+                # converted to limited-range luma and back, off by up to 60 codes); where there is no
+                # depth, the nearby codes spread over it (so the codec sees no cliff to smear), and
+                # which pixels have depth goes beside the stream, losslessly (a deflated bit mask).
                 h, w = d.shape
                 planes10 = np.full((h + h // 2, w), 512, np.uint16)
-                planes10[:h] = depth_to_10bit(d)
+                codes = depth_to_10bit(d)
+                planes10[:h] = np.where(d > 0, codes, _spread(codes))
                 fd = _av().VideoFrame.from_ndarray(planes10, format="yuv420p10le")
             else:
                 planes = np.zeros((3, *d.shape), np.uint8)
@@ -353,6 +359,12 @@ class H264Peer(_MapPeer):
                 .reformat(format="yuv420p")
             )
             fd.pts = fc.pts = self._pts
+            if self.lossy_depth:
+                video = self._packets(self._enc_depth[k], fd)
+                mask = zlib.compress(np.packbits(d > 0).tobytes(), 6)
+                out.append(struct.pack("<I", len(video)) + video + mask)
+                out.append(self._packets(self._enc_color[k], fc))
+                continue
             out.append(self._packets(self._enc_depth[k], fd))
             out.append(self._packets(self._enc_color[k], fc))
         self._pts += 1
@@ -368,9 +380,15 @@ class H264Peer(_MapPeer):
         depths, colors = [], []
         for k in range(len(self.shapes)):
             if self.lossy_depth:
+                h, w = self.shapes[k]
+                data = payloads[2 * k]
+                (n,) = struct.unpack_from("<I", data)
+                codes = self._decode_one(2 * k, data[4 : 4 + n]).to_ndarray()[:h]
+                mask = np.unpackbits(np.frombuffer(zlib.decompress(data[4 + n :]), np.uint8))[: h * w]
+                lo = LOSSY_DEPTH["first_code"]
                 depths.append(
-                    depth_from_10bit(
-                        self._decode_one(2 * k, payloads[2 * k]).to_ndarray()[: self.shapes[k][0]]
+                    np.where(mask.reshape(h, w) > 0, depth_from_10bit(np.maximum(codes, lo)), 0).astype(
+                        np.uint16
                     )
                 )
             else:
@@ -378,6 +396,15 @@ class H264Peer(_MapPeer):
                 depths.append((pl[0].astype(np.uint16) << 8) | pl[1].astype(np.uint16))
             colors.append(self._decode_one(2 * k + 1, payloads[2 * k + 1]).to_ndarray(format="rgb24"))
         return depths, colors
+
+
+def _spread(codes: U16, rounds: int = 3) -> U16:
+    """The codes with the empty (0) pixels given nearby non-empty codes (repeated 9x9 max filters)."""
+    out = codes.copy()
+    for _ in range(rounds):
+        grown = cv2.dilate(out, np.ones((9, 9), np.uint8))
+        out = np.where(out > 0, out, grown)
+    return out
 
 
 def depth_to_10bit(depth: U16) -> U16:
