@@ -1,6 +1,6 @@
 """Benchmark `skelcomp init` against the captures' ground truth: one JSON object on stdout.
 
-    python benchmarks/bench_init.py [--track N] [CAPTURE ...]
+    python benchmarks/bench_init.py [--track N] [--variant NAME] [CAPTURE ...]
 
 For each capture, and for each variant of the geometric method (ARTICP from several starts alone;
 then also the per-limb direction search), the frame-0 skeleton is estimated from the RGB-D data
@@ -14,6 +14,7 @@ skeleton and from the truth's, and reports both runs' e_t (the paper's normalize
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -97,11 +98,15 @@ def track_e_t(cap: Capture, skel: Skeleton, frames: int) -> dict[str, float]:
 
 
 def main() -> None:
-    args = sys.argv[1:]
-    track = 0
-    if args[:1] == ["--track"]:
-        track, args = int(args[1]), args[2:]
-    paths = [Path(p) for p in args] or DEFAULT
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("captures", nargs="*", type=Path, help="synthesized captures (default: the six above)")
+    ap.add_argument("--track", type=int, default=0, metavar="N", help="also track the first N frames")
+    ap.add_argument("--variant", choices=sorted(VARIANTS), action="append", default=None,
+                    help="run only this variant (repeatable; default: both)")  # fmt: skip
+    a = ap.parse_args()
+    track = a.track
+    paths = list(a.captures) or DEFAULT
+    variants = {k: v for k, v in VARIANTS.items() if a.variant is None or k in a.variant}
     out: dict[str, Any] = {"captures": {}, "summary": {}}
     # Warm the compiled kernels so the first capture's time is not their compilation.
     initialize(
@@ -114,14 +119,14 @@ def main() -> None:
             "clip": Path(str(src.get("motion", "?"))).stem,
             "start": src.get("start_frame"),
         }
-        for name, cfg in VARIANTS.items():
+        for name, cfg in variants.items():
             row[name] = score(p, cfg)
         if track:
             auto = initialize(cap.fuse(0, stride=2, normals=True)).skeleton
             row["track_from_auto"] = track_e_t(cap, auto, track)
             row["track_from_truth"] = track_e_t(cap, load_initial_skeleton(p), track)
         out["captures"][p.name] = row
-    for name in VARIANTS:
+    for name in variants:
         rows = [r[name] for r in out["captures"].values()]
         out["summary"][name] = {
             "median_of_median_joint_error_m": float(np.median([r["median_joint_error_m"] for r in rows])),
