@@ -47,6 +47,21 @@ KERNEL_MODULES = (
 )
 
 
+#: KERNEL_MODULES in groups that share no kernel (levelicp compiles voxelgrid's and nckdtree's into
+#: its own; codec calls only its own and residuals'), so separate processes may compile one group
+#: each without writing the same cache files (`skelcomp kernels --jobs`).
+KERNEL_GROUPS = (
+    ("skelcomp_core.track.voxelgrid", "skelcomp_core.track.nckdtree", "skelcomp_core.track.levelicp"),
+    (
+        "skelcomp_core.camera",
+        "skelcomp_core.track.segment",
+        "skelcomp_core.track.levelpose",
+        "skelcomp_core.codec.residuals",
+        "skelcomp_core.codec.codec",
+    ),
+)
+
+
 def cache_dir() -> Path:
     """Where the compiled kernels of these exact sources are cached."""
     h = hashlib.sha256(f"{sys.version}|{_numba_version()}".encode())
@@ -127,13 +142,13 @@ def require() -> None:
         raise KernelError(_IMPORT_ERROR)
 
 
-def warm_up() -> None:
-    """Load (or, on a machine's first run, compile) every kernel.
+def warm_up(modules: tuple[str, ...] | None = None) -> None:
+    """Load (or, on a machine's first run, compile) every kernel (of `modules`; default all).
 
     Raises KernelError with the kernel module and the cause in one line.
     """
     require()
-    for name in KERNEL_MODULES:
+    for name in KERNEL_MODULES if modules is None else modules:
         try:
             importlib.import_module(name).warm_up()
         except KernelError:

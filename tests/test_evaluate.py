@@ -70,13 +70,13 @@ def test_evaluate_json_schema_numbers_and_plot(tmp_path: Path, capture_30) -> No
     assert "evaluating" in r.stderr  # progress on stderr, stdout stays one JSON object
 
 
-@pytest.mark.slow  # about 20 s
+@pytest.mark.slow  # about 10 s
 def test_curves_run_every_setting_in_one_pass_and_plot_each_metric(tmp_path: Path, capture_30) -> None:  # type: ignore[no-untyped-def]
     from services.tools.evaluate import CURVE_METHODS, verdicts
 
     _, cap = capture_30
     out = tmp_path / "curves"
-    r = _cli(str(cap.path), "--frames", "1", "--json", "--curves", str(out))
+    r = _cli(str(cap.path), "--frames", "1", "--stride", "4", "--json", "--curves", str(out))
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)
     assert [m["name"] for m in s["methods"]] == list(CURVE_METHODS)

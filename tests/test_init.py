@@ -150,15 +150,16 @@ def test_a_capture_without_truth_tracks_compresses_and_evaluates(
     assert t["init"] == "auto" and t["frames"] == 1 and "mean_e_t" not in t
     c = run("compress", str(blind), "-o", str(tmp_path / "s.skc"))
     assert c["init"] == "auto" and c["frames"] == 1 and float(str(c["ratio"])) > 50
-    e = run("evaluate", str(blind), "--methods", "skelcomp-100")
-    assert e["init"] == "auto"
     assert main(["track", str(blind), "--init", "truth"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "has no truth/initial_skeleton.json" in err[0] and "--init auto" in err[0]
-    # A skeleton file from `skelcomp init --out` is an --init PATH; with truth, e_t is scored.
+    # A skeleton file from `skelcomp init --out` is an --init PATH (evaluate takes it, as track and
+    # compress do: one `choose_skeleton`); with truth, e_t is scored.
     skel = tmp_path / "skel.json"
     assert main(["init", str(blind), "--out", str(skel)]) == 0
     capsys.readouterr()
+    e = run("evaluate", str(blind), "--methods", "skelcomp-100", "--init", str(skel))
+    assert e["init"] == str(skel)
     t2 = run("track", str(one_frame), "--init", str(skel))
     assert t2["init"] == str(skel) and "mean_e_t" in t2
     assert run("track", str(one_frame))["init"] == "truth"

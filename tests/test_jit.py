@@ -92,3 +92,11 @@ def test_a_live_frame_compiles_nothing_after_the_warm_up(capture_30) -> None:  #
         pts, _ = dec.decode(decode(encode(fp)))  # type: ignore[arg-type]
         assert len(pts) > 1000
     assert jit.new_specializations(before) == []
+
+
+def test_the_compile_groups_cover_every_kernel_module_once() -> None:
+    """`skelcomp kernels --jobs` compiles one group per process: every module in exactly one."""
+    from skelcomp_core import jit
+
+    flat = [m for g in jit.KERNEL_GROUPS for m in g]
+    assert sorted(flat) == sorted(jit.KERNEL_MODULES) and len(flat) == len(set(flat))

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 
-from services.args import Subcommands
+from services.args import Subcommands, positive_int
 from skelcomp_core import jit
 
 
@@ -21,6 +24,13 @@ def add_parser(sub: Subcommands) -> None:
         ),
     )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=min(len(jit.KERNEL_GROUPS), os.cpu_count() or 1),
+        help="compile in this many processes, one group of kernels each (default: one per core, at most "
+        f"{len(jit.KERNEL_GROUPS)})",
+    )
     p.set_defaults(func=_cmd)
 
 
@@ -28,6 +38,13 @@ def _cmd(a: argparse.Namespace) -> int:
     cache = jit.cache_dir()
     before = set(cache.rglob("*.nbi")) if cache.exists() else set()
     t0 = time.perf_counter()
+    if not before and a.jobs > 1:
+        # A cold cache: the groups compile side by side, then this process loads them all.
+        jit.require()
+        groups = jit.KERNEL_GROUPS
+        with ProcessPoolExecutor(min(a.jobs, len(groups)), multiprocessing.get_context("spawn")) as pool:
+            for f in [pool.submit(jit.warm_up, g) for g in groups]:
+                f.result()  # a KernelError comes back here, with its one line
     jit.warm_up()
     fresh = bool(set(cache.rglob("*.nbi")) - before)  # numba wrote an index for each kernel it compiled
     s = {"cache": str(cache), "compiled": fresh, "seconds": round(time.perf_counter() - t0, 2)}
