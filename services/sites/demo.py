@@ -30,7 +30,7 @@ from services.live import topics
 from services.live.rerun_sink import viewer_url
 from services.runtime import die_with_parent, on_stop_signals
 from services.sites.site import format_view, free_port, wait_for_port
-from services.tools import certs
+from services.tools import certs, kernels
 from services.tools.captures import DEFAULT_CAPTURE_DIR, DEFAULT_CAPTURES, cached_capture, default_capture
 from skelcomp_core import jit
 
@@ -382,9 +382,9 @@ def warm_kernels(out: TextIO = sys.stderr) -> None:
     compile them at once and spend the demo's time on it."""
     cache = jit.cache_dir()
     if not (cache.exists() and any(cache.rglob("*.nbi"))):
-        msg = f"demo: compiling the kernels once for this version (about a minute; {cache})"
+        msg = f"demo: compiling the kernels once for this version (about half a minute; {cache})"
         print(msg, file=out, flush=True)
-    jit.warm_up()
+    kernels.compile_kernels()
 
 
 def make_demo_certs(d: Path) -> None:
