@@ -79,6 +79,15 @@ def _cell_means(enc: StreamEncoder, T: np.ndarray, pts: np.ndarray, col: np.ndar
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
+def capture_encoder(cap: Capture, cfg: CompressConfig) -> tuple[StreamEncoder, str]:
+    """The stream encoder of `cap` as `skelcomp evaluate` makes it (its model from frame 0, the
+    skeleton `choose_skeleton` picks), and where that skeleton came from."""
+    skel, source = choose_skeleton(cap, None)
+    enc = StreamEncoder(skel, cap.fuse(0, stride=cfg.model_stride, normals=True),
+                        raw_bytes_per_frame=cap.raw_bytes_per_frame(), fps=cap.fps, cfg=cfg)  # fmt: skip
+    return enc, source
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--capture", type=Path, required=True)
@@ -88,9 +97,7 @@ def main() -> None:
     cap = Capture(a.capture)
     n = min(a.frames, cap.frame_count)
     cfg = CompressConfig(level=LEVEL)
-    skel, source = choose_skeleton(cap, None)
-    enc = StreamEncoder(skel, cap.fuse(0, stride=cfg.model_stride, normals=True),
-                        raw_bytes_per_frame=cap.raw_bytes_per_frame(), fps=cap.fps, cfg=cfg)  # fmt: skip
+    enc, source = capture_encoder(cap, cfg)
     variants = {
         "jpeg444": cfg,
         "raw": CompressConfig(level=LEVEL, color_codec="raw"),

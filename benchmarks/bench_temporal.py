@@ -28,9 +28,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_colour import capture_encoder  # type: ignore[import-not-found]
+
 from protocol.mapcodec import codec as map_codec
-from services.stream import CompressConfig, StreamEncoder
-from services.tools.init import choose_skeleton
+from services.stream import CompressConfig
 from skelcomp_core.capture import Capture
 from skelcomp_core.codec.residuals import NO_DATA, fill_unseen
 
@@ -46,9 +47,7 @@ def main() -> None:
     cap = Capture(a.capture)
     n = min(a.frames, cap.frame_count)
     cfg = CompressConfig(level=LEVEL)
-    skel, source = choose_skeleton(cap, None)
-    enc = StreamEncoder(skel, cap.fuse(0, stride=cfg.model_stride, normals=True),
-                        raw_bytes_per_frame=cap.raw_bytes_per_frame(), fps=cap.fps, cfg=cfg)  # fmt: skip
+    enc, source = capture_encoder(cap, cfg)
     codec = enc.packer.codec
     zs, jpg = map_codec("zsparse"), map_codec("jpeg444")
     rows: list[dict[str, float]] = []
