@@ -10,9 +10,12 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn, TypeAlias
+from typing import TYPE_CHECKING, Any, NoReturn, TypeAlias
 
 from services.errors import ServiceError
+
+if TYPE_CHECKING:
+    from skelcomp_core.skeleton import Skeleton
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -234,3 +237,16 @@ def add_common(p: argparse.ArgumentParser, *, connect: bool = True) -> None:
         help="write a JSON summary here (rewritten about once a second while running, final at exit)",
     )
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="info")
+
+
+def skeleton_file(path: Path | None, flag: str = "--skeleton") -> Skeleton | None:
+    """The skeleton file a service's `flag` names (None for none); a ServiceError (one line, exit
+    2) if it is not one."""
+    from skelcomp_core.capture import CaptureError, load_skeleton  # numpy: only where it is used
+
+    if path is None:
+        return None
+    try:
+        return load_skeleton(path)
+    except CaptureError as e:
+        raise ServiceError(f"{flag}: {e}") from None

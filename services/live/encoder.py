@@ -52,7 +52,6 @@ import zenoh
 from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
 from services import args
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
-from services.errors import ServiceError
 from services.live import controls, topics
 from services.live.adapt import EncoderAdaptation, feedback_all
 from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
@@ -67,7 +66,6 @@ from services.runtime import (
 )
 from services.stream import CompressConfig, StreamEncoder
 from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
-from skelcomp_core.capture import CaptureError, load_skeleton
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import TrackResult
 from skelcomp_core.track.init import InitError, initialize
@@ -188,16 +186,6 @@ def _skeleton(rig: RigInfo) -> Skeleton | None:
             for lk in rig.skeleton
         )
     )
-
-
-def _load_skeleton(path: Path | None) -> Skeleton | None:
-    """--skeleton's file (a ServiceError, exit 2, if it is not a skeleton)."""
-    if path is None:
-        return None
-    try:
-        return load_skeleton(path)
-    except CaptureError as e:
-        raise ServiceError(f"--skeleton: {e}") from None
 
 
 def _cameras(rig: RigInfo) -> list[Camera]:
@@ -372,7 +360,7 @@ class Encoder(Service):
         self.epoch = 0
         self.epochs: list[int] = []
         self.init_s: list[float] = []
-        self.given = _load_skeleton(cfg.skeleton)  # --skeleton
+        self.given = args.skeleton_file(cfg.skeleton)  # --skeleton
         self.estimated: Skeleton | None = None  # estimated from the current replay's model frame
         self.skeleton_source = "none yet"
         self.init_confidence: float | None = None

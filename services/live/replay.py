@@ -32,11 +32,19 @@ from typing import Any
 import zenoh
 
 from protocol import CaptureFrame, LinkSpec, RigCamera, RigInfo, capture_tag, encode
-from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float, positive_float, positive_int
+from services.args import (
+    DEFAULT_ROUTER,
+    Subcommands,
+    add_common,
+    nonneg_float,
+    positive_float,
+    positive_int,
+    skeleton_file,
+)
 from services.errors import ServiceError
 from services.live import topics
 from services.runtime import Service, SummaryFile, setup_logging
-from skelcomp_core.capture import Capture, CaptureError, load_skeleton
+from skelcomp_core.capture import Capture
 from skelcomp_core.skeleton import Skeleton
 
 #: Time steps of raw frames the replay's shared-memory pool holds by default: the encoder keeps up
@@ -243,11 +251,7 @@ class Replay(Service):
         cap = self.cap
         self.n_frames = cap.frame_count if cfg.frames is None else min(cfg.frames, cap.frame_count)
         self.fps = cfg.fps or cap.fps
-        try:
-            skeleton = None if cfg.skeleton is None else load_skeleton(cfg.skeleton)
-        except CaptureError as e:
-            raise ServiceError(f"--skeleton: {e}") from None
-        self.rig_bytes = encode(rig_info(cap, cfg.site, skeleton))
+        self.rig_bytes = encode(rig_info(cap, cfg.site, skeleton_file(cfg.skeleton)))
         super().__init__(cfg.duration_s, cfg.summary, log)
         self.raw = cap.raw_bytes_per_frame()
         self.counts = ReplayCounts()

@@ -378,13 +378,14 @@ class Demo:
 
 def warm_kernels(out: TextIO = sys.stderr) -> None:
     """Load the compiled kernels here first, compiling them if this version has none cached yet
-    (after an update of the kernels: about a minute). Otherwise four services of the sites would
-    compile them at once and spend the demo's time on it."""
-    cache = jit.cache_dir()
-    if not (cache.exists() and any(cache.rglob("*.nbi"))):
-        msg = f"demo: compiling the kernels once for this version (about half a minute; {cache})"
-        print(msg, file=out, flush=True)
-    kernels.compile_kernels()
+    (after an update of the kernels: about half a minute). Otherwise four services of the sites
+    would compile them at once and spend the demo's time on it."""
+
+    def say(cache: Path) -> None:
+        print(f"demo: compiling the kernels once for this version (about half a minute; {cache})",
+              file=out, flush=True)  # fmt: skip
+
+    kernels.compile_kernels(on_compile=say)
 
 
 def make_demo_certs(d: Path) -> None:

@@ -7,7 +7,9 @@ import json
 import multiprocessing
 import os
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 from services.args import Subcommands, positive_int
 from skelcomp_core import jit
@@ -39,13 +41,15 @@ def default_jobs() -> int:
     return min(len(jit.KERNEL_GROUPS), os.cpu_count() or 1)
 
 
-def compile_kernels(jobs: int | None = None) -> bool:
+def compile_kernels(jobs: int | None = None, on_compile: Callable[[Path], None] | None = None) -> bool:
     """Load every kernel here, compiling them first if the cache has none of this version's:
-    then the groups (`jit.KERNEL_GROUPS`) compile side by side in `jobs` processes. True if any
-    kernel was compiled. A KernelError says why in one line."""
+    then `on_compile(cache dir)` is told, and the groups (`jit.KERNEL_GROUPS`) compile side by side
+    in `jobs` processes. True if any kernel was compiled. A KernelError says why in one line."""
     cache = jit.cache_dir()
     before = set(cache.rglob("*.nbi")) if cache.exists() else set()
     jobs = default_jobs() if jobs is None else jobs
+    if not before and on_compile is not None:
+        on_compile(cache)
     if not before and jobs > 1:
         jit.require()
         groups = jit.KERNEL_GROUPS
