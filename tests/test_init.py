@@ -12,7 +12,16 @@ import pytest
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.capture import Capture, CaptureWriter, load_ground_truth, load_initial_skeleton
 from skelcomp_core.synth.body import LINK_TABLE
-from skelcomp_core.track.init import InitError, explained, initialize, surface_cloud, template_skeleton
+from skelcomp_core.track.geodesic import geodesic_extrema
+from skelcomp_core.track.init import (
+    InitError,
+    _aim,
+    _snap_feet,
+    explained,
+    initialize,
+    surface_cloud,
+    template_skeleton,
+)
 from tests.conftest import require_cmu
 
 
@@ -53,6 +62,34 @@ def test_a_template_explains_its_own_surface() -> None:
     assert explained(pts, moved, 0.03) < 0.6
 
 
+def test_feet_go_back_to_the_toes_the_extrema_show() -> None:
+    """A template's own surface, its legs knocked off (shins turned 20 degrees, feet 60): the
+    geodesic extrema bring the toe tips back, the nearer with the shins re-aimed as well (the
+    extremum lies on the foot cylinder's end ring, up to its 5.3 cm radius off the axis)."""
+    sk = template_skeleton(1.7, np.zeros(3), arms="a")
+    ext = geodesic_extrema(surface_cloud(sk, 0.015).points_world.astype(np.float64), 5)
+    T = np.stack([lk.frame() for lk in sk.links])
+    names = list(sk.names)
+    for side, turn in (("l", 1.0), ("r", -1.0)):
+        leg = [names.index(f"{side}_{n}") for n in ("thigh", "shin", "foot")]
+        for k, deg in ((1, 20.0), (2, 60.0)):
+            a = np.radians(deg) * turn
+            Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+            _aim(T, leg, k, T[leg[k], :3, 3].copy(), Rz @ np.array([0.0, 0.5, -0.5]) + T[leg[k], :3, 2])
+
+    def toe_errors(T: np.ndarray) -> np.ndarray:
+        i = [names.index(f"{side}_foot") for side in "lr"]
+        got = T[i, :3, 3] + T[i, :3, 2] * sk.links[i[0]].length_m
+        return np.linalg.norm(got - np.stack([sk.links[j].end_m for j in i]), axis=1)
+
+    knocked = toe_errors(T)
+    feet_only = toe_errors(_snap_feet(sk, T, ext, aim_shins=False))
+    with_shins = toe_errors(_snap_feet(sk, T, ext, aim_shins=True))
+    assert np.all(knocked > 0.2)  # measured 25 cm
+    assert np.all(feet_only < 0.15)  # 13 cm: the ankle is still where the knocked shin put it
+    assert np.all(with_shins < 0.08)  # 7 cm
+
+
 def test_refuses_an_empty_cloud_in_one_line() -> None:
     with pytest.raises(InitError, match=r"^no person to initialize: 0 points in the cloud \(need \d+\)$"):
         initialize(_cloud(np.zeros((0, 3))))
@@ -73,8 +110,8 @@ def test_refuses_a_cloud_that_is_no_person() -> None:
 
 def test_recovers_a_mid_motion_skeleton_without_truth(one_frame: Path, tmp_path: Path) -> None:
     """Init on a copy without truth/; score against the original's truth. The tolerances are what
-    this method reaches on this frame (measured 6.3 cm median, 25 cm max: docs/init.md) with some
-    margin; they are not the issue's targets (4 and 10 cm), which it does not meet yet."""
+    this method reaches on this frame (measured 4.8 cm median, 8.2 cm max: docs/init.md) with some
+    margin; the issue's targets are 4 and 10 cm."""
     gt = load_ground_truth(one_frame)
     truth = load_initial_skeleton(one_frame)
     blind = tmp_path / "blind"
@@ -96,8 +133,8 @@ def test_recovers_a_mid_motion_skeleton_without_truth(one_frame: Path, tmp_path:
     assert 0.5 < res.confidence <= 1.0
 
 
-MEDIAN_TOL_M = 0.08
-MAX_TOL_M = 0.35
+MEDIAN_TOL_M = 0.06
+MAX_TOL_M = 0.15
 
 
 def test_cli_writes_a_skeleton_in_the_truth_format(one_frame: Path, tmp_path: Path) -> None:

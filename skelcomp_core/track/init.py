@@ -24,6 +24,7 @@ from skelcomp_core.camera import FusedCloud
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.config import MatchingConfig, TrackerConfig
+from skelcomp_core.track.geodesic import Extrema, geodesic_extrema, point_at_distance
 from skelcomp_core.track.segment import LinkShapes, cylinder_distance, segment
 
 F64 = npt.NDArray[np.float64]
@@ -108,12 +109,18 @@ class InitConfig:
     surface_spacing_m: float = 0.02  # the template model's point spacing on its cylinders
     refine_radii: bool = True
     limb_search: bool = True  # then search each limb's link directions exhaustively (one link at a time)
+    # Then the legs re-aimed at the feet the cloud's geodesic extrema show: "shin" (the ankle and
+    # the toes), "toe" (the toes only) or "off".
+    geodesic_feet: str = "shin"
+    extrema: int = 5  # geodesic extrema found
     search_directions: int = 50  # directions on the sphere each link tries
     search_pairs: int = 12  # the proximal link's best directions (on its own) paired with the rest's
     seed: int = 0
     tracker: TrackerConfig = field(default_factory=_init_tracker)
 
     def __post_init__(self) -> None:
+        if self.geodesic_feet not in ("shin", "toe", "off"):
+            raise ValueError(f"geodesic_feet must be shin, toe or off, got {self.geodesic_feet!r}")
         if unknown := set(self.arm_poses) - set(ARM_POSES):
             raise ValueError(f"unknown arm poses {sorted(unknown)}: use {', '.join(ARM_POSES)}")
         if self.headings < 1 or self.passes < 1 or self.final_passes < 0 or not self.arm_poses:
@@ -318,12 +325,45 @@ def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
     tracker = Tracker(composed, surface_cloud(composed, cfg.surface_spacing_m), cfg.tracker)
     for _ in range(cfg.final_passes):
         T = tracker.track(sub).T_world_link
+    if cfg.geodesic_feet != "off":
+        T = _snap_feet(base, T, geodesic_extrema(q, cfg.extrema), aim_shins=cfg.geodesic_feet == "shin")
     skel = _skeleton_at(base, _attached(base, T))
     if cfg.refine_radii:
         nrm = sub.normals_world.astype(np.float64) if sub.normals_world is not None else None
         skel = _skeleton_at(skel, T, _refine_radii(q, nrm, skel, cfg.tracker.segment_max_dist_m))
     score = explained(q, skel, cfg.explained_m, tree)
     return InitResult(skel, float(score), height, float(np.degrees(yaw)) % 360.0, scores)
+
+
+def _snap_feet(base: Skeleton, T: F64, ext: Extrema, aim_shins: bool, reach_m: float = 0.5) -> F64:
+    """The legs re-aimed at the feet that the cloud's geodesic extrema show. The two lowest extrema
+    are the toe tips, given to the legs in the pairing nearer their current toe tips. With
+    `aim_shins`, each shin is turned about its knee onto the ankle: the point at the foot's length
+    from the toe tip along the limb's centreline. Then each foot points at its toe tip. (Moving the
+    knee as well, by two-link IK, was worse: a hip placed a few cm low bends a straight leg.) A toe
+    tip farther than reach_m from the leg's current one is not trusted."""
+    T = T.copy()
+    names = list(base.names)
+    feet = ext.extrema[np.argsort(ext.nodes_m[ext.extrema, 2])[:2]]
+    if len(feet) < 2:
+        return T
+    legs = [[names.index(n) for n in limb] for limb in LIMBS[2:]]
+    tips = [T[lg[2], :3, 3] + T[lg[2], :3, 2] * base.links[lg[2]].length_m for lg in legs]
+    toes = ext.nodes_m[feet]
+    straight = np.linalg.norm(toes[0] - tips[0]) + np.linalg.norm(toes[1] - tips[1])
+    crossed = np.linalg.norm(toes[1] - tips[0]) + np.linalg.norm(toes[0] - tips[1])
+    order = feet if straight <= crossed else feet[::-1]
+    for leg, node, tip in zip(legs, order, tips, strict=True):
+        toe = ext.nodes_m[int(node)]
+        if np.linalg.norm(toe - tip) > reach_m:
+            continue
+        shin_m, foot_m = base.links[leg[1]].length_m, base.links[leg[2]].length_m
+        if aim_shins:
+            ankle = point_at_distance(ext.centreline(int(node), 0.08), toe, foot_m)
+            _aim(T, leg, 1, T[leg[1], :3, 3].copy(), ankle - T[leg[1], :3, 3])
+        ankle = T[leg[1], :3, 3] + T[leg[1], :3, 2] * shin_m
+        _aim(T, leg, 2, ankle, toe - ankle)
+    return T
 
 
 def _attached(template: Skeleton, T: F64) -> F64:
