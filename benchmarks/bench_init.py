@@ -3,13 +3,17 @@
     python benchmarks/bench_init.py [--track N] [--variant NAME] [CAPTURE ...]
 
 For each capture, and for each variant of the geometric method (ARTICP from several starts alone;
-then also the per-limb direction search), the frame-0 skeleton is estimated from the RGB-D data
+then also the per-limb direction search; then also the feet from the geodesic extrema, the
+default), the frame-0 skeleton is estimated from the RGB-D data
 and the calibration, then scored against truth/ (which only this script reads): joint errors (the
 links' proximal joints and distal ends, matched by name), link-length errors relative to the truth
 skeleton's, and the seconds the initialization took (fusion included). Without arguments it runs the
 six issue-16 captures: 01_01 and 01_03 from data/captures (fresh-1..4) and two Boxing_Toes captures,
 synthesized into /tmp/r16b if missing. `--track N` also tracks the first N frames from the automatic
 skeleton and from the truth's, and reports both runs' e_t (the paper's normalized joint error).
+`--rest-body` also scores each variant on the synthesizer's own body in its rest pose, sampled
+noise-free from its mesh (25,000 points, normals from the faces): the method's floor, what fitting
+cylinders costs on the very body whose proportions the template has.
 """
 
 from __future__ import annotations
@@ -37,7 +41,11 @@ BOXING = Path("/usr/share/assimp/models/BVH/Boxing_Toes.bvh")
 DEFAULT = [ROOT / "data/captures" / f"fresh-{i}" for i in (1, 3, 2, 4)] + [
     Path(f"/tmp/r16b/cap-boxing-{s}") for s in (100, 400)
 ]
-VARIANTS = {"multistart": InitConfig(limb_search=False), "multistart+limb_search": InitConfig()}
+VARIANTS = {
+    "multistart": InitConfig(limb_search=False, geodesic_feet="off"),
+    "multistart+limb_search": InitConfig(geodesic_feet="off"),
+    "multistart+limb_search+geodesic_feet": InitConfig(),  # the default
+}
 
 
 def ensure(path: Path) -> Path:
@@ -80,6 +88,41 @@ def score(path: Path, cfg: InitConfig) -> dict[str, Any]:
     }
 
 
+def rest_body(cfg: InitConfig) -> dict[str, Any]:
+    """Init on the synthesizer's body at rest (noise-free samples of its mesh), against its rig."""
+    from services.tools.assets import load_body
+    from skelcomp_core.camera import FusedCloud
+    from skelcomp_core.synth.body import rest_motion, tracked_points
+
+    body = load_body()
+    V, F = body.rest_vertices, body.faces
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = np.linalg.norm(cross, axis=1)
+    rng = np.random.default_rng(0)
+    n = 25_000
+    f = rng.choice(len(F), n, p=area / area.sum())
+    u = rng.random((n, 2))
+    u[u.sum(axis=1) > 1] = 1 - u[u.sum(axis=1) > 1]
+    pts = a[f] + (b[f] - a[f]) * u[:, :1] + (c[f] - a[f]) * u[:, 1:]
+    nrm = cross[f] / area[f, None]
+    grey = np.full((n, 3), 128, np.uint8)
+    cloud = FusedCloud(pts.astype(np.float32), grey, np.zeros(n, np.uint8), nrm.astype(np.float32))
+    truth = tracked_points(body, rest_motion(body), 0)
+    res = initialize(cloud, cfg)
+    errs = {}
+    for lk in res.skeleton.links:
+        for name, p in ((lk.joint_name, lk.joint_m), (lk.end_name, lk.end_m)):
+            errs[name] = float(np.linalg.norm(p - truth[name]))
+    e = np.array(list(errs.values()))
+    worst = sorted(errs, key=lambda k: -errs[k])[:3]
+    return {
+        "median_joint_error_m": float(np.median(e)),
+        "max_joint_error_m": float(e.max()),
+        "worst_joints": {k: errs[k] for k in worst},
+    }
+
+
 def track_e_t(cap: Capture, skel: Skeleton, frames: int) -> dict[str, float]:
     """Mean and max e_t of ARTICP over the first `frames` frames, started from `skel`."""
     gt = load_ground_truth(cap.path)
@@ -102,12 +145,15 @@ def main() -> None:
     ap.add_argument("captures", nargs="*", type=Path, help="synthesized captures (default: the six above)")
     ap.add_argument("--track", type=int, default=0, metavar="N", help="also track the first N frames")
     ap.add_argument("--variant", choices=sorted(VARIANTS), action="append", default=None,
-                    help="run only this variant (repeatable; default: both)")  # fmt: skip
+                    help="run only this variant (repeatable; default: all)")  # fmt: skip
+    ap.add_argument("--rest-body", action="store_true", help="also score the body at rest (noise-free)")
     a = ap.parse_args()
     track = a.track
     paths = list(a.captures) or DEFAULT
     variants = {k: v for k, v in VARIANTS.items() if a.variant is None or k in a.variant}
     out: dict[str, Any] = {"captures": {}, "summary": {}}
+    if a.rest_body:
+        out["rest_body"] = {name: rest_body(cfg) for name, cfg in variants.items()}
     # Warm the compiled kernels so the first capture's time is not their compilation.
     initialize(
         Capture(ensure(paths[0])).fuse(0, stride=2, normals=True), InitConfig(arm_poses=("a",), passes=1)
