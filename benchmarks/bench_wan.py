@@ -143,6 +143,7 @@ def _children(
 ) -> list[Child]:
     res = ["--residuals", f"{a.residuals:g}"]
     res += [] if a.adapt else ["--no-adapt"]
+    res += [] if a.adapt_tail_ms is None else ["--adapt-tail-ms", f"{a.adapt_tail_ms:g}"]
 
     def child(name: str, argv: list[str]) -> Child:
         return Child(name, argv, wd)
@@ -350,6 +351,8 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help=f"comma-separated, of {SCENARIOS}")
     ap.add_argument("--residuals", type=float, default=100.0, help="encoder residual level (the ceiling)")
     ap.add_argument("--no-adapt", dest="adapt", action="store_false", help="encoder without adaptation")
+    ap.add_argument("--adapt-tail-ms", type=float, default=None, metavar="MS",
+                    help="the encoder's opt-in tail rule (services/live/adapt.py)")  # fmt: skip
     ap.add_argument(
         "--tls", action="store_true",
         help="the site link over mTLS with access control, as sites run by default (throw-away "
@@ -378,6 +381,7 @@ def main() -> int:
         "capture": str(a.capture),
         "residuals": a.residuals,
         "adapt": a.adapt,
+        "adapt_tail_ms": a.adapt_tail_ms,
         "transport": "mtls" if a.tls else "tcp",
         "calibration_sum_range_1e6_ms": round(min(calib) / 10 * 1e3, 1),
         "load_avg_at_start": [round(v, 2) for v in os.getloadavg()],

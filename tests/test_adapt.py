@@ -57,6 +57,27 @@ def test_queueing_above_the_base_is_congestion_and_one_slow_second_is_not() -> N
     assert run(slow, 5, 20, 300.0)[-1] == 100.0
 
 
+def tail(t: float, p50: float, tail_ms: float) -> list[Report]:
+    return [Report(t, p50, 15, 0, tail_ms)]
+
+
+def test_a_long_tail_is_congestion_when_asked_for_and_a_short_one_clears() -> None:
+    """Frames stuck behind a lost segment: the p50 stays, the tail (second-latest frame) rises."""
+    ctl = LevelController(100.0, AdaptConfig(tail_rise_ms=180.0))
+    assert [ctl.update(float(t), tail(float(t), 90.0, 130.0)) for t in range(5)] == [100.0] * 5
+    # 200 ms above the p50's base of 90 ms: down at once (one report), then held hold_s apart.
+    assert [ctl.update(float(t), tail(float(t), 90.0, 290.0)) for t in (5, 6, 7)] == [60.0, 60.0, 36.0]
+    # 150 ms above (between clear_tail_rise_ms and tail_rise_ms): holds; 100 ms: clears, then up.
+    assert [ctl.update(float(t), tail(float(t), 90.0, 240.0)) for t in range(8, 20)] == [36.0] * 12
+    ups = [ctl.update(float(t), tail(float(t), 90.0, 190.0)) for t in range(20, 26)]
+    assert ups == pytest.approx([36.0] * 5 + [46.0])
+    # By default the tail does not count; nor from a decoder that sends none (an older one).
+    default = LevelController(100.0)
+    assert [default.update(float(t), tail(float(t), 90.0, 290.0)) for t in range(10)] == [100.0] * 10
+    old = LevelController(100.0, AdaptConfig(tail_rise_ms=180.0))
+    assert [old.update(float(t), [Report(float(t), 90.0, 15, 0)]) for t in range(10)] == [100.0] * 10
+
+
 def test_repeated_calls_without_a_new_report_count_once() -> None:
     ctl = LevelController(100.0)
     r = [rep(0.0, 500.0)]
@@ -116,6 +137,8 @@ def test_config_validates() -> None:
         AdaptConfig(low_ms=300.0, high_ms=250.0)
     with pytest.raises(ValueError):
         AdaptConfig(down_factor=1.0)
+    with pytest.raises(ValueError):
+        AdaptConfig(tail_rise_ms=100.0, clear_tail_rise_ms=120.0)
 
 
 def test_reporter_reports_each_second_on_the_frames_of_that_second() -> None:
@@ -124,11 +147,14 @@ def test_reporter_reports_each_second_on_the_frames_of_that_second() -> None:
     first = r.maybe(0.0, frames=10, lost=0, latencies=lat)
     assert first is not None
     m = decode_as(first, StatsMessage)
-    assert m.site == "B" and m.values == {"frames": 10.0, "frames_lost": 0.0, "latency_ms_p50": 100.0}
+    assert m.site == "B"
+    assert m.values == {"frames": 10.0, "frames_lost": 0.0, "latency_ms_p50": 100.0, "latency_ms_tail": 100.0}
     assert r.maybe(0.5, 12, 0, lat) is None  # not due yet
     lat += [300.0, 310.0, 320.0]
     m = decode_as(r.maybe(1.0, 13, 4, lat) or b"", StatsMessage)
-    assert m.values == {"frames": 3.0, "frames_lost": 4.0, "latency_ms_p50": 310.0} and m.seq == 1
+    # The tail is the second-latest frame of the second.
+    want = {"frames": 3.0, "frames_lost": 4.0, "latency_ms_p50": 310.0, "latency_ms_tail": 310.0}
+    assert m.values == want and m.seq == 1
     m = decode_as(r.maybe(2.0, 13, 4, lat) or b"", StatsMessage)
     assert m.values == {"frames": 0.0, "frames_lost": 0.0}  # a second without frames: no latency
 

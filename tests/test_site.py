@@ -365,3 +365,24 @@ def test_demo_names_a_site_that_decoded_nothing(tmp_path: Path) -> None:
         json.dumps({"error": None, "services": {"decoder": {"summary": {"frames_decoded": 3}}}})
     )
     assert _site_entry("A", "B", summary, 0, tmp_path / "site-A.log")["error"] is None
+
+
+def test_the_sites_encoder_gets_the_tail_rule_only_when_asked(tmp_path: Path) -> None:
+    from services.live import security
+    from services.sites.site import Site, SiteConfig
+
+    def encoder_argv(**kw: object) -> list[str]:
+        cfg = SiteConfig(
+            name="A",
+            capture=tmp_path,
+            listen="tcp/127.0.0.1:1",
+            watch="B",
+            sec=security.Security(site="A", insecure=True),
+            workdir=tmp_path / "wd",
+            **kw,  # type: ignore[arg-type]
+        )
+        return Site(cfg, log=lambda _: None).children["encoder"].argv
+
+    assert "--adapt-tail-ms" not in encoder_argv()
+    argv = encoder_argv(adapt_tail_ms=180.0)
+    assert argv[argv.index("--adapt-tail-ms") + 1] == "180"

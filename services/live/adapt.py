@@ -13,11 +13,15 @@ The controller (pure: reports in, a level out) is AIMD with hysteresis:
 
 - **congested** (the worst receiver's latency p50 more than ``rise_ms`` above its *base*, the least
   p50 of the last ``base_window_s``: queueing delay, whatever the machine's own processing latency;
-  or above ``high_ms``; or frames lost) in ``confirm`` consecutive reports: the level is multiplied
+  or above ``high_ms``; or frames lost) in ``confirm`` consecutive reports; or, opt-in
+  (``tail_rise_ms``, the encoder's ``--adapt-tail-ms``), in one report whose tail, the
+  second-latest frame of the second, is more than ``tail_rise_ms`` above the base: frames stuck
+  behind a lost and resent TCP segment, which smaller frames meet less often: the level is multiplied
   by ``down_factor`` (and lowered by at least ``min_step``), at most once per ``hold_s``, so the queue
   behind a change can drain and the next report sees the new level;
-- **clear** (at most ``clear_rise_ms`` above the base, at most ``low_ms``, nothing lost) for
-  ``clear_s``: up by ``up_step``, again at most once per ``clear_s``; in between the level holds;
+- **clear** (at most ``clear_rise_ms`` above the base, at most ``low_ms``, nothing lost; with the
+  tail rule, the tail at most ``clear_tail_rise_ms`` above the base) for ``clear_s``: up by
+  ``up_step``, again at most once per ``clear_s``; in between the level holds;
 - **no evidence** (no report for ``stale_s``, or a report of a second without frames: a stalled or cut
   link, which a lower level cannot help) holds the level;
 - the level stays within ``[floor, ceiling]``; the ceiling is the user's ``--residuals`` (and a
@@ -49,17 +53,28 @@ def feedback_all(watched: str) -> str:
 
 @dataclass(frozen=True)
 class Report:
-    """One receiver's second: latency p50 (ms; NaN without frames), frames rebuilt, frames lost."""
+    """One receiver's second: latency p50 and tail (ms; NaN without frames), frames rebuilt,
+    frames lost. The tail is the second-latest frame of the second (NaN from a decoder that does
+    not report it)."""
 
     t_s: float  # the encoder's monotonic clock when the report arrived
     latency_ms_p50: float
     frames: int
     frames_lost: int
+    latency_ms_tail: float = math.nan
 
 
 @dataclass(frozen=True)
 class AdaptConfig:
     rise_ms: float = 150.0  # latency p50 this far above its base (the least of base_window_s): queueing
+    # Opt-in (None: off): the tail (second-latest frame of a second) this far above the p50's base is
+    # congestion too, in a single report: frames stuck behind a lost and resent TCP segment, which
+    # smaller frames meet less often. Losses are random, so two seconds running rarely both show it.
+    # Measured on 40 ms + 1% held (docs/benchmarks.md, "WAN"): 180 ms holds the stream near 20% and
+    # meets the p95 target, where the default stays at 60% and does not; it also fires on a busy
+    # machine's slow seconds, so it is not the default.
+    tail_rise_ms: float | None = None
+    clear_tail_rise_ms: float = 120.0  # ...and the tail at most this far above the base for clear
     high_ms: float = 400.0  # latency p50 above this: congested whatever the base
     clear_rise_ms: float = 60.0  # at most this far above the base, at most low_ms, nothing lost: clear
     low_ms: float = 250.0
@@ -78,6 +93,11 @@ class AdaptConfig:
             raise ValueError(f"need 0 < low_ms < high_ms, got {self.low_ms}, {self.high_ms}")
         if not 0 < self.clear_rise_ms < self.rise_ms:
             raise ValueError(f"need 0 < clear_rise_ms < rise_ms, got {self.clear_rise_ms}, {self.rise_ms}")
+        if self.tail_rise_ms is not None and not 0 < self.clear_tail_rise_ms < self.tail_rise_ms:
+            raise ValueError(
+                f"need 0 < clear_tail_rise_ms < tail_rise_ms, "
+                f"got {self.clear_tail_rise_ms}, {self.tail_rise_ms}"
+            )
         if self.confirm < 1 or self.base_window_s <= 0:
             raise ValueError("confirm must be >= 1 and base_window_s > 0")
         if not 0 < self.down_factor < 1:
@@ -121,21 +141,27 @@ class LevelController:
             return self.level
         self.t_seen = newest
         worst = max(r.latency_ms_p50 for r in fresh)
+        tails = [r.latency_ms_tail for r in fresh if math.isfinite(r.latency_ms_tail)]
+        use_tail = c.tail_rise_ms is not None and bool(tails)
         lost = sum(r.frames_lost for r in fresh)
         self.history.append((now_s, worst))
         while self.history[0][0] < now_s - c.base_window_s:
             self.history.popleft()
-        rise = worst - min(v for _, v in self.history)
-        if worst > c.high_ms or rise > c.rise_ms or lost > 0:
+        base = min(v for _, v in self.history)
+        rise = worst - base
+        tail_rise = max(tails) - base if use_tail else 0.0
+        long_tail = c.tail_rise_ms is not None and tail_rise > c.tail_rise_ms
+        if worst > c.high_ms or rise > c.rise_ms or long_tail or lost > 0:
             self.clear_since = None
             self.bad += 1
-            if self.bad >= c.confirm and now_s - self.t_change >= c.hold_s and self.level > floor:
+            confirmed = self.bad >= c.confirm or long_tail
+            if confirmed and now_s - self.t_change >= c.hold_s and self.level > floor:
                 self.level = max(floor, min(self.level - c.min_step, self.level * c.down_factor))
                 self.t_change = now_s
                 self.decreases += 1
             return self.level
         self.bad = 0
-        if worst <= c.low_ms and rise <= c.clear_rise_ms:
+        if worst <= c.low_ms and rise <= c.clear_rise_ms and tail_rise <= c.clear_tail_rise_ms:
             if self.clear_since is None:
                 self.clear_since = now_s
             ready = now_s - self.clear_since >= c.clear_s and now_s - self.t_change >= c.clear_s
@@ -175,6 +201,7 @@ class FeedbackReporter:
         vals = {"frames": float(n), "frames_lost": float(max(0, lost - self.lost0))}
         if window:
             vals["latency_ms_p50"] = window[len(window) // 2]
+            vals["latency_ms_tail"] = window[max(0, len(window) - 2)]
         self.frames0, self.lost0 = frames, lost
         msg = StatsMessage(self.watcher, self.seq, vals)
         self.seq += 1
@@ -208,7 +235,9 @@ class EncoderAdaptation:
                 continue
             self.reports += 1
             lat = v.get("latency_ms_p50", math.nan)
-            self.latest[key] = Report(now_s, lat, int(v.get("frames", 0)), int(v.get("frames_lost", 0)))
+            tail = v.get("latency_ms_tail", math.nan)
+            frames, lost = int(v.get("frames", 0)), int(v.get("frames_lost", 0))
+            self.latest[key] = Report(now_s, lat, frames, lost, tail)
         if not self.enabled:
             return ceiling
         return self.ctl.update(now_s, list(self.latest.values()))

@@ -53,7 +53,7 @@ from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, Stats
 from services import args
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
 from services.live import controls, topics
-from services.live.adapt import EncoderAdaptation, feedback_all
+from services.live.adapt import AdaptConfig, EncoderAdaptation, feedback_all
 from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
 from services.live.packer import Packed, PackJob, PackWorker
 from services.runtime import (
@@ -85,6 +85,7 @@ class EncoderConfig:
     shm: bool = True
     pipeline: bool = True  # pack frames in a worker process while the next one is tracked
     adapt: bool = True  # lower the residual level while the receivers report a congested link
+    adapt_tail_ms: float | None = None  # ...and while their tail latency is this far up (None: off)
     duration_s: float = 0.0
     summary: Path | None = None
     skeleton: Path | None = None  # the initial skeleton; None: the rig's, else estimated
@@ -136,6 +137,16 @@ def add_parser(sub: Subcommands) -> None:
         action="store_true",
         help="keep the residual level whatever the receivers report (see services/live/adapt.py)",
     )
+    p.add_argument(
+        "--adapt-tail-ms",
+        type=args.positive_float,
+        default=None,
+        metavar="MS",
+        help="also lower the level whenever one second's tail latency (its second-latest frame) is MS "
+        "above the usual: for lossy links, where frames wait behind resent segments and smaller "
+        "frames wait less often; costs residual detail there (180 on 40 ms + 1%% loss: about 20%% "
+        "detail). Default: off",
+    )
     add_common(p)
     p.set_defaults(func=_cmd)
 
@@ -153,6 +164,7 @@ def _cmd(a: argparse.Namespace) -> int:
         shm=not a.no_shm,
         pipeline=not a.no_pipeline,
         adapt=not a.no_adapt,
+        adapt_tail_ms=a.adapt_tail_ms,
         duration_s=a.duration,
         summary=a.summary,
         skeleton=a.skeleton,
@@ -365,7 +377,7 @@ class Encoder(Service):
         self.skeleton_source = "none yet"
         self.init_confidence: float | None = None
         self.level = cfg.residuals  # the user's level: the adaptation's ceiling
-        self.adapt = EncoderAdaptation(cfg.residuals, cfg.adapt)
+        self.adapt = EncoderAdaptation(cfg.residuals, cfg.adapt, AdaptConfig(tail_rise_ms=cfg.adapt_tail_ms))
         self.live = True
         self.seq = 0
         self.last_frame = -1

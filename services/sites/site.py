@@ -60,6 +60,7 @@ class SiteConfig:
     local: str | None = None  # tcp/127.0.0.1:PORT for the site's own services (see local_of)
     sec: security.Security = field(default_factory=security.Security)  # .site is this site's name
     residuals: float | None = None  # encoder residual level, percent (None: the encoder's default)
+    adapt_tail_ms: float | None = None  # the encoder's opt-in tail rule (None: off; services/live/adapt.py)
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
     summary: Path | None = None
     workdir: Path | None = None  # child logs and summaries (default: a new temporary directory)
@@ -229,6 +230,8 @@ class Site:
         encoder = ["encoder", "--site", c.name, "--connect", local]
         if c.residuals is not None:
             encoder += ["--residuals", f"{c.residuals:g}"]
+        if c.adapt_tail_ms is not None:
+            encoder += ["--adapt-tail-ms", f"{c.adapt_tail_ms:g}"]
         decoder = ["decoder", "--watch", c.watch, "--site", c.name, "--connect", local, "--rerun", c.rerun]
         if c.rerun.partition(":")[0] == "serve":
             decoder += ["--web-port", str(c.web_port), "--grpc-port", str(c.grpc_port)]
@@ -402,6 +405,14 @@ def add_parser(sub: Subcommands) -> None:
         "recording too) | none",
     )
     p.add_argument("--residuals", type=args.level, default=None, help="encoder residual level, percent")
+    p.add_argument(
+        "--adapt-tail-ms",
+        type=args.positive_float,
+        default=None,
+        metavar="MS",
+        help="for a lossy link: the encoder also lowers its level when a second's tail latency rises "
+        "MS above the usual (as `skelcomp encoder --adapt-tail-ms`; default: off)",
+    )
     p.add_argument("--duration", type=args.positive_float, default=None, help="stop after this many seconds")
     p.add_argument("--summary", type=Path, default=None, help="write the site's JSON summary here")
     p.add_argument("--workdir", type=Path, default=None, help="children's logs and summaries (a temp dir)")
@@ -438,6 +449,7 @@ def _cmd(a: argparse.Namespace) -> int:
         watch=a.watch,
         rerun=a.rerun,
         residuals=a.residuals,
+        adapt_tail_ms=a.adapt_tail_ms,
         duration_s=a.duration,
         summary=a.summary,
         workdir=a.workdir,
