@@ -139,6 +139,9 @@ def test_config_validates() -> None:
         AdaptConfig(down_factor=1.0)
     with pytest.raises(ValueError):
         AdaptConfig(tail_rise_ms=100.0, clear_tail_rise_ms=120.0)
+    # Any tail threshold works on its own: clear at 2/3 of it.
+    assert AdaptConfig(tail_rise_ms=90.0).clear_tail_ms == pytest.approx(60.0)
+    assert AdaptConfig(tail_rise_ms=180.0).clear_tail_ms == pytest.approx(120.0)
 
 
 def test_reporter_reports_each_second_on_the_frames_of_that_second() -> None:

@@ -70,11 +70,11 @@ class AdaptConfig:
     # Opt-in (None: off): the tail (second-latest frame of a second) this far above the p50's base is
     # congestion too, in a single report: frames stuck behind a lost and resent TCP segment, which
     # smaller frames meet less often. Losses are random, so two seconds running rarely both show it.
-    # Measured on 40 ms + 1% held (docs/benchmarks.md, "WAN"): 180 ms holds the stream near 20% and
-    # meets the p95 target, where the default stays at 60% and does not; it also fires on a busy
-    # machine's slow seconds, so it is not the default.
+    # Measured on 40 ms + 1% held (docs/benchmarks.md, "Wide-area link"): 180 ms lowers the p95 from
+    # 275 to 213 ms at 36-46% detail, 120 ms meets the target (144-147 ms) at 10% detail; both also
+    # fire on a busy machine's slow seconds (a clean link ran at 80% with 120), so it is not the default.
     tail_rise_ms: float | None = None
-    clear_tail_rise_ms: float = 120.0  # ...and the tail at most this far above the base for clear
+    clear_tail_rise_ms: float | None = None  # clear: the tail at most this far up (None: 2/3 of tail_rise_ms)
     high_ms: float = 400.0  # latency p50 above this: congested whatever the base
     clear_rise_ms: float = 60.0  # at most this far above the base, at most low_ms, nothing lost: clear
     low_ms: float = 250.0
@@ -93,10 +93,9 @@ class AdaptConfig:
             raise ValueError(f"need 0 < low_ms < high_ms, got {self.low_ms}, {self.high_ms}")
         if not 0 < self.clear_rise_ms < self.rise_ms:
             raise ValueError(f"need 0 < clear_rise_ms < rise_ms, got {self.clear_rise_ms}, {self.rise_ms}")
-        if self.tail_rise_ms is not None and not 0 < self.clear_tail_rise_ms < self.tail_rise_ms:
+        if self.tail_rise_ms is not None and not 0 < self.clear_tail_ms < self.tail_rise_ms:
             raise ValueError(
-                f"need 0 < clear_tail_rise_ms < tail_rise_ms, "
-                f"got {self.clear_tail_rise_ms}, {self.tail_rise_ms}"
+                f"need 0 < clear_tail_rise_ms < tail_rise_ms, got {self.clear_tail_ms}, {self.tail_rise_ms}"
             )
         if self.confirm < 1 or self.base_window_s <= 0:
             raise ValueError("confirm must be >= 1 and base_window_s > 0")
@@ -106,6 +105,13 @@ class AdaptConfig:
             raise ValueError("steps and times must be > 0")
         if not 0 <= self.floor <= 100:
             raise ValueError(f"floor must be within 0..100, got {self.floor}")
+
+    @property
+    def clear_tail_ms(self) -> float:
+        """The tail's clear bound: clear_tail_rise_ms, else 2/3 of tail_rise_ms (inf without the rule)."""
+        if self.clear_tail_rise_ms is not None:
+            return self.clear_tail_rise_ms
+        return math.inf if self.tail_rise_ms is None else self.tail_rise_ms * 2.0 / 3.0
 
 
 class LevelController:
@@ -161,7 +167,7 @@ class LevelController:
                 self.decreases += 1
             return self.level
         self.bad = 0
-        if worst <= c.low_ms and rise <= c.clear_rise_ms and tail_rise <= c.clear_tail_rise_ms:
+        if worst <= c.low_ms and rise <= c.clear_rise_ms and tail_rise <= c.clear_tail_ms:
             if self.clear_since is None:
                 self.clear_since = now_s
             ready = now_s - self.clear_since >= c.clear_s and now_s - self.t_change >= c.clear_s

@@ -144,8 +144,8 @@ def add_parser(sub: Subcommands) -> None:
         metavar="MS",
         help="also lower the level whenever one second's tail latency (its second-latest frame) is MS "
         "above the usual: for lossy links, where frames wait behind resent segments and smaller "
-        "frames wait less often; costs residual detail there (180 on 40 ms + 1%% loss: about 20%% "
-        "detail). Default: off",
+        "frames wait less often; costs residual detail (on 40 ms + 1%% loss, 120 met the latency "
+        "target at 10%% detail, and also trimmed a clean link to 80%%). Default: off",
     )
     add_common(p)
     p.set_defaults(func=_cmd)
