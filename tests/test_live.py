@@ -506,6 +506,31 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     assert len(e["epochs"]) == 1  # later loops reuse the estimate: the same model
 
 
+def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
+    live_capture: Path, site: Site, tmp_path: Path
+) -> None:
+    """Frame 0 shows nobody (its depth blanked; no truth/): the estimate fails there once, and the
+    encoder builds the model from the next complete step instead of waiting for a whole loop of the
+    capture (a live camera has none); loops then start over at that frame."""
+    bare = tmp_path / "empty-start"
+    shutil.copytree(live_capture, bare, ignore=shutil.ignore_patterns("truth"))
+    for cluster in (bare / "clusters").iterdir():
+        depth = np.load(cluster / "depth_mm.npy")
+        depth[0] = 0
+        np.save(cluster / "depth_mm.npy", depth)
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start("encoder", "encoder", "--site", "N", "--connect", ep(p))
+    dec = site.start("decoder", "decoder", "--watch", "N", "--connect", ep(p), "--rerun", "none")
+    site.start("replay", "replay", str(bare), "--site", "N", "--connect", ep(p), "--loop")
+    # More than a loop's worth of frames: tracking went on through the loop back to frame 0.
+    site.wait("frames past a loop", lambda: field(dec, "frames_decoded") >= FRAMES + 5, 120)
+    e = enc.state()
+    assert e is not None and e["skeleton"] == "estimated", e
+    assert e["init_failures"] == 1 and 1 <= e["model_frame"] < FRAMES, e
+    assert len(e["epochs"]) == 1 and e["capture_loops"] >= 1, e
+
+
 @pytest.mark.parametrize(
     ("args", "text"),
     [

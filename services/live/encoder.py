@@ -374,6 +374,10 @@ class Encoder(Service):
         self.init_s: list[float] = []
         self.given = args.skeleton_file(cfg.skeleton)  # --skeleton
         self.estimated: Skeleton | None = None  # estimated from the current replay's model frame
+        # Where the model is built: the rig's model frame, or (after an estimate failed there: no
+        # person in view) the first complete step after it that showed one. None: the rig's.
+        self.model_at: int | None = None
+        self.anywhere = False  # the next complete step may build the model (an estimate failed)
         self.skeleton_source = "none yet"
         self.init_confidence: float | None = None
         self.level = cfg.residuals  # the user's level: the adaptation's ceiling
@@ -467,15 +471,19 @@ class Encoder(Service):
         self.epoch = int(time.time() * 1000) % U32
         self.next_stats = time.monotonic() + self.cfg.stats_period_s
 
+    def _model_frame(self, rig: _Rig) -> int:
+        """The frame the model is built from, and the tracker starts over at after a loop."""
+        return rig.model_frame if self.model_at is None else self.model_at
+
     def _learn_rig(self, info: RigInfo) -> _Rig:
         rig = self.rig = _Rig.learn(info, self.cfg.step_timeout_ms / 1e3)
-        self.inbox.fit(len(rig.names), rig.model_frame)
+        self.inbox.fit(len(rig.names), self._model_frame(rig))
         self.log.info(
             "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
             self.cfg.site,
             len(rig.names),
             info.fps,
-            rig.model_frame,
+            self._model_frame(rig),
         )
         return rig
 
@@ -532,7 +540,7 @@ class Encoder(Service):
                 self.counts.rejected += 1
                 self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, part)
                 continue
-            rig.assembler.add(part, now, rig.model_frame)
+            rig.assembler.add(part, now, self._model_frame(rig))
 
     def _apply_controls(self) -> None:
         for packet in self.gate.drain():
@@ -550,13 +558,13 @@ class Encoder(Service):
         # tracker must start there: to build the model, after a loop, or as a loop begins.
         loop_begins = (
             self.enc is not None
-            and self.last_frame > rig.model_frame
-            and rig.assembler.holds(rig.model_frame)
+            and self.last_frame > self._model_frame(rig)
+            and rig.assembler.holds(self._model_frame(rig))
         )
         behind = (self.last_tracked_step, MAX_TRACK_GAP, CATCH_UP_STRIDE)
         return rig.assembler.take(
             now,
-            rig.model_frame,
+            self._model_frame(rig),
             wait_for_priority=need_init or self.restart or loop_begins,
             patient=need_init,
             catch_up=None if need_init or self.restart else behind,
@@ -593,9 +601,10 @@ class Encoder(Service):
             return True
         if new_publisher:
             # Perhaps another capture: its model (and skeleton) must come from its own model frame.
-            self.log.info("the replay restarted: waiting for frame %d", rig.model_frame)
+            self.log.info("the replay restarted: waiting for frame %d", self._model_frame(rig))
             self.enc = None
             self.estimated = None
+            self.model_at, self.anywhere = None, False
             return True
         if step.frame < self.last_frame:
             self.counts.capture_loops += 1
@@ -603,7 +612,7 @@ class Encoder(Service):
                 "the capture went back from frame %d to %d: tracking starts over at frame %d",
                 self.last_frame,
                 step.frame,
-                rig.model_frame,
+                self._model_frame(rig),
             )
             self.restart = True  # kept until done (a paused encoder restarts once it is live again)
         elif not self.restart and step.step - self.last_tracked_step > MAX_TRACK_GAP:
@@ -614,7 +623,7 @@ class Encoder(Service):
                 "%d steps since the last tracked one (> %d): tracking starts over at frame %d",
                 step.step - self.last_tracked_step,
                 MAX_TRACK_GAP,
-                rig.model_frame,
+                self._model_frame(rig),
             )
             self.restart = True
         return False
@@ -626,21 +635,26 @@ class Encoder(Service):
         when the tracker must start at the model frame; False while waiting for that frame."""
         t_init = time.perf_counter()
         if need_init:
-            if step.frame != rig.model_frame or miss:
+            if miss or (step.frame != self._model_frame(rig) and not self.anywhere):
                 self.counts.steps_waiting += 1
                 if not self.waiting_logged:
                     self.log.info(
-                        "waiting for a complete step of frame %d to build the model", rig.model_frame
+                        "waiting for a complete step of frame %d to build the model", self._model_frame(rig)
                     )
                     self.waiting_logged = True
                 return False
             if not self._build_model(rig, frames, t_init):
                 return False
+            if step.frame != self._model_frame(rig):  # built at a later step than the rig's frame
+                self.model_at = step.frame
+                self.inbox.fit(len(rig.names), step.frame)
+                self.log.info("the model frame is now frame %d (loops start over there)", step.frame)
+            self.anywhere = False
         elif self.restart:
             # After a loop the tracker starts over at the model frame, the one frame whose pose
             # it knows: no other frame may be tracked from that pose (the assembler hands out
             # that frame's step first; its clusters wait in a box of their own).
-            if step.frame != rig.model_frame:
+            if step.frame != self._model_frame(rig):
                 self.counts.steps_waiting += 1
                 return False
             assert self.enc is not None
@@ -708,14 +722,17 @@ class Encoder(Service):
                 res = initialize(dense0)
             except InitError as e:
                 self.counts.init_failures += 1
+                self.anywhere = True
                 self.log.warning(
-                    "no skeleton from frame %d (%s); trying again at its next step", rig.model_frame, e
+                    "no skeleton from frame %d (%s); trying again at the next complete step",
+                    self._model_frame(rig),
+                    e,
                 )
                 return None
             self.estimated, self.init_confidence = res.skeleton, res.confidence
             self.log.info(
                 "skeleton estimated from frame %d in %.1f s (a %.2f m person, confidence %.2f)",
-                rig.model_frame, time.perf_counter() - t0, res.height_m, res.confidence,
+                self._model_frame(rig), time.perf_counter() - t0, res.height_m, res.confidence,
             )  # fmt: skip
         self.skeleton_source = "estimated"
         return self.estimated
@@ -918,6 +935,7 @@ class Encoder(Service):
             "skeleton": self.skeleton_source,
             "init_confidence": rounded(self.init_confidence),
             "init_failures": c.init_failures,
+            "model_frame": None if self.rig is None else self._model_frame(self.rig),
             "quality_frames": len(self.quality),
             "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),
             "y_psnr_db_median": rounded(median([q[3] for q in self.quality])),
