@@ -38,9 +38,11 @@ def voxel_means(points_m: F64, size_m: float) -> F64:
     return out
 
 
-def neighbour_graph(nodes_m: F64, k: int, max_edge_m: float) -> csr_matrix:
-    """Symmetric sparse graph linking each node to its k nearest within max_edge_m (edge = metres)."""
-    dist, idx = cKDTree(nodes_m).query(nodes_m, k=k + 1, distance_upper_bound=max_edge_m)
+def neighbour_graph(tree: cKDTree, k: int, max_edge_m: float) -> csr_matrix:
+    """Symmetric sparse graph linking each of the tree's points to its k nearest within max_edge_m
+    (edge = metres)."""
+    nodes_m = tree.data
+    dist, idx = tree.query(nodes_m, k=k + 1, distance_upper_bound=max_edge_m)
     rows = np.repeat(np.arange(len(nodes_m)), k)
     d, j = dist[:, 1:].ravel(), idx[:, 1:].ravel()
     ok = np.isfinite(d)
@@ -54,6 +56,7 @@ class Extrema:
     """A cloud's surface graph and its geodesic extrema."""
 
     nodes_m: F64  # (V, 3) the graph's nodes (voxel means of the largest connected part)
+    tree: cKDTree  # over nodes_m
     centre: int  # the node nearest the nodes' mean: the torso
     extrema: I64  # (E,) node indices, in the order found
     distance_m: F64  # (V,) geodesic distance from the centre
@@ -69,9 +72,8 @@ class Extrema:
     def centreline(self, node: int, radius_m: float) -> F64:
         """(P, 3) the path from `node` to the centre, each node moved to the mean of the nodes
         within radius_m of it: a limb's path on its surface pulled onto its axis."""
-        tree = cKDTree(self.nodes_m)
         path = self.nodes_m[self.path(node)]
-        groups = tree.query_ball_point(path, radius_m)
+        groups = self.tree.query_ball_point(path, radius_m)
         return np.stack([self.nodes_m[g].mean(axis=0) for g in groups])
 
 
@@ -80,13 +82,15 @@ def geodesic_extrema(
 ) -> Extrema:
     """The first `count` accumulative geodesic extrema of a cloud (metres, any frame)."""
     nodes = voxel_means(np.asarray(points_m, dtype=np.float64), voxel_m)
-    g = neighbour_graph(nodes, k, max_edge_m)
+    tree = cKDTree(nodes)
+    g = neighbour_graph(tree, k, max_edge_m)
     _, part = connected_components(g, directed=False)
     keep = np.flatnonzero(part == np.bincount(part).argmax())
     if len(keep) < len(nodes):
         nodes = nodes[keep]
-        g = neighbour_graph(nodes, k, max_edge_m)
-    centre = int(cKDTree(nodes).query(nodes.mean(axis=0))[1])
+        tree = cKDTree(nodes)
+        g = neighbour_graph(tree, k, max_edge_m)
+    centre = int(tree.query(nodes.mean(axis=0))[1])
     dist, pred = dijkstra(g, indices=centre, return_predecessors=True)
     nearest = dist.copy()
     found: list[int] = []
@@ -94,7 +98,7 @@ def geodesic_extrema(
         e = int(np.argmax(np.where(np.isfinite(nearest), nearest, -1.0)))
         found.append(e)
         nearest = np.minimum(nearest, dijkstra(g, indices=e))
-    return Extrema(nodes, centre, np.asarray(found, dtype=np.int64), dist, pred.astype(np.int64))
+    return Extrema(nodes, tree, centre, np.asarray(found, dtype=np.int64), dist, pred.astype(np.int64))
 
 
 def point_at_distance(line_m: F64, origin_m: F64, length_m: float) -> F64:
