@@ -2,9 +2,10 @@
 
     python benchmarks/bench_init.py [--track N] [--variant NAME] [CAPTURE ...]
 
-For each capture, and for each variant of the geometric method (ARTICP from several starts alone;
-then also the per-limb direction search; then also the feet from the geodesic extrema, the
-default), the frame-0 skeleton is estimated from the RGB-D data
+For each capture, and for each variant (the default: BlazePose 2-D keypoints triangulated across the
+clusters, "keypoints"; and the geometric method's: ARTICP from several starts alone, then also the
+per-limb direction search, then also the feet from the geodesic extrema), the frame-0 skeleton is
+estimated from the RGB-D data
 and the calibration, then scored against truth/ (which only this script reads): joint errors (the
 links' proximal joints and distal ends, matched by name), link-length errors relative to the truth
 skeleton's, and the seconds the initialization took (fusion included). Without arguments it runs the
@@ -12,8 +13,9 @@ six issue-16 captures: 01_01 and 01_03 from data/captures (fresh-1..4) and two B
 synthesized into /tmp/r16b if missing. `--track N` also tracks the first N frames from the automatic
 skeleton and from the truth's, and reports both runs' e_t (the paper's normalized joint error).
 `--rest-body` also scores each variant on the synthesizer's own body in its rest pose, sampled
-noise-free from its mesh (25,000 points, normals from the faces): the method's floor, what fitting
-cylinders costs on the very body whose proportions the template has.
+noise-free from its mesh (25,000 points, normals from the faces): the geometric method's floor, what
+fitting cylinders costs on the very body whose proportions the template has (it has no images, so
+the keypoints variant is not run on it).
 """
 
 from __future__ import annotations
@@ -30,21 +32,25 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from services import pose2d  # noqa: E402
 from services.tools.synth import SynthConfig, synthesize  # noqa: E402
+from skelcomp_core.camera import FusedCloud  # noqa: E402
 from skelcomp_core.capture import Capture, load_ground_truth, load_initial_skeleton  # noqa: E402
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error  # noqa: E402
 from skelcomp_core.skeleton import Skeleton  # noqa: E402
 from skelcomp_core.track.articp import Tracker  # noqa: E402
-from skelcomp_core.track.init import InitConfig, initialize  # noqa: E402
+from skelcomp_core.track.init import InitConfig, InitResult, initialize  # noqa: E402
 
 BOXING = Path("/usr/share/assimp/models/BVH/Boxing_Toes.bvh")
 DEFAULT = [ROOT / "data/captures" / f"fresh-{i}" for i in (1, 3, 2, 4)] + [
     Path(f"/tmp/r16b/cap-boxing-{s}") for s in (100, 400)
 ]
+KEYPOINTS = "keypoints"  # the default where the pose model is installed (services/pose2d.py)
 VARIANTS = {
+    KEYPOINTS: InitConfig(),
     "multistart": InitConfig(limb_search=False, geodesic_feet="off"),
     "multistart+limb_search": InitConfig(geodesic_feet="off"),
-    "multistart+limb_search+geodesic_feet": InitConfig(),  # the default
+    "multistart+limb_search+geodesic_feet": InitConfig(),  # the geometric default
 }
 
 
@@ -57,12 +63,19 @@ def ensure(path: Path) -> Path:
     return path
 
 
-def score(path: Path, cfg: InitConfig) -> dict[str, Any]:
+def estimate(cap: Capture, variant: str, cloud: FusedCloud | None = None) -> InitResult:
+    cloud = cloud if cloud is not None else cap.fuse(0, stride=2, normals=True)
+    if variant == KEYPOINTS:
+        return pose2d.estimate(cap.cameras, list(cap.frame(0).color_rgb), cloud, "keypoints")
+    return initialize(cloud, VARIANTS[variant])
+
+
+def score(path: Path, variant: str) -> dict[str, Any]:
     cap = Capture(path)
     t0 = time.perf_counter()
     cloud = cap.fuse(0, stride=2, normals=True)
     t1 = time.perf_counter()
-    res = initialize(cloud, cfg)
+    res = estimate(cap, variant, cloud)
     seconds = time.perf_counter() - t0
     gt = load_ground_truth(path)
     truth = load_initial_skeleton(path)
@@ -85,6 +98,7 @@ def score(path: Path, cfg: InitConfig) -> dict[str, Any]:
         "fuse_seconds": t1 - t0,
         "confidence": res.confidence,
         "height_m": res.height_m,
+        "method": res.method,
     }
 
 
@@ -153,11 +167,12 @@ def main() -> None:
     variants = {k: v for k, v in VARIANTS.items() if a.variant is None or k in a.variant}
     out: dict[str, Any] = {"captures": {}, "summary": {}}
     if a.rest_body:
-        out["rest_body"] = {name: rest_body(cfg) for name, cfg in variants.items()}
-    # Warm the compiled kernels so the first capture's time is not their compilation.
-    initialize(
-        Capture(ensure(paths[0])).fuse(0, stride=2, normals=True), InitConfig(arm_poses=("a",), passes=1)
-    )
+        out["rest_body"] = {name: rest_body(cfg) for name, cfg in variants.items() if name != KEYPOINTS}
+    # Warm the compiled kernels and the pose model so the first capture's time is not their loading.
+    first = Capture(ensure(paths[0]))
+    initialize(first.fuse(0, stride=2, normals=True), InitConfig(arm_poses=("a",), passes=1))
+    if KEYPOINTS in variants:
+        estimate(first, KEYPOINTS)
     for p in paths:
         cap = Capture(ensure(p))
         src = cap.meta.get("source", {})
@@ -165,10 +180,10 @@ def main() -> None:
             "clip": Path(str(src.get("motion", "?"))).stem,
             "start": src.get("start_frame"),
         }
-        for name, cfg in variants.items():
-            row[name] = score(p, cfg)
+        for name in variants:
+            row[name] = score(p, name)
         if track:
-            auto = initialize(cap.fuse(0, stride=2, normals=True)).skeleton
+            auto = estimate(cap, KEYPOINTS if KEYPOINTS in variants else next(iter(variants))).skeleton
             row["track_from_auto"] = track_e_t(cap, auto, track)
             row["track_from_truth"] = track_e_t(cap, load_initial_skeleton(p), track)
         out["captures"][p.name] = row

@@ -20,7 +20,8 @@ COPY pyproject.toml README.md ./
 COPY skelcomp_core ./skelcomp_core
 COPY protocol ./protocol
 COPY services ./services
-RUN pip install --no-cache-dir . \
+RUN pip install --no-cache-dir '.[pose]' \
+    && pip install --no-cache-dir --no-deps 'mediapipe==0.10.14' \
     && python -m services.tools.assets \
     && skelcomp kernels
 

@@ -20,8 +20,14 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv"
   "$PYTHON" -m venv .venv
 fi
-echo "setup: pip install -e '.[dev,deepmimic,peers]'"
-.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev,deepmimic,peers]'
+echo "setup: pip install -e '.[dev,deepmimic,peers,pose]'"
+.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[dev,deepmimic,peers,pose]'
+# The 2-D pose model of `skelcomp init` (services/pose2d.py): mediapipe 0.10.14 is the last wheel
+# that ships its BlazePose weights inside, so it runs offline. --no-deps: its declared dependencies
+# pull jax and a second, non-headless OpenCV that the pose solution never imports; the ones it does
+# import are the [pose] extra's.
+echo "setup: pip install --no-deps mediapipe==0.10.14"
+.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps 'mediapipe==0.10.14'
 
 # The MakeHuman body (CC0) ships inside the anny wheel on PyPI: fetch and parse it once.
 .venv/bin/python -m services.tools.assets

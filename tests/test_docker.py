@@ -198,7 +198,10 @@ def test_dockerfile_builds_what_compose_runs() -> None:
     module, _, func = scripts[exe].partition(":")
     mod = __import__(module, fromlist=[func])
     assert callable(getattr(mod, func))
-    assert "pip install" in run and "." in run.split("pip install", 1)[1].split()
+    assert "pip install" in run and "'.[pose]'" in run.split("pip install", 1)[1].split()
+    # The pose model of `skelcomp init`, as setup.sh installs it (the same pinned wheel, no deps).
+    pose = "--no-deps 'mediapipe==0.10.14'"
+    assert pose in run and pose in setup
     # The kernels are compiled at build time, into the image's SKELCOMP_CACHE, as setup.sh does:
     # no container compiles them on its live path.
     assert "skelcomp kernels" in run and "skelcomp kernels" in setup

@@ -1,8 +1,10 @@
-"""Skeleton initialization from geometry alone (skelcomp_core.track.init, `skelcomp init`)."""
+"""Skeleton initialization (`skelcomp init`): from geometry alone (skelcomp_core.track.init) and from
+2-D keypoints (skelcomp_core.track.keypoints, with the BlazePose model of services/pose2d.py)."""
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -15,6 +17,7 @@ from skelcomp_core.synth.body import LINK_TABLE
 from skelcomp_core.track.geodesic import geodesic_extrema
 from skelcomp_core.track.init import (
     InitError,
+    InitResult,
     _aim,
     _snap_feet,
     explained,
@@ -22,7 +25,18 @@ from skelcomp_core.track.init import (
     surface_cloud,
     template_skeleton,
 )
+from skelcomp_core.track.keypoints import N_LANDMARKS, Landmarks, initialize_from_landmarks
 from tests.conftest import require_cmu
+
+
+def require_pose_model() -> None:
+    """Skip without the pose model, except in CI (scripts/setup.sh installs it there)."""
+    from services import pose2d
+
+    if not pose2d.available():
+        if os.environ.get("CI"):
+            pytest.fail("the pose model (mediapipe) is not installed: scripts/setup.sh installs it")
+        pytest.skip("the pose model (mediapipe) is not installed: run scripts/setup.sh")
 
 
 def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> FusedCloud:
@@ -108,16 +122,47 @@ def test_refuses_a_cloud_that_is_no_person() -> None:
         initialize(_cloud(floor))
 
 
+def _blind(one_frame: Path, tmp_path: Path) -> Capture:
+    blind = tmp_path / "blind"
+    shutil.copytree(one_frame, blind, ignore=shutil.ignore_patterns("truth"))
+    return Capture(blind)
+
+
 def test_recovers_a_mid_motion_skeleton_without_truth(one_frame: Path, tmp_path: Path) -> None:
     """Init on a copy without truth/; score against the original's truth. The tolerances are what
-    this method reaches on this frame (measured 4.8 cm median, 8.2 cm max: docs/init.md) with some
-    margin; the issue's targets are 4 and 10 cm."""
-    gt = load_ground_truth(one_frame)
-    truth = load_initial_skeleton(one_frame)
-    blind = tmp_path / "blind"
-    shutil.copytree(one_frame, blind)
-    shutil.rmtree(blind / "truth")
-    res = initialize(Capture(blind).fuse(0, stride=2, normals=True))
+    the geometric method reaches on this frame (measured 4.8 cm median, 8.2 cm max: docs/init.md)
+    with some margin; the issue's targets are 4 and 10 cm."""
+    res = initialize(_blind(one_frame, tmp_path).fuse(0, stride=2, normals=True))
+    _assert_near_truth(one_frame, res, MEDIAN_TOL_M, MAX_TOL_M)
+    assert res.method == "geometry"
+
+
+def test_keypoints_meet_the_targets_on_a_mid_motion_frame(one_frame: Path, tmp_path: Path) -> None:
+    """BlazePose in each cluster's colour image, triangulated: the issue's targets (4 cm median,
+    10 cm max, lengths within 10%) on this frame. Measured 2.7 cm and 6.6 cm (docs/init.md)."""
+    require_pose_model()
+    from services import pose2d
+
+    cap = _blind(one_frame, tmp_path)
+    res = pose2d.estimate(cap.cameras, list(cap.frame(0).color_rgb), cap.fuse(0, stride=2, normals=True))
+    assert res.method == "keypoints"
+    _assert_near_truth(one_frame, res, 0.04, 0.10)
+    assert min(res.scores.values()) >= 0  # every landmark's view count
+    assert res.scores["l_hip"] >= 4 and res.scores["r_shoulder"] >= 4
+
+
+def test_landmarks_that_show_no_body_fall_back_to_geometry(one_frame: Path) -> None:
+    cloud = Capture(one_frame).fuse(0, stride=2, normals=True)
+    nothing = Landmarks(np.zeros((N_LANDMARKS, 3)), np.zeros(N_LANDMARKS, np.int64))
+    res = initialize_from_landmarks(cloud, nothing)
+    assert res.method == "geometry" and 0.5 < res.confidence <= 1.0
+    with pytest.raises(InitError, match="no person to initialize: 0 points"):
+        initialize_from_landmarks(_cloud(np.zeros((0, 3))), nothing)
+
+
+def _assert_near_truth(path: Path, res: InitResult, median_m: float, max_m: float) -> None:
+    gt = load_ground_truth(path)
+    truth = load_initial_skeleton(path)
     err = []
     for lk in res.skeleton.links:
         for name, p in ((lk.joint_name, lk.joint_m), (lk.end_name, lk.end_m)):
@@ -127,8 +172,8 @@ def test_recovers_a_mid_motion_skeleton_without_truth(one_frame: Path, tmp_path:
         [a.length_m / b.length_m - 1 for a, b in zip(res.skeleton.links, truth.links, strict=True)]
     )
     assert res.skeleton.names == truth.names
-    assert np.median(e) < MEDIAN_TOL_M
-    assert np.max(e) < MAX_TOL_M
+    assert np.median(e) < median_m
+    assert np.max(e) < max_m
     assert np.max(np.abs(lengths)) < 0.10
     assert 0.5 < res.confidence <= 1.0
 

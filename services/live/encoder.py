@@ -17,8 +17,9 @@ worth; older ones fall off) and set an event.  The main thread does everything e
 The model is built from the time step of the capture frame the rig's initial skeleton describes
 (frame 0): the tracker can only start from a pose it knows. That skeleton is `--skeleton PATH`, else
 the one the rig carries (the site's choice, `skelcomp replay --skeleton`), else it is estimated from
-that step's fused cloud (`skelcomp_core.track.init`, a few seconds, once per replay: later loops
-reuse it).  An encoder that starts late waits for
+that step's images (`--init-method`: 2-D keypoints triangulated, `skelcomp_core.track.keypoints`,
+about a second; or a template fitted to the fused cloud, `skelcomp_core.track.init`, a few
+seconds), once per replay: later loops reuse it.  An encoder that starts late waits for
 the next such step, counting ``steps_waiting``. When the replay loops back, the tracker starts over
 from that pose at that frame of the new loop (steps before it count as waiting; the model stays
 the one built from frame 0): no frame is ever tracked from a pose that belongs to another frame.
@@ -50,7 +51,7 @@ import numpy as np
 import zenoh
 
 from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
-from services import args
+from services import args, pose2d
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
 from services.live import controls, topics
 from services.live.adapt import AdaptConfig, EncoderAdaptation, feedback_all
@@ -68,7 +69,7 @@ from services.stream import CompressConfig, StreamEncoder
 from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import TrackResult
-from skelcomp_core.track.init import InitError, initialize
+from skelcomp_core.track.init import InitError
 
 U32 = 2**32
 
@@ -89,6 +90,7 @@ class EncoderConfig:
     duration_s: float = 0.0
     summary: Path | None = None
     skeleton: Path | None = None  # the initial skeleton; None: the rig's, else estimated
+    init_method: str = "auto"  # how it is estimated (services.pose2d.METHODS)
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -132,6 +134,7 @@ def add_parser(sub: Subcommands) -> None:
         help="the initial skeleton (JSON, as `skelcomp init --out` writes); default: the one the rig "
         "carries, else estimated from the model frame's data (a few seconds, once)",
     )
+    p.add_argument("--init-method", choices=pose2d.METHODS, default="auto", help=pose2d.METHOD_HELP)
     p.add_argument(
         "--no-adapt",
         action="store_true",
@@ -168,6 +171,7 @@ def _cmd(a: argparse.Namespace) -> int:
         duration_s=a.duration,
         summary=a.summary,
         skeleton=a.skeleton,
+        init_method=a.init_method,
     )
     return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
 
@@ -316,6 +320,7 @@ class _Rig:
 
     info: RigInfo
     skeleton: Skeleton | None  # None: the rig carries none
+    cameras: list[Camera]
     fuser: Fuser
     names: list[str]
     shapes: dict[str, tuple[int, int]]  # (height, width) of each cluster's images
@@ -329,6 +334,7 @@ class _Rig:
         return _Rig(
             info,
             _skeleton(info),
+            cameras,
             Fuser(cameras),
             names,
             {c.name: (c.intrinsics.height, c.intrinsics.width) for c in cameras},
@@ -672,7 +678,7 @@ class Encoder(Service):
             cfg.model_stride,
             normals=True,
         )
-        skeleton = self._initial_skeleton(rig, dense0)
+        skeleton = self._initial_skeleton(rig, dense0, [frames[n].color_rgb for n in rig.names])
         if skeleton is None:
             return False
         self.restart = False
@@ -707,7 +713,7 @@ class Encoder(Service):
         self.waiting_logged = False
         return True
 
-    def _initial_skeleton(self, rig: _Rig, dense0: FusedCloud) -> Skeleton | None:
+    def _initial_skeleton(self, rig: _Rig, dense0: FusedCloud, colors: list[Any]) -> Skeleton | None:
         """--skeleton, else the rig's, else one estimated from the model frame (kept for the
         replay's later loops); None, counted and logged, when the frame shows no person."""
         if self.given is not None:
@@ -719,7 +725,7 @@ class Encoder(Service):
         if self.estimated is None:
             t0 = time.perf_counter()
             try:
-                res = initialize(dense0)
+                res = pose2d.estimate(rig.cameras, colors, dense0, self.cfg.init_method)
             except InitError as e:
                 self.counts.init_failures += 1
                 self.anywhere = True
@@ -731,8 +737,8 @@ class Encoder(Service):
                 return None
             self.estimated, self.init_confidence = res.skeleton, res.confidence
             self.log.info(
-                "skeleton estimated from frame %d in %.1f s (a %.2f m person, confidence %.2f)",
-                self._model_frame(rig), time.perf_counter() - t0, res.height_m, res.confidence,
+                "skeleton estimated from frame %d in %.1f s by %s (a %.2f m person, confidence %.2f)",
+                self._model_frame(rig), time.perf_counter() - t0, res.method, res.height_m, res.confidence,
             )  # fmt: skip
         self.skeleton_source = "estimated"
         return self.estimated

@@ -11,11 +11,12 @@ from typing import Any
 
 import numpy as np
 
+from services import pose2d
 from services.args import Subcommands, positive_int
 from services.errors import UserError
 from skelcomp_core.capture import Capture, has_truth_skeleton, load_initial_skeleton, load_skeleton
 from skelcomp_core.skeleton import Skeleton
-from skelcomp_core.track.init import InitError, InitResult, initialize
+from skelcomp_core.track.init import InitError, InitResult
 
 MODEL_STRIDE = 2  # the first frames are fused at the tracker's model stride
 
@@ -25,8 +26,10 @@ def add_parser(sub: Subcommands) -> None:
         "init",
         help="estimate the 15-link skeleton from the first frames (no ground truth)",
         description=(
-            "Fit a template skeleton of standard proportions, scaled to the person's height, to the "
-            "first frames' fused cloud (ARTICP from several start poses) and write it in the format of "
+            "Estimate the skeleton from the first frames: BlazePose 2-D keypoints in every cluster's "
+            "colour image, triangulated across the calibrated clusters (the default where the pose "
+            "model is installed), or a template skeleton of standard proportions fitted to the fused "
+            "cloud (ARTICP from several start poses). Write it in the format of "
             "truth/initial_skeleton.json. Never reads the capture's truth/."
         ),
     )
@@ -34,6 +37,7 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument(
         "--frames", type=positive_int, default=1, help="fit the first K frames; radii are their median (1)"
     )
+    p.add_argument("--method", choices=pose2d.METHODS, default="auto", help=pose2d.METHOD_HELP + " (auto)")
     p.add_argument("--out", type=Path, default=None, help="write the skeleton here (JSON)")
     p.add_argument("--preview", type=Path, default=None, help="write a PNG of the fit over the cloud")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -78,17 +82,21 @@ def choose_skeleton(capture: Capture, init: str | None = None) -> tuple[Skeleton
     return load_skeleton(path), str(path)
 
 
-def init_capture(capture: Capture, frames: int = 1) -> tuple[InitResult, float]:
-    """The skeleton at frame 0 and the seconds it took. With frames > 1, every one of the first
-    `frames` frames is fitted and each link's radius is the median of the fits'."""
+def init_capture(capture: Capture, frames: int = 1, method: str = "auto") -> tuple[InitResult, float]:
+    """The skeleton at frame 0 by `method` (pose2d.METHODS) and the seconds it took. With frames > 1,
+    every one of the first `frames` frames is fitted and each link's radius is the median of the
+    fits'."""
     t0 = time.perf_counter()
     n = min(frames, capture.frame_count)
     results = []
     for i in range(n):
+        cloud = capture.fuse(i, stride=MODEL_STRIDE, normals=True)
         try:
-            results.append(initialize(capture.fuse(i, stride=MODEL_STRIDE, normals=True)))
+            results.append(pose2d.estimate(capture.cameras, list(capture.frame(i).color_rgb), cloud, method))
         except InitError as e:
             raise UserError(f"frame {i}: {e}") from None
+        except RuntimeError as e:
+            raise UserError(str(e)) from None
     first = results[0]
     if n > 1:
         radii = np.median([[lk.radius_m for lk in r.skeleton.links] for r in results], axis=0)
@@ -101,7 +109,7 @@ def init_capture(capture: Capture, frames: int = 1) -> tuple[InitResult, float]:
 
 def _cmd(a: argparse.Namespace) -> int:
     cap = Capture(a.capture)
-    res, seconds = init_capture(cap, a.frames)
+    res, seconds = init_capture(cap, a.frames, a.method)
     if a.out is not None:
         try:
             a.out.write_text(json.dumps(res.skeleton.to_dict(), indent=1))
@@ -114,7 +122,7 @@ def _cmd(a: argparse.Namespace) -> int:
         print(json.dumps(s))
     else:
         print(
-            f"skeleton of a {s['height_m']:.2f} m person, confidence {s['confidence']:.2f} "
+            f"skeleton of a {s['height_m']:.2f} m person by {res.method}, confidence {s['confidence']:.2f} "
             f"(facing {s['heading_deg']:.0f} deg from -y), {seconds:.1f} s"
             + (f"; written to {a.out}" if a.out is not None else "")
         )
@@ -125,6 +133,7 @@ def summary(cap: Capture, res: InitResult, seconds: float, frames: int) -> dict[
     return {
         "capture": str(cap.path),
         "frames": frames,
+        "method": res.method,
         "confidence": res.confidence,
         "height_m": res.height_m,
         "heading_deg": res.heading_deg,

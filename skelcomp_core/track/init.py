@@ -50,7 +50,7 @@ TORSO = ("pelvis", "chest", "head")
 # (name, parent, proximal joint, distal end, joint xyz / H, axis (down arm is set by the arm pose),
 #  length / H, radius / H)
 V3 = tuple[float, float, float]
-_TEMPLATE: tuple[tuple[str, str, str, str, V3, V3, float, float], ...] = (
+TEMPLATE_ROWS: tuple[tuple[str, str, str, str, V3, V3, float, float], ...] = (
     ("pelvis", "", "Hips", "Spine", (0.0, -0.008, 0.524), (0.0, 0.1, 1.0), 0.133, 0.083),
     ("chest", "pelvis", "Spine", "Neck", (0.0, 0.005, 0.657), (0.0, -0.04, 1.0), 0.191, 0.086),
     ("head", "chest", "Neck", "head_top", (0.0, -0.003, 0.848), (0.0, -0.15, 0.99), 0.154, 0.065),
@@ -67,7 +67,7 @@ _TEMPLATE: tuple[tuple[str, str, str, str, V3, V3, float, float], ...] = (
     ("r_shin", "r_thigh", "RightLeg", "RightFoot", (0, 0, 0), (-0.09, 0.04, -0.99), 0.245, 0.034),
     ("r_foot", "r_shin", "RightFoot", "r_toe_tip", (0, 0, 0), (-0.08, -0.96, -0.26), 0.105, 0.031),
 )  # fmt: skip
-LINK_NAMES = tuple(row[0] for row in _TEMPLATE)
+LINK_NAMES = tuple(row[0] for row in TEMPLATE_ROWS)
 
 
 class InitError(ValueError):
@@ -136,6 +136,7 @@ class InitResult:
     height_m: float  # the height the template was scaled to
     heading_deg: float  # the winning start's heading (0: facing -y)
     scores: dict[str, float]  # every start's explained score, keyed "heading/arms/height"
+    method: str = "geometry"  # or "keypoints" (skelcomp_core.track.keypoints)
 
 
 def _rot_z(yaw: float) -> F64:
@@ -152,7 +153,7 @@ def template_skeleton(
     R = _rot_z(heading_rad)
     names = list(LINK_NAMES)
     links: list[Link] = []
-    for name, parent, jname, ename, joint, axis, length, radius in _TEMPLATE:
+    for name, parent, jname, ename, joint, axis, length, radius in TEMPLATE_ROWS:
         a = np.asarray(axis, dtype=np.float64)
         if "arm" in name or "hand" in name:
             d = upper if "upper" in name else fore
@@ -220,7 +221,7 @@ def foot_heading(points_m: F64, floor_m: float) -> tuple[float, float]:
     return float(np.arctan2(f[0], -f[1])), float(np.hypot(*f))
 
 
-def _skeleton_at(template: Skeleton, T: F64, radii: F64 | None = None) -> Skeleton:
+def skeleton_at(template: Skeleton, T: F64, radii: F64 | None = None) -> Skeleton:
     """`template` with every link moved to T_world_link (L, 4, 4); radii replaced when given."""
     links = []
     for i, lk in enumerate(template.links):
@@ -263,30 +264,45 @@ def _refine_radii(points_m: F64, normals: F64 | None, skeleton: Skeleton, max_di
     return out
 
 
-def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
-    """Estimate the 15-link skeleton from one fused cloud (world frame, Z up, floor at z=0, with
-    normals). Raises InitError when the cloud holds no person to fit."""
-    cfg = cfg if cfg is not None else InitConfig()
+def prepare(cloud: FusedCloud, cfg: InitConfig, rng: np.random.Generator) -> tuple[FusedCloud, float, F64]:
+    """The cloud subsampled to cfg.max_points, its vertical extent and the origin a template stands
+    on (`person_extent`). InitError when it holds no person: too few points, or not a person's size."""
     n = len(cloud)
     if n < cfg.min_points:
         raise InitError(f"no person to initialize: {n} points in the cloud (need {cfg.min_points})")
     if cloud.normals_world is None:
         raise ValueError("the cloud needs normals (fuse it with normals=True)")
-    rng = np.random.default_rng(cfg.seed)
     keep = np.sort(rng.choice(n, cfg.max_points, replace=False)) if n > cfg.max_points else np.arange(n)
     sub = FusedCloud(
         cloud.points_world[keep], cloud.colors[keep], cloud.cluster[keep], cloud.normals_world[keep]
     )
     q = sub.points_world.astype(np.float64)
     extent, origin = person_extent(q)
-    height = extent
     width = float(np.max(np.ptp(q[:, :2], axis=0)))
-    if not cfg.min_height_m <= height <= cfg.max_height_m or width > cfg.max_width_m:
+    if not cfg.min_height_m <= extent <= cfg.max_height_m or width > cfg.max_width_m:
         raise InitError(
-            f"no person to initialize: the cloud is {height:.2f} m tall and {width:.2f} m wide "
+            f"no person to initialize: the cloud is {extent:.2f} m tall and {width:.2f} m wide "
             f"(a person is {cfg.min_height_m:g}-{cfg.max_height_m:g} m tall, "
             f"under {cfg.max_width_m:g} m wide)"
         )
+    return sub, extent, origin
+
+
+def measured_radii(sub: FusedCloud, skeleton: Skeleton, cfg: InitConfig) -> F64:
+    """Each link's radius measured on the (subsampled) cloud about `skeleton`'s links (`_refine_radii`)."""
+    q = sub.points_world.astype(np.float64)
+    nrm = sub.normals_world.astype(np.float64) if sub.normals_world is not None else None
+    return _refine_radii(q, nrm, skeleton, cfg.tracker.segment_max_dist_m)
+
+
+def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
+    """Estimate the 15-link skeleton from one fused cloud (world frame, Z up, floor at z=0, with
+    normals). Raises InitError when the cloud holds no person to fit."""
+    cfg = cfg if cfg is not None else InitConfig()
+    rng = np.random.default_rng(cfg.seed)
+    sub, extent, origin = prepare(cloud, cfg, rng)
+    q = sub.points_world.astype(np.float64)
+    height = extent
     tree = cKDTree(q)
     scored = q[rng.choice(len(q), cfg.score_points, replace=False)] if len(q) > cfg.score_points else q
     heading, cue_m = foot_heading(q, float(origin[2]))
@@ -301,7 +317,7 @@ def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
         tracker = Tracker(tmpl, surface_cloud(tmpl, cfg.surface_spacing_m), cfg.tracker)
         for _ in range(cfg.passes):
             T = tracker.track(sub).T_world_link
-        score = explained(scored, _skeleton_at(tmpl, T), cfg.explained_m, tree)
+        score = explained(scored, skeleton_at(tmpl, T), cfg.explained_m, tree)
         scores[f"{np.degrees(yaw) % 360.0:.0f}/{arms}/{h:.2f}m"] = score
         return score, T
 
@@ -321,16 +337,15 @@ def initialize(cloud: FusedCloud, cfg: InitConfig | None = None) -> InitResult:
     T = _compose(base, T_base, candidates, scored, tree, cfg.explained_m)
     if cfg.limb_search:
         T = _search_limbs(base, T, scored, tree, cfg.explained_m, cfg.search_directions, cfg.search_pairs)
-    composed = _skeleton_at(base, T)
+    composed = skeleton_at(base, T)
     tracker = Tracker(composed, surface_cloud(composed, cfg.surface_spacing_m), cfg.tracker)
     for _ in range(cfg.final_passes):
         T = tracker.track(sub).T_world_link
     if cfg.geodesic_feet != "off":
         T = _snap_feet(base, T, geodesic_extrema(q, cfg.extrema), aim_shins=cfg.geodesic_feet == "shin")
-    skel = _skeleton_at(base, _attached(base, T))
+    skel = skeleton_at(base, _attached(base, T))
     if cfg.refine_radii:
-        nrm = sub.normals_world.astype(np.float64) if sub.normals_world is not None else None
-        skel = _skeleton_at(skel, T, _refine_radii(q, nrm, skel, cfg.tracker.segment_max_dist_m))
+        skel = skeleton_at(skel, T, measured_radii(sub, skel, cfg))
     score = explained(q, skel, cfg.explained_m, tree)
     return InitResult(skel, float(score), height, float(np.degrees(yaw)) % 360.0, scores)
 
@@ -395,7 +410,7 @@ def limb_score(
     own = d[:, limb].min(axis=1) < tol_m
     taken = d[:, others].min(axis=1) < tol_m
     claimed = float(np.count_nonzero(own & ~taken))
-    moved = _skeleton_at(skeleton, T)
+    moved = skeleton_at(skeleton, T)
     surf = surface_cloud(Skeleton(moved.links), 0.03)
     on_limb = np.isin(_surface_link(moved, 0.03), limb)
     dist, _ = tree.query(surf.points_world[on_limb].astype(np.float64), distance_upper_bound=tol_m)

@@ -1,0 +1,272 @@
+"""Skeleton initialization from 2-D body keypoints, triangulated across the calibrated clusters.
+
+A 2-D pose model (BlazePose's 33 landmarks: `services/pose2d.py` runs it) marks each cluster's colour
+image. `triangulate` lifts every landmark to 3-D from the views that see it: each pair of views
+proposes a point by DLT, the proposal that most views reproject within `max_reproj_px` of wins
+(RANSAC over pairs, so a view that mislabels a landmark or swaps left and right is outvoted), and
+the point is re-solved from those views. `skeleton_from_landmarks` then builds the 15 links:
+
+- the limbs' joints are the landmarks themselves (shoulders, elbows, wrists, hips, knees, ankles),
+  the toe tips BlazePose's foot-index points and the hand tips a hand's length towards its fingers;
+- the torso's three joints, which no landmark marks, are placed by the template's proportions
+  along the line from mid-hip to mid-shoulder, and the head's axis runs from the neck towards the
+  ears;
+- lengths are what the joints measure (left and right averaged: a person is symmetric), the torso's
+  from the height the limbs imply; radii are measured from the cloud as the geometric method does.
+
+Pure numpy and scipy: the model's output comes in as arrays.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, replace
+
+import numpy as np
+import numpy.typing as npt
+
+from skelcomp_core.camera import Camera, FusedCloud
+from skelcomp_core.skeleton import Link, Skeleton
+from skelcomp_core.track.init import (
+    LINK_NAMES,
+    TEMPLATE_ROWS,
+    V3,
+    InitConfig,
+    InitResult,
+    explained,
+    initialize,
+    measured_radii,
+    prepare,
+    skeleton_at,
+)
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+# BlazePose's landmark indices (MediaPipe Pose); "left" is the person's left.
+LANDMARKS = {
+    "nose": 0, "l_ear": 7, "r_ear": 8, "l_shoulder": 11, "r_shoulder": 12, "l_elbow": 13, "r_elbow": 14,
+    "l_wrist": 15, "r_wrist": 16, "l_pinky": 17, "r_pinky": 18, "l_index": 19, "r_index": 20,
+    "l_hip": 23, "r_hip": 24, "l_knee": 25, "r_knee": 26, "l_ankle": 27, "r_ankle": 28,
+    "l_heel": 29, "r_heel": 30, "l_foot_index": 31, "r_foot_index": 32,
+}  # fmt: skip
+N_LANDMARKS = 33
+REQUIRED = ("l_shoulder", "r_shoulder", "l_hip", "r_hip")
+
+
+class KeypointError(ValueError):
+    """The landmarks do not make a skeleton (the message names what was not seen)."""
+
+
+@dataclass(frozen=True)
+class Landmarks:
+    """Triangulated landmarks: (33, 3) world positions and how many views agreed on each (0: none)."""
+
+    points_m: F64
+    views: I64
+
+    def seen(self, name: str, min_views: int = 2) -> bool:
+        return bool(self.views[LANDMARKS[name]] >= min_views)
+
+    def __getitem__(self, name: str) -> F64:
+        p: F64 = self.points_m[LANDMARKS[name]]
+        return p
+
+
+def projection_matrices(cameras: list[Camera]) -> F64:
+    """(V, 3, 4) P = K [R | t] of each camera, world to pixels."""
+    return np.stack([c.intrinsics.K @ c.T_camera_world[:3] for c in cameras])
+
+
+def _dlt(P: F64, uv: F64) -> F64:
+    """The least-squares point (3,) whose projections by P (n, 3, 4) are uv (n, 2)."""
+    A = np.concatenate([uv[:, :1] * P[:, 2] - P[:, 0], uv[:, 1:] * P[:, 2] - P[:, 1]])
+    X: F64 = np.linalg.svd(A)[2][-1]
+    out: F64 = X[:3] / X[3]
+    return out
+
+
+def reprojection_px(P: F64, X: F64, uv: F64) -> F64:
+    """Pixel distance, per view, between the projection of X (3,) by P (n, 3, 4) and uv (n, 2);
+    infinite where X is behind the camera."""
+    x = P @ np.append(X, 1.0)
+    err = np.hypot(*(x[:, :2] / x[:, 2:] - uv).T)
+    return np.where(x[:, 2] > 0, err, np.inf)
+
+
+def triangulate(
+    P: F64, uv: F64, visibility: F64, min_visibility: float = 0.5, max_reproj_px: float = 12.0
+) -> Landmarks:
+    """Each landmark's 3-D position from the views that see it (RANSAC over view pairs, then DLT on
+    the inliers). P (V, 3, 4); uv (V, K, 2) pixels; visibility (V, K) in [0, 1], 0 where a view
+    found no person. A landmark that fewer than two views agree on gets views = 0."""
+    K = visibility.shape[1]
+    pts = np.zeros((K, 3))
+    views = np.zeros(K, np.int64)
+    for k in range(K):
+        seen = np.flatnonzero(visibility[:, k] > min_visibility)
+        best: npt.NDArray[np.intp] = np.zeros(0, np.intp)
+        best_err = np.inf
+        for a, b in itertools.combinations(seen, 2):
+            X = _dlt(P[[a, b]], uv[[a, b], k])
+            err = reprojection_px(P[seen], X, uv[seen, k])
+            inl = seen[err < max_reproj_px]
+            total = float(np.sum(np.minimum(err, max_reproj_px)))
+            if len(inl) > len(best) or (len(inl) == len(best) and total < best_err):
+                best, best_err = inl, total
+        if len(best) >= 2:
+            pts[k] = _dlt(P[best], uv[best, k])
+            views[k] = len(best)
+    return Landmarks(pts, views)
+
+
+def _unit(v: F64) -> F64:
+    return np.asarray(v / np.linalg.norm(v))
+
+
+# Where the rig's joints sit relative to BlazePose's landmarks, as fractions of the standing height H.
+# BlazePose marks what its annotators saw (the shoulder's top, the wrist's crease); the rig's joints
+# are the bones' centres of rotation. Measured on the six issue captures' frame 0 (docs/init.md;
+# the six held-out captures then checked them), left and right averaged:
+# - the torso's joints, in the body frame (x to the left, y backwards, z up along mid-hip to
+#   mid-shoulder) from the mid-hip point; the shoulders' and hips' from their own landmarks;
+_BODY_OFFSETS: dict[str, tuple[str, V3]] = {
+    "pelvis": ("", (0.0, 0.009, 0.009)),
+    "chest": ("", (0.0, 0.039, 0.140)),
+    "head": ("", (0.0, 0.016, 0.336)),
+    "l_upperarm": ("l_shoulder", (0.008, 0.014, 0.001)),
+    "l_thigh": ("l_hip", (0.011, 0.013, 0.004)),
+}
+# - the limbs' further joints, along the segment that ends at their landmark, beyond it;
+_ALONG = {"elbow": 0.0215, "wrist": 0.0285, "knee": -0.0035, "ankle": 0.006, "foot_index": 0.009}
+# - the head's top in the head's frame (x from the right ear to the left, y backwards from the nose,
+#   z up), from the ears' midpoint.
+HEAD_TOP: V3 = (0.0, 0.023, 0.073)
+# The height from the legs: thigh and shin over their template fractions (the arms' landmarks are
+# noisier, and BlazePose's shoulders sit high, so the torso overstates it).
+_HEIGHT_FROM = (("hip", "knee", 0.236), ("knee", "ankle", 0.2355))
+
+
+def _height(lm: Landmarks, min_views: int) -> float:
+    ratios = [
+        float(np.linalg.norm(lm[f"{s}_{b}"] - lm[f"{s}_{a}"])) / f
+        for s in "lr"
+        for a, b, f in _HEIGHT_FROM
+        if lm.seen(f"{s}_{a}", min_views) and lm.seen(f"{s}_{b}", min_views)
+    ]
+    if not ratios:
+        raise KeypointError("the 2-D keypoints show neither leg (no height to scale by)")
+    return float(np.median(ratios))
+
+
+def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton, float]:
+    """The 15-link skeleton the landmarks mark, and the standing height it implies (metres). Radii
+    are the template's at that height (measure them on the cloud afterwards). KeypointError when the
+    shoulders, hips or legs are not seen; an arm or foot landmark not seen falls back to the
+    template's direction from its parent."""
+    missing = [n for n in REQUIRED if not lm.seen(n, min_views)]
+    if missing:
+        raise KeypointError(f"the 2-D keypoints do not show the {', '.join(missing)}")
+    height = _height(lm, min_views)
+    rows = {row[0]: row for row in TEMPLATE_ROWS}
+    mid_hip = (lm["l_hip"] + lm["r_hip"]) / 2
+    z = _unit((lm["l_shoulder"] + lm["r_shoulder"]) / 2 - mid_hip)
+    x = lm["l_hip"] - lm["r_hip"]
+    x = _unit(x - z * (x @ z))
+    R = np.stack([x, np.cross(z, x), z], axis=1)  # body frame to world
+
+    joints: dict[str, F64] = {}
+    for name, (ref, off) in _BODY_OFFSETS.items():
+        o = np.asarray(off) * height
+        joints[name] = (lm[ref] if ref else mid_hip) + R @ o
+        if name.startswith("l_"):
+            joints["r" + name[1:]] = lm["r" + ref[1:]] + R @ (o * [-1.0, 1.0, 1.0])
+    for side in "lr":
+        for chain in (("shoulder", "elbow", "wrist"), ("hip", "knee", "ankle", "foot_index")):
+            prev = joints[f"{side}_{'upperarm' if chain[0] == 'shoulder' else 'thigh'}"]
+            prev_lm = lm[f"{side}_{chain[0]}"]
+            for name in chain[1:]:
+                key = f"{side}_{name}"
+                if not lm.seen(key, min_views):
+                    break
+                u = _unit(lm[key] - prev_lm)
+                prev, prev_lm = lm[key] + u * _ALONG[name] * height, lm[key]
+                joints[key] = prev
+        if f"{side}_wrist" in joints and lm.seen(f"{side}_index", min_views):
+            # The hand's template length, towards the index finger.
+            u = _unit(lm[f"{side}_index"] - lm[f"{side}_wrist"])
+            joints[f"{side}_hand_tip"] = joints[f"{side}_wrist"] + u * rows[f"{side}_hand"][6] * height
+    if all(lm.seen(n, min_views) for n in ("l_ear", "r_ear", "nose")):
+        ear_mid = (lm["l_ear"] + lm["r_ear"]) / 2
+        hx = _unit(lm["l_ear"] - lm["r_ear"])
+        hy = ear_mid - lm["nose"]
+        hy = _unit(hy - hx * (hy @ hx))
+        head = np.stack([hx, hy, np.cross(hx, hy)], axis=1)  # head frame to world
+        joints["head_top"] = ear_mid + head @ np.asarray(HEAD_TOP) * height
+    # Each link runs from its joint to its child's (or its tip); names as the template's.
+    spans = {"pelvis": ("pelvis", "chest"), "chest": ("chest", "head"), "head": ("head", "head_top")}
+    for side in "lr":
+        spans |= {
+            f"{side}_upperarm": (f"{side}_upperarm", f"{side}_elbow"),
+            f"{side}_forearm": (f"{side}_elbow", f"{side}_wrist"),
+            f"{side}_hand": (f"{side}_wrist", f"{side}_hand_tip"),
+            f"{side}_thigh": (f"{side}_thigh", f"{side}_knee"),
+            f"{side}_shin": (f"{side}_knee", f"{side}_ankle"),
+            f"{side}_foot": (f"{side}_ankle", f"{side}_foot_index"),
+        }
+    links: list[Link] = []
+    for name in LINK_NAMES:
+        _, parent, jname, ename, _, _, length, radius = rows[name]
+        p = LINK_NAMES.index(parent) if parent else -1
+        a, b = spans.get(name, (name, ""))
+        j = joints.get(a, links[p].end_m if p >= 0 else mid_hip)
+        e = joints.get(b)
+        if e is None or np.linalg.norm(e - j) < 1e-3:  # not seen: straight on from the parent
+            e = j + (links[p].axis if p >= 0 else z) * length * height
+        links.append(
+            Link(
+                name=name,
+                parent=p,
+                joint_m=j,
+                axis=_unit(e - j),
+                length_m=float(np.linalg.norm(e - j)),
+                radius_m=radius * height,
+                joint_name=jname,
+                end_name=ename,
+            )
+        )
+    return Skeleton(tuple(_lengths(links, height))), height
+
+
+def _lengths(links: list[Link], height: float) -> list[Link]:
+    """Each link's length halfway between what its joints measure (left and right averaged: a person
+    is symmetric) and the template's at `height`. The measured lengths scatter about +-10% with the
+    keypoints' noise, the template's by a person's difference from the average; the mean halves
+    both. Each link keeps its own joint and axis."""
+    rows = {row[0]: row for row in TEMPLATE_ROWS}
+    by = {lk.name: lk for lk in links}
+    out = []
+    for lk in links:
+        twin = by.get({"l": "r", "r": "l"}.get(lk.name[0], "") + lk.name[1:], lk)
+        measured = (lk.length_m + twin.length_m) / 2
+        out.append(replace(lk, length_m=0.5 * measured + 0.5 * float(rows[lk.name][6]) * height))
+    return out
+
+
+def initialize_from_landmarks(cloud: FusedCloud, lm: Landmarks, cfg: InitConfig | None = None) -> InitResult:
+    """The skeleton from triangulated landmarks, radii measured on the cloud. The cloud is checked as
+    `initialize` checks it (InitError: no person); where the landmarks do not make a skeleton
+    (KeypointError), the geometric `initialize` runs instead and its result says so (method)."""
+    cfg = cfg if cfg is not None else InitConfig()
+    sub, _, _ = prepare(cloud, cfg, np.random.default_rng(cfg.seed))
+    try:
+        skel, height = skeleton_from_landmarks(lm)
+    except KeypointError:
+        return initialize(cloud, cfg)
+    if cfg.refine_radii:
+        skel = skeleton_at(skel, np.stack([lk.frame() for lk in skel.links]), measured_radii(sub, skel, cfg))
+    q = sub.points_world.astype(np.float64)
+    fwd = np.cross(lm["l_hip"] - lm["r_hip"], skel.links[0].axis)  # left x up: forwards
+    heading = float(np.degrees(np.arctan2(fwd[0], -fwd[1]))) % 360.0
+    views = {n: float(lm.views[i]) for n, i in LANDMARKS.items()}  # how many views saw each
+    return InitResult(skel, explained(q, skel, cfg.explained_m), height, heading, views, method="keypoints")

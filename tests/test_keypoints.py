@@ -1,0 +1,109 @@
+"""The skeleton from triangulated 2-D keypoints (skelcomp_core.track.keypoints), without the model:
+the keypoints here are projections of known points."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelcomp_core.camera import Camera, Intrinsics, look_at
+from skelcomp_core.track.init import LINK_NAMES, template_skeleton
+from skelcomp_core.track.keypoints import (
+    LANDMARKS,
+    N_LANDMARKS,
+    KeypointError,
+    Landmarks,
+    projection_matrices,
+    reprojection_px,
+    skeleton_from_landmarks,
+    triangulate,
+)
+
+
+def _ring(n: int = 6) -> list[Camera]:
+    intr = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+    cams = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = np.array([3.0 * np.cos(a), 3.0 * np.sin(a), 1.5])
+        cams.append(Camera(f"c{k}", intr, look_at(eye, np.array([0.0, 0.0, 1.0]))))
+    return cams
+
+
+def _project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    x = np.einsum("vij,kj->vki", P, np.c_[X, np.ones(len(X))])
+    return np.asarray(x[..., :2] / x[..., 2:])
+
+
+def test_triangulation_recovers_points_and_outvotes_a_wrong_view() -> None:
+    rng = np.random.default_rng(1)
+    P = projection_matrices(_ring(6))
+    X = rng.uniform([-0.4, -0.4, 0.1], [0.4, 0.4, 1.8], (N_LANDMARKS, 3))
+    uv = _project(P, X) + rng.normal(0.0, 0.5, (6, N_LANDMARKS, 2))
+    vis = np.ones((6, N_LANDMARKS))
+    vis[3] = 0.0  # view 3 found nobody
+    uv[2, 5] += 80.0  # view 2 mislabels landmark 5
+    vis[:, 10] = 0.0
+    vis[0, 10] = 1.0  # landmark 10 is seen by one view only
+    vis[1, 11] = 0.2  # below the visibility threshold: not used
+    lm = triangulate(P, uv, vis)
+    seen = np.arange(N_LANDMARKS) != 10
+    err = np.linalg.norm(lm.points_m - X, axis=1)
+    assert np.all(err[seen] < 0.01), err[seen].max()  # 0.5 px of noise is about 3 mm at 3 m
+    assert lm.views[10] == 0
+    assert lm.views[5] == 4  # six views, less the empty one, less the wrong one
+    assert lm.views[11] == 4 and lm.views[0] == 5
+    assert np.all(reprojection_px(P[[0, 1]], X[0], uv[[0, 1], 0]) < 3.0)
+
+
+def _landmarks_of(height: float) -> Landmarks:
+    """Landmarks where the template puts the joints they mark (ears and nose about the head)."""
+    sk = template_skeleton(height, np.zeros(3), arms="a")
+    at = {lk.joint_name: lk.joint_m for lk in sk.links} | {lk.end_name: lk.end_m for lk in sk.links}
+    pts = np.zeros((N_LANDMARKS, 3))
+    for side, s in (("l", "Left"), ("r", "Right")):
+        for name, joint in (("shoulder", "Arm"), ("elbow", "ForeArm"), ("wrist", "Hand"),
+                            ("hip", "UpLeg"), ("knee", "Leg"), ("ankle", "Foot")):  # fmt: skip
+            pts[LANDMARKS[f"{side}_{name}"]] = at[s + joint]
+        for f in ("index", "pinky"):
+            pts[LANDMARKS[f"{side}_{f}"]] = at[f"{side}_hand_tip"]
+        pts[LANDMARKS[f"{side}_foot_index"]] = at[f"{side}_toe_tip"]
+        pts[LANDMARKS[f"{side}_ear"]] = at["Neck"] + [0.07 if side == "l" else -0.07, 0.0, 0.1 * height]
+    pts[LANDMARKS["nose"]] = at["Neck"] + [0.0, -0.1, 0.1 * height]
+    return Landmarks(pts, np.full(N_LANDMARKS, 5, np.int64))
+
+
+def test_a_skeleton_from_landmarks_has_the_template_links_at_the_height_the_legs_show() -> None:
+    sk, height = skeleton_from_landmarks(_landmarks_of(1.8))
+    tmpl = template_skeleton(1.8, np.zeros(3), arms="a")
+    assert sk.names == LINK_NAMES
+    assert [lk.parent for lk in sk.links] == [lk.parent for lk in tmpl.links]
+    names = [(lk.joint_name, lk.end_name) for lk in tmpl.links]
+    assert [(lk.joint_name, lk.end_name) for lk in sk.links] == names
+    # The thighs give the height exactly; the shins' landmarks sit 0.95% of it short of the rig.
+    assert height == pytest.approx(1.8, rel=0.03)
+    # The rig's joints are placed off the landmarks by a few cm (the offsets measured against it).
+    for a, b in zip(sk.links, tmpl.links, strict=True):
+        assert np.linalg.norm(a.joint_m - b.joint_m) < 0.1 * 1.8, a.name
+        assert a.length_m == pytest.approx(b.length_m, rel=0.25), a.name
+
+
+def test_no_hips_no_skeleton_in_one_line() -> None:
+    lm = _landmarks_of(1.7)
+    views = lm.views.copy()
+    views[LANDMARKS["l_hip"]] = 0
+    with pytest.raises(KeypointError, match=r"^the 2-D keypoints do not show the l_hip$"):
+        skeleton_from_landmarks(Landmarks(lm.points_m, views))
+    views[:] = 0
+    with pytest.raises(KeypointError, match="l_shoulder, r_shoulder, l_hip, r_hip"):
+        skeleton_from_landmarks(Landmarks(lm.points_m, views))
+
+
+def test_an_unseen_forearm_goes_on_straight_from_the_upper_arm() -> None:
+    lm = _landmarks_of(1.7)
+    views = lm.views.copy()
+    views[[LANDMARKS["l_wrist"], LANDMARKS["l_index"], LANDMARKS["l_pinky"]]] = 0
+    sk, _ = skeleton_from_landmarks(Landmarks(lm.points_m, views))
+    up, fore = sk.links[sk.index("l_upperarm")], sk.links[sk.index("l_forearm")]
+    np.testing.assert_allclose(fore.axis, up.axis, atol=1e-9)
+    assert all(np.isfinite(lk.joint_m).all() and lk.length_m > 0 for lk in sk.links)
