@@ -66,7 +66,8 @@ def ensure(path: Path) -> Path:
 def estimate(cap: Capture, variant: str, cloud: FusedCloud | None = None) -> InitResult:
     cloud = cloud if cloud is not None else cap.fuse(0, stride=2, normals=True)
     if variant == KEYPOINTS:
-        return pose2d.estimate(cap.cameras, list(cap.frame(0).color_rgb), cloud, "keypoints")
+        f = cap.frame(0)
+        return pose2d.estimate(cap.cameras, list(f.color_rgb), list(f.depth_mm), cloud, "keypoints")
     return initialize(cloud, VARIANTS[variant])
 
 

@@ -24,6 +24,7 @@ from skelcomp_core.track.init import InitResult, initialize
 from skelcomp_core.track.keypoints import (
     N_LANDMARKS,
     Landmarks,
+    Silhouettes,
     initialize_from_landmarks,
     projection_matrices,
     triangulate,
@@ -114,20 +115,31 @@ class PoseDetector:
 _detector: PoseDetector | None = None
 
 
-def landmarks(cameras: list[Camera], images: list[npt.NDArray[np.uint8] | None]) -> Landmarks:
-    """Every cluster's keypoints, triangulated (one detector per process, made on first use)."""
+def landmarks(
+    cameras: list[Camera],
+    images: list[npt.NDArray[np.uint8] | None],
+    depths: list[npt.NDArray[np.uint16] | None] | None = None,
+) -> Landmarks:
+    """Every cluster's keypoints, triangulated (one detector per process, made on first use); with
+    the depth images, inside the person's silhouettes."""
     global _detector
     if _detector is None:
         _detector = PoseDetector()
     uv, vis = _detector.detect_views(images)
-    return triangulate(projection_matrices(cameras), uv, vis)
+    sil = Silhouettes.of(depths) if depths is not None else None
+    return triangulate(projection_matrices(cameras), uv, vis, silhouettes=sil)
 
 
 def estimate(
-    cameras: list[Camera], images: list[npt.NDArray[np.uint8] | None], cloud: FusedCloud, method: str = "auto"
+    cameras: list[Camera],
+    images: list[npt.NDArray[np.uint8] | None],
+    depths: list[npt.NDArray[np.uint16] | None],
+    cloud: FusedCloud,
+    method: str = "auto",
 ) -> InitResult:
-    """The frame's skeleton by `method` (METHODS). keypoints without the pose model installed is a
-    RuntimeError naming the fix; InitError (from the core) when the frame shows no person."""
+    """The frame's skeleton by `method` (METHODS), from its colour and depth images and their fused
+    cloud. keypoints without the pose model installed is a RuntimeError naming the fix; InitError
+    (from the core) when the frame shows no person."""
     if method not in METHODS:
         raise ValueError(f"unknown init method {method!r}: use {', '.join(METHODS)}")
     if method == "geometry" or (method == "auto" and not available()):
@@ -136,4 +148,4 @@ def estimate(
         raise RuntimeError(
             "the keypoints method needs the pose model: run scripts/setup.sh (it installs mediapipe)"
         )
-    return initialize_from_landmarks(cloud, landmarks(cameras, images))
+    return initialize_from_landmarks(cloud, landmarks(cameras, images, depths))

@@ -144,7 +144,10 @@ def test_keypoints_meet_the_targets_on_a_mid_motion_frame(one_frame: Path, tmp_p
     from services import pose2d
 
     cap = _blind(one_frame, tmp_path)
-    res = pose2d.estimate(cap.cameras, list(cap.frame(0).color_rgb), cap.fuse(0, stride=2, normals=True))
+    f = cap.frame(0)
+    res = pose2d.estimate(
+        cap.cameras, list(f.color_rgb), list(f.depth_mm), cap.fuse(0, stride=2, normals=True)
+    )
     assert res.method == "keypoints"
     _assert_near_truth(one_frame, res, 0.04, 0.10)
     assert min(res.scores.values()) >= 0  # every landmark's view count

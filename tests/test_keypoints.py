@@ -11,8 +11,10 @@ from skelcomp_core.track.init import LINK_NAMES, template_skeleton
 from skelcomp_core.track.keypoints import (
     LANDMARKS,
     N_LANDMARKS,
+    SWAPPED,
     KeypointError,
     Landmarks,
+    Silhouettes,
     projection_matrices,
     reprojection_px,
     skeleton_from_landmarks,
@@ -54,6 +56,43 @@ def test_triangulation_recovers_points_and_outvotes_a_wrong_view() -> None:
     assert lm.views[5] == 4  # six views, less the empty one, less the wrong one
     assert lm.views[11] == 4 and lm.views[0] == 5
     assert np.all(reprojection_px(P[[0, 1]], X[0], uv[[0, 1], 0]) < 3.0)
+
+
+def test_a_view_that_swaps_left_and_right_is_turned_back() -> None:
+    """A model that takes a back for a front swaps every left and right label of that view: with
+    four views it is outvoted, and turned back, so all four agree on every landmark."""
+    rng = np.random.default_rng(2)
+    P = projection_matrices(_ring(4))
+    X = rng.uniform([-0.4, -0.4, 0.1], [0.4, 0.4, 1.8], (N_LANDMARKS, 3))
+    uv = _project(P, X) + rng.normal(0.0, 0.3, (4, N_LANDMARKS, 2))
+    uv[1] = uv[1, SWAPPED]
+    lm = triangulate(P, uv, np.ones((4, N_LANDMARKS)))
+    assert np.all(lm.views == 4)
+    assert np.all(np.linalg.norm(lm.points_m - X, axis=1) < 0.01)
+
+
+def test_silhouettes_rule_out_a_point_some_view_sees_on_the_background() -> None:
+    """Two views agree on a wrong point for landmark 5, two on the right one: a tie that the depth
+    images break, since the wrong point projects onto background in some view."""
+    cams = _ring(4)
+    P = projection_matrices(cams)
+    X = np.tile([0.0, 0.0, 1.0], (N_LANDMARKS, 1)) + np.linspace(-0.2, 0.2, N_LANDMARKS)[:, None]
+    wrong = X[5] + [0.6, 0.3, 0.0]
+    uv = _project(P, X)
+    uv[[0, 1], 5] = _project(P[[0, 1]], wrong[None])[:, 0]
+    vv, uu = np.mgrid[0:480, 0:640]
+    depths = []
+    for v in range(4):  # the person: discs about the true landmarks' projections
+        near = np.zeros((480, 640), bool)
+        for p in _project(P[v : v + 1], X)[0]:
+            near |= (uu - p[0]) ** 2 + (vv - p[1]) ** 2 < 30**2
+        depths.append(np.where(near, 3000, 0).astype(np.uint16))
+    lm = triangulate(P, uv, np.ones((4, N_LANDMARKS)), silhouettes=Silhouettes.of(depths))
+    assert np.linalg.norm(lm.points_m[5] - X[5]) < 0.005 and lm.views[5] == 2
+    # A view with no depth image rules nothing out.
+    sil = Silhouettes.of([None, *depths[1:]])
+    assert not sil.outside(np.array([[5.0, 5.0, 5.0, 5.0]]), np.array([[5.0, 5.0, 5.0, 5.0]]))[0, 0]
+    assert sil.outside(np.array([[5.0, 5.0, 5.0, 5.0]]), np.array([[5.0, 5.0, 5.0, 5.0]]))[0, 1]
 
 
 def _landmarks_of(height: float) -> Landmarks:

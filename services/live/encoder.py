@@ -69,7 +69,7 @@ from services.stream import CompressConfig, StreamEncoder
 from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import TrackResult
-from skelcomp_core.track.init import InitError
+from skelcomp_core.track.init import InitError, InitResult
 
 U32 = 2**32
 
@@ -267,6 +267,7 @@ class EncoderCounts:
     gap_restarts: int = 0  # restarts because too many steps passed since the last tracked one
     rejected: int = 0  # capture packets that did not decode or fit the rig
     init_failures: int = 0  # model frames on which no skeleton could be estimated (no person)
+    steps_bridged: int = 0  # fused while the skeleton was being estimated, then tracked to catch up
     frames_failed: int = 0  # frames the packing worker could not pack
     frames_packed_by_worker: int = 0
     missing_cluster_counts: dict[str, int] = field(default_factory=dict)
@@ -347,6 +348,52 @@ class _Rig:
         return self.info.skeleton_frame
 
 
+def _model_cloud(rig: _Rig, frames: dict[str, CaptureFrame], stride: int) -> FusedCloud:
+    """The model step's fused cloud, at the model's stride, with normals."""
+    depths: list[Any] = [frames[n].depth_mm for n in rig.names]
+    colors: list[Any] = [frames[n].color_rgb for n in rig.names]
+    return rig.fuser.fuse(depths, colors, stride, normals=True)
+
+
+class _Estimate:
+    """A skeleton estimated from a model step in a background thread (`pose2d.estimate`: about a
+    second by keypoints, a few by geometry), and the bridge the encoder keeps meanwhile: each later
+    step, fused small for the tracker, as (step, frame, cloud, missing clusters)."""
+
+    def __init__(self, method: str, stride: int) -> None:
+        self.method, self.stride = method, stride
+        self.dense0: FusedCloud | None = None  # the model step's cloud
+        self.frame = -1
+        self.t_init = 0.0
+        self.result: InitResult | BaseException | None = None
+        self.bridge: list[tuple[int, int, FusedCloud, tuple[str, ...]]] = []
+        self._thread: threading.Thread | None = None
+
+    def start(self, rig: _Rig, frames: dict[str, CaptureFrame], frame: int, t_init: float) -> None:
+        self.frame, self.t_init = frame, t_init
+        self.dense0 = _model_cloud(rig, frames, self.stride)
+        # Copies: the step's buffers are reused while the thread reads them.
+        colors = [np.array(frames[n].color_rgb) for n in rig.names]
+        depths = [np.array(frames[n].depth_mm) for n in rig.names]
+        self._thread = threading.Thread(
+            target=self._run,
+            args=(rig.cameras, colors, depths, self.dense0),
+            name="skeleton-estimate",
+            daemon=True,
+        )
+        self._thread.start()
+
+    def _run(self, cameras: list[Camera], colors: list[Any], depths: list[Any], cloud: FusedCloud) -> None:
+        try:
+            self.result = pose2d.estimate(cameras, colors, depths, cloud, self.method)
+        except Exception as e:  # handed to the main thread, which logs or raises it
+            self.result = e
+
+    @property
+    def done(self) -> bool:
+        return self._thread is not None and not self._thread.is_alive()
+
+
 class Encoder(Service):
     """A site's live encoder (see the module docstring): ``Encoder(cfg, log).run()`` -> exit code."""
 
@@ -385,6 +432,7 @@ class Encoder(Service):
         self.model_at: int | None = None
         self.anywhere = False  # the next complete step may build the model (an estimate failed)
         self.skeleton_source = "none yet"
+        self.estimate: _Estimate | None = None  # a skeleton being estimated in the background
         self.init_confidence: float | None = None
         self.level = cfg.residuals  # the user's level: the adaptation's ceiling
         self.adapt = EncoderAdaptation(cfg.residuals, cfg.adapt, AdaptConfig(tail_rise_ms=cfg.adapt_tail_ms))
@@ -559,7 +607,8 @@ class Encoder(Service):
                     self._publish_model("requested")
 
     def _take(self, rig: _Rig, now: float) -> Step | None:
-        need_init = self.enc is None
+        # While a skeleton is estimated, the newest steps are taken as they come (the bridge).
+        need_init = self.enc is None and self.estimate is None
         # The model frame's step is awaited (its clusters all in, or its timeout) whenever the
         # tracker must start there: to build the model, after a loop, or as a loop begins.
         loop_begins = (
@@ -609,7 +658,7 @@ class Encoder(Service):
             # Perhaps another capture: its model (and skeleton) must come from its own model frame.
             self.log.info("the replay restarted: waiting for frame %d", self._model_frame(rig))
             self.enc = None
-            self.estimated = None
+            self.estimated = self.estimate = None  # an estimate under way is for the old capture
             self.model_at, self.anywhere = None, False
             return True
         if step.frame < self.last_frame:
@@ -640,6 +689,8 @@ class Encoder(Service):
         """Can this step be tracked? Builds the model from it, or starts the tracker over at it,
         when the tracker must start at the model frame; False while waiting for that frame."""
         t_init = time.perf_counter()
+        if need_init and self.estimate is not None:
+            return self._bridge(rig, step, frames, miss)
         if need_init:
             if miss or (step.frame != self._model_frame(rig) and not self.anywhere):
                 self.counts.steps_waiting += 1
@@ -650,12 +701,10 @@ class Encoder(Service):
                     self.waiting_logged = True
                 return False
             if not self._build_model(rig, frames, t_init):
+                if self.estimate is not None:
+                    self.estimate.start(rig, frames, step.frame, t_init)
                 return False
-            if step.frame != self._model_frame(rig):  # built at a later step than the rig's frame
-                self.model_at = step.frame
-                self.inbox.fit(len(rig.names), step.frame)
-                self.log.info("the model frame is now frame %d (loops start over there)", step.frame)
-            self.anywhere = False
+            self._model_built_at(rig, step.frame)
         elif self.restart:
             # After a loop the tracker starts over at the model frame, the one frame whose pose
             # it knows: no other frame may be tracked from that pose (the assembler hands out
@@ -668,19 +717,82 @@ class Encoder(Service):
             self.restart = False
         return True
 
-    def _build_model(self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float) -> bool:
+    def _model_built_at(self, rig: _Rig, frame: int) -> None:
+        if frame != self._model_frame(rig):  # built at a later step than the rig's frame
+            self.model_at = frame
+            self.inbox.fit(len(rig.names), frame)
+            self.log.info("the model frame is now frame %d (loops start over there)", frame)
+        self.anywhere = False
+
+    def _bridge(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> bool:
+        """A step taken while the skeleton is estimated in the background. Until it is done, each
+        later step is fused at the tracker's stride and kept (the bridge: a few seconds of small
+        clouds, not of camera frames). Once it is, the model is built from the estimate's step, the
+        tracker catches up along the bridge (every CATCH_UP_STRIDE-th cloud) and this step is
+        tracked as usual: a live camera, which never loops back to the model frame, is followed
+        from there. True when this step is to be encoded."""
+        est = self.estimate
+        assert est is not None
+        if not est.done:
+            if step.frame <= (est.bridge[-1][1] if est.bridge else est.frame):
+                est.bridge.clear()  # the capture looped: a bridge must run on from the model frame
+                return False
+            depths = [frames[n].depth_mm if n in frames else None for n in rig.names]
+            colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
+            cloud = rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
+            est.bridge.append((step.step, step.frame, cloud, miss))
+            return False
+        self.estimate = None
+        if not self._estimated(rig, est):
+            return False
+        if not self._build_model(rig, {}, est.t_init, est.dense0):
+            return False
+        self._model_built_at(rig, est.frame)
+        assert self.enc is not None
+        bridge = est.bridge if not est.bridge or step.frame > est.bridge[-1][1] else []
+        for k, (n, _, cloud, m) in enumerate(bridge):
+            if (len(bridge) - 1 - k) % CATCH_UP_STRIDE == 0:
+                self.enc.tracker.track(cloud, m)
+                self.last_tracked_step = n
+                self.counts.steps_bridged += 1
+        if bridge:
+            self.log.info(
+                "the tracker caught up on %d steps kept while the skeleton was estimated",
+                self.counts.steps_bridged,
+            )
+        return not bridge or step.step - self.last_tracked_step <= MAX_TRACK_GAP
+
+    def _estimated(self, rig: _Rig, est: _Estimate) -> bool:
+        """Take a finished estimate's result: True with self.estimated set; False, counted and
+        logged, when its frame showed no person (the next complete step tries again)."""
+        res = est.result
+        if isinstance(res, InitError):
+            self.counts.init_failures += 1
+            self.anywhere = True
+            self.log.warning(
+                "no skeleton from frame %d (%s); trying again at the next complete step", est.frame, res
+            )
+            return False
+        if not isinstance(res, InitResult):
+            raise RuntimeError(f"the skeleton estimate failed: {res}") from res
+        self.estimated, self.init_confidence = res.skeleton, res.confidence
+        self.log.info(
+            "skeleton estimated from frame %d in %.1f s by %s (a %.2f m person, confidence %.2f)",
+            est.frame, time.perf_counter() - est.t_init, res.method, res.height_m, res.confidence,
+        )  # fmt: skip
+        return True
+
+    def _build_model(
+        self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float, dense0: FusedCloud | None = None
+    ) -> bool:
         """A new stream encoder from the model frame's complete step; a new epoch if its model
-        differs from the last one sent. False if no skeleton could be estimated from it."""
+        differs from the last one sent. False if there is no skeleton for it yet: one is being
+        estimated (self.estimate, to start), or none could be."""
         cfg = self.cfg
-        dense0 = rig.fuser.fuse(
-            [frames[n].depth_mm for n in rig.names],
-            [frames[n].color_rgb for n in rig.names],
-            cfg.model_stride,
-            normals=True,
-        )
-        skeleton = self._initial_skeleton(rig, dense0, [frames[n].color_rgb for n in rig.names])
+        skeleton = self._initial_skeleton(rig)
         if skeleton is None:
             return False
+        dense0 = dense0 if dense0 is not None else _model_cloud(rig, frames, cfg.model_stride)
         self.restart = False
         ccfg = CompressConfig(
             level=self.level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
@@ -713,9 +825,9 @@ class Encoder(Service):
         self.waiting_logged = False
         return True
 
-    def _initial_skeleton(self, rig: _Rig, dense0: FusedCloud, colors: list[Any]) -> Skeleton | None:
-        """--skeleton, else the rig's, else one estimated from the model frame (kept for the
-        replay's later loops); None, counted and logged, when the frame shows no person."""
+    def _initial_skeleton(self, rig: _Rig) -> Skeleton | None:
+        """--skeleton, else the rig's, else the one estimated from the model frame (kept for the
+        replay's later loops); None while there is none yet: an estimate is to be started."""
         if self.given is not None:
             self.skeleton_source = "--skeleton"
             return self.given
@@ -723,23 +835,8 @@ class Encoder(Service):
             self.skeleton_source = "rig"
             return rig.skeleton
         if self.estimated is None:
-            t0 = time.perf_counter()
-            try:
-                res = pose2d.estimate(rig.cameras, colors, dense0, self.cfg.init_method)
-            except InitError as e:
-                self.counts.init_failures += 1
-                self.anywhere = True
-                self.log.warning(
-                    "no skeleton from frame %d (%s); trying again at the next complete step",
-                    self._model_frame(rig),
-                    e,
-                )
-                return None
-            self.estimated, self.init_confidence = res.skeleton, res.confidence
-            self.log.info(
-                "skeleton estimated from frame %d in %.1f s by %s (a %.2f m person, confidence %.2f)",
-                self._model_frame(rig), time.perf_counter() - t0, res.method, res.height_m, res.confidence,
-            )  # fmt: skip
+            self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)  # the caller starts it
+            return None
         self.skeleton_source = "estimated"
         return self.estimated
 
@@ -941,6 +1038,7 @@ class Encoder(Service):
             "skeleton": self.skeleton_source,
             "init_confidence": rounded(self.init_confidence),
             "init_failures": c.init_failures,
+            "steps_bridged": c.steps_bridged,
             "model_frame": None if self.rig is None else self._model_frame(self.rig),
             "quality_frames": len(self.quality),
             "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),

@@ -92,7 +92,10 @@ def init_capture(capture: Capture, frames: int = 1, method: str = "auto") -> tup
     for i in range(n):
         cloud = capture.fuse(i, stride=MODEL_STRIDE, normals=True)
         try:
-            results.append(pose2d.estimate(capture.cameras, list(capture.frame(i).color_rgb), cloud, method))
+            f = capture.frame(i)
+            results.append(
+                pose2d.estimate(capture.cameras, list(f.color_rgb), list(f.depth_mm), cloud, method)
+            )
         except InitError as e:
             raise UserError(f"frame {i}: {e}") from None
         except RuntimeError as e:

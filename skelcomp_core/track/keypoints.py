@@ -19,7 +19,6 @@ Pure numpy and scipy: the model's output comes in as arrays.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -51,6 +50,9 @@ LANDMARKS = {
     "l_heel": 29, "r_heel": 30, "l_foot_index": 31, "r_foot_index": 32,
 }  # fmt: skip
 N_LANDMARKS = 33
+# Each landmark's mirror image: BlazePose numbers left and right landmarks in pairs from 1 on
+# (eyes 1-3 / 4-6, then ears, mouth corners, shoulders, ... feet 31 / 32); the nose (0) is its own.
+SWAPPED = np.array([0, 4, 5, 6, 1, 2, 3, 8, 7, 10, 9] + [k + 1 - 2 * (k % 2 == 0) for k in range(11, 33)])
 REQUIRED = ("l_shoulder", "r_shoulder", "l_hip", "r_hip")
 
 
@@ -94,29 +96,128 @@ def reprojection_px(P: F64, X: F64, uv: F64) -> F64:
     return np.where(x[:, 2] > 0, err, np.inf)
 
 
-def triangulate(
-    P: F64, uv: F64, visibility: F64, min_visibility: float = 0.5, max_reproj_px: float = 12.0
-) -> Landmarks:
-    """Each landmark's 3-D position from the views that see it (RANSAC over view pairs, then DLT on
-    the inliers). P (V, 3, 4); uv (V, K, 2) pixels; visibility (V, K) in [0, 1], 0 where a view
-    found no person. A landmark that fewer than two views agree on gets views = 0."""
+@dataclass(frozen=True)
+class Silhouettes:
+    """Where each view sees the person: its depth image's valid pixels, coarsened to blocks of
+    `block` pixels (a block is inside if any of its pixels or its neighbours' is), so holes and
+    ragged edges do not count against a point. masks (V, H // block + 1, W // block + 1)."""
+
+    masks: npt.NDArray[np.bool_]
+    block: int
+
+    @staticmethod
+    def of(depths_mm: list[npt.NDArray[np.uint16] | None], block: int = 8) -> Silhouettes:
+        shapes = {d.shape for d in depths_mm if d is not None}
+        if len(shapes) != 1:
+            raise ValueError("silhouettes need the views' depth images, all of one size")
+        h, w = shapes.pop()
+        hb, wb = -(-h // block), -(-w // block)
+        out = np.ones((len(depths_mm), hb + 2, wb + 2), bool)  # a missing view rules nothing out
+        for v, d in enumerate(depths_mm):
+            if d is None:
+                continue
+            pad = np.zeros((hb * block, wb * block), bool)
+            pad[:h, :w] = d != 0
+            m = np.zeros((hb + 2, wb + 2), bool)
+            m[1:-1, 1:-1] = pad.reshape(hb, block, wb, block).any(axis=(1, 3))
+            out[v] = m
+            out[v, 1:-1, 1:-1] = m[:-2, 1:-1] | m[2:, 1:-1] | m[1:-1, :-2] | m[1:-1, 2:] | m[1:-1, 1:-1]
+        return Silhouettes(out, block)
+
+    def outside(self, u: F64, v: F64) -> npt.NDArray[np.bool_]:
+        """For pixel coordinates (..., V): True where a view sees the pixel and it is background."""
+        hb, wb = self.masks.shape[1] - 2, self.masks.shape[2] - 2
+        with np.errstate(invalid="ignore"):
+            bu, bv = np.floor(u / self.block), np.floor(v / self.block)
+        inside_image = np.isfinite(bu) & np.isfinite(bv) & (bu >= 0) & (bu < wb) & (bv >= 0) & (bv < hb)
+        iu = np.where(inside_image, bu, -1).astype(np.int64) + 1
+        iv = np.where(inside_image, bv, -1).astype(np.int64) + 1
+        views = np.broadcast_to(np.arange(self.masks.shape[0]), u.shape)
+        out: npt.NDArray[np.bool_] = inside_image & ~self.masks[views, iv, iu]
+        return out
+
+
+def _triangulate_one(
+    P: F64, uv: F64, seen: npt.NDArray[np.intp], max_px: float, sil: Silhouettes | None = None
+) -> tuple[F64, int, float]:
+    """One landmark from the views `seen` (RANSAC over all their pairs, then DLT on the inliers):
+    the point, its inlier count (0: fewer than two views agree) and its robust cost (the pixel
+    errors, each capped at max_px). P (V, 3, 4), uv (V, 2). With silhouettes, a pair's point that
+    some view sees against the background is no candidate: a joint lies inside the body, so every
+    view sees it on the person (or on what hides it)."""
+    if len(seen) < 2:
+        return np.zeros(3), 0, np.inf
+    ia, ib = np.triu_indices(len(seen), 1)
+    a, b = seen[ia], seen[ib]
+    rows = np.stack(
+        [uv[a, :1] * P[a, 2] - P[a, 0], uv[a, 1:] * P[a, 2] - P[a, 1],
+         uv[b, :1] * P[b, 2] - P[b, 0], uv[b, 1:] * P[b, 2] - P[b, 1]], axis=1,
+    )  # fmt: skip
+    H = np.linalg.svd(rows)[2][:, -1]  # (pairs, 4), homogeneous, of either sign
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = np.c_[H[:, :3] / H[:, 3:], np.ones(len(H))]  # a point at infinity: NaN, never an inlier
+        x = np.einsum("vij,pj->pvi", P[seen], X)  # every pair's point in every seen view
+        err = np.hypot(*np.moveaxis(x[..., :2] / x[..., 2:] - uv[seen], -1, 0))
+    err = np.where(x[..., 2] > 0, err, np.inf)
+    err = np.where(np.isnan(err), np.inf, err)
+    inliers = err < max_px
+    if sil is not None:
+        xa = np.einsum("vij,pj->pvi", P, X)  # every pair's point in every view
+        with np.errstate(divide="ignore", invalid="ignore"):
+            off = sil.outside(xa[..., 0] / xa[..., 2], xa[..., 1] / xa[..., 2]) & (xa[..., 2] > 0)
+        inliers &= ~off.any(axis=1, keepdims=True)
+    cost = np.minimum(err, max_px).sum(axis=1)
+    best = int(np.lexsort((cost, -inliers.sum(axis=1)))[0])
+    inl = seen[inliers[best]]
+    if len(inl) < 2:
+        return np.zeros(3), 0, float(cost[best])
+    return _dlt(P[inl], uv[inl]), len(inl), float(cost[best])
+
+
+def _triangulate_all(
+    P: F64, uv: F64, visibility: F64, min_visibility: float, max_px: float, sil: Silhouettes | None
+) -> tuple[F64, I64, float]:
+    """Every landmark: points (K, 3), inlier counts (K,) and a score (inliers less the capped errors
+    in units of max_px: higher is a more consistent labelling)."""
     K = visibility.shape[1]
     pts = np.zeros((K, 3))
     views = np.zeros(K, np.int64)
+    score = 0.0
     for k in range(K):
         seen = np.flatnonzero(visibility[:, k] > min_visibility)
-        best: npt.NDArray[np.intp] = np.zeros(0, np.intp)
-        best_err = np.inf
-        for a, b in itertools.combinations(seen, 2):
-            X = _dlt(P[[a, b]], uv[[a, b], k])
-            err = reprojection_px(P[seen], X, uv[seen, k])
-            inl = seen[err < max_reproj_px]
-            total = float(np.sum(np.minimum(err, max_reproj_px)))
-            if len(inl) > len(best) or (len(inl) == len(best) and total < best_err):
-                best, best_err = inl, total
-        if len(best) >= 2:
-            pts[k] = _dlt(P[best], uv[best, k])
-            views[k] = len(best)
+        pts[k], views[k], cost = _triangulate_one(P, uv[:, k], seen, max_px, sil)
+        score += views[k] - (cost / max_px if np.isfinite(cost) else 0.0) / max(len(seen), 1)
+    return pts, views, score
+
+
+def triangulate(
+    P: F64,
+    uv: F64,
+    visibility: F64,
+    min_visibility: float = 0.5,
+    max_reproj_px: float = 12.0,
+    silhouettes: Silhouettes | None = None,
+) -> Landmarks:
+    """Each landmark's 3-D position from the views that see it. P (V, 3, 4); uv (V, K, 2) pixels;
+    visibility (V, K) in [0, 1], 0 where a view found no person. A landmark that fewer than two
+    views agree on gets views = 0.
+
+    A 2-D model may mistake a person's back for their front, and then it swaps every left and right
+    landmark of that view. With ten views, RANSAC outvotes such a view; with four, it and a side
+    view (where left and right project close together) can outvote the rest. So each view's labels
+    are also tried swapped, one view at a time, and a swap is kept when it makes the landmarks more
+    consistent (more views agree on them). With `silhouettes`, no landmark is put where some view
+    sees background (`_triangulate_one`)."""
+    uv, visibility = uv.copy(), visibility.copy()
+    pts, views, score = _triangulate_all(P, uv, visibility, min_visibility, max_reproj_px, silhouettes)
+    for v in range(len(P)):
+        if not np.any(visibility[v] > min_visibility):
+            continue
+        uv_s, vis_s = uv.copy(), visibility.copy()
+        uv_s[v], vis_s[v] = uv[v, SWAPPED], visibility[v, SWAPPED]
+        p_s, views_s, score_s = _triangulate_all(P, uv_s, vis_s, min_visibility, max_reproj_px, silhouettes)
+        if score_s > score + 0.5:
+            uv, visibility, pts, views, score = uv_s, vis_s, p_s, views_s, score_s
     return Landmarks(pts, views)
 
 
