@@ -500,10 +500,15 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     finally:
         probe.close()
     assert [lk.name for lk in model.links][:2] == ["pelvis", "chest"] and len(model.links) == 15
+    # The encoder writes its summary once a second: wait for one written after the model was built.
+    site.wait("the encoder's summary of it", lambda: field(enc, "frames_encoded") >= 5)
     e = enc.state()
     assert e is not None and e["skeleton"] == "estimated" and e["init_failures"] == 0, e
     assert 0.3 < e["init_confidence"] <= 1.0
     assert len(e["epochs"]) == 1  # later loops reuse the estimate: the same model
+    # The estimate ran in the background while the encoder kept (small) the steps that came in,
+    # and the tracker caught up along them: it did not wait for the replay to loop back.
+    assert e["steps_bridged"] >= 1 and e["gap_restarts"] == 0, e
 
 
 def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
@@ -525,6 +530,7 @@ def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     site.start("replay", "replay", str(bare), "--site", "N", "--connect", ep(p), "--loop")
     # More than a loop's worth of frames: tracking went on through the loop back to frame 0.
     site.wait("frames past a loop", lambda: field(dec, "frames_decoded") >= FRAMES + 5, 120)
+    site.wait("the encoder's summary of them", lambda: field(enc, "frames_encoded") >= FRAMES + 5)
     e = enc.state()
     assert e is not None and e["skeleton"] == "estimated", e
     assert e["init_failures"] == 1 and 1 <= e["model_frame"] < FRAMES, e

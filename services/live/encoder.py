@@ -132,7 +132,8 @@ def add_parser(sub: Subcommands) -> None:
         default=None,
         metavar="PATH",
         help="the initial skeleton (JSON, as `skelcomp init --out` writes); default: the one the rig "
-        "carries, else estimated from the model frame's data (a few seconds, once)",
+        "carries, else estimated from the model frame's data (about 2 s, once; the steps that arrive "
+        "meanwhile are kept small and tracked after it)",
     )
     p.add_argument("--init-method", choices=pose2d.METHODS, default="auto", help=pose2d.METHOD_HELP)
     p.add_argument(
@@ -363,14 +364,14 @@ class _Estimate:
     def __init__(self, method: str, stride: int) -> None:
         self.method, self.stride = method, stride
         self.dense0: FusedCloud | None = None  # the model step's cloud
-        self.frame = -1
+        self.frame = self.step = -1  # the model step's capture frame and publisher step number
         self.t_init = 0.0
         self.result: InitResult | BaseException | None = None
         self.bridge: list[tuple[int, int, FusedCloud, tuple[str, ...]]] = []
         self._thread: threading.Thread | None = None
 
-    def start(self, rig: _Rig, frames: dict[str, CaptureFrame], frame: int, t_init: float) -> None:
-        self.frame, self.t_init = frame, t_init
+    def start(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
+        self.frame, self.step, self.t_init = step.frame, step.step, t_init
         self.dense0 = _model_cloud(rig, frames, self.stride)
         # Copies: the step's buffers are reused while the thread reads them.
         colors = [np.array(frames[n].color_rgb) for n in rig.names]
@@ -702,7 +703,7 @@ class Encoder(Service):
                 return False
             if not self._build_model(rig, frames, t_init):
                 if self.estimate is not None:
-                    self.estimate.start(rig, frames, step.frame, t_init)
+                    self.estimate.start(rig, frames, step, t_init)
                 return False
             self._model_built_at(rig, step.frame)
         elif self.restart:
@@ -749,7 +750,12 @@ class Encoder(Service):
             return False
         self._model_built_at(rig, est.frame)
         assert self.enc is not None
-        bridge = est.bridge if not est.bridge or step.frame > est.bridge[-1][1] else []
+        # The bridge must start near the model frame (after a loop, it starts over from it) and end
+        # before this step; else it is no path from the model's pose to here.
+        bridge = est.bridge
+        if bridge and (bridge[0][1] - est.frame > MAX_TRACK_GAP or step.frame <= bridge[-1][1]):
+            bridge = []
+        self.last_tracked_step = est.step
         for k, (n, _, cloud, m) in enumerate(bridge):
             if (len(bridge) - 1 - k) % CATCH_UP_STRIDE == 0:
                 self.enc.tracker.track(cloud, m)
@@ -760,7 +766,10 @@ class Encoder(Service):
                 "the tracker caught up on %d steps kept while the skeleton was estimated",
                 self.counts.steps_bridged,
             )
-        return not bridge or step.step - self.last_tracked_step <= MAX_TRACK_GAP
+        if step.step - self.last_tracked_step > MAX_TRACK_GAP:
+            self.restart = True  # no path from the model's pose to this step: start over there
+            return False
+        return True
 
     def _estimated(self, rig: _Rig, est: _Estimate) -> bool:
         """Take a finished estimate's result: True with self.estimated set; False, counted and

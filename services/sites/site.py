@@ -423,7 +423,8 @@ def add_parser(sub: Subcommands) -> None:
         default=None,
         metavar="PATH",
         help="the person's initial skeleton of frame 0 (JSON, as `skelcomp init --out` writes); "
-        "default: the encoder estimates it from the first frame (a few seconds)",
+        "default: the encoder estimates it from the first frame (about 2 s, while it keeps the frames "
+        "that arrive meanwhile)",
     )
     p.add_argument(
         "--grace", type=args.positive_float, default=8.0, help="seconds before SIGKILL on stop (8)"

@@ -162,7 +162,7 @@ def write_preview(cap: Capture, res: InitResult, path: Path) -> Path:
         ax.set_aspect("equal")
         ax.set_xlabel(f"{label} (m)")
         ax.set_ylabel("z (m)")
-    fig.suptitle(f"skelcomp init: confidence {res.confidence:.2f}")
+    fig.suptitle(f"skelcomp init ({res.method}): confidence {res.confidence:.2f}")
     fig.tight_layout()
     try:
         fig.savefig(path)
