@@ -364,8 +364,14 @@ def initialize_from_landmarks(cloud: FusedCloud, lm: Landmarks, cfg: InitConfig 
         skel, height = skeleton_from_landmarks(lm)
     except KeypointError:
         return initialize(cloud, cfg)
+    rows = {row[0]: row for row in TEMPLATE_ROWS}
     if cfg.refine_radii:
-        skel = skeleton_at(skel, np.stack([lk.frame() for lk in skel.links]), measured_radii(sub, skel, cfg))
+        # Halfway between the cloud's and the template's, as the lengths (`_lengths`): an arm that
+        # hangs against the torso takes some of its points, and a radius measured alone 20% too
+        # wide made the tracker lose that arm (bench-01_03-300, docs/init.md).
+        template = np.array([rows[lk.name][7] * height for lk in skel.links])
+        radii = 0.5 * measured_radii(sub, skel, cfg) + 0.5 * template
+        skel = skeleton_at(skel, np.stack([lk.frame() for lk in skel.links]), radii)
     q = sub.points_world.astype(np.float64)
     fwd = np.cross(lm["l_hip"] - lm["r_hip"], skel.links[0].axis)  # left x up: forwards
     heading = float(np.degrees(np.arctan2(fwd[0], -fwd[1]))) % 360.0
