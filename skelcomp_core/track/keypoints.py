@@ -3,18 +3,18 @@
 A 2-D pose model (BlazePose's 33 landmarks: `services/pose2d.py` runs it) marks each cluster's colour
 image. `triangulate` lifts every landmark to 3-D from the views that see it: each pair of views
 proposes a point by DLT, the proposal that most views reproject within `max_reproj_px` of wins
-(RANSAC over pairs, so a view that mislabels a landmark or swaps left and right is outvoted), and
-the point is re-solved from those views. `skeleton_from_landmarks` then builds the 15 links:
+(RANSAC over pairs, so a view that mislabels a landmark is outvoted), and the point is re-solved
+from those views; a view whose left and right labels are all swapped is turned back, and with the
+depth images no point is put where a view sees background. `skeleton_from_landmarks` then builds
+the 15 links:
 
-- the limbs' joints are the landmarks themselves (shoulders, elbows, wrists, hips, knees, ankles),
-  the toe tips BlazePose's foot-index points and the hand tips a hand's length towards its fingers;
-- the torso's three joints, which no landmark marks, are placed by the template's proportions
-  along the line from mid-hip to mid-shoulder, and the head's axis runs from the neck towards the
-  ears;
-- lengths are what the joints measure (left and right averaged: a person is symmetric), the torso's
-  from the height the limbs imply; radii are measured from the cloud as the geometric method does.
+- the rig's joints sit a measured offset from BlazePose's landmarks (`_BODY_OFFSETS`, `_ALONG`,
+  `HEAD_TOP`: fractions of the height, which the legs give); the torso's three joints, which no
+  landmark marks, are placed from the mid-hip point in the body's frame;
+- lengths and radii are halfway between what the joints and the cloud measure and the template's
+  at that height.
 
-Pure numpy and scipy: the model's output comes in as arrays.
+Pure numpy and scipy: the model's output comes in as arrays. Measured in docs/init.md.
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ N_LANDMARKS = 33
 # (eyes 1-3 / 4-6, then ears, mouth corners, shoulders, ... feet 31 / 32); the nose (0) is its own.
 SWAPPED = np.array([0, 4, 5, 6, 1, 2, 3, 8, 7, 10, 9] + [k + 1 - 2 * (k % 2 == 0) for k in range(11, 33)])
 REQUIRED = ("l_shoulder", "r_shoulder", "l_hip", "r_hip")
+_ROWS = {row[0]: row for row in TEMPLATE_ROWS}  # the template's links by name
 
 
 class KeypointError(ValueError):
@@ -269,7 +270,6 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
     if missing:
         raise KeypointError(f"the 2-D keypoints do not show the {', '.join(missing)}")
     height = _height(lm, min_views)
-    rows = {row[0]: row for row in TEMPLATE_ROWS}
     mid_hip = (lm["l_hip"] + lm["r_hip"]) / 2
     z = _unit((lm["l_shoulder"] + lm["r_shoulder"]) / 2 - mid_hip)
     x = lm["l_hip"] - lm["r_hip"]
@@ -296,7 +296,7 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
         if f"{side}_wrist" in joints and lm.seen(f"{side}_index", min_views):
             # The hand's template length, towards the index finger.
             u = _unit(lm[f"{side}_index"] - lm[f"{side}_wrist"])
-            joints[f"{side}_hand_tip"] = joints[f"{side}_wrist"] + u * rows[f"{side}_hand"][6] * height
+            joints[f"{side}_hand_tip"] = joints[f"{side}_wrist"] + u * _ROWS[f"{side}_hand"][6] * height
     if all(lm.seen(n, min_views) for n in ("l_ear", "r_ear", "nose")):
         ear_mid = (lm["l_ear"] + lm["r_ear"]) / 2
         hx = _unit(lm["l_ear"] - lm["r_ear"])
@@ -317,7 +317,7 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
         }
     links: list[Link] = []
     for name in LINK_NAMES:
-        _, parent, jname, ename, _, _, length, radius = rows[name]
+        _, parent, jname, ename, _, _, length, radius = _ROWS[name]
         p = LINK_NAMES.index(parent) if parent else -1
         a, b = spans.get(name, (name, ""))
         j = joints.get(a, links[p].end_m if p >= 0 else mid_hip)
@@ -344,13 +344,12 @@ def _lengths(links: list[Link], height: float) -> list[Link]:
     is symmetric) and the template's at `height`. The measured lengths scatter about +-10% with the
     keypoints' noise, the template's by a person's difference from the average; the mean halves
     both. Each link keeps its own joint and axis."""
-    rows = {row[0]: row for row in TEMPLATE_ROWS}
     by = {lk.name: lk for lk in links}
     out = []
     for lk in links:
         twin = by.get({"l": "r", "r": "l"}.get(lk.name[0], "") + lk.name[1:], lk)
         measured = (lk.length_m + twin.length_m) / 2
-        out.append(replace(lk, length_m=0.5 * measured + 0.5 * float(rows[lk.name][6]) * height))
+        out.append(replace(lk, length_m=0.5 * measured + 0.5 * float(_ROWS[lk.name][6]) * height))
     return out
 
 
@@ -364,12 +363,11 @@ def initialize_from_landmarks(cloud: FusedCloud, lm: Landmarks, cfg: InitConfig 
         skel, height = skeleton_from_landmarks(lm)
     except KeypointError:
         return initialize(cloud, cfg)
-    rows = {row[0]: row for row in TEMPLATE_ROWS}
     if cfg.refine_radii:
         # Halfway between the cloud's and the template's, as the lengths (`_lengths`): an arm that
         # hangs against the torso takes some of its points, and a radius measured alone 20% too
         # wide made the tracker lose that arm (bench-01_03-300, docs/init.md).
-        template = np.array([rows[lk.name][7] * height for lk in skel.links])
+        template = np.array([_ROWS[lk.name][7] * height for lk in skel.links])
         radii = 0.5 * measured_radii(sub, skel, cfg) + 0.5 * template
         skel = skeleton_at(skel, np.stack([lk.frame() for lk in skel.links]), radii)
     q = sub.points_world.astype(np.float64)
