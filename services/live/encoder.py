@@ -53,6 +53,7 @@ import zenoh
 from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
 from services import args, pose2d
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
+from services.errors import ServiceError
 from services.live import controls, topics
 from services.live.adapt import AdaptConfig, EncoderAdaptation, feedback_all
 from services.live.assembler import ClusterShare, Step, StepAssembler, materialize, part_of
@@ -427,6 +428,8 @@ class Encoder(Service):
         self.epochs: list[int] = []
         self.init_s: list[float] = []
         self.given = args.skeleton_file(cfg.skeleton)  # --skeleton
+        if cfg.init_method == "keypoints" and self.given is None and not pose2d.available():
+            raise ServiceError("--init-method keypoints needs the pose model: run scripts/setup.sh")
         self.estimated: Skeleton | None = None  # estimated from the current replay's model frame
         # Where the model is built: the rig's model frame, or (after an estimate failed there: no
         # person in view) the first complete step after it that showed one. None: the rig's.
