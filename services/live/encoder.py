@@ -707,6 +707,7 @@ class Encoder(Service):
             if not self._build_model(rig, frames, t_init):
                 if self.estimate is not None:
                     self.estimate.start(rig, frames, step, t_init)
+                    self.last_tracked_step = step.step  # the bridge runs on from here (`_take`)
                 return False
             self._model_built_at(rig, step.frame)
         elif self.restart:
@@ -738,13 +739,17 @@ class Encoder(Service):
         est = self.estimate
         assert est is not None
         if not est.done:
-            if step.frame <= (est.bridge[-1][1] if est.bridge else est.frame):
-                est.bridge.clear()  # the capture looped: a bridge must run on from the model frame
+            prev = est.bridge[-1][1] if est.bridge else est.frame
+            if not 0 < step.frame - prev <= MAX_TRACK_GAP:
+                # The capture looped, or steps were lost: a bridge must run on from the model frame.
+                est.bridge.clear()
                 return False
             depths = [frames[n].depth_mm if n in frames else None for n in rig.names]
             colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
             cloud = rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
             est.bridge.append((step.step, step.frame, cloud, miss))
+            # `_take` then hands out the held steps at most CATCH_UP_STRIDE apart from here on.
+            self.last_tracked_step = step.step
             return False
         self.estimate = None
         if not self._estimated(rig, est):
@@ -758,11 +763,11 @@ class Encoder(Service):
         bridge = est.bridge
         if bridge and (bridge[0][1] - est.frame > MAX_TRACK_GAP or step.frame <= bridge[-1][1]):
             bridge = []
-        self.last_tracked_step = est.step
-        for k, (n, _, cloud, m) in enumerate(bridge):
-            if (len(bridge) - 1 - k) % CATCH_UP_STRIDE == 0:
+        self.last_tracked_step, last_frame = est.step, est.frame
+        for k, (n, frame, cloud, m) in enumerate(bridge):  # every CATCH_UP_STRIDE-th frame, and the last
+            if frame - last_frame >= CATCH_UP_STRIDE or k == len(bridge) - 1:
                 self.enc.tracker.track(cloud, m)
-                self.last_tracked_step = n
+                self.last_tracked_step, last_frame = n, frame
                 self.counts.steps_bridged += 1
         if bridge:
             self.log.info(
