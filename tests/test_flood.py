@@ -75,14 +75,21 @@ def test_a_flood_on_the_frame_topic_is_counted_and_the_real_frames_all_decoded(
         )
         assert rep.proc.wait(90) == 0, rep.tail()
         site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == FRAMES, 90)
-        site.wait(
-            "the decoder to rebuild every encoded frame",
-            lambda: (
-                field(enc, "frames_encoded") >= 2
-                and field(dec, "frames_decoded") == field(enc, "frames_encoded")
-            ),
-            90,
-        )
+        try:
+            site.wait(
+                "the decoder to rebuild every encoded frame",
+                lambda: (
+                    field(enc, "frames_encoded") >= 2
+                    and field(dec, "frames_decoded") == field(enc, "frames_encoded")
+                ),
+                90,
+            )
+        except AssertionError as e:  # say where the frames went
+            keys = ("frames_decoded", "frames_lost", "queue_overflow", "rejected")
+            counts = {k: field(dec, k, None) for k in keys}
+            raise AssertionError(
+                f"{e}\nencoder frames_encoded {field(enc, 'frames_encoded', None)}, decoder {counts}"
+            ) from None
         # The flood goes on a little after the stream: the decoder still up and rejecting.
         r0 = field(dec, "rejected")
         site.wait("more rejections", lambda: field(dec, "rejected") >= r0 + 1000)
