@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
@@ -54,11 +55,20 @@ def _stderr_muted() -> Iterator[None]:
         os.close(saved)
 
 
+# MediaPipe's protobuf use warns on every call (GetPrototype is deprecated): not ours to fix.
+_PROTOBUF_WARNING = r"SymbolDatabase\.GetPrototype\(\) is deprecated"
+warnings.filterwarnings("ignore", message=_PROTOBUF_WARNING, category=UserWarning)
+
+
 @contextmanager
 def _quiet() -> Iterator[None]:
-    """MediaPipe's protobuf use warns on every call (GetPrototype is deprecated): not ours to fix."""
+    """That warning off where the filters above were replaced (pytest's "error"). Only in the main
+    thread: catch_warnings swaps the process's filters, and another thread would see the swap."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
+        warnings.filterwarnings("ignore", message=_PROTOBUF_WARNING, category=UserWarning)
         yield
 
 
@@ -113,6 +123,16 @@ class PoseDetector:
 
 
 _detector: PoseDetector | None = None
+
+
+def warm_up() -> None:
+    """Load the model and run it once, here: the first run is when MediaPipe's C++ side prints, and
+    the quieting of file descriptor 2 then must not happen in a background thread (it is the
+    whole process's). Does nothing without the model, or when it is loaded already."""
+    global _detector
+    if _detector is None and available():
+        _detector = PoseDetector()
+        _detector.detect(np.zeros((64, 64, 3), np.uint8))
 
 
 def landmarks(

@@ -373,6 +373,8 @@ class _Estimate:
 
     def start(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
         self.frame, self.step, self.t_init = step.frame, step.step, t_init
+        if self.method != "geometry":
+            pose2d.warm_up()  # here, in the main thread (see there); 0.1-0.3 s once
         self.dense0 = _model_cloud(rig, frames, self.stride)
         # Copies: the step's buffers are reused while the thread reads them.
         colors = [np.array(frames[n].color_rgb) for n in rig.names]
