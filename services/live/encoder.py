@@ -270,6 +270,7 @@ class EncoderCounts:
     rejected: int = 0  # capture packets that did not decode or fit the rig
     init_failures: int = 0  # model frames on which no skeleton could be estimated (no person)
     steps_bridged: int = 0  # fused while the skeleton was being estimated, then tracked to catch up
+    init_retries: int = 0  # estimates done again: no steps had been kept from their frame on
     frames_failed: int = 0  # frames the packing worker could not pack
     frames_packed_by_worker: int = 0
     missing_cluster_counts: dict[str, int] = field(default_factory=dict)
@@ -369,12 +370,11 @@ class _Estimate:
         self.t_init = 0.0
         self.result: InitResult | BaseException | None = None
         self.bridge: list[tuple[int, int, FusedCloud, tuple[str, ...]]] = []
+        self.dropped = 0  # steps that did not run on from the bridge (a loop, or a gap)
         self._thread: threading.Thread | None = None
 
     def start(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
         self.frame, self.step, self.t_init = step.frame, step.step, t_init
-        if self.method != "geometry":
-            pose2d.warm_up()  # here, in the main thread (see there); 0.1-0.3 s once
         self.dense0 = _model_cloud(rig, frames, self.stride)
         # Copies: the step's buffers are reused while the thread reads them.
         colors = [np.array(frames[n].color_rgb) for n in rig.names]
@@ -485,6 +485,12 @@ class Encoder(Service):
         # The compiled kernels are loaded (or, on a machine's first run, compiled) before the encoder
         # shows up anywhere: no frame waits for them.
         self.log.info("kernels ready in %.1f s", self.warm_up())
+        if self.given is None and self.cfg.init_method != "geometry" and pose2d.available():
+            # The pose model too, should the rig carry no skeleton: loaded and run once here, in the
+            # main thread, not in the estimate's thread (pose2d.warm_up says why).
+            t0 = time.perf_counter()
+            pose2d.warm_up()
+            self.log.info("pose model ready in %.1f s", time.perf_counter() - t0)
         # The kernels release the GIL, but fusing and tracking still run Python between them; a short
         # switch interval lets the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
         sys.setswitchinterval(0.001)
@@ -744,6 +750,13 @@ class Encoder(Service):
             prev = est.bridge[-1][1] if est.bridge else est.frame
             if not 0 < step.frame - prev <= MAX_TRACK_GAP:
                 # The capture looped, or steps were lost: a bridge must run on from the model frame.
+                if est.bridge or not est.dropped:
+                    self.log.info(
+                        "frame %d (step %d) after frame %d while the skeleton is estimated: no path on "
+                        "from the model frame; %d steps kept so far dropped",
+                        step.frame, step.step, prev, len(est.bridge),
+                    )  # fmt: skip
+                est.dropped += 1
                 est.bridge.clear()
                 return False
             depths = [frames[n].depth_mm if n in frames else None for n in rig.names]
@@ -756,15 +769,25 @@ class Encoder(Service):
         self.estimate = None
         if not self._estimated(rig, est):
             return False
-        if not self._build_model(rig, {}, est.t_init, est.dense0):
-            return False
-        self._model_built_at(rig, est.frame)
-        assert self.enc is not None
         # The bridge must start near the model frame (after a loop, it starts over from it) and end
         # before this step; else it is no path from the model's pose to here.
         bridge = est.bridge
         if bridge and (bridge[0][1] - est.frame > MAX_TRACK_GAP or step.frame <= bridge[-1][1]):
             bridge = []
+        if step.step - (bridge[-1][0] if bridge else est.step) > MAX_TRACK_GAP:
+            # No path: the steps right after the model frame's were lost (while it was awaited, they
+            # were not kept). Estimate again at the next complete step, and build the model there.
+            self.counts.init_retries += 1
+            self.estimated, self.anywhere = None, True
+            self.log.info(
+                "no steps kept from frame %d to frame %d: the skeleton is estimated again at the next "
+                "complete step", est.frame, step.frame,
+            )  # fmt: skip
+            return False
+        if not self._build_model(rig, {}, est.t_init, est.dense0):
+            return False
+        self._model_built_at(rig, est.frame)
+        assert self.enc is not None
         self.last_tracked_step, last_frame = est.step, est.frame
         for k, (n, frame, cloud, m) in enumerate(bridge):  # every CATCH_UP_STRIDE-th frame, and the last
             if frame - last_frame >= CATCH_UP_STRIDE or k == len(bridge) - 1:
@@ -776,9 +799,6 @@ class Encoder(Service):
                 "the tracker caught up on %d steps kept while the skeleton was estimated",
                 self.counts.steps_bridged,
             )
-        if step.step - self.last_tracked_step > MAX_TRACK_GAP:
-            self.restart = True  # no path from the model's pose to this step: start over there
-            return False
         return True
 
     def _estimated(self, rig: _Rig, est: _Estimate) -> bool:
@@ -1058,6 +1078,7 @@ class Encoder(Service):
             "init_confidence": rounded(self.init_confidence),
             "init_failures": c.init_failures,
             "steps_bridged": c.steps_bridged,
+            "init_retries": c.init_retries,
             "model_frame": None if self.rig is None else self._model_frame(self.rig),
             "quality_frames": len(self.quality),
             "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),
