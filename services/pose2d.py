@@ -9,7 +9,9 @@ the initialization falls back to geometry alone.
 
 from __future__ import annotations
 
+import atexit
 import os
+import signal
 import sys
 import threading
 import warnings
@@ -44,6 +46,9 @@ METHOD_HELP = (
 def _stderr_muted() -> Iterator[None]:
     """File descriptor 2 to /dev/null: building the graph, MediaPipe's C++ side prints a few INFO and
     warning lines (the XNNPACK delegate, feedback tensors) that say nothing to a user."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # descriptor 2 is the whole process's: another thread's lines would go too
+        return
     sys.stderr.flush()
     saved = os.dup(2)
     try:
@@ -126,13 +131,28 @@ _detector: PoseDetector | None = None
 
 
 def warm_up() -> None:
-    """Load the model and run it once, here: the first run is when MediaPipe's C++ side prints, and
-    the quieting of file descriptor 2 then must not happen in a background thread (it is the
-    whole process's). Does nothing without the model, or when it is loaded already."""
+    """Load the model and run it once (the first run is when MediaPipe's C++ side prints, quieted in
+    the main thread only). Does nothing without the model, or when it is loaded already."""
     global _detector
     if _detector is None and available():
-        _detector = PoseDetector()
-        _detector.detect(np.zeros((64, 64, 3), np.uint8))
+        # MediaPipe starts its graph's threads here: they inherit this thread's signal mask, so with
+        # SIGTERM and SIGINT blocked they never take the process's signals, and one that comes
+        # meanwhile waits for the unblock below.
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+        try:
+            _detector = PoseDetector()
+            atexit.register(close)  # the graph's threads stopped before the interpreter's teardown
+            _detector.detect(np.zeros((64, 64, 3), np.uint8))
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def close() -> None:
+    """Close the model, if it was loaded (its graph's threads stop here, not at exit)."""
+    global _detector
+    if _detector is not None:
+        _detector.close()
+        _detector = None
 
 
 def landmarks(
@@ -142,9 +162,8 @@ def landmarks(
 ) -> Landmarks:
     """Every cluster's keypoints, triangulated (one detector per process, made on first use); with
     the depth images, inside the person's silhouettes."""
-    global _detector
-    if _detector is None:
-        _detector = PoseDetector()
+    warm_up()
+    assert _detector is not None
     uv, vis = _detector.detect_views(images)
     sil = Silhouettes.of(depths) if depths is not None else None
     return triangulate(projection_matrices(cameras), uv, vis, silhouettes=sil)

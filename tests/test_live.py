@@ -509,6 +509,8 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     # The estimate ran in the background while the encoder kept (small) the steps that came in,
     # and the tracker caught up along them: it did not wait for the replay to loop back.
     assert e["steps_bridged"] >= 1 and e["gap_restarts"] == 0, e
+    # With the pose model loaded, the encoder still stops cleanly on SIGTERM.
+    assert enc.stop() == 0, enc.tail()
 
 
 def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(

@@ -485,12 +485,6 @@ class Encoder(Service):
         # The compiled kernels are loaded (or, on a machine's first run, compiled) before the encoder
         # shows up anywhere: no frame waits for them.
         self.log.info("kernels ready in %.1f s", self.warm_up())
-        if self.given is None and self.cfg.init_method != "geometry" and pose2d.available():
-            # The pose model too, should the rig carry no skeleton: loaded and run once here, in the
-            # main thread, not in the estimate's thread (pose2d.warm_up says why).
-            t0 = time.perf_counter()
-            pose2d.warm_up()
-            self.log.info("pose model ready in %.1f s", time.perf_counter() - t0)
         # The kernels release the GIL, but fusing and tracking still run Python between them; a short
         # switch interval lets the zenoh callback threads get the GIL promptly for their (tiny) enqueue.
         sys.setswitchinterval(0.001)
@@ -767,6 +761,7 @@ class Encoder(Service):
             self.last_tracked_step = step.step
             return False
         self.estimate = None
+        pose2d.close()  # its graph's threads stop now: none are left to the process's exit
         if not self._estimated(rig, est):
             return False
         # The bridge must start near the model frame (after a loop, it starts over from it) and end
