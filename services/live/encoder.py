@@ -706,10 +706,10 @@ class Encoder(Service):
                     )
                     self.waiting_logged = True
                 return False
-            if not self._build_model(rig, frames, t_init):
-                if self.estimate is not None:
-                    self.estimate.start(rig, frames, step, t_init)
-                    self.last_tracked_step = step.step  # the bridge runs on from here (`_take`)
+            if not self._build_model(rig, frames, t_init):  # no skeleton yet: estimate one
+                self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)
+                self.estimate.start(rig, frames, step, t_init)
+                self.last_tracked_step = step.step  # the bridge runs on from here (`_take`)
                 return False
             self._model_built_at(rig, step.frame)
         elif self.restart:
@@ -820,8 +820,7 @@ class Encoder(Service):
         self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float, dense0: FusedCloud | None = None
     ) -> bool:
         """A new stream encoder from the model frame's complete step; a new epoch if its model
-        differs from the last one sent. False if there is no skeleton for it yet: one is being
-        estimated (self.estimate, to start), or none could be."""
+        differs from the last one sent. False if there is no skeleton for it yet."""
         cfg = self.cfg
         skeleton = self._initial_skeleton(rig)
         if skeleton is None:
@@ -861,17 +860,15 @@ class Encoder(Service):
 
     def _initial_skeleton(self, rig: _Rig) -> Skeleton | None:
         """--skeleton, else the rig's, else the one estimated from the model frame (kept for the
-        replay's later loops); None while there is none yet: an estimate is to be started."""
+        replay's later loops); None while there is none yet (one is to be estimated)."""
         if self.given is not None:
             self.skeleton_source = "--skeleton"
             return self.given
         if rig.skeleton is not None:
             self.skeleton_source = "rig"
             return rig.skeleton
-        if self.estimated is None:
-            self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)  # the caller starts it
-            return None
-        self.skeleton_source = "estimated"
+        if self.estimated is not None:
+            self.skeleton_source = "estimated"
         return self.estimated
 
     def _encode(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> None:
