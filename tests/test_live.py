@@ -539,6 +539,47 @@ def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     assert len(e["epochs"]) == 1 and e["capture_loops"] >= 1, e
 
 
+def test_a_lost_person_is_estimated_again_in_a_new_epoch_the_decoder_follows(
+    live_capture: Path, site: Site, tmp_path: Path
+) -> None:
+    """From frame 8 on, a box in front of each camera puts about a quarter of the points where no
+    link is (the model's frame, 0, whose unexplained share is the baseline, shows none). After
+    --reinit-after's 3 frames of that, the encoder estimates the skeleton again, though the stream
+    began from a given one, and starts a new epoch there, which the decoder follows. Once a model is
+    built from a frame that shows the box, the box is in that epoch's baseline: no more
+    re-initializations, through the replay's loops (they start over at that frame). (A re-estimate
+    that finishes after the replay looped is made again at the next complete step, which may be a
+    frame without the box: then the box is lost once more, hence "at least one".)"""
+    cap = tmp_path / "box"
+    shutil.copytree(live_capture, cap)
+    for cluster in (cap / "clusters").iterdir():
+        depth = np.load(cluster / "depth_mm.npy")
+        depth[8:, 5:29, 5:29] = 2000
+        np.save(cluster / "depth_mm.npy", depth)
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start(
+        "encoder", "encoder", "--site", "N", "--connect", ep(p), "--reinit-after", "0.2",
+        *given_skeleton(cap), *ENCODER_ARGS,
+    )  # fmt: skip
+    dec = site.start("decoder", "decoder", "--watch", "N", "--connect", ep(p), "--rerun", "none")
+    site.start("replay", "replay", str(cap), "--site", "N", "--connect", ep(p), "--loop")
+    site.wait("the decoder on a second epoch", lambda: field(dec, "epochs") >= 2, 120)
+    site.wait("a model of a frame with the box", lambda: field(enc, "model_frame") >= 8, 120)
+    e0 = enc.state()
+    assert e0 is not None
+    n, loops = field(dec, "frames_decoded"), e0["capture_loops"]
+    site.wait("two loops' frames of it", lambda: field(dec, "frames_decoded") >= n + 2 * FRAMES, 120)
+    site.wait("the encoder's summary of them", lambda: field(enc, "capture_loops") >= loops + 2)
+    e, d = enc.state(), dec.state()
+    assert e is not None and d is not None
+    assert e["reinits"] == e0["reinits"] >= 1 and e["skeleton"] == "estimated", (e0, e)
+    assert e["init_failures"] == 0 and e["model_frame"] == e0["model_frame"], (e0, e)
+    assert len(e["epochs"]) == e["reinits"] + 1 and d["epoch_ids"] == e["epochs"], (e, d)
+    assert 0.1 < e["unexplained"] < 0.4, e
+    assert d["rejected"] == 0
+
+
 @pytest.mark.parametrize(
     ("args", "text"),
     [
@@ -548,6 +589,7 @@ def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
         (["decoder", "--watch", "A", "--rerun", "nowhere"], "--rerun"),
         (["encoder", "--site", "A", "--residuals", "150"], "0..100"),
         (["encoder", "--site", "A", "--skeleton", "/nonexistent.json"], "--skeleton"),
+        (["encoder", "--site", "A", "--reinit-after", "-1"], "--reinit-after"),
     ],
 )
 def test_bad_arguments_are_one_line_exit_2(args: list[str], text: str) -> None:

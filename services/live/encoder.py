@@ -23,6 +23,10 @@ seconds), once per replay: later loops reuse it.  An encoder that starts late wa
 the next such step, counting ``steps_waiting``. When the replay loops back, the tracker starts over
 from that pose at that frame of the new loop (steps before it count as waiting; the model stays
 the one built from frame 0): no frame is ever tracked from a pose that belongs to another frame.
+When the tracker loses the person (``--reinit-after``: for that long, 10% more of each frame's points
+explained by no link than the model's own frame left unexplained; skelcomp_core/track/loss.py), the
+skeleton is estimated again on the current frame, in the background as at the start, and a new
+model built there starts a new epoch (``reinits``), whatever skeleton the stream began from.
 Each encoder process uses a new epoch (milliseconds of the wall clock, mod 2^32), so a restarted
 encoder's frames never mix with a previous model; re-initializing on a loop keeps the epoch when the
 model is the same bytes.  The model is put on ``ti/<site>/skc/model`` and answered to queries there.
@@ -71,6 +75,7 @@ from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import TrackResult
 from skelcomp_core.track.init import InitError, InitResult
+from skelcomp_core.track.loss import LossConfig, LossMonitor
 
 U32 = 2**32
 
@@ -92,6 +97,7 @@ class EncoderConfig:
     summary: Path | None = None
     skeleton: Path | None = None  # the initial skeleton; None: the rig's, else estimated
     init_method: str = "auto"  # how it is estimated (services.pose2d.METHODS)
+    reinit_after_s: float = 1.0  # the person lost this long: estimate the skeleton again (0: never)
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -138,6 +144,16 @@ def add_parser(sub: Subcommands) -> None:
     )
     p.add_argument("--init-method", choices=pose2d.METHODS, default="auto", help=pose2d.METHOD_HELP)
     p.add_argument(
+        "--reinit-after",
+        type=args.nonneg_float,
+        default=1.0,
+        metavar="SECONDS",
+        help="when the tracker has lost the person this long (10%% more of a frame's points explained "
+        "by no link than the model's own frame left unexplained), estimate the skeleton again on "
+        "the current frame and start a new epoch from it, which the decoders follow, whatever "
+        "skeleton the stream started from; 0: never (default 1)",
+    )
+    p.add_argument(
         "--no-adapt",
         action="store_true",
         help="keep the residual level whatever the receivers report (see services/live/adapt.py)",
@@ -174,6 +190,7 @@ def _cmd(a: argparse.Namespace) -> int:
         summary=a.summary,
         skeleton=a.skeleton,
         init_method=a.init_method,
+        reinit_after_s=a.reinit_after,
     )
     return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
 
@@ -271,6 +288,7 @@ class EncoderCounts:
     init_failures: int = 0  # model frames on which no skeleton could be estimated (no person)
     steps_bridged: int = 0  # fused while the skeleton was being estimated, then tracked to catch up
     init_retries: int = 0  # estimates done again: no steps had been kept from their frame on
+    reinits: int = 0  # skeletons estimated again because the tracker had lost the person
     frames_failed: int = 0  # frames the packing worker could not pack
     frames_packed_by_worker: int = 0
     missing_cluster_counts: dict[str, int] = field(default_factory=dict)
@@ -439,6 +457,10 @@ class Encoder(Service):
         self.anywhere = False  # the next complete step may build the model (an estimate failed)
         self.skeleton_source = "none yet"
         self.estimate: _Estimate | None = None  # a skeleton being estimated in the background
+        # The tracker's loss of the person (`--reinit-after`; its frames set once the rig's fps is
+        # known); after one, the skeleton is estimated whatever the stream started from.
+        self.loss: LossMonitor | None = None
+        self.reestimate = False
         self.init_confidence: float | None = None
         self.level = cfg.residuals  # the user's level: the adaptation's ceiling
         self.adapt = EncoderAdaptation(cfg.residuals, cfg.adapt, AdaptConfig(tail_rise_ms=cfg.adapt_tail_ms))
@@ -537,6 +559,8 @@ class Encoder(Service):
 
     def _learn_rig(self, info: RigInfo) -> _Rig:
         rig = self.rig = _Rig.learn(info, self.cfg.step_timeout_ms / 1e3)
+        if self.cfg.reinit_after_s > 0:
+            self.loss = LossMonitor(LossConfig(frames=max(1, round(self.cfg.reinit_after_s * info.fps))))
         self.inbox.fit(len(rig.names), self._model_frame(rig))
         self.log.info(
             "rig of %s: %d clusters at %.1f fps; waiting for frame %d",
@@ -665,7 +689,7 @@ class Encoder(Service):
             self.log.info("the replay restarted: waiting for frame %d", self._model_frame(rig))
             self.enc = None
             self.estimated = self.estimate = None  # an estimate under way is for the old capture
-            self.model_at, self.anywhere = None, False
+            self.model_at, self.anywhere, self.reestimate = None, False, False
             return True
         if step.frame < self.last_frame:
             self.counts.capture_loops += 1
@@ -722,6 +746,8 @@ class Encoder(Service):
             assert self.enc is not None
             self.enc.tracker.restart()
             self.restart = False
+            if self.loss is not None:
+                self.loss.restart()
         return True
 
     def _model_built_at(self, rig: _Rig, frame: int) -> None:
@@ -843,6 +869,8 @@ class Encoder(Service):
             self.epoch = (self.epoch + 1) % U32
             new.set_epoch(self.epoch)
         self.enc = new
+        if self.loss is not None:
+            self.loss.new_model(new.tracker.unexplained0)
         t_built = time.perf_counter()
         if self.worker is not None:
             self.worker.set_model(new.model, ccfg)
@@ -861,10 +889,10 @@ class Encoder(Service):
     def _initial_skeleton(self, rig: _Rig) -> Skeleton | None:
         """--skeleton, else the rig's, else the one estimated from the model frame (kept for the
         replay's later loops); None while there is none yet (one is to be estimated)."""
-        if self.given is not None:
+        if self.given is not None and not self.reestimate:
             self.skeleton_source = "--skeleton"
             return self.given
-        if rig.skeleton is not None:
+        if rig.skeleton is not None and not self.reestimate:
             self.skeleton_source = "rig"
             return rig.skeleton
         if self.estimated is not None:
@@ -910,6 +938,31 @@ class Encoder(Service):
         self.seq = (self.seq + 1) % U32
         if res.degraded:
             self.log.debug("frame %d degraded: %s", step.frame, res.reason)
+        if self.loss is not None and self.loss.update(res.unexplained):
+            self._lost(rig, step, frames, miss)
+
+    def _unexplained(self) -> float | None:
+        """The last tracked frame's share of points no link explains (None before one)."""
+        last = self.loss.last if self.loss is not None else float("nan")
+        return last if math.isfinite(last) else None
+
+    def _lost(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> None:
+        """The tracker has lost the person: estimate the skeleton again, from this step if it is
+        complete (else from the next complete one), build a new model from it (a new epoch, which
+        the decoders follow) and track on from there."""
+        assert self.loss is not None
+        self.counts.reinits += 1
+        self.log.warning(
+            "tracking lost at frame %d: %.0f%% of the points explained by no link (%.0f%% when the "
+            "model was built) for %d frames; estimating the skeleton again (re-initialization %d)",
+            step.frame, 100 * self.loss.last, 100 * (self.loss.baseline or 0.0), self.loss.cfg.frames,
+            self.counts.reinits,
+        )  # fmt: skip
+        self.enc = None
+        self.estimated, self.reestimate, self.anywhere = None, True, True
+        if not miss:
+            self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)
+            self.estimate.start(rig, frames, step, time.perf_counter())
 
     def _pack_here(
         self,
@@ -1071,6 +1124,8 @@ class Encoder(Service):
             "init_failures": c.init_failures,
             "steps_bridged": c.steps_bridged,
             "init_retries": c.init_retries,
+            "reinits": c.reinits,
+            "unexplained": rounded(self._unexplained(), 3),
             "model_frame": None if self.rig is None else self._model_frame(self.rig),
             "quality_frames": len(self.quality),
             "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),

@@ -81,6 +81,13 @@ class TrackResult:
     timings_ms: dict[str, float]
     labels: I64 | None = None  # (N,) link of each input point under the final poses, -1 for none
 
+    @property
+    def unexplained(self) -> float:
+        """Share of the input points that no link explains (nan for a held pose): see track/loss.py."""
+        if self.labels is None or len(self.labels) == 0:
+            return float("nan")
+        return float(np.mean(self.labels < 0))
+
 
 @dataclass(frozen=True)
 class Model:
@@ -194,6 +201,11 @@ class Tracker:
         self._init_rest_pose(T0)
         self._init_link_settings()
         self.model = self._build_model(first_cloud, T0)
+        # The share of the first cloud's points no link explains at T0 (track/loss.py's baseline).
+        qn0 = None if first_cloud.normals_world is None else first_cloud.normals_world.astype(np.float64)
+        self.unexplained0 = float(
+            np.mean(self._segment(first_cloud.points_world.astype(np.float64), T0, qn0) < 0)
+        )
         self._rows = [np.flatnonzero(self.model.link == i) for i in range(L)]
         clusters = self.cfg.matching.clusters
         self._colour_cells = colour_cells(self.model.colors, clusters) if self.cfg.compiled else None

@@ -1,0 +1,68 @@
+"""Noticing a lost person: the share of points no link explains, against the model's baseline."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelcomp_core.camera import FusedCloud
+from skelcomp_core.track.articp import Tracker
+from skelcomp_core.track.loss import LossConfig, LossMonitor
+
+
+def test_a_run_above_the_baseline_is_a_loss_once_then_counted_afresh() -> None:
+    # The baseline: what the model's frame left unexplained (an object in view is no loss).
+    mon = LossMonitor(LossConfig(unexplained=0.1, frames=3), baseline=0.2)
+    assert [mon.update(u) for u in (0.29, 0.31, 0.35, 0.40)] == [False, False, False, True]
+    # A frame back near the baseline breaks a run; a held pose (nan) neither counts nor breaks it.
+    assert [mon.update(u) for u in (0.5, 0.5, 0.2, 0.5, float("nan"), 0.5)] == [False] * 6
+    assert mon.update(0.5)
+    mon.restart()  # the tracker starts over from the model's pose: the run is broken
+    assert [mon.update(u) for u in (0.5, 0.5)] == [False, False] and mon.update(0.5)
+    mon.new_model(0.45)  # a new model, whose frame showed the object: a new baseline
+    assert not any(mon.update(0.5) for _ in range(6)) and mon.last == 0.5
+
+
+@pytest.mark.parametrize("cfg", [{"unexplained": 0.0}, {"unexplained": 1.0}, {"frames": 0}])
+def test_bad_settings_are_refused(cfg: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match="loss"):
+        LossConfig(**cfg)  # type: ignore[arg-type]
+
+
+def _with_clutter(cloud: FusedCloud, share: float, rng: np.random.Generator) -> FusedCloud:
+    """`cloud` and, 1 m beside the person, a 0.3 m box of points: `share` of the result."""
+    n = round(share * len(cloud) / (1 - share))
+    centre = cloud.points_world.mean(axis=0) + np.array([1.0, 0.0, 0.0], np.float32)
+    box = (centre + rng.uniform(-0.15, 0.15, (n, 3))).astype(np.float32)
+    normals = np.tile(np.array([[-1.0, 0.0, 0.0]], np.float32), (n, 1))
+    assert cloud.normals_world is not None
+    return FusedCloud(
+        np.vstack([cloud.points_world, box]),
+        np.vstack([cloud.colors, np.full((n, 3), 200, np.uint8)]),
+        np.concatenate([cloud.cluster, np.zeros(n, np.uint8)]),
+        np.vstack([cloud.normals_world, normals]),
+    )
+
+
+def test_points_no_link_explains_for_frames_on_end_are_a_loss(capture_30) -> None:  # type: ignore[no-untyped-def]
+    """Real noisy frames (10 clusters, ti noise): tracked, a frame leaves under 3% unexplained and the
+    monitor stays quiet; from frame 10 on a quarter of the points lie 1 m off the person, and the
+    fifth such frame in a row is the loss, not an earlier one."""
+    from skelcomp_core.capture import load_initial_skeleton
+
+    _, cap = capture_30
+    tracker = Tracker(load_initial_skeleton(cap.path), cap.fuse(0, stride=2, normals=True))
+    baseline = tracker.unexplained0
+    assert 0.0 <= baseline < 0.03
+    mon = LossMonitor(LossConfig(frames=5), baseline)
+    rng = np.random.default_rng(0)
+    lost, shares = [], []
+    for f in range(20):
+        cloud = cap.fuse(f, stride=4, normals=True)
+        res = tracker.track(cloud if f < 10 else _with_clutter(cloud, 0.25, rng))
+        shares.append(res.unexplained)
+        if mon.update(res.unexplained):
+            lost.append(f)
+    assert max(shares[:10]) < 0.03, shares
+    assert min(shares[10:]) > 0.2, shares
+    assert lost == [14, 19]
