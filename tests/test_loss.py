@@ -66,3 +66,43 @@ def test_points_no_link_explains_for_frames_on_end_are_a_loss(capture_30) -> Non
     assert max(shares[:10]) < 0.03, shares
     assert min(shares[10:]) > 0.2, shares
     assert lost == [14, 19]
+
+
+def test_an_encoder_that_could_not_estimate_again_says_so_at_start(
+    monkeypatch: pytest.MonkeyPatch,
+    capture_30,  # type: ignore[no-untyped-def]
+) -> None:
+    """`--init-method keypoints` without the pose model: refused at start (one clear error), not a
+    crash at the first loss, unless re-initialization is off and the skeleton is given."""
+    import logging
+    import signal
+
+    from services import pose2d
+    from services.errors import ServiceError
+    from services.live.encoder import Encoder, EncoderConfig
+
+    monkeypatch.setattr(pose2d, "available", lambda: False)
+    skel = capture_30[1].path / "truth" / "initial_skeleton.json"
+    log = logging.getLogger("test")
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:  # an Encoder takes SIGINT and SIGTERM for its stop flag: given back to pytest after
+        with pytest.raises(ServiceError, match="--reinit-after 0"):
+            Encoder(EncoderConfig(site="A", init_method="keypoints", skeleton=skel), log)
+        with pytest.raises(ServiceError, match="pose model"):
+            Encoder(EncoderConfig(site="A", init_method="keypoints"), log)
+        Encoder(EncoderConfig(site="A", init_method="keypoints", skeleton=skel, reinit_after_s=0.0), log)
+        Encoder(EncoderConfig(site="A", skeleton=skel), log)  # auto falls back to the geometry
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+
+
+def test_skelcomp_track_reports_where_the_person_would_be_lost(capture_30) -> None:  # type: ignore[no-untyped-def]
+    """`skelcomp track`'s summary says which share of the points no link explained and where the
+    live encoder would have re-initialized: nowhere, on a capture it tracks."""
+    from services.tools.track import TrackRun, track_capture
+
+    _, cap = capture_30
+    s = track_capture(cap, TrackRun(frames=15))
+    assert s["losses"] == []
+    assert 0.0 <= s["unexplained_median"] <= s["unexplained_max"] < 0.03, s

@@ -448,8 +448,14 @@ class Encoder(Service):
         self.epochs: list[int] = []
         self.init_s: list[float] = []
         self.given = args.skeleton_file(cfg.skeleton)  # --skeleton
-        if cfg.init_method == "keypoints" and self.given is None and not pose2d.available():
-            raise ServiceError("--init-method keypoints needs the pose model: run scripts/setup.sh")
+        if cfg.init_method == "keypoints" and not pose2d.available():
+            if self.given is None:
+                raise ServiceError("--init-method keypoints needs the pose model: run scripts/setup.sh")
+            if cfg.reinit_after_s > 0:
+                raise ServiceError(
+                    "--init-method keypoints needs the pose model to estimate the skeleton again when the "
+                    "person is lost: run scripts/setup.sh, or turn that off with --reinit-after 0"
+                )
         self.estimated: Skeleton | None = None  # estimated from the current replay's model frame
         # Where the model is built: the rig's model frame, or (after an estimate failed there: no
         # person in view) the first complete step after it that showed one. None: the rig's.

@@ -20,6 +20,7 @@ from skelcomp_core.capture import Capture, GroundTruth, load_ground_truth
 from skelcomp_core.metrics import bounding_ball, normalized_joint_error
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.config import TrackerConfig
+from skelcomp_core.track.loss import LossConfig, LossMonitor
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,10 @@ def track_capture(
     fuse_ms: list[float] = []
     inputs: list[int] = []
     degraded = refits = 0
+    # Where the live encoder would have declared the person lost (and estimated again): 1 s of it.
+    loss = LossMonitor(LossConfig(frames=max(1, round(capture.fps))), tracker.unexplained0)
+    lost: list[int] = []
+    unexplained: list[float] = []
     for i in tqdm(range(n), desc="tracking", unit="frame", disable=not progress, leave=False):
         t0 = time.perf_counter()
         cloud = capture.fuse(i, stride=run.input_stride, normals=True)
@@ -106,6 +111,10 @@ def track_capture(
         inputs.append(res.input_points)
         degraded += int(res.degraded)
         refits += int(bool(res.refitted))
+        if np.isfinite(res.unexplained):
+            unexplained.append(res.unexplained)
+        if loss.update(res.unexplained):
+            lost.append(i)
         if truth is not None and pairs and len(cloud):
             _, radius = bounding_ball(cloud.points_world)
             gt = truth.joints_m[i, gt_idx].astype(np.float64)  # what `est - truth` upcasts it to anyway
@@ -121,6 +130,9 @@ def track_capture(
         "fuse_ms_median": float(np.median(fuse_ms)),
         "degraded_frames": degraded,
         "refits": refits,
+        "unexplained_median": float(np.median(unexplained)) if unexplained else None,
+        "unexplained_max": float(np.max(unexplained)) if unexplained else None,
+        "losses": lost,
         "init": source,
         "settings": {
             "downsample": run.tracker.model.fraction,
@@ -175,6 +187,8 @@ def format_table(s: dict[str, Any]) -> str:
         ("start skeleton (--init)", f"{s['init']}"),
         ("degraded frames", f"{s['degraded_frames']}"),
         ("frames with global refits", f"{s['refits']}"),
+        ("points no link explains", _share_range(s)),
+        ("person lost at frames", ", ".join(map(str, s["losses"])) or "none"),
     ]
     if "mean_e_t" in s:
         rows += [
@@ -184,6 +198,12 @@ def format_table(s: dict[str, Any]) -> str:
         ]
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _share_range(s: dict[str, Any]) -> str:
+    if s["unexplained_median"] is None:
+        return "-"
+    return f"{100 * s['unexplained_median']:.1f}% median, {100 * s['unexplained_max']:.1f}% max"
 
 
 SWEEP_DOWNSAMPLE = (0.01, 0.05, 0.10, 0.25, 0.50, 1.00)
