@@ -245,6 +245,13 @@ _ALONG = {"elbow": 0.0215, "wrist": 0.0285, "knee": -0.0035, "ankle": 0.006, "fo
 # - the head's top in the head's frame (x from the right ear to the left, y backwards from the nose,
 #   z up), from the ears' midpoint.
 HEAD_TOP: V3 = (0.0, 0.023, 0.073)
+# - the feet in each foot's frame (x across the foot, outwards for the left foot and mirrored for the
+#   right, y along the foot, z along the shin, down), the ankle from its joint, the tip from the
+#   foot's end (BlazePose's ankle is the outer ankle bone's, and its foot index the shoe's top).
+_FOOT_OFFSETS = {"ankle": (0.0186, 0.0124, 0.0017), "tip": (0.0041, 0.0079, -0.0176)}
+# - the knees in each thigh's frame (x across, y forwards: the body's front, square to the thigh, z
+#   down the thigh), after the feet.
+_KNEE_OFFSET = (0.0016, 0.009, -0.0011)
 # The height from the legs: thigh and shin over their template fractions (the arms' landmarks are
 # noisier, and BlazePose's shoulders sit high, so the torso overstates it).
 _HEIGHT_FROM = (("hip", "knee", 0.236), ("knee", "ankle", 0.2355))
@@ -337,7 +344,8 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
                 end_name=ename,
             )
         )
-    return Skeleton(tuple(_lengths(links, height))), height
+    links = _knees(_feet(_lengths(links, height), height), height, R[:, 1])
+    return Skeleton(tuple(links)), height
 
 
 def _lengths(links: list[Link], height: float) -> list[Link]:
@@ -351,6 +359,46 @@ def _lengths(links: list[Link], height: float) -> list[Link]:
         twin = by.get({"l": "r", "r": "l"}.get(lk.name[0], "") + lk.name[1:], lk)
         measured = (lk.length_m + twin.length_m) / 2
         out.append(replace(lk, length_m=0.5 * measured + 0.5 * float(_ROWS[lk.name][6]) * height))
+    return out
+
+
+def _feet(links: list[Link], height: float) -> list[Link]:
+    """Each foot's joint moved by `_FOOT_OFFSETS` (fractions of the height) in its frame, and its axis
+    turned towards its tip's offset place (its length kept: the lengths are `_lengths`' business)."""
+    out = list(links)
+    names = [lk.name for lk in links]
+    for side, sign in (("l", 1.0), ("r", -1.0)):
+        shin, k = links[names.index(f"{side}_shin")], names.index(f"{side}_foot")
+        foot = links[k]
+        a = shin.axis
+        f = foot.axis - a * float(foot.axis @ a)
+        if float(np.linalg.norm(f)) < 1e-3:  # a foot along its shin: no frame
+            continue
+        f = _unit(f)
+        B = np.stack([sign * np.cross(a, f), f, a])  # foot frame to world: B.T
+        j = foot.joint_m + B.T @ np.asarray(_FOOT_OFFSETS["ankle"]) * height
+        e = foot.end_m + B.T @ np.asarray(_FOOT_OFFSETS["tip"]) * height
+        out[k] = replace(foot, joint_m=j, axis=_unit(e - j))  # its length stays the halfway one
+    return out
+
+
+def _knees(links: list[Link], height: float, back: F64) -> list[Link]:
+    """Each knee (the shin's joint) moved by `_KNEE_OFFSET` (fractions of the height) in its thigh's
+    frame; the thigh turned to end there, the shin to run from there to the ankle (lengths kept)."""
+    out = list(links)
+    names = [lk.name for lk in links]
+    for side, sign in (("l", 1.0), ("r", -1.0)):
+        i, k, f = (names.index(f"{side}_{n}") for n in ("thigh", "shin", "foot"))
+        thigh, shin = links[i], links[k]
+        a = thigh.axis
+        fwd = -back - a * float(-back @ a)
+        if float(np.linalg.norm(fwd)) < 0.2:  # a thigh along the body's front-back: no frame
+            continue
+        fwd = _unit(fwd)
+        B = np.stack([sign * np.cross(a, fwd), fwd, a])
+        knee = shin.joint_m + B.T @ np.asarray(_KNEE_OFFSET) * height
+        out[i] = replace(thigh, axis=_unit(knee - thigh.joint_m))
+        out[k] = replace(shin, joint_m=knee, axis=_unit(links[f].joint_m - knee))
     return out
 
 
