@@ -766,10 +766,11 @@ class Encoder(Service):
     def _bridge(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> bool:
         """A step taken while the skeleton is estimated in the background. Until it is done, each
         later step is fused at the tracker's stride and kept (the bridge: a few seconds of small
-        clouds, not of camera frames). Once it is, the model is built from the estimate's step, the
-        tracker catches up along the bridge (every CATCH_UP_STRIDE-th cloud) and this step is
-        tracked as usual: a live camera, which never loops back to the model frame, is followed
-        from there. True when this step is to be encoded."""
+        clouds, not of camera frames). Once it is, the model is built from the estimate's step and
+        the tracker catches up along the bridge (every CATCH_UP_STRIDE-th cloud), this step and the
+        ones that arrive meanwhile included (`_extend`): a live camera, which never loops back to
+        the model frame, is followed from there. True when this step is to be encoded (never: it is
+        the bridge's)."""
         est = self.estimate
         assert est is not None
         if not est.done:
@@ -785,10 +786,7 @@ class Encoder(Service):
                 est.dropped += 1
                 est.bridge.clear()
                 return False
-            depths = [frames[n].depth_mm if n in frames else None for n in rig.names]
-            colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
-            cloud = rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
-            est.bridge.append((step.step, step.frame, cloud, miss))
+            est.bridge.append((step.step, step.frame, self._small_cloud(rig, frames), miss))
             # `_take` then hands out the held steps at most CATCH_UP_STRIDE apart from here on.
             self.last_tracked_step = step.step
             return False
@@ -815,18 +813,49 @@ class Encoder(Service):
             return False
         self._model_built_at(rig, est.frame)
         assert self.enc is not None
+        bridge.append((step.step, step.frame, self._small_cloud(rig, frames), miss))
         self.last_tracked_step, last_frame = est.step, est.frame
-        for k, (n, frame, cloud, m) in enumerate(bridge):  # every CATCH_UP_STRIDE-th frame, and the last
+        k = 0
+        while k < len(bridge):  # every CATCH_UP_STRIDE-th frame, and the last
+            n, frame, cloud, m = bridge[k]
             if frame - last_frame >= CATCH_UP_STRIDE or k == len(bridge) - 1:
+                self._extend(rig, bridge)  # before each fit: the inbox holds only STEPS_KEPT steps
                 self.enc.tracker.track(cloud, m)
                 self.last_tracked_step, last_frame = n, frame
                 self.counts.steps_bridged += 1
-        if bridge:
-            self.log.info(
-                "the tracker caught up on %d steps kept while the skeleton was estimated",
-                self.counts.steps_bridged,
-            )
-        return True
+            k += 1
+        self.last_frame = last_frame
+        self.log.info(
+            "the tracker caught up on %d steps kept while the skeleton was estimated",
+            self.counts.steps_bridged,
+        )
+        return False
+
+    def _small_cloud(self, rig: _Rig, frames: dict[str, CaptureFrame]) -> FusedCloud:
+        """A step fused at the tracker's stride, with normals: what the tracker reads."""
+        depths = [frames[n].depth_mm if n in frames else None for n in rig.names]
+        colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
+        return rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
+
+    def _extend(self, rig: _Rig, bridge: list[tuple[int, int, FusedCloud, tuple[str, ...]]]) -> None:
+        """The steps that arrived while the tracker caught up along the bridge join it, fused small.
+        A long bridge (a slow estimate) takes long enough to track that the steps after it would
+        fall out of the inbox, and the tracker, too far behind, start over at the next loop."""
+        now = time.monotonic()
+        self._ingest(rig, now)
+        while True:
+            last_step, last_frame = bridge[-1][0], bridge[-1][1]
+            s = rig.assembler.take(now, None, catch_up=(last_step, MAX_TRACK_GAP, 1))
+            if s is None:
+                return
+            frames, bad = materialize(s, rig.shapes)
+            self.counts.rejected += len(bad)
+            for e in bad:
+                self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, e)
+            if not frames or not 0 < s.frame - last_frame <= MAX_TRACK_GAP:
+                return  # a loop or a gap ends the bridge; what comes next is `_follow`'s
+            miss = tuple(n for n in rig.names if n not in frames)
+            bridge.append((s.step, s.frame, self._small_cloud(rig, frames), miss))
 
     def _estimated(self, rig: _Rig, est: _Estimate) -> bool:
         """Take a finished estimate's result: True with self.estimated set; False, counted and
