@@ -180,6 +180,10 @@ class StepAssembler:
         """Is a step of this capture frame pending?"""
         return any(s.frame == frame for s in self.pending.values())
 
+    def holds_before(self, frame: int) -> bool:
+        """Is a step of an earlier capture frame pending (the capture looped back)?"""
+        return any(s.frame < frame for s in self.pending.values())
+
     def queued(self) -> int:
         return len(self.pending)
 

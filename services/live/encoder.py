@@ -376,6 +376,9 @@ def _model_cloud(rig: _Rig, frames: dict[str, CaptureFrame], stride: int) -> Fus
     return rig.fuser.fuse(depths, colors, stride, normals=True)
 
 
+Kept = tuple[int, int, FusedCloud, tuple[str, ...]]  # a bridge's step: (step, frame, cloud, missing)
+
+
 class _Estimate:
     """A skeleton estimated from a model step in a background thread (`pose2d.estimate`: about a
     second by keypoints, a few by geometry), and the bridge the encoder keeps meanwhile: each later
@@ -387,7 +390,7 @@ class _Estimate:
         self.frame = self.step = -1  # the model step's capture frame and publisher step number
         self.t_init = 0.0
         self.result: InitResult | BaseException | None = None
-        self.bridge: list[tuple[int, int, FusedCloud, tuple[str, ...]]] = []
+        self.bridge: list[Kept] = []
         self.dropped = 0  # steps that did not run on from the bridge (a loop, or a gap)
         self._thread: threading.Thread | None = None
 
@@ -837,7 +840,7 @@ class Encoder(Service):
         colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
         return rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
 
-    def _extend(self, rig: _Rig, bridge: list[tuple[int, int, FusedCloud, tuple[str, ...]]]) -> None:
+    def _extend(self, rig: _Rig, bridge: list[Kept]) -> None:
         """The steps that arrived while the tracker caught up along the bridge join it, fused small.
         A long bridge (a slow estimate) takes long enough to track that the steps after it would
         fall out of the inbox, and the tracker, too far behind, start over at the next loop."""
@@ -845,6 +848,8 @@ class Encoder(Service):
         self._ingest(rig, now)
         while True:
             last_step, last_frame = bridge[-1][0], bridge[-1][1]
+            if rig.assembler.holds_before(last_frame):
+                return  # the capture looped: that step is `_follow`'s, to start over from
             s = rig.assembler.take(now, None, catch_up=(last_step, MAX_TRACK_GAP, 1))
             if s is None:
                 return
@@ -990,7 +995,7 @@ class Encoder(Service):
         self.log.warning(
             "tracking lost at frame %d: %.0f%% of the points explained by no link (%.0f%% when the "
             "model was built) for %d frames; estimating the skeleton again (re-initialization %d)",
-            step.frame, 100 * self.loss.last, 100 * (self.loss.baseline or 0.0), self.loss.cfg.frames,
+            step.frame, 100 * self.loss.last, 100 * self.loss.baseline, self.loss.cfg.frames,
             self.counts.reinits,
         )  # fmt: skip
         self.enc = None
