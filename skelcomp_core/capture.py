@@ -164,6 +164,28 @@ class Capture:
         colors: list[U8 | None] = list(f.color_rgb)
         return self.fuser.fuse(depths, colors, stride, normals)
 
+    def prefetch(self, frames: int | None = None) -> None:
+        """Ask the kernel to read the first `frames` frames of every cluster (None: all) into the page
+        cache. A replay started on a cold cache would otherwise read each frame when it is due, and
+        run late (skipping frames) for its first seconds. Blocks while the reads are queued, so a
+        caller that must not wait runs it in a thread; a no-op where the OS has no posix_fadvise."""
+        if not hasattr(os, "posix_fadvise"):
+            return
+        n = self.frame_count if frames is None else min(frames, self.frame_count)
+        for a in (*self._depth, *self._color):
+            if not isinstance(a, np.memmap) or a.filename is None:
+                continue
+            try:
+                fd = os.open(a.filename, os.O_RDONLY)
+            except OSError:
+                continue
+            try:
+                os.posix_fadvise(fd, a.offset, n * a[0].nbytes, os.POSIX_FADV_WILLNEED)
+            except OSError:
+                pass
+            finally:
+                os.close(fd)
+
     def raw_bytes_per_frame(self) -> int:
         """Bytes of all clusters' depth and colour maps of one frame (the paper's 'raw' size)."""
         return sum(c.intrinsics.width * c.intrinsics.height * (2 + 3) for c in self.cameras)

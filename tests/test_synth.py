@@ -118,6 +118,21 @@ def test_capture_reader_rejects_incomplete_and_wrong_files(tmp_path: Path, captu
         Capture(bad)
 
 
+def test_prefetch_reads_ahead_without_changing_a_frame(capture_30) -> None:  # type: ignore[no-untyped-def]
+    """`Capture.prefetch` (the replay's read-ahead) takes any count, even past the end, and the
+    frames read afterwards are the same bytes."""
+    _, cap = capture_30
+    f = cap.frame(3)
+    before = [np.array(a) for a in (*f.depth_mm, *f.color_rgb)]
+    for n in (0, 5, None, 10**6):
+        cap.prefetch(n)
+    f = cap.frame(3)
+    after = [*f.depth_mm, *f.color_rgb]
+    assert len(after) == 2 * len(cap.cameras)
+    for a, b in zip(before, after, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_deepmimic_dance_with_skirt(tmp_path: Path) -> None:
     """The second motion format and the loose garment, end to end on a small rig."""
     import importlib.util

@@ -24,6 +24,7 @@ import argparse
 import logging
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,10 @@ from skelcomp_core.skeleton import Skeleton
 #: to five (its newest three, two of the model frame) and the router's queues a few more. A full
 #: pool is not an error (zenoh then copies the messages through TCP), only slower.
 SHM_POOL_STEPS = 8
+
+
+#: Seconds of the capture read ahead into the page cache first, at start (`Capture.prefetch`).
+PREFETCH_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -258,6 +263,10 @@ class Replay(Service):
         self.steps_log: dict[str, list[float]] = {"step": [], "frame": [], "capture_time_s": []}
 
     def run(self) -> int:
+        # The capture read into the page cache in the background, its first seconds first, while
+        # the router and a subscriber are awaited: from a cold cache, the first frames came late
+        # (1-13 steps skipped) and the encoders' bridge from frame 0 could break.
+        threading.Thread(target=self._prefetch, name="prefetch", daemon=True).start()
         session = self._open()
         if session is None:  # stopped while waiting for the router
             self.summary.write(
@@ -277,6 +286,10 @@ class Replay(Service):
             self.token.undeclare()
             session.close()
         return self._finish()
+
+    def _prefetch(self) -> None:
+        self.cap.prefetch(round(PREFETCH_S * self.fps))
+        self.cap.prefetch(self.n_frames)
 
     def _open(self) -> zenoh.Session | None:
         cfg = self.cfg
