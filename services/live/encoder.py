@@ -666,10 +666,7 @@ class Encoder(Service):
 
     def _handle(self, rig: _Rig, step: Step) -> None:
         """A taken time step: skipped, waited past, the model built from it, or encoded."""
-        frames, bad = materialize(step, rig.shapes)
-        self.counts.rejected += len(bad)
-        for e in bad:
-            self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, e)
+        frames = self._frames(rig, step)
         if not frames:
             return
         miss = tuple(n for n in rig.names if n not in frames)
@@ -685,6 +682,14 @@ class Encoder(Service):
             return
         if self._ready(rig, step, frames, miss, need_init):
             self._encode(rig, step, frames, miss)
+
+    def _frames(self, rig: _Rig, step: Step) -> dict[str, CaptureFrame]:
+        """A step's cluster frames; the packets that do not fit the rig are counted and logged."""
+        frames, bad = materialize(step, rig.shapes)
+        self.counts.rejected += len(bad)
+        for e in bad:
+            self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, e)
+        return frames
 
     def _follow(self, rig: _Rig, step: Step) -> bool:
         """Notice a restarted replay, a capture that looped back, or a long gap since the last
@@ -740,9 +745,7 @@ class Encoder(Service):
                     self.waiting_logged = True
                 return False
             if not self._build_model(rig, frames, t_init):  # no skeleton yet: estimate one
-                self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)
-                self.estimate.start(rig, frames, step, t_init)
-                self.last_tracked_step = step.step  # the bridge runs on from here (`_take`)
+                self._start_estimate(rig, frames, step, t_init)
                 return False
             self._model_built_at(rig, step.frame)
         elif self.restart:
@@ -758,6 +761,13 @@ class Encoder(Service):
             if self.loss is not None:
                 self.loss.restart()
         return True
+
+    def _start_estimate(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
+        """Estimate the skeleton from this (complete) step in the background; the bridge runs on
+        from it (`_take`)."""
+        self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)
+        self.estimate.start(rig, frames, step, t_init)
+        self.last_tracked_step = step.step
 
     def _model_built_at(self, rig: _Rig, frame: int) -> None:
         if frame != self._model_frame(rig):  # built at a later step than the rig's frame
@@ -853,10 +863,7 @@ class Encoder(Service):
             s = rig.assembler.take(now, None, catch_up=(last_step, MAX_TRACK_GAP, 1))
             if s is None:
                 return
-            frames, bad = materialize(s, rig.shapes)
-            self.counts.rejected += len(bad)
-            for e in bad:
-                self.log.warning("rejected a capture packet (%d so far): %s", self.counts.rejected, e)
+            frames = self._frames(rig, s)
             if not frames or not 0 < s.frame - last_frame <= MAX_TRACK_GAP:
                 return  # a loop or a gap ends the bridge; what comes next is `_follow`'s
             miss = tuple(n for n in rig.names if n not in frames)
@@ -1001,8 +1008,7 @@ class Encoder(Service):
         self.enc = None
         self.estimated, self.reestimate, self.anywhere = None, True, True
         if not miss:
-            self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)
-            self.estimate.start(rig, frames, step, time.perf_counter())
+            self._start_estimate(rig, frames, step, time.perf_counter())
 
     def _pack_here(
         self,

@@ -120,7 +120,7 @@ def track_capture(
             gt = truth.joints_m[i, gt_idx].astype(np.float64)  # what `est - truth` upcasts it to anyway
             e_t.append(normalized_joint_error(res.points_m[est_idx], gt, radius))
     med = float(np.median(ms))
-    out: dict[str, Any] = {
+    out = {
         "capture": str(capture.path),
         "frames": n,
         "model_points": len(tracker.model.link),
@@ -142,18 +142,21 @@ def track_capture(
             "input_stride": run.input_stride,
         },
     }
-    if e_t:
-        arr = np.asarray(e_t)
-        out.update(
-            {
-                "mean_e_t": float(arr.mean()),
-                "p95_e_t": float(np.percentile(arr, 95)),
-                "max_e_t": float(arr.max()),
-                "e_t_scored_against": "truth/ (the synthesizer's ground truth)",
-                "e_t": [round(float(x), 5) for x in arr],
-            }
-        )
-    return out
+    return out | _e_t_summary(e_t)
+
+
+def _e_t_summary(e_t: list[float]) -> dict[str, Any]:
+    """The e_t keys of the summary (none without truth to score against)."""
+    if not e_t:
+        return {}
+    arr = np.asarray(e_t)
+    return {
+        "mean_e_t": float(arr.mean()),
+        "p95_e_t": float(np.percentile(arr, 95)),
+        "max_e_t": float(arr.max()),
+        "e_t_scored_against": "truth/ (the synthesizer's ground truth)",
+        "e_t": [round(float(x), 5) for x in arr],
+    }
 
 
 def run_from_flags(

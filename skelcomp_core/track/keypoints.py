@@ -362,6 +362,16 @@ def _lengths(links: list[Link], height: float) -> list[Link]:
     return out
 
 
+def _limb_frame(a: F64, d: F64, sign: float, min_norm: float) -> F64 | None:
+    """(3, 3) rows x, y, z of a limb's frame: z its axis `a`, y the direction `d` made square to it,
+    x across (mirrored by `sign` for the right side); None where d is within min_norm of a's line."""
+    y = d - a * float(d @ a)
+    if float(np.linalg.norm(y)) < min_norm:
+        return None
+    y = _unit(y)
+    return np.stack([sign * np.cross(a, y), y, a])
+
+
 def _feet(links: list[Link], height: float) -> list[Link]:
     """Each foot's joint moved by `_FOOT_OFFSETS` (fractions of the height) in its frame, and its axis
     turned towards its tip's offset place (its length kept: the lengths are `_lengths`' business)."""
@@ -370,12 +380,9 @@ def _feet(links: list[Link], height: float) -> list[Link]:
     for side, sign in (("l", 1.0), ("r", -1.0)):
         shin, k = links[names.index(f"{side}_shin")], names.index(f"{side}_foot")
         foot = links[k]
-        a = shin.axis
-        f = foot.axis - a * float(foot.axis @ a)
-        if float(np.linalg.norm(f)) < 1e-3:  # a foot along its shin: no frame
+        B = _limb_frame(shin.axis, foot.axis, sign, 1e-3)  # foot frame to world: B.T
+        if B is None:  # a foot along its shin
             continue
-        f = _unit(f)
-        B = np.stack([sign * np.cross(a, f), f, a])  # foot frame to world: B.T
         j = foot.joint_m + B.T @ np.asarray(_FOOT_OFFSETS["ankle"]) * height
         e = foot.end_m + B.T @ np.asarray(_FOOT_OFFSETS["tip"]) * height
         out[k] = replace(foot, joint_m=j, axis=_unit(e - j))  # its length stays the halfway one
@@ -390,12 +397,9 @@ def _knees(links: list[Link], height: float, back: F64) -> list[Link]:
     for side, sign in (("l", 1.0), ("r", -1.0)):
         i, k, f = (names.index(f"{side}_{n}") for n in ("thigh", "shin", "foot"))
         thigh, shin = links[i], links[k]
-        a = thigh.axis
-        fwd = -back - a * float(-back @ a)
-        if float(np.linalg.norm(fwd)) < 0.2:  # a thigh along the body's front-back: no frame
+        B = _limb_frame(thigh.axis, -back, sign, 0.2)
+        if B is None:  # a thigh along the body's front-back
             continue
-        fwd = _unit(fwd)
-        B = np.stack([sign * np.cross(a, fwd), fwd, a])
         knee = shin.joint_m + B.T @ np.asarray(_KNEE_OFFSET) * height
         out[i] = replace(thigh, axis=_unit(knee - thigh.joint_m))
         out[k] = replace(shin, joint_m=knee, axis=_unit(links[f].joint_m - knee))
