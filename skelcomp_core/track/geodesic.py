@@ -111,11 +111,11 @@ def point_at_distance(line_m: F64, origin_m: F64, length_m: float) -> F64:
         return out
     k = int(beyond[0])
     if k == 0:
-        out = line_m[0].copy()
-        return out
+        start: F64 = line_m[0].copy()
+        return start
     # Solve |a + t (b - a) - origin| = length for t in [0, 1]: the segment crosses the sphere.
     a, ab = line_m[k - 1] - origin_m, line_m[k] - line_m[k - 1]
     qa, qb, qc = float(ab @ ab), 2.0 * float(a @ ab), float(a @ a) - length_m**2
     t = (-qb + np.sqrt(max(qb * qb - 4.0 * qa * qc, 0.0))) / (2.0 * qa) if qa > 0 else 0.0
-    out = line_m[k - 1] + min(max(t, 0.0), 1.0) * ab
-    return out
+    crossing: F64 = line_m[k - 1] + min(max(t, 0.0), 1.0) * ab
+    return crossing
