@@ -1,12 +1,13 @@
 """Benchmark `skelcomp init` against the captures' ground truth: one JSON object on stdout.
 
-    python benchmarks/bench_init.py [--track N] [--variant NAME] [CAPTURE ...]
+    python benchmarks/bench_init.py [--track N] [--variant NAME] [--frames K] [--every S] [CAPTURE ...]
 
 For each capture, and for each variant (the default: BlazePose 2-D keypoints triangulated across the
 clusters, "keypoints"; and the geometric method's: ARTICP from several starts alone, then also the
 per-limb direction search, then also the feet from the geodesic extrema), the frame-0 skeleton is
-estimated from the RGB-D data
-and the calibration, then scored against truth/ (which only this script reads): joint errors (the
+estimated from the RGB-D data and the calibration (the keypoints as `skelcomp init` does it: K
+frames' estimates, S apart, carried back to frame 0; the geometric ones on frame 0 alone), then
+scored against truth/ (which only this script reads): joint errors (the
 links' proximal joints and distal ends, matched by name), link-length errors relative to the truth
 skeleton's, and the seconds the initialization took (fusion included). Without arguments it runs the
 six issue-16 captures: 01_01 and 01_03 from data/captures (fresh-1..4) and two Boxing_Toes captures,
@@ -33,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services import pose2d  # noqa: E402
+from services.tools.init import REFINE_EVERY, REFINE_FRAMES, init_capture  # noqa: E402
 from services.tools.synth import SynthConfig, synthesize  # noqa: E402
 from skelcomp_core.camera import FusedCloud  # noqa: E402
 from skelcomp_core.capture import Capture, load_ground_truth, load_initial_skeleton  # noqa: E402
@@ -71,13 +73,17 @@ def estimate(cap: Capture, variant: str, cloud: FusedCloud | None = None) -> Ini
     return initialize(cloud, VARIANTS[variant])
 
 
-def score(path: Path, variant: str) -> dict[str, Any]:
+def score(path: Path, variant: str, frames: int, every: int) -> tuple[dict[str, Any], Skeleton]:
+    """The variant's frame-0 skeleton scored against truth, and the skeleton. The keypoints variant
+    runs as `skelcomp init` does (`init_capture`: `frames` estimates `every` frames apart, carried
+    back to frame 0); the geometric ones on frame 0 alone."""
     cap = Capture(path)
     t0 = time.perf_counter()
-    cloud = cap.fuse(0, stride=2, normals=True)
-    t1 = time.perf_counter()
-    res = estimate(cap, variant, cloud)
-    seconds = time.perf_counter() - t0
+    if variant == KEYPOINTS:
+        res, seconds = init_capture(cap, frames, KEYPOINTS, every)
+    else:
+        res = estimate(cap, variant, cap.fuse(0, stride=2, normals=True))
+        seconds = time.perf_counter() - t0
     gt = load_ground_truth(path)
     truth = load_initial_skeleton(path)
     errs = {}
@@ -89,18 +95,19 @@ def score(path: Path, variant: str) -> dict[str, Any]:
         a.name: a.length_m / b.length_m - 1 for a, b in zip(res.skeleton.links, truth.links, strict=True)
     }
     worst = max(errs, key=lambda k: errs[k])
-    return {
+    row = {
         "median_joint_error_m": float(np.median(e)),
+        "mean_joint_error_m": float(np.mean(e)),
         "max_joint_error_m": float(e.max()),
         "worst_joint": worst,
         "max_length_error": float(max(abs(v) for v in lengths.values())),
         "median_length_error": float(np.median(np.abs(list(lengths.values())))),
         "seconds": seconds,
-        "fuse_seconds": t1 - t0,
         "confidence": res.confidence,
         "height_m": res.height_m,
         "method": res.method,
     }
+    return row, res.skeleton
 
 
 def rest_body(cfg: InitConfig) -> dict[str, Any]:
@@ -162,6 +169,10 @@ def main() -> None:
     ap.add_argument("--variant", choices=sorted(VARIANTS), action="append", default=None,
                     help="run only this variant (repeatable; default: all)")  # fmt: skip
     ap.add_argument("--rest-body", action="store_true", help="also score the body at rest (noise-free)")
+    ap.add_argument("--frames", type=int, default=REFINE_FRAMES, metavar="K",
+                    help=f"keypoints: estimate K frames, as `skelcomp init` ({REFINE_FRAMES})")  # fmt: skip
+    ap.add_argument("--every", type=int, default=REFINE_EVERY, metavar="S",
+                    help=f"keypoints: frames between them ({REFINE_EVERY})")  # fmt: skip
     a = ap.parse_args()
     track = a.track
     paths = list(a.captures) or DEFAULT
@@ -181,10 +192,11 @@ def main() -> None:
             "clip": Path(str(src.get("motion", "?"))).stem,
             "start": src.get("start_frame"),
         }
+        skels = {}
         for name in variants:
-            row[name] = score(p, name)
+            row[name], skels[name] = score(p, name, a.frames, a.every)
         if track:
-            auto = estimate(cap, KEYPOINTS if KEYPOINTS in variants else next(iter(variants))).skeleton
+            auto = skels[KEYPOINTS if KEYPOINTS in variants else next(iter(variants))]
             row["track_from_auto"] = track_e_t(cap, auto, track)
             row["track_from_truth"] = track_e_t(cap, load_initial_skeleton(p), track)
         out["captures"][p.name] = row

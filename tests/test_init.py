@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from skelcomp_core.camera import FusedCloud
-from skelcomp_core.capture import Capture, CaptureWriter, load_ground_truth, load_initial_skeleton
+from skelcomp_core.capture import (
+    Capture,
+    CaptureWriter,
+    load_ground_truth,
+    load_initial_skeleton,
+    load_skeleton,
+)
 from skelcomp_core.synth.body import LINK_TABLE
 from skelcomp_core.track.geodesic import geodesic_extrema
 from skelcomp_core.track.init import (
@@ -248,3 +254,35 @@ def test_a_capture_without_truth_tracks_compresses_and_evaluates(
     t2 = run("track", str(one_frame), "--init", str(skel))
     assert t2["init"] == str(skel) and "mean_e_t" in t2
     assert run("track", str(one_frame))["init"] == "truth"
+
+
+def test_init_over_several_frames_takes_their_median_back_at_frame_0(
+    capture_30, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # type: ignore[no-untyped-def]
+    """`skelcomp init` by default estimates frames 0, 3, ..., 15 and carries each link's joint and
+    end back to frame 0 by the tracked motion (track/refine.py): the result still meets the targets
+    at frame 0, moved off frame 0's own estimate by less than that estimate's error."""
+    require_pose_model()
+    from services.cli import main
+    from services.tools.init import init_capture
+
+    _, cap = capture_30
+    src = cap.path
+    blind = tmp_path / "blind"
+    shutil.copytree(src, blind, ignore=shutil.ignore_patterns("truth"))
+    out = tmp_path / "skel.json"
+    assert main(["init", str(blind), "--out", str(out), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["frames"] == 6 and s["frames_used"] == 6 and s["method"] == "keypoints"
+    one, _ = init_capture(Capture(blind), frames=1, method="keypoints")
+    assert one.frames_used == 1
+    six = load_skeleton(out)
+    res = InitResult(six, s["confidence"], s["height_m"], s["heading_deg"], {}, "keypoints")
+    _assert_near_truth(src, res, 0.04, 0.10)
+    moved = [
+        np.linalg.norm(a.joint_m - b.joint_m) for a, b in zip(six.links, one.skeleton.links, strict=True)
+    ]
+    assert 0.001 < float(np.median(moved)) < 0.03
+    # --frames 1 is frame 0's estimate alone.
+    assert main(["init", str(blind), "--frames", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames_used"] == 1

@@ -16,9 +16,15 @@ from services.args import Subcommands, positive_int
 from services.errors import UserError
 from skelcomp_core.capture import Capture, has_truth_skeleton, load_initial_skeleton, load_skeleton
 from skelcomp_core.skeleton import Skeleton
+from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.init import InitError, InitResult
+from skelcomp_core.track.refine import refine
 
-MODEL_STRIDE = 2  # the first frames are fused at the tracker's model stride
+MODEL_STRIDE = 2  # the estimated frames are fused at the tracker's model stride
+TRACK_STRIDE = 4  # and the frames tracked between them at its input stride
+# The default estimate: frames 0, 3, ..., 15, tracked from frame 0's (docs/init.md, "Several frames").
+REFINE_FRAMES = 6
+REFINE_EVERY = 3
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -35,7 +41,21 @@ def add_parser(sub: Subcommands) -> None:
     )
     p.add_argument("capture", type=Path, help="capture directory")
     p.add_argument(
-        "--frames", type=positive_int, default=1, help="fit the first K frames; radii are their median (1)"
+        "--frames",
+        type=positive_int,
+        default=REFINE_FRAMES,
+        metavar="K",
+        help=(
+            "estimate K frames, --every apart, and take each link's median, carried back to frame 0 "
+            f"by the tracked motion; 1: frame 0 alone ({REFINE_FRAMES})"
+        ),
+    )
+    p.add_argument(
+        "--every",
+        type=positive_int,
+        default=REFINE_EVERY,
+        metavar="S",
+        help=f"frames between the estimates ({REFINE_EVERY})",
     )
     p.add_argument("--method", choices=pose2d.METHODS, default="auto", help=pose2d.METHOD_HELP + " (auto)")
     p.add_argument("--out", type=Path, default=None, help="write the skeleton here (JSON)")
@@ -82,37 +102,55 @@ def choose_skeleton(capture: Capture, init: str | None = None) -> tuple[Skeleton
     return load_skeleton(path), str(path)
 
 
-def init_capture(capture: Capture, frames: int = 1, method: str = "auto") -> tuple[InitResult, float]:
+def init_capture(
+    capture: Capture, frames: int = REFINE_FRAMES, method: str = "auto", every: int = REFINE_EVERY
+) -> tuple[InitResult, float]:
     """The skeleton at frame 0 by `method` (pose2d.METHODS) and the seconds it took. With frames > 1,
-    every one of the first `frames` frames is fitted and each link's radius is the median of the
-    fits'."""
+    frame 0's estimate is tracked through frames 0, 1, ... and `frames` frames `every` apart are
+    estimated too (0, every, 2 every, ...); each link's joint, axis, length and radius is then the
+    median of those estimates, carried back to frame 0 by the link's tracked motion
+    (track/refine.py). A later frame whose estimate fails, or falls back to another method, or whose
+    tracked pose was held, or whose estimate carried back disagrees with frame 0's (tracked astray),
+    is left out."""
     t0 = time.perf_counter()
-    n = min(frames, capture.frame_count)
-    results = []
-    for i in range(n):
-        cloud = capture.fuse(i, stride=MODEL_STRIDE, normals=True)
-        try:
-            f = capture.frame(i)
-            results.append(
-                pose2d.estimate(capture.cameras, list(f.color_rgb), list(f.depth_mm), cloud, method)
-            )
-        except InitError as e:
-            raise UserError(f"frame {i}: {e}") from None
-        except RuntimeError as e:
-            raise UserError(str(e)) from None
-    first = results[0]
-    if n > 1:
-        radii = np.median([[lk.radius_m for lk in r.skeleton.links] for r in results], axis=0)
-        links = tuple(
-            replace(lk, radius_m=float(r)) for lk, r in zip(first.skeleton.links, radii, strict=True)
-        )
-        first = replace(first, skeleton=replace(first.skeleton, links=links))
+    first = _estimate(capture, 0, method, strict=True)
+    assert first is not None
+    last = min(frames - 1, (capture.frame_count - 1) // every) * every
+    if frames > 1 and last > 0:
+        tracker = Tracker(first.skeleton, capture.fuse(0, stride=MODEL_STRIDE, normals=True))
+        estimates, poses = [], []
+        for i in range(last + 1):
+            res = tracker.track(capture.fuse(i, stride=TRACK_STRIDE, normals=True))
+            if i % every or res.degraded:
+                continue
+            est = first if i == 0 else _estimate(capture, i, method, strict=False)
+            if est is not None and est.method == first.method:
+                estimates.append(est.skeleton)
+                poses.append(res.T_world_link)
+        if estimates:
+            skel, used = refine(first.skeleton, estimates, poses)
+            if used > 1:  # else only frame 0's own agreed: it stands as estimated
+                first = replace(first, skeleton=skel, frames_used=used)
     return first, time.perf_counter() - t0
+
+
+def _estimate(capture: Capture, i: int, method: str, strict: bool) -> InitResult | None:
+    """Frame i's estimate; where it fails, a UserError if `strict`, else None."""
+    cloud = capture.fuse(i, stride=MODEL_STRIDE, normals=True)
+    try:
+        f = capture.frame(i)
+        return pose2d.estimate(capture.cameras, list(f.color_rgb), list(f.depth_mm), cloud, method)
+    except InitError as e:
+        if strict:
+            raise UserError(f"frame {i}: {e}") from None
+    except RuntimeError as e:
+        raise UserError(str(e)) from None
+    return None
 
 
 def _cmd(a: argparse.Namespace) -> int:
     cap = Capture(a.capture)
-    res, seconds = init_capture(cap, a.frames, a.method)
+    res, seconds = init_capture(cap, a.frames, a.method, a.every)
     if a.out is not None:
         try:
             a.out.write_text(json.dumps(res.skeleton.to_dict(), indent=1))
@@ -126,7 +164,8 @@ def _cmd(a: argparse.Namespace) -> int:
     else:
         print(
             f"skeleton of a {s['height_m']:.2f} m person by {res.method}, confidence {s['confidence']:.2f} "
-            f"(facing {s['heading_deg']:.0f} deg from -y), {seconds:.1f} s"
+            f"(facing {s['heading_deg']:.0f} deg from -y), from {res.frames_used} frame"
+            f"{'s' if res.frames_used > 1 else ''}, {seconds:.1f} s"
             + (f"; written to {a.out}" if a.out is not None else "")
         )
     return 0
@@ -136,6 +175,7 @@ def summary(cap: Capture, res: InitResult, seconds: float, frames: int) -> dict[
     return {
         "capture": str(cap.path),
         "frames": frames,
+        "frames_used": res.frames_used,
         "method": res.method,
         "confidence": res.confidence,
         "height_m": res.height_m,

@@ -137,6 +137,7 @@ class InitResult:
     heading_deg: float  # the winning start's heading (0: facing -y)
     scores: dict[str, float]  # every start's explained score, keyed "heading/arms/height"
     method: str = "geometry"  # or "keypoints" (skelcomp_core.track.keypoints)
+    frames_used: int = 1  # the frames whose estimates it is the median of (track/refine.py)
 
 
 def _rot_z(yaw: float) -> F64:
