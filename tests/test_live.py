@@ -239,9 +239,13 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
         )
         assert rep.proc.wait(60) == 0, rep.tail()
         r = rep.state()
-        assert r is not None and r["frames_published"] == FRAMES and r["late_frames"] == 0
+        # A replay a whole period late skips that step rather than fall behind, and counts it (seen
+        # once in CI: one step of 24). Every step is published or counted late; the ones downstream
+        # are the published ones.
+        assert r is not None and r["frames_published"] + r["late_frames"] == FRAMES and r["late_frames"] <= 2
+        published = r["frames_published"]
         assert r["rig_queries"] >= 1
-        site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == FRAMES)
+        site.wait("the encoder to take the last step", lambda: field(enc, "steps_received") == published)
         model = site.wait("an answer to a model query", lambda: query_model(probe, "A"))
         assert len(model.links) == 15
         # About once a second the encoder's worker measures a rebuilt frame; the stats carry it to
@@ -254,11 +258,11 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     assert e is not None and not e["running"]
     n = e["frames_encoded"]
     # Every step was either encoded or dropped for being stale; the model step is encoded first.
-    assert n >= 2 and n + e["steps_dropped"] == FRAMES, e
+    assert n >= 2 and n + e["steps_dropped"] == published, e
     # The replay publishes with congestion control DROP: a loaded machine may lose a capture
     # message on the way (seen once in CI: the last step, which no newer complete step closes,
     # then times out incomplete). A step may be encoded incomplete only for a message lost so.
-    lost = FRAMES * CLUSTERS - e["messages_received"]
+    lost = published * CLUSTERS - e["messages_received"]
     assert lost >= 0 and e["steps_incomplete"] <= lost, e
     assert e["rejected"] == 0 and len(e["epochs"]) == 1
     # Packed in the worker process while the next step was tracked, and none lost on the way.
