@@ -489,7 +489,8 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     live_capture: Path, site: Site, tmp_path: Path
 ) -> None:
     """A capture with no truth/ (as a real recording): the replay serves a rig without a skeleton,
-    the encoder estimates one from frame 0 by itself, and the stream runs."""
+    the encoder estimates one from frame 0 by itself (the median of frames 0, 3, ..., 15's
+    estimates, each carried back to frame 0 along the bridge), and the stream runs."""
     bare = tmp_path / "bare"
     shutil.copytree(live_capture, bare, ignore=shutil.ignore_patterns("truth"))
     p = free_port()
@@ -509,6 +510,8 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     e = enc.state()
     assert e is not None and e["skeleton"] == "estimated" and e["init_failures"] == 0, e
     assert 0.3 < e["init_confidence"] <= 1.0
+    # Six estimates, or fewer where a step on the way arrived incomplete (none is kept then).
+    assert 2 <= e["init_frames_used"] <= 6, e
     assert len(e["epochs"]) == 1  # later loops reuse the estimate: the same model
     # The estimate ran in the background while the encoder kept (small) the steps that came in,
     # and the tracker caught up along them: it did not wait for the replay to loop back.

@@ -19,7 +19,8 @@ The model is built from the time step of the capture frame the rig's initial ske
 the one the rig carries (the site's choice, `skelcomp replay --skeleton`), else it is estimated from
 that step's images (`--init-method`: 2-D keypoints triangulated, `skelcomp_core.track.keypoints`,
 about a second; or a template fitted to the fused cloud, `skelcomp_core.track.init`, a few
-seconds), once per replay: later loops reuse it.  An encoder that starts late waits for
+seconds), and with ``--init-frames`` > 1 from the next steps' too (skelcomp_core/track/refine.py),
+once per replay: later loops reuse it.  An encoder that starts late waits for
 the next such step, counting ``steps_waiting``. When the replay loops back, the tracker starts over
 from that pose at that frame of the new loop (steps before it count as waiting; the model stays
 the one built from frame 0): no frame is ever tracked from a pose that belongs to another frame.
@@ -47,7 +48,7 @@ import struct
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -73,9 +74,10 @@ from services.runtime import (
 from services.stream import CompressConfig, StreamEncoder
 from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
 from skelcomp_core.skeleton import Link, Skeleton
-from skelcomp_core.track.articp import TrackResult
+from skelcomp_core.track.articp import Tracker, TrackResult
 from skelcomp_core.track.init import InitError, InitResult
 from skelcomp_core.track.loss import LossConfig, LossMonitor
+from skelcomp_core.track.refine import EVERY, FRAMES, refine
 
 U32 = 2**32
 
@@ -97,6 +99,8 @@ class EncoderConfig:
     summary: Path | None = None
     skeleton: Path | None = None  # the initial skeleton; None: the rig's, else estimated
     init_method: str = "auto"  # how it is estimated (services.pose2d.METHODS)
+    init_frames: int = FRAMES  # the median of this many frames' estimates, init_every apart (1: one)
+    init_every: int = EVERY
     reinit_after_s: float = 1.0  # the person lost this long: estimate the skeleton again (0: never)
 
 
@@ -139,10 +143,26 @@ def add_parser(sub: Subcommands) -> None:
         default=None,
         metavar="PATH",
         help="the initial skeleton (JSON, as `skelcomp init --out` writes); default: the one the rig "
-        "carries, else estimated from the model frame's data (about 2 s, once; the steps that arrive "
+        "carries, else estimated from the model frame's data (about 3 s, once; the steps that arrive "
         "meanwhile are kept small and tracked after it)",
     )
     p.add_argument("--init-method", choices=pose2d.METHODS, default="auto", help=pose2d.METHOD_HELP)
+    p.add_argument(
+        "--init-frames",
+        type=args.positive_int,
+        default=FRAMES,
+        metavar="K",
+        help=f"an estimated skeleton is the median of K frames' estimates, --init-every apart, each "
+        f"carried back to the model frame by the tracked motion, as `skelcomp init` makes it; 1: the "
+        f"model frame's alone ({FRAMES})",
+    )
+    p.add_argument(
+        "--init-every",
+        type=args.positive_int,
+        default=EVERY,
+        metavar="S",
+        help=f"frames between them ({EVERY})",
+    )
     p.add_argument(
         "--reinit-after",
         type=args.nonneg_float,
@@ -190,6 +210,8 @@ def _cmd(a: argparse.Namespace) -> int:
         summary=a.summary,
         skeleton=a.skeleton,
         init_method=a.init_method,
+        init_frames=a.init_frames,
+        init_every=a.init_every,
         reinit_after_s=a.reinit_after,
     )
     return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
@@ -203,6 +225,8 @@ MAX_TRACK_GAP = 4
 #: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
 STEPS_KEPT = 12
 CATCH_UP_STRIDE = 2
+#: An estimate over several frames (--init-frames) waits at most this long for the bridge's next step.
+REFINE_WAIT_S = 2.0
 #: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
 QUALITY_PERIOD_S = 1.0
 
@@ -289,6 +313,7 @@ class EncoderCounts:
     steps_bridged: int = 0  # fused while the skeleton was being estimated, then tracked to catch up
     init_retries: int = 0  # estimates done again: no steps had been kept from their frame on
     reinits: int = 0  # skeletons estimated again because the tracker had lost the person
+    init_frames_used: int = 0  # the last estimated skeleton is the median of this many frames' estimates
     frames_failed: int = 0  # frames the packing worker could not pack
     frames_packed_by_worker: int = 0
     missing_cluster_counts: dict[str, int] = field(default_factory=dict)
@@ -382,16 +407,25 @@ Kept = tuple[int, int, FusedCloud, tuple[str, ...]]  # a bridge's step: (step, f
 class _Estimate:
     """A skeleton estimated from a model step in a background thread (`pose2d.estimate`: about a
     second by keypoints, a few by geometry), and the bridge the encoder keeps meanwhile: each later
-    step, fused small for the tracker, as (step, frame, cloud, missing clusters)."""
+    step, fused small for the tracker, as (step, frame, cloud, missing clusters).
 
-    def __init__(self, method: str, stride: int) -> None:
+    With `frames` > 1 the thread goes on as `skelcomp init` does (track/refine.py): it tracks the
+    model step's estimate along the bridge as the steps arrive, estimates the steps `every` frames
+    apart that the encoder kept whole for it (`wants`, `keep`), and takes each link's median, carried
+    back to the model frame. It stops at the last of them, when the bridge breaks (a loop or a gap
+    clears it) or after REFINE_WAIT_S without a new step, with what it has."""
+
+    def __init__(self, method: str, stride: int, frames: int = 1, every: int = EVERY) -> None:
         self.method, self.stride = method, stride
+        self.frames, self.every = frames, every
         self.dense0: FusedCloud | None = None  # the model step's cloud
         self.frame = self.step = -1  # the model step's capture frame and publisher step number
         self.t_init = 0.0
         self.result: InitResult | BaseException | None = None
         self.bridge: list[Kept] = []
         self.dropped = 0  # steps that did not run on from the bridge (a loop, or a gap)
+        # The later steps to estimate: frame -> (colours, depths, cloud at the model stride).
+        self.kept: dict[int, tuple[list[Any], list[Any], FusedCloud]] = {}
         self._thread: threading.Thread | None = None
 
     def start(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
@@ -408,11 +442,56 @@ class _Estimate:
         )
         self._thread.start()
 
+    def wants(self, frame: int, miss: tuple[str, ...]) -> bool:
+        """Is this bridged step (complete) one the estimate also wants whole?"""
+        k = frame - self.frame
+        return not miss and 0 < k <= (self.frames - 1) * self.every and k % self.every == 0
+
+    def keep(self, rig: _Rig, frame: int, frames: dict[str, CaptureFrame]) -> None:
+        """Keep a wanted step's images (copies) and its cloud at the model stride for the thread."""
+        colors = [np.array(frames[n].color_rgb) for n in rig.names]
+        depths = [np.array(frames[n].depth_mm) for n in rig.names]
+        self.kept[frame] = (colors, depths, _model_cloud(rig, frames, self.stride))
+
     def _run(self, cameras: list[Camera], colors: list[Any], depths: list[Any], cloud: FusedCloud) -> None:
         try:
-            self.result = pose2d.estimate(cameras, colors, depths, cloud, self.method)
+            res = pose2d.estimate(cameras, colors, depths, cloud, self.method)
+            self.result = self._refined(cameras, res, cloud) if self.frames > 1 else res
         except Exception as e:  # handed to the main thread, which logs or raises it
             self.result = e
+
+    def _refined(self, cameras: list[Camera], first: InitResult, cloud: FusedCloud) -> InitResult:
+        """`first` refined by the bridge's steps (see the class docstring)."""
+        tracker = Tracker(first.skeleton, cloud)
+        estimates = [first.skeleton]
+        poses = [np.stack([lk.frame() for lk in first.skeleton.links])]
+        last = self.frame + (self.frames - 1) * self.every
+        k, seen, waited = 0, self.bridge, time.monotonic()
+        while time.monotonic() - waited < REFINE_WAIT_S:
+            if self.bridge is not seen or len(seen) < k:
+                break  # the bridge broke: the tracked path from the model frame is gone
+            if k == len(seen):
+                time.sleep(0.01)
+                continue
+            _, frame, small, miss = seen[k]
+            k, waited = k + 1, time.monotonic()
+            if frame > last:
+                break
+            res = tracker.track(small, miss)
+            kept = self.kept.get(frame)
+            if kept is None or res.degraded:
+                continue
+            try:
+                est = pose2d.estimate(cameras, kept[0], kept[1], kept[2], self.method)
+            except InitError:
+                continue
+            if est.method == first.method:
+                estimates.append(est.skeleton)
+                poses.append(res.T_world_link)
+            if frame >= last:
+                break
+        skel, used = refine(first.skeleton, estimates, poses)
+        return replace(first, skeleton=skel, frames_used=used) if used > 1 else first
 
     @property
     def done(self) -> bool:
@@ -764,8 +843,12 @@ class Encoder(Service):
 
     def _start_estimate(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
         """Estimate the skeleton from this (complete) step in the background; the bridge runs on
-        from it (`_take`)."""
-        self.estimate = _Estimate(self.cfg.init_method, self.cfg.model_stride)
+        from it (`_take`). Over --init-frames frames at the start; from this step alone after a loss
+        (`_lost`), where the person must be found again at once: over several frames, a short
+        replayed loop would wrap before the estimate ends, and its bridge with it."""
+        cfg = self.cfg
+        count = 1 if self.reestimate else cfg.init_frames
+        self.estimate = _Estimate(cfg.init_method, cfg.model_stride, count, cfg.init_every)
         self.estimate.start(rig, frames, step, t_init)
         self.last_tracked_step = step.step
 
@@ -797,8 +880,10 @@ class Encoder(Service):
                         step.frame, step.step, prev, len(est.bridge),
                     )  # fmt: skip
                 est.dropped += 1
-                est.bridge.clear()
+                est.bridge = []  # a new list: the estimate's thread, reading the old one, sees it
                 return False
+            if est.wants(step.frame, miss):
+                est.keep(rig, step.frame, frames)
             est.bridge.append((step.step, step.frame, self._small_cloud(rig, frames), miss))
             # `_take` then hands out the held steps at most CATCH_UP_STRIDE apart from here on.
             self.last_tracked_step = step.step
@@ -883,9 +968,11 @@ class Encoder(Service):
         if not isinstance(res, InitResult):
             raise RuntimeError(f"the skeleton estimate failed: {res}") from res
         self.estimated, self.init_confidence = res.skeleton, res.confidence
+        self.counts.init_frames_used = res.frames_used
         self.log.info(
-            "skeleton estimated from frame %d in %.1f s by %s (a %.2f m person, confidence %.2f)",
-            est.frame, time.perf_counter() - est.t_init, res.method, res.height_m, res.confidence,
+            "skeleton estimated from frame %d in %.1f s by %s (a %.2f m person, confidence %.2f; the "
+            "median of %d frames' estimates)", est.frame, time.perf_counter() - est.t_init, res.method,
+            res.height_m, res.confidence, res.frames_used,
         )  # fmt: skip
         return True
 
@@ -1171,6 +1258,7 @@ class Encoder(Service):
             "steps_bridged": c.steps_bridged,
             "init_retries": c.init_retries,
             "reinits": c.reinits,
+            "init_frames_used": c.init_frames_used,
             "unexplained": rounded(self._unexplained(), 3),
             "model_frame": None if self.rig is None else self._model_frame(self.rig),
             "quality_frames": len(self.quality),

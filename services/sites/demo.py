@@ -201,7 +201,7 @@ def add_parser(sub: Subcommands) -> None:
         choices=["truth", "auto"],
         default="truth",
         help="truth (default): each site gives its built-in capture's frame-0 skeleton (the synthesizer's); "
-        "auto: each encoder estimates it from the first frame, as for a real recording (2-D keypoints, "
+        "auto: each encoder estimates it from the first frames, as for a real recording (2-D keypoints, "
         "triangulated; a few cm off the synthesizer's: docs/init.md)",
     )
     p.set_defaults(func=_cmd)

@@ -18,13 +18,11 @@ from skelcomp_core.capture import Capture, has_truth_skeleton, load_initial_skel
 from skelcomp_core.skeleton import Skeleton
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.init import InitError, InitResult
-from skelcomp_core.track.refine import refine
+from skelcomp_core.track.refine import EVERY, FRAMES, refine
 
 MODEL_STRIDE = 2  # the estimated frames are fused at the tracker's model stride
 TRACK_STRIDE = 4  # and the frames tracked between them at its input stride
-# The default estimate: frames 0, 3, ..., 15, tracked from frame 0's (docs/init.md, "Several frames").
-REFINE_FRAMES = 6
-REFINE_EVERY = 3
+REFINE_FRAMES, REFINE_EVERY = FRAMES, EVERY  # frames 0, 3, ..., 15 (docs/init.md, "Several frames")
 
 
 def add_parser(sub: Subcommands) -> None:

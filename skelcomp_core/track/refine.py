@@ -41,6 +41,10 @@ def carried_back(estimate: Skeleton, T_start: F64, T_now: F64) -> tuple[F64, F64
 
 
 MAX_DISAGREEMENT_M = 0.06
+# The default estimate (`skelcomp init`, the offline `--init auto`, the live encoder): frames 0, 3,
+# ..., 15 (docs/init.md, "Several frames").
+FRAMES = 6
+EVERY = 3
 
 
 def refine(
