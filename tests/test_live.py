@@ -489,13 +489,16 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     live_capture: Path, site: Site, tmp_path: Path
 ) -> None:
     """A capture with no truth/ (as a real recording): the replay serves a rig without a skeleton,
-    the encoder estimates one from frame 0 by itself (the median of frames 0, 3, ..., 15's
-    estimates, each carried back to frame 0 along the bridge), and the stream runs."""
+    the encoder estimates one from frame 0 by itself (the median of frames 0, 3 and 6's estimates,
+    each carried back to frame 0 along the bridge), and the stream runs."""
     bare = tmp_path / "bare"
     shutil.copytree(live_capture, bare, ignore=shutil.ignore_patterns("truth"))
     p = free_port()
     site.start("router", "router", "--listen", ep(p))
-    enc = site.start("encoder", "encoder", "--site", "N", "--connect", ep(p))
+    # Three estimates (frames 0, 3, 6), not the default six (0-15): this capture loops every 24 frames
+    # (1.6 s), and six frames' estimate may end after the loop, when the tracker starts at the next
+    # loop's frame 0 instead of catching up (tests/test_site.py's 12-frame capture takes that path).
+    enc = site.start("encoder", "encoder", "--site", "N", "--connect", ep(p), "--init-frames", "3")
     dec = site.start("decoder", "decoder", "--watch", "N", "--connect", ep(p), "--rerun", "none")
     site.start("replay", "replay", str(bare), "--site", "N", "--connect", ep(p), "--loop")
     site.wait("frames from the estimated skeleton", lambda: field(dec, "frames_decoded") >= 5, 120)
@@ -510,8 +513,8 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     e = enc.state()
     assert e is not None and e["skeleton"] == "estimated" and e["init_failures"] == 0, e
     assert 0.3 < e["init_confidence"] <= 1.0
-    # Six estimates, or fewer where a step on the way arrived incomplete (none is kept then).
-    assert 2 <= e["init_frames_used"] <= 6, e
+    # Three estimates, or fewer where a step on the way arrived incomplete (none is kept then).
+    assert 2 <= e["init_frames_used"] <= 3, e
     assert len(e["epochs"]) == 1  # later loops reuse the estimate: the same model
     # The estimate ran in the background while the encoder kept (small) the steps that came in,
     # and the tracker caught up along them: it did not wait for the replay to loop back.

@@ -424,6 +424,7 @@ class _Estimate:
         self.result: InitResult | BaseException | None = None
         self.bridge: list[Kept] = []
         self.dropped = 0  # steps that did not run on from the bridge (a loop, or a gap)
+        self.looped = False  # the capture went back to an earlier frame meanwhile (a replay's loop)
         # The later steps to estimate: frame -> (colours, depths, cloud at the model stride).
         self.kept: dict[int, tuple[list[Any], list[Any], FusedCloud]] = {}
         self._thread: threading.Thread | None = None
@@ -880,6 +881,7 @@ class Encoder(Service):
                         step.frame, step.step, prev, len(est.bridge),
                     )  # fmt: skip
                 est.dropped += 1
+                est.looped |= step.frame < prev
                 est.bridge = []  # a new list: the estimate's thread, reading the old one, sees it
                 return False
             if est.wants(step.frame, miss):
@@ -897,6 +899,19 @@ class Encoder(Service):
         bridge = est.bridge
         if bridge and (bridge[0][1] - est.frame > MAX_TRACK_GAP or step.frame <= bridge[-1][1]):
             bridge = []
+        if step.step - (bridge[-1][0] if bridge else est.step) > MAX_TRACK_GAP and est.looped:
+            # No path, because the replay looped while the skeleton was estimated (a capture shorter
+            # than the estimate): build the model at the estimate's frame anyway, and the tracker
+            # starts there when the next loop comes to it, as after any loop.
+            if not self._build_model(rig, {}, est.t_init, est.dense0):
+                return False
+            self._model_built_at(rig, est.frame)
+            self.restart = True
+            self.log.info(
+                "the capture looped while the skeleton was estimated: tracking starts at frame %d of "
+                "the next loop", est.frame,
+            )  # fmt: skip
+            return False
         if step.step - (bridge[-1][0] if bridge else est.step) > MAX_TRACK_GAP:
             # No path: the steps right after the model frame's were lost (while it was awaited, they
             # were not kept). Estimate again at the next complete step, and build the model there.
