@@ -2,8 +2,9 @@
 
     python benchmarks/bench_loss.py [--frames 300] [--init auto|truth] CAPTURE ...
 
-For each capture, ARTICP tracks the first N frames from the skeleton (`auto`: estimated from frame
-0 as the live encoder does, the default; `truth`: truth/initial_skeleton.json), and reports the
+For each capture, ARTICP tracks the first N frames from the skeleton (`auto`: estimated from the
+first frames as `skelcomp init` and the live encoder do, the default; `truth`:
+truth/initial_skeleton.json), and reports the
 baseline (the share of the model frame's points no link explains, `Tracker.unexplained0`), each
 frame's unexplained share (median, 99th percentile, max), the frames above the loss test's limit
 (baseline + `LossConfig.unexplained`), the longest run of them and how many losses the default
@@ -22,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services import pose2d
+from services.tools.init import init_capture
 from skelcomp_core.capture import Capture, load_initial_skeleton
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.loss import LossConfig, LossMonitor
@@ -31,11 +32,8 @@ from skelcomp_core.track.loss import LossConfig, LossMonitor
 def run(path: Path, frames: int, init: str) -> dict[str, Any]:
     cap = Capture(path)
     dense = cap.fuse(0, stride=2, normals=True)
-    if init == "truth":
-        skel = load_initial_skeleton(path)
-    else:
-        f = cap.frame(0)
-        skel = pose2d.estimate(cap.cameras, list(f.color_rgb), list(f.depth_mm), dense, "auto").skeleton
+    # auto: as `skelcomp init` and the live encoder make it
+    skel = load_initial_skeleton(path) if init == "truth" else init_capture(cap)[0].skeleton
     tracker = Tracker(skel, dense)
     cfg = LossConfig()
     mon = LossMonitor(cfg, tracker.unexplained0)
