@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services import pose2d  # noqa: E402
-from services.tools.init import REFINE_EVERY, REFINE_FRAMES, init_capture  # noqa: E402
+from services.tools.init import init_capture  # noqa: E402
 from services.tools.synth import SynthConfig, synthesize  # noqa: E402
 from skelcomp_core.camera import FusedCloud  # noqa: E402
 from skelcomp_core.capture import Capture, load_ground_truth, load_initial_skeleton  # noqa: E402
@@ -42,6 +42,7 @@ from skelcomp_core.metrics import bounding_ball, normalized_joint_error  # noqa:
 from skelcomp_core.skeleton import Skeleton  # noqa: E402
 from skelcomp_core.track.articp import Tracker  # noqa: E402
 from skelcomp_core.track.init import InitConfig, InitResult, initialize  # noqa: E402
+from skelcomp_core.track.refine import EVERY, FRAMES  # noqa: E402
 
 BOXING = Path("/usr/share/assimp/models/BVH/Boxing_Toes.bvh")
 DEFAULT = [ROOT / "data/captures" / f"fresh-{i}" for i in (1, 3, 2, 4)] + [
@@ -169,10 +170,10 @@ def main() -> None:
     ap.add_argument("--variant", choices=sorted(VARIANTS), action="append", default=None,
                     help="run only this variant (repeatable; default: all)")  # fmt: skip
     ap.add_argument("--rest-body", action="store_true", help="also score the body at rest (noise-free)")
-    ap.add_argument("--frames", type=int, default=REFINE_FRAMES, metavar="K",
-                    help=f"keypoints: estimate K frames, as `skelcomp init` ({REFINE_FRAMES})")  # fmt: skip
-    ap.add_argument("--every", type=int, default=REFINE_EVERY, metavar="S",
-                    help=f"keypoints: frames between them ({REFINE_EVERY})")  # fmt: skip
+    ap.add_argument("--frames", type=int, default=FRAMES, metavar="K",
+                    help=f"keypoints: estimate K frames, as `skelcomp init` ({FRAMES})")  # fmt: skip
+    ap.add_argument("--every", type=int, default=EVERY, metavar="S",
+                    help=f"keypoints: frames between them ({EVERY})")  # fmt: skip
     a = ap.parse_args()
     track = a.track
     paths = list(a.captures) or DEFAULT

@@ -9,8 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from skelcomp_core.skeleton import Skeleton
-from skelcomp_core.track.init import template_skeleton
-from skelcomp_core.track.refine import carried_back, refine
+from skelcomp_core.track.init import InitResult, template_skeleton
+from skelcomp_core.track.refine import carried_back, refine, refined
 
 
 def _start() -> Skeleton:
@@ -111,6 +111,25 @@ def test_an_estimate_tracked_astray_is_left_out() -> None:
         np.testing.assert_allclose(a.joint_m, b.joint_m, atol=1e-9)
     lost, none = refine(s, ests[2:3], [astray])
     assert none == 0 and lost is s
+
+
+def test_refined_keeps_one_method_and_the_first_estimate_where_none_agrees() -> None:
+    """`refined` (what `skelcomp init` and the encoder call): an estimate by another method is left
+    out; where only the first frame's own is left, it comes back unchanged (frames_used 1)."""
+    rng = np.random.default_rng(4)
+    s = _start()
+    T0 = np.stack([lk.frame() for lk in s.links])
+    poses = [T0] + [_posed(s, rng) for _ in range(3)]
+    skels = [s] + [_estimate_at(s, T, rng.normal(0, 0.01, (len(s.links), 2, 3))) for T in poses[1:]]
+
+    def result(sk: Skeleton, method: str) -> InitResult:
+        return InitResult(sk, 0.8, 1.75, 0.0, {}, method)
+
+    first = result(s, "keypoints")
+    out = refined(first, [first, result(skels[1], "keypoints"), result(skels[2], "geometry")], poses[:3])
+    assert out.frames_used == 2 and out.method == "keypoints" and out.skeleton is not s
+    assert refined(first, [first, result(skels[3], "geometry")], [T0, poses[3]]) is first
+    assert refined(first, [], []) is first
 
 
 def test_a_mismatched_input_is_refused() -> None:

@@ -48,7 +48,7 @@ import struct
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -77,7 +77,7 @@ from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import Tracker, TrackResult
 from skelcomp_core.track.init import InitError, InitResult
 from skelcomp_core.track.loss import LossConfig, LossMonitor
-from skelcomp_core.track.refine import EVERY, FRAMES, refine
+from skelcomp_core.track.refine import EVERY, FRAMES, refined
 
 U32 = 2**32
 
@@ -427,6 +427,7 @@ class _Estimate:
         self.looped = False  # the capture went back to an earlier frame meanwhile (a replay's loop)
         # The later steps to estimate: frame -> (colours, depths, cloud at the model stride).
         self.kept: dict[int, tuple[list[Any], list[Any], FusedCloud]] = {}
+        self._grown = threading.Event()  # set when the bridge grows or breaks
         self._thread: threading.Thread | None = None
 
     def start(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
@@ -464,35 +465,43 @@ class _Estimate:
     def _refined(self, cameras: list[Camera], first: InitResult, cloud: FusedCloud) -> InitResult:
         """`first` refined by the bridge's steps (see the class docstring)."""
         tracker = Tracker(first.skeleton, cloud)
-        estimates = [first.skeleton]
-        poses = [np.stack([lk.frame() for lk in first.skeleton.links])]
+        estimates, poses = [first], [np.stack([lk.frame() for lk in first.skeleton.links])]
         last = self.frame + (self.frames - 1) * self.every
-        k, seen, waited = 0, self.bridge, time.monotonic()
-        while time.monotonic() - waited < REFINE_WAIT_S:
-            if self.bridge is not seen or len(seen) < k:
-                break  # the bridge broke: the tracked path from the model frame is gone
+        k, seen = 0, self.bridge
+        while self.bridge is seen:  # a broken bridge is a new list: the path from the model frame is gone
+            self._grown.clear()
             if k == len(seen):
-                time.sleep(0.01)
+                if not self._grown.wait(REFINE_WAIT_S):
+                    break  # no new step for that long
                 continue
             _, frame, small, miss = seen[k]
-            k, waited = k + 1, time.monotonic()
+            k += 1
             if frame > last:
                 break
             res = tracker.track(small, miss)
             kept = self.kept.get(frame)
-            if kept is None or res.degraded:
-                continue
-            try:
-                est = pose2d.estimate(cameras, kept[0], kept[1], kept[2], self.method)
-            except InitError:
-                continue
-            if est.method == first.method:
-                estimates.append(est.skeleton)
-                poses.append(res.T_world_link)
+            if kept is not None and not res.degraded:
+                try:
+                    estimates.append(pose2d.estimate(cameras, kept[0], kept[1], kept[2], self.method))
+                    poses.append(res.T_world_link)
+                except InitError:
+                    pass  # nobody in that frame: the others stand
             if frame >= last:
                 break
-        skel, used = refine(first.skeleton, estimates, poses)
-        return replace(first, skeleton=skel, frames_used=used) if used > 1 else first
+        return refined(first, estimates, poses)
+
+    def extend(self, kept: Kept) -> None:
+        """The main thread's next bridged step (the thread, waiting for it, wakes)."""
+        self.bridge.append(kept)
+        self._grown.set()
+
+    def break_bridge(self, looped: bool) -> None:
+        """The steps do not run on from the bridge (a loop, when `looped`, or a gap): drop it, as a
+        new list, so that the thread reading the old one sees it."""
+        self.dropped += 1
+        self.looped |= looped
+        self.bridge = []
+        self._grown.set()
 
     @property
     def done(self) -> bool:
@@ -880,13 +889,11 @@ class Encoder(Service):
                         "from the model frame; %d steps kept so far dropped",
                         step.frame, step.step, prev, len(est.bridge),
                     )  # fmt: skip
-                est.dropped += 1
-                est.looped |= step.frame < prev
-                est.bridge = []  # a new list: the estimate's thread, reading the old one, sees it
+                est.break_bridge(looped=step.frame < prev)
                 return False
             if est.wants(step.frame, miss):
                 est.keep(rig, step.frame, frames)
-            est.bridge.append((step.step, step.frame, self._small_cloud(rig, frames), miss))
+            est.extend((step.step, step.frame, self._small_cloud(rig, frames), miss))
             # `_take` then hands out the held steps at most CATCH_UP_STRIDE apart from here on.
             self.last_tracked_step = step.step
             return False
@@ -899,37 +906,46 @@ class Encoder(Service):
         bridge = est.bridge
         if bridge and (bridge[0][1] - est.frame > MAX_TRACK_GAP or step.frame <= bridge[-1][1]):
             bridge = []
-        if step.step - (bridge[-1][0] if bridge else est.step) > MAX_TRACK_GAP and est.looped:
-            # No path, because the replay looped while the skeleton was estimated (a capture shorter
-            # than the estimate): build the model at the estimate's frame anyway, and the tracker
-            # starts there when the next loop comes to it, as after any loop.
-            if not self._build_model(rig, {}, est.t_init, est.dense0):
-                return False
-            self._model_built_at(rig, est.frame)
-            self.restart = True
-            self.log.info(
-                "the capture looped while the skeleton was estimated: tracking starts at frame %d of "
-                "the next loop", est.frame,
-            )  # fmt: skip
-            return False
         if step.step - (bridge[-1][0] if bridge else est.step) > MAX_TRACK_GAP:
-            # No path: the steps right after the model frame's were lost (while it was awaited, they
-            # were not kept). Estimate again at the next complete step, and build the model there.
-            self.counts.init_retries += 1
-            self.estimated, self.anywhere = None, True
-            self.log.info(
-                "no steps kept from frame %d to frame %d: the skeleton is estimated again at the next "
-                "complete step", est.frame, step.frame,
-            )  # fmt: skip
+            self._no_path(rig, est, step)
             return False
         if not self._build_model(rig, {}, est.t_init, est.dense0):
             return False
         self._model_built_at(rig, est.frame)
-        assert self.enc is not None
         bridge.append((step.step, step.frame, self._small_cloud(rig, frames), miss))
+        self._catch_up(rig, est, bridge)
+        return False
+
+    def _no_path(self, rig: _Rig, est: _Estimate, step: Step) -> None:
+        """A finished estimate with no tracked path from its frame to this step."""
+        if est.looped:
+            # The replay looped while the skeleton was estimated (a capture shorter than the
+            # estimate): build the model at the estimate's frame anyway, and the tracker starts
+            # there when the next loop comes to it, as after any loop.
+            if self._build_model(rig, {}, est.t_init, est.dense0):
+                self._model_built_at(rig, est.frame)
+                self.restart = True
+                self.log.info(
+                    "the capture looped while the skeleton was estimated: tracking starts at frame %d "
+                    "of the next loop", est.frame,
+                )  # fmt: skip
+            return
+        # The steps right after the model frame's were lost (while it was awaited, they were not
+        # kept). Estimate again at the next complete step, and build the model there.
+        self.counts.init_retries += 1
+        self.estimated, self.anywhere = None, True
+        self.log.info(
+            "no steps kept from frame %d to frame %d: the skeleton is estimated again at the next "
+            "complete step", est.frame, step.frame,
+        )  # fmt: skip
+
+    def _catch_up(self, rig: _Rig, est: _Estimate, bridge: list[Kept]) -> None:
+        """Track the new model along the bridge, every CATCH_UP_STRIDE-th step and the last, the
+        steps that arrive meanwhile joining it (`_extend`)."""
+        assert self.enc is not None
         self.last_tracked_step, last_frame = est.step, est.frame
         k = 0
-        while k < len(bridge):  # every CATCH_UP_STRIDE-th frame, and the last
+        while k < len(bridge):
             n, frame, cloud, m = bridge[k]
             if frame - last_frame >= CATCH_UP_STRIDE or k == len(bridge) - 1:
                 self._extend(rig, bridge)  # before each fit: the inbox holds only STEPS_KEPT steps
@@ -942,7 +958,6 @@ class Encoder(Service):
             "the tracker caught up on %d steps kept while the skeleton was estimated",
             self.counts.steps_bridged,
         )
-        return False
 
     def _small_cloud(self, rig: _Rig, frames: dict[str, CaptureFrame]) -> FusedCloud:
         """A step fused at the tracker's stride, with normals: what the tracker reads."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,11 +17,10 @@ from skelcomp_core.capture import Capture, has_truth_skeleton, load_initial_skel
 from skelcomp_core.skeleton import Skeleton
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.init import InitError, InitResult
-from skelcomp_core.track.refine import EVERY, FRAMES, refine
+from skelcomp_core.track.refine import EVERY, FRAMES, refined
 
 MODEL_STRIDE = 2  # the estimated frames are fused at the tracker's model stride
 TRACK_STRIDE = 4  # and the frames tracked between them at its input stride
-REFINE_FRAMES, REFINE_EVERY = FRAMES, EVERY  # frames 0, 3, ..., 15 (docs/init.md, "Several frames")
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -41,19 +39,19 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument(
         "--frames",
         type=positive_int,
-        default=REFINE_FRAMES,
+        default=FRAMES,
         metavar="K",
         help=(
             "estimate K frames, --every apart, and take each link's median, carried back to frame 0 "
-            f"by the tracked motion; 1: frame 0 alone ({REFINE_FRAMES})"
+            f"by the tracked motion; 1: frame 0 alone ({FRAMES})"
         ),
     )
     p.add_argument(
         "--every",
         type=positive_int,
-        default=REFINE_EVERY,
+        default=EVERY,
         metavar="S",
-        help=f"frames between the estimates ({REFINE_EVERY})",
+        help=f"frames between the estimates ({EVERY})",
     )
     p.add_argument("--method", choices=pose2d.METHODS, default="auto", help=pose2d.METHOD_HELP + " (auto)")
     p.add_argument("--out", type=Path, default=None, help="write the skeleton here (JSON)")
@@ -101,7 +99,7 @@ def choose_skeleton(capture: Capture, init: str | None = None) -> tuple[Skeleton
 
 
 def init_capture(
-    capture: Capture, frames: int = REFINE_FRAMES, method: str = "auto", every: int = REFINE_EVERY
+    capture: Capture, frames: int = FRAMES, method: str = "auto", every: int = EVERY
 ) -> tuple[InitResult, float]:
     """The skeleton at frame 0 by `method` (pose2d.METHODS) and the seconds it took. With frames > 1,
     frame 0's estimate is tracked through frames 0, 1, ... and `frames` frames `every` apart are
@@ -122,13 +120,10 @@ def init_capture(
             if i % every or res.degraded:
                 continue
             est = first if i == 0 else _estimate(capture, i, method, strict=False)
-            if est is not None and est.method == first.method:
-                estimates.append(est.skeleton)
+            if est is not None:
+                estimates.append(est)
                 poses.append(res.T_world_link)
-        if estimates:
-            skel, used = refine(first.skeleton, estimates, poses)
-            if used > 1:  # else only frame 0's own agreed: it stands as estimated
-                first = replace(first, skeleton=skel, frames_used=used)
+        first = refined(first, estimates, poses)
     return first, time.perf_counter() - t0
 
 

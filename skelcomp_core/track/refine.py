@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.skeleton import Skeleton
+from skelcomp_core.track.init import InitResult
 
 F64 = npt.NDArray[np.float64]
 
@@ -95,3 +96,15 @@ def refine(
             )
         )
     return Skeleton(tuple(links)), len(kept)
+
+
+def refined(first: InitResult, estimates: Sequence[InitResult], poses: Sequence[F64]) -> InitResult:
+    """`first` (the first frame's estimate) as `refine` makes it from `estimates` (frames' own,
+    the first one's included or not) at their tracked `poses`; an estimate by another method than
+    `first`'s (the keypoints fell back to geometry there) is left out. Where no other frame agrees
+    with the first, `first` itself (frames_used 1)."""
+    same = [(e.skeleton, T) for e, T in zip(estimates, poses, strict=True) if e.method == first.method]
+    if not same:
+        return first
+    skel, used = refine(first.skeleton, [s for s, _ in same], [T for _, T in same])
+    return replace(first, skeleton=skel, frames_used=used) if used > 1 else first
