@@ -10,11 +10,13 @@ import pytest
 
 from skelcomp_core.camera import Camera, Intrinsics, look_at
 from skelcomp_core.skeleton import Skeleton
+from skelcomp_core.track import keypoints
 from skelcomp_core.track.init import LINK_NAMES, surface_cloud, template_skeleton
 from skelcomp_core.track.keypoints import (
     LANDMARKS,
     N_LANDMARKS,
     SWAPPED,
+    WRIST_TO_PINKY,
     KeypointError,
     Landmarks,
     Silhouettes,
@@ -150,6 +152,37 @@ def test_an_unseen_forearm_goes_on_straight_from_the_upper_arm() -> None:
     up, fore = sk.links[sk.index("l_upperarm")], sk.links[sk.index("l_forearm")]
     np.testing.assert_allclose(fore.axis, up.axis, atol=1e-9)
     assert all(np.isfinite(lk.joint_m).all() and lk.length_m > 0 for lk in sk.links)
+
+
+def test_the_wrist_moves_towards_the_little_finger_square_to_the_forearm(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """BlazePose's wrist is on the thumb's side of the rig's: the joint goes WRIST_TO_PINKY of the
+    height towards the pinky, square to the forearm; with the pinky unseen it stays. (The links'
+    lengths are left as the joints measure them, so that the ends are the joints.)"""
+    monkeypatch.setattr(keypoints, "_lengths", lambda links, height: links)
+    lm = _landmarks_of(1.7)
+    pts = lm.points_m.copy()
+    tip = pts[LANDMARKS["l_index"]].copy()
+    across = np.cross(pts[LANDMARKS["l_wrist"]] - pts[LANDMARKS["l_elbow"]], [0.0, 1.0, 0.0])
+    across /= np.linalg.norm(across)
+    pts[LANDMARKS["l_index"]] = tip - 0.03 * across
+    pts[LANDMARKS["l_pinky"]] = tip + 0.03 * across
+    plain, height = skeleton_from_landmarks(
+        Landmarks(pts, np.where(np.arange(N_LANDMARKS) == LANDMARKS["l_pinky"], 0, lm.views))
+    )
+    moved, h2 = skeleton_from_landmarks(Landmarks(pts, lm.views))
+    assert h2 == height
+    a = plain.links[plain.index("l_forearm")]
+    b = moved.links[moved.index("l_forearm")]
+    np.testing.assert_allclose(b.joint_m, a.joint_m)  # the elbow stays
+    square = across - a.axis * (across @ a.axis)
+    expected = WRIST_TO_PINKY * height * square / np.linalg.norm(square)
+    np.testing.assert_allclose(b.end_m - a.end_m, expected, atol=1e-9)
+    # The right wrist, whose landmarks did not change, is where it was.
+    np.testing.assert_allclose(
+        moved.links[moved.index("r_forearm")].end_m, plain.links[plain.index("r_forearm")].end_m
+    )
 
 
 def test_a_hand_is_turned_halfway_towards_the_cloud_hand() -> None:

@@ -242,6 +242,9 @@ _BODY_OFFSETS: dict[str, tuple[str, V3]] = {
 }
 # - the limbs' further joints, along the segment that ends at their landmark, beyond it;
 _ALONG = {"elbow": 0.0215, "wrist": 0.0285, "knee": -0.0035, "ankle": 0.006, "foot_index": 0.009}
+# - the wrists also towards the little finger, square to the forearm (BlazePose's wrist sits on the
+#   thumb's side of the rig's);
+WRIST_TO_PINKY = 0.0214
 # - the head's top in the head's frame (x from the right ear to the left, y backwards from the nose,
 #   z up), from the ears' midpoint.
 HEAD_TOP: V3 = (0.0, 0.023, 0.073)
@@ -301,6 +304,15 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
                 u = _unit(lm[key] - prev_lm)
                 prev, prev_lm = lm[key] + u * _ALONG[name] * height, lm[key]
                 joints[key] = prev
+        if all(k in joints for k in (f"{side}_elbow", f"{side}_wrist")) and all(
+            lm.seen(f"{side}_{n}", min_views) for n in ("index", "pinky")
+        ):
+            wrist = joints[f"{side}_wrist"]
+            ax = _unit(wrist - joints[f"{side}_elbow"])
+            across = lm[f"{side}_pinky"] - lm[f"{side}_index"]
+            square = across - ax * (across @ ax)
+            if np.linalg.norm(square) > 1e-3:
+                joints[f"{side}_wrist"] = wrist + _unit(square) * WRIST_TO_PINKY * height
         if f"{side}_wrist" in joints and lm.seen(f"{side}_index", min_views):
             # The hand's template length, towards the index finger.
             u = _unit(lm[f"{side}_index"] - lm[f"{side}_wrist"])
