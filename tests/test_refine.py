@@ -113,6 +113,32 @@ def test_an_estimate_tracked_astray_is_left_out() -> None:
     assert none == 0 and lost is s
 
 
+def test_a_link_tracked_astray_is_left_out_of_its_own_median() -> None:
+    """Three of five frames lost the right hand on the way (its tracked pose 25 cm off, the rest of
+    the body right, as after the CMU clips' T-pose): the frames still count for every other link,
+    and the hand is the median of the two that kept it, not of the three that did not."""
+    rng = np.random.default_rng(4)
+    s = _start()
+    poses = [_posed(s, rng) for _ in range(5)]
+    ests = [_estimate_at(s, T, np.zeros((len(s.links), 2, 3))) for T in poses]
+    hand = s.index("r_hand")
+    T0 = np.stack([lk.frame() for lk in s.links])
+    D = np.eye(4)
+    D[:3, 3] = [0.0, 0.25, 0.0]  # what the lost frames carry the hand back by, in the start frame
+    tracked = [T.copy() for T in poses]
+    for T in tracked[2:]:
+        T[hand] = T[hand] @ np.linalg.inv(T0[hand]) @ np.linalg.inv(D) @ T0[hand]
+    out, used = refine(s, ests, tracked)
+    assert used == 5
+    for a, b in zip(out.links, s.links, strict=True):
+        np.testing.assert_allclose(a.joint_m, b.joint_m, atol=1e-9)
+        np.testing.assert_allclose(a.end_m, b.end_m, atol=1e-9)
+    # Without the per-link rule the three lost frames would carry the hand's median 25 cm off.
+    lost, _ = refine(s, ests, tracked, max_link_disagreement_m=1.0)
+    off = lost.links[hand].joint_m - s.links[hand].joint_m
+    assert np.linalg.norm(off) == pytest.approx(0.25, abs=1e-6)
+
+
 def test_refined_keeps_one_method_and_the_first_estimate_where_none_agrees() -> None:
     """`refined` (what `skelcomp init` and the encoder call): an estimate by another method is left
     out; where only the first frame's own is left, it comes back unchanged (frames_used 1)."""

@@ -42,6 +42,10 @@ def carried_back(estimate: Skeleton, T_start: F64, T_now: F64) -> tuple[F64, F64
 
 
 MAX_DISAGREEMENT_M = 0.06
+# A link whose carried joint or end is farther than this from the first frame's estimate of it was
+# tracked astray on its own (a hand lost after the CMU clips' T-pose while the rest held): that
+# frame is left out of that link's median.
+MAX_LINK_DISAGREEMENT_M = 0.10
 # The default estimate (`skelcomp init`, the offline `--init auto`, the live encoder): frames 0, 3,
 # ..., 15 (docs/init.md, "Several frames").
 FRAMES = 6
@@ -53,6 +57,7 @@ def refine(
     estimates: Sequence[Skeleton],
     poses: Sequence[F64],
     max_disagreement_m: float = MAX_DISAGREEMENT_M,
+    max_link_disagreement_m: float = MAX_LINK_DISAGREEMENT_M,
 ) -> tuple[Skeleton, int]:
     """`start` (the first frame's estimate, the one tracked) with each link's joint and axis the
     median of `estimates` (frames' own estimates, the first one included or not), each carried back
@@ -60,9 +65,11 @@ def refine(
     carried ends. Its length and radius are the median of the estimates' own (they do not move with
     the pose, and the two medians' distance would not keep an estimate's length constraints). An
     estimate whose carried joints are a median distance of more than `max_disagreement_m` from
-    `start`'s is left out (its frame was tracked astray). The names, the tree and the link order
-    stay `start`'s. Returns the skeleton and how many estimates it is the median of (0: none
-    agreed, and it is `start`)."""
+    `start`'s is left out (its frame was tracked astray), and so is, from one link's median, an
+    estimate whose carried joint or end of that link is more than `max_link_disagreement_m` from
+    `start`'s (that link was; where none agrees, the link stays `start`'s). The names, the tree and
+    the link order stay `start`'s. Returns the skeleton and how many estimates it is the median of
+    (0: none agreed, and it is `start`)."""
     if len(estimates) != len(poses) or not estimates:
         raise ValueError(f"refine: {len(estimates)} estimates for {len(poses)} poses (need >= 1 of each)")
     names = start.names
@@ -79,8 +86,15 @@ def refine(
             kept.append(s)
     if not kept:
         return start, 0
-    joints = np.median(np.stack([b[0] for b in back]), axis=0)
-    ends = np.median(np.stack([b[1] for b in back]), axis=0)
+    E0 = np.stack([lk.end_m for lk in start.links])
+    J, E = np.stack([b[0] for b in back]), np.stack([b[1] for b in back])  # (K, L, 3)
+    near = np.maximum(np.linalg.norm(J - J0, axis=2), np.linalg.norm(E - E0, axis=2))
+    agree = near <= max_link_disagreement_m  # (K, L)
+    joints, ends = J0.copy(), E0.copy()
+    for i in range(len(start.links)):
+        if agree[:, i].any():
+            joints[i] = np.median(J[agree[:, i], i], axis=0)
+            ends[i] = np.median(E[agree[:, i], i], axis=0)
     lengths = np.median([[lk.length_m for lk in s.links] for s in kept], axis=0)
     radii = np.median([[lk.radius_m for lk in s.links] for s in kept], axis=0)
     links = []
