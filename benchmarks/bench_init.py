@@ -12,7 +12,9 @@ links' proximal joints and distal ends, matched by name), link-length errors rel
 skeleton's, and the seconds the initialization took (fusion included). Without arguments it runs the
 six issue-16 captures: 01_01 and 01_03 from data/captures (fresh-1..4) and two Boxing_Toes captures,
 synthesized into /tmp/r16b if missing. `--track N` also tracks the first N frames from the automatic
-skeleton and from the truth's, and reports both runs' e_t (the paper's normalized joint error).
+skeleton and from the truth's, and reports both runs' e_t (the paper's normalized joint error);
+`--shifts K` also from K-1 copies of each moved rigidly by 3 mm, with the median over the K (one
+run's e_t is one sample of a chaotic result).
 `--rest-body` also scores each variant on the synthesizer's own body in its rest pose, sampled
 noise-free from its mesh (25,000 points, normals from the faces): the geometric method's floor, what
 fitting cylinders costs on the very body whose proportions the template has (it has no images, so
@@ -25,6 +27,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -146,6 +149,30 @@ def rest_body(cfg: InitConfig) -> dict[str, Any]:
     }
 
 
+SHIFT_M = 0.003
+
+
+def track_spread(cap: Capture, skel: Skeleton, frames: int, shifts: int) -> dict[str, Any]:
+    """`track_e_t` from `skel`, and with shifts > 1 also from shifts - 1 copies of it moved rigidly
+    by SHIFT_M in random directions (seeded): the tracker's result is chaotic in its start (a lost
+    arm recovers or not), so one run's mean e_t is one sample; the median over the shifts is the
+    figure to compare."""
+    row: dict[str, Any] = dict(track_e_t(cap, skel, frames))
+    if shifts > 1:
+        rng = np.random.default_rng(0)
+        runs = [row]
+        for _ in range(shifts - 1):
+            d = rng.normal(size=3)
+            d *= SHIFT_M / np.linalg.norm(d)
+            moved = Skeleton(tuple(replace(lk, joint_m=lk.joint_m + d) for lk in skel.links))
+            runs.append(track_e_t(cap, moved, frames))
+        row["shifted_mean_e_t"] = [r["mean_e_t"] for r in runs]
+        row["shifted_max_e_t"] = [r["max_e_t"] for r in runs]
+        row["median_mean_e_t"] = float(np.median(row["shifted_mean_e_t"]))
+        row["median_max_e_t"] = float(np.median(row["shifted_max_e_t"]))
+    return row
+
+
 def track_e_t(cap: Capture, skel: Skeleton, frames: int) -> dict[str, float]:
     """Mean and max e_t of ARTICP over the first `frames` frames, started from `skel`."""
     gt = load_ground_truth(cap.path)
@@ -174,6 +201,9 @@ def main() -> None:
                     help=f"keypoints: estimate K frames, as `skelcomp init` ({FRAMES})")  # fmt: skip
     ap.add_argument("--every", type=int, default=EVERY, metavar="S",
                     help=f"keypoints: frames between them ({EVERY})")  # fmt: skip
+    ap.add_argument("--shifts", type=int, default=1, metavar="K",
+                    help=f"--track: also from K-1 copies of each skeleton moved by {SHIFT_M * 1e3:.0f} mm, "
+                    "and report the median")  # fmt: skip
     a = ap.parse_args()
     track = a.track
     paths = list(a.captures) or DEFAULT
@@ -198,8 +228,8 @@ def main() -> None:
             row[name], skels[name] = score(p, name, a.frames, a.every)
         if track:
             auto = skels[KEYPOINTS if KEYPOINTS in variants else next(iter(variants))]
-            row["track_from_auto"] = track_e_t(cap, auto, track)
-            row["track_from_truth"] = track_e_t(cap, load_initial_skeleton(p), track)
+            row["track_from_auto"] = track_spread(cap, auto, track, a.shifts)
+            row["track_from_truth"] = track_spread(cap, load_initial_skeleton(p), track, a.shifts)
         out["captures"][p.name] = row
     for name in variants:
         rows = [r[name] for r in out["captures"].values()]
