@@ -13,7 +13,9 @@ tracked rotation barely moves it; the ends of the leaf links (hands, feet, head)
 their length. A frame whose carried-back joints disagree with the first frame's estimate by more
 than a few centimetres (their median distance) was tracked astray on the way, and is left out: a
 capture that starts with a calibration pose and then jumps (the CMU clips' first frame) loses the
-tracker at once, 28-37 cm, where the frames tracked well disagree by 1-3.3 cm. Measured in
+tracker at once, 28-37 cm, where the frames tracked well disagree by 1-3.3 cm. One link can go
+astray alone (a hand lost while the rest held): a frame is also left out of the median of a link
+whose carried joint or end is more than 10 cm from the first frame's. Measured in
 docs/init.md (tracking 300 frames from the result, against truth).
 """
 
