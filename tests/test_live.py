@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -526,9 +527,11 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
 def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     live_capture: Path, site: Site, tmp_path: Path
 ) -> None:
-    """Frame 0 shows nobody (its depth blanked; no truth/): the estimate fails there once, and the
+    """Frame 0 shows nobody (its depth blanked; no truth/): the estimate fails there, and the
     encoder builds the model from the next complete step instead of waiting for a whole loop of the
-    capture (a live camera has none); loops then start over at that frame."""
+    capture (a live camera has none); loops then start over at that frame. (The next complete step
+    after a failure can be frame 0 of a later loop of this 12-frame capture, so it may fail there
+    more than once, and only there.)"""
     bare = tmp_path / "empty-start"
     shutil.copytree(live_capture, bare, ignore=shutil.ignore_patterns("truth"))
     for cluster in (bare / "clusters").iterdir():
@@ -545,7 +548,9 @@ def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     site.wait("the encoder's summary of them", lambda: field(enc, "frames_encoded") >= FRAMES + 5)
     e = enc.state()
     assert e is not None and e["skeleton"] == "estimated", e
-    assert e["init_failures"] == 1 and 1 <= e["model_frame"] < FRAMES, e
+    assert 1 <= e["model_frame"] < FRAMES, e
+    failed = re.findall(r"no skeleton from frame (\d+)", enc.log.read_text(errors="replace"))
+    assert e["init_failures"] == len(failed) >= 1 and set(failed) == {"0"}, (failed, enc.tail())
     assert len(e["epochs"]) == 1 and e["capture_loops"] >= 1, e
 
 
