@@ -944,25 +944,19 @@ class Encoder(Service):
         steps that arrive meanwhile joining it (`_extend`)."""
         assert self.enc is not None
         self.last_tracked_step, last_frame = est.step, est.frame
-        k, looped = 0, False
+        k = 0
         while k < len(bridge):
             n, frame, cloud, m = bridge[k]
             if frame - last_frame >= CATCH_UP_STRIDE or k == len(bridge) - 1:
-                # Before each fit: the inbox holds only STEPS_KEPT steps. Once the capture has looped,
-                # the rest of the old loop is not worth tracking: the new loop starts over from frame
-                # 0's pose, and its first steps would fall out of the inbox meanwhile (a slow
-                # estimate's tracker then waited a whole loop).
-                if looped := self._extend(rig, bridge):
-                    break
+                self._extend(rig, bridge)  # before each fit: the inbox holds only STEPS_KEPT steps
                 self.enc.tracker.track(cloud, m)
                 self.last_tracked_step, last_frame = n, frame
                 self.counts.steps_bridged += 1
             k += 1
         self.last_frame = last_frame
         self.log.info(
-            "the tracker caught up on %d steps kept while the skeleton was estimated%s",
+            "the tracker caught up on %d steps kept while the skeleton was estimated",
             self.counts.steps_bridged,
-            " (the capture looped meanwhile: the rest of that loop is skipped)" if looped else "",
         )
 
     def _small_cloud(self, rig: _Rig, frames: dict[str, CaptureFrame]) -> FusedCloud:
@@ -971,24 +965,22 @@ class Encoder(Service):
         colors = [frames[n].color_rgb if n in frames else None for n in rig.names]
         return rig.fuser.fuse(depths, colors, self.cfg.input_stride, normals=True)
 
-    def _extend(self, rig: _Rig, bridge: list[Kept]) -> bool:
+    def _extend(self, rig: _Rig, bridge: list[Kept]) -> None:
         """The steps that arrived while the tracker caught up along the bridge join it, fused small.
         A long bridge (a slow estimate) takes long enough to track that the steps after it would
-        fall out of the inbox, and the tracker, too far behind, start over at the next loop. True
-        when the capture has looped (the inbox holds a step of an earlier frame than the bridge's
-        last)."""
+        fall out of the inbox, and the tracker, too far behind, start over at the next loop."""
         now = time.monotonic()
         self._ingest(rig, now)
         while True:
             last_step, last_frame = bridge[-1][0], bridge[-1][1]
             if rig.assembler.holds_before(last_frame):
-                return True  # the capture looped: that step is `_follow`'s, to start over from
+                return  # the capture looped: that step is `_follow`'s, to start over from
             s = rig.assembler.take(now, None, catch_up=(last_step, MAX_TRACK_GAP, 1))
             if s is None:
-                return False
+                return
             frames = self._frames(rig, s)
             if not frames or not 0 < s.frame - last_frame <= MAX_TRACK_GAP:
-                return s.frame < last_frame  # a loop or a gap ends the bridge; what comes next is `_follow`'s
+                return  # a loop or a gap ends the bridge; what comes next is `_follow`'s
             miss = tuple(n for n in rig.names if n not in frames)
             bridge.append((s.step, s.frame, self._small_cloud(rig, frames), miss))
 
