@@ -272,6 +272,21 @@ def _height(lm: Landmarks, min_views: int) -> float:
     return float(np.median(ratios))
 
 
+def _wrist_to_pinky(joints: dict[str, F64], lm: Landmarks, side: str, min_views: int, height: float) -> None:
+    """Move `side`'s wrist joint WRIST_TO_PINKY of the height towards the little finger, square to
+    the forearm, where the elbow, the wrist and both hand landmarks are there."""
+    if not all(k in joints for k in (f"{side}_elbow", f"{side}_wrist")) or not all(
+        lm.seen(f"{side}_{n}", min_views) for n in ("index", "pinky")
+    ):
+        return
+    wrist = joints[f"{side}_wrist"]
+    ax = _unit(wrist - joints[f"{side}_elbow"])
+    across = lm[f"{side}_pinky"] - lm[f"{side}_index"]
+    square = across - ax * (across @ ax)
+    if np.linalg.norm(square) > 1e-3:
+        joints[f"{side}_wrist"] = wrist + _unit(square) * WRIST_TO_PINKY * height
+
+
 def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton, float]:
     """The 15-link skeleton the landmarks mark, and the standing height it implies (metres). Radii
     are the template's at that height (measure them on the cloud afterwards). KeypointError when the
@@ -304,15 +319,7 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
                 u = _unit(lm[key] - prev_lm)
                 prev, prev_lm = lm[key] + u * _ALONG[name] * height, lm[key]
                 joints[key] = prev
-        if all(k in joints for k in (f"{side}_elbow", f"{side}_wrist")) and all(
-            lm.seen(f"{side}_{n}", min_views) for n in ("index", "pinky")
-        ):
-            wrist = joints[f"{side}_wrist"]
-            ax = _unit(wrist - joints[f"{side}_elbow"])
-            across = lm[f"{side}_pinky"] - lm[f"{side}_index"]
-            square = across - ax * (across @ ax)
-            if np.linalg.norm(square) > 1e-3:
-                joints[f"{side}_wrist"] = wrist + _unit(square) * WRIST_TO_PINKY * height
+        _wrist_to_pinky(joints, lm, side, min_views, height)
         if f"{side}_wrist" in joints and lm.seen(f"{side}_index", min_views):
             # The hand's template length, towards the index finger.
             u = _unit(lm[f"{side}_index"] - lm[f"{side}_wrist"])
