@@ -283,20 +283,21 @@ def test_carried_links_ride_rigidly_and_bends_stay_within_limits(walk) -> None: 
     assert rest > limit
 
 
-def _bent_arm_cloud(scene, deg: float, rng: np.random.Generator) -> tuple[FusedCloud, np.ndarray]:  # type: ignore[no-untyped-def]
-    """Frame 0 of the clip with the right elbow bent `deg` further, 25% of the points kept; and the
-    true right wrist."""
+def _turned_cloud(
+    scene, joint: str, axis, deg: float, rng: np.random.Generator
+) -> tuple[FusedCloud, np.ndarray]:  # type: ignore[no-untyped-def]
+    """Frame 0 of the clip with everything below `joint` turned `deg` about `axis` at it, 25% of the
+    points kept; and the joints' true positions."""
     from scipy.spatial.transform import Rotation
 
     body = scene.body
     rot, jp = scene.motion.rotations[0].copy(), scene.motion.joints[0].copy()
-    e, w = body.joint("RightForeArm"), body.joint("RightHand")
+    e = body.joint(joint)
     sub = [e]
     for j in range(len(body.parents)):
         if body.parents[j] in sub:
             sub.append(j)
-    d = (jp[w] - jp[e]) / np.linalg.norm(jp[w] - jp[e])
-    axis = np.cross(d, [1.0, 0.0, 0.0])
+    axis = np.asarray(axis, float)
     R = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
     rot[sub] = R @ rot[sub]
     jp[sub] = jp[e] + (jp[sub] - jp[e]) @ R.T
@@ -306,7 +307,18 @@ def _bent_arm_cloud(scene, deg: float, rng: np.random.Generator) -> tuple[FusedC
     k = rng.random(len(v)) < 0.25
     return FusedCloud(
         v[k].astype(np.float32), col[k], np.zeros(k.sum(), np.uint8), n[k].astype(np.float32)
-    ), jp[w]
+    ), jp
+
+
+def _bent_arm_cloud(scene, deg: float, rng: np.random.Generator) -> tuple[FusedCloud, np.ndarray]:  # type: ignore[no-untyped-def]
+    """Frame 0 of the clip with the right elbow bent `deg` further, 25% of the points kept; and the
+    true right wrist."""
+    body = scene.body
+    jp = scene.motion.joints[0]
+    e, w = body.joint("RightForeArm"), body.joint("RightHand")
+    d = (jp[w] - jp[e]) / np.linalg.norm(jp[w] - jp[e])
+    cloud, moved = _turned_cloud(scene, "RightForeArm", np.cross(d, [1.0, 0.0, 0.0]), deg, rng)
+    return cloud, moved[w]
 
 
 @pytest.mark.parametrize("hypotheses", [("l_forearm", "r_forearm"), ()])
@@ -414,6 +426,31 @@ def test_a_forearm_folding_fast_is_followed_by_the_swing_start(walk, swing: bool
         assert max(errs) < 0.04, errs
     else:
         assert errs[-1] > 0.2, errs  # lost without it
+
+
+@pytest.mark.parametrize("axis", [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0)])
+@pytest.mark.parametrize("aim", [True, False])
+def test_an_arm_turned_far_in_one_frame_is_found_by_its_stray_points(walk, axis, aim: bool) -> None:  # type: ignore[no-untyped-def]
+    """The whole right arm turns 70 degrees at the shoulder in one frame (Boxing's punches): ICP
+    from the last pose fits the upper arm to the wrong points, where it passes the moment test,
+    and the arm's own points lie unexplained. Aimed at them (`global_fit.aim_links`), the refit
+    finds the arm: elbow and wrist within 6 cm (0.7-5.1 cm measured); without it, the elbow
+    stays 25-35 cm off."""
+    rng = np.random.default_rng(11)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    cfg = TrackerConfig(global_fit=GlobalFitConfig(aim_links=("l_upperarm", "r_upperarm") if aim else ()))
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
+    cloud, jp = _turned_cloud(walk, "RightArm", axis, 70.0, rng)
+    res = tracker.track(cloud)
+    err = {
+        n: float(np.linalg.norm(res.points_m[tracker.point_names.index(n)] - jp[walk.body.joint(n)]))
+        for n in ("RightForeArm", "RightHand")
+    }
+    if aim:
+        assert max(err.values()) < 0.06, err
+        assert "r_upperarm" in res.refitted
+    else:
+        assert err["RightForeArm"] > 0.15, err
 
 
 @pytest.mark.slow  # tracks 30 frames twice

@@ -20,7 +20,10 @@ cloud Q:
 4. global fitting: segment Q with the fitted skeleton, compare each link's second moments of P_l and
    Q_l (Eq. 4) and refit the links that fail (S-) against the points they should explain (Q-),
    from where ICP left them and from the restarts of `global_fit.restarts` side by side, keeping
-   the refit if it lowers the global error.
+   the refit if it lowers the global error;
+5. stray points: a limb fitted to the wrong points can pass that test while its own points lie
+   unexplained beside it; an upper arm with enough of them near its shoulder is turned to point at
+   them and refitted, its subtree after it, kept if that explains them (`_recover_strays`).
 
 The settings are `config.TrackerConfig`, one section per stage.
 """
@@ -217,6 +220,8 @@ class Tracker:
         self._qn: F64 | None = None  # this frame's normals
         self._refit_wait = np.zeros(L, np.int64)  # frames until a failing link may be refitted again
         self._refit_backoff = np.ones(L, np.int64)
+        self._aim_wait = np.zeros(L, np.int64)  # the same for aimed refits (`_recover_strays`)
+        self._aim_backoff = np.ones(L, np.int64)
         self.frames = 0
 
     def restart(self) -> None:
@@ -227,6 +232,8 @@ class Tracker:
         self._cluster_sums = None
         self._refit_wait = np.zeros(L, np.int64)
         self._refit_backoff = np.ones(L, np.int64)
+        self._aim_wait = np.zeros(L, np.int64)
+        self._aim_backoff = np.ones(L, np.int64)
         self.frames = 0
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -282,6 +289,7 @@ class Tracker:
         known = {lk.name for lk in links}
         named_links = {
             "carried": c.carried, "global_fit.no_refit": c.global_fit.no_refit,
+            "global_fit.aim_links": c.global_fit.aim_links,
             "hypotheses.links": c.hypotheses.links, "joints.bend_limits_deg": tuple(limits),
             "link_max_iterations": tuple(caps), "joints.slack_m": tuple(dict(c.joints.slack_m)),
             "model.link_min_points": tuple(dict(c.model.link_min_points)),
@@ -304,6 +312,12 @@ class Tracker:
         slack = dict(c.joints.slack_m)
         self._slack = np.array([slack.get(lk.name, 0.0) if lk.parent >= 0 else 0.0 for lk in links])
         self._fixed = self._carried | {i for i, lk in enumerate(links) if lk.name in c.global_fit.no_refit}
+        self._aim = [i for i, lk in enumerate(links) if lk.name in c.global_fit.aim_links and lk.parent >= 0]
+        # How far from its joint a link's stray points may lie: the link and its (longest) child.
+        self._reach = np.array(
+            [lk.length_m + max((links[j].length_m for j in self.children_of[i]), default=0.0)
+             for i, lk in enumerate(links)]
+        )  # fmt: skip
 
     def _subtree(self, i: int) -> I64:
         out = [i]
@@ -804,6 +818,11 @@ class Tracker:
             T, labels, gerr, errors = self._global_fit(
                 T, q, qn, cloud.colors, labels, gerr, errors, iterations, refitted
             )
+            self._aim_wait -= 1
+            if self._aim:
+                T, labels, gerr, errors = self._recover_strays(
+                    T, q, qn, cloud.colors, labels, gerr, errors, iterations, refitted
+                )
         t3 = self._now()
         timings["global_ms"] = 1e3 * (t3 - t2)
         timings["total_ms"] = 1e3 * (t3 - t0)
@@ -886,3 +905,73 @@ class Tracker:
             iterations += it2
             refitted.extend(self.skeleton.links[i].name for i in bad)
         return T, labels, gerr, errors
+
+    def _strays(self, q: F64, T: F64, labels: I64) -> dict[int, F64]:
+        """{aim link: its stray points}, for the aim links not waiting out a failed try that have at
+        least `global_fit.aim_share` of their expected point count (their share of the model times
+        this frame's points) explained by no link, within `_reach` of their joint and nearer it than
+        any other aim link's."""
+        free = q[labels < 0]
+        if len(free) == 0:
+            return {}
+        joints = T[self._aim, :3, 3]
+        d = np.linalg.norm(free[:, None, :] - joints[None], axis=2)
+        nearest = np.argmin(d, axis=1)
+        out: dict[int, F64] = {}
+        least = self.cfg.global_fit.aim_share * len(q)
+        for k, i in enumerate(self._aim):
+            mine = (nearest == k) & (d[:, k] < self._reach[i])
+            if self._aim_wait[i] <= 0 and np.count_nonzero(mine) >= least * self.model.share[i]:
+                out[i] = free[mine]
+        return out
+
+    def _recover_strays(
+        self,
+        T: F64,
+        q: F64,
+        qn: F64 | None,
+        colors: U8,
+        labels: I64,
+        gerr: F64,
+        errors: F64,
+        iterations: I64,
+        refitted: list[str],
+    ) -> tuple[F64, I64, F64, F64]:
+        """A limb fitted to the wrong points can pass the moment test while its own points lie
+        unexplained beside it (Boxing's upper arm, turned 65 degrees in one frame, fits the chest's
+        edge). Each aim link with strays (`_strays`) is turned about its joint to point at their
+        centroid and refitted from there, then its subtree from where that leaves it and from the
+        restarts, against the points the other links do not explain. The refit is kept if it
+        explains at least half of the strays and does not raise the global error; else that link
+        waits 1, 2, 4, ... frames before it is tried again. Returns (T, labels, gerr, errors)."""
+        strays = self._strays(q, T, labels)
+        if not strays:
+            return T, labels, gerr, errors
+        L = len(self.skeleton)
+        c = self.cfg.global_fit
+        T_try = T.copy()
+        for i, pts in strays.items():
+            aim = pts.mean(axis=0) - T_try[i, :3, 3]
+            self._turn_subtree(T_try, i, align(T_try[i, :3, 2], aim / max(float(np.linalg.norm(aim)), 1e-9)))
+        moved = sorted({int(j) for i in strays for j in self.subtree[i]})
+        qmask = np.isin(labels, [-1, *moved])
+        it2 = np.zeros(L, np.int64)
+        err2 = errors.copy()
+        self._fit_links(T_try, list(strays), q, qn, colors, qmask.copy(), it2, err2)
+        below = [j for j in moved if j not in strays]
+        self._fit_links(T_try, below, q, qn, colors, qmask, it2, err2, c.restarts)
+        labels2 = self._segment(q, T_try, qn)
+        gerr2 = self._global_errors(T_try, q, labels2)
+        explained = np.count_nonzero(labels < 0) - np.count_nonzero(labels2 < 0)
+        keep = explained >= 0.5 * sum(len(p) for p in strays.values()) and float(
+            np.sum(np.minimum(gerr2, 10.0))
+        ) <= float(np.sum(np.minimum(gerr, 10.0)))
+        aimed = list(strays)
+        if not keep:
+            self._aim_wait[aimed] = self._aim_backoff[aimed]
+            self._aim_backoff[aimed] = np.minimum(2 * self._aim_backoff[aimed], c.max_refit_backoff)
+            return T, labels, gerr, errors
+        self._aim_backoff[aimed] = 1
+        iterations += it2
+        refitted.extend(self.skeleton.links[i].name for i in moved)
+        return T_try, labels2, gerr2, err2

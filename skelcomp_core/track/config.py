@@ -113,12 +113,19 @@ class GlobalFitConfig:
     no_refit: tuple[str, ...] = ("l_hand", "r_hand")  # links never refitted (their own ICP fit stands)
     max_refit_backoff: int = 8  # frames a link whose refits keep failing waits, at most, between tries
     min_cover: float = 0.3  # a link now explaining under this share of its first-frame points fails
+    # Links refitted aimed at the points no link explains near their joint (a limb fitted to the
+    # wrong points passes the moment test: `Tracker._recover_strays`), once those points number
+    # this share of the link's own expected count.
+    aim_links: tuple[str, ...] = ("l_upperarm", "r_upperarm")
+    aim_share: float = 0.35
 
     def __post_init__(self) -> None:
         if self.threshold <= 0 or self.rounds < 0:
             raise ValueError("global_fit.threshold must be > 0 and global_fit.rounds >= 0")
         if unknown := set(self.restarts) - set(RESTARTS):
             raise ValueError(f"unknown global_fit.restarts {sorted(unknown)}: use rest, extended, previous")
+        if self.aim_share <= 0:
+            raise ValueError(f"global_fit.aim_share must be > 0, got {self.aim_share}")
 
 
 @dataclass(frozen=True)
