@@ -942,7 +942,8 @@ class Tracker:
         edge). Each aim link with strays (`_strays`) is turned about its joint to point at their
         centroid and refitted from there, then its subtree from where that leaves it and from the
         restarts, against the points the other links do not explain. The refit is kept if it
-        explains at least half of the strays and does not raise the global error; else that link
+        explains at least half of the strays and does not raise the global error of the links
+        global fitting may refit; else that link
         waits 1, 2, 4, ... frames before it is tried again. Returns (T, labels, gerr, errors)."""
         strays = self._strays(q, T, labels)
         if not strays:
@@ -963,9 +964,12 @@ class Tracker:
         labels2 = self._segment(q, T_try, qn)
         gerr2 = self._global_errors(T_try, q, labels2)
         explained = np.count_nonzero(labels < 0) - np.count_nonzero(labels2 < 0)
+        # The global error is compared without the links global fitting never refits (the hands:
+        # a fist's few points fail the moment test wherever it is).
+        judged = np.array([i not in self._fixed for i in range(L)])
         keep = explained >= 0.5 * sum(len(p) for p in strays.values()) and float(
-            np.sum(np.minimum(gerr2, 10.0))
-        ) <= float(np.sum(np.minimum(gerr, 10.0)))
+            np.sum(np.minimum(gerr2[judged], 10.0))
+        ) <= float(np.sum(np.minimum(gerr[judged], 10.0)))
         aimed = list(strays)
         if not keep:
             self._aim_wait[aimed] = self._aim_backoff[aimed]
