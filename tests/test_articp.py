@@ -187,6 +187,8 @@ def test_config_rejects_nonsense() -> None:
         TrackerConfig(link_max_iterations=(("l_hand", 0),))
     with pytest.raises(ValueError, match=r"global_fit\.restarts"):
         GlobalFitConfig(restarts=("rest", "somewhere"))
+    with pytest.raises(ValueError, match=r"global_fit\.aim_share"):
+        GlobalFitConfig(aim_share=0.0)
     with pytest.raises(ValueError, match=r"global_fit\.threshold"):
         GlobalFitConfig(threshold=0.0)
     with pytest.raises(ValueError, match=r"joints\.slack_m"):
@@ -239,6 +241,8 @@ def test_config_naming_a_link_the_skeleton_lacks_is_rejected(walk) -> None:  # t
         Tracker(skel, cloud, TrackerConfig(hypotheses=HypothesisConfig(links=("l_forarm",))))
     with pytest.raises(ValueError, match="link_max_iterations"):
         Tracker(skel, cloud, TrackerConfig(link_max_iterations=(("tail", 3),)))
+    with pytest.raises(ValueError, match=r"global_fit\.aim_links names links the skeleton lacks: l_upperam"):
+        Tracker(skel, cloud, TrackerConfig(global_fit=GlobalFitConfig(aim_links=("l_upperam",))))
 
 
 def test_iteration_caps_hold_and_uncapped_links_iterate_longer(walk) -> None:  # type: ignore[no-untyped-def]

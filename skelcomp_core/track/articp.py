@@ -938,13 +938,13 @@ class Tracker:
         refitted: list[str],
     ) -> tuple[F64, I64, F64, F64]:
         """A limb fitted to the wrong points can pass the moment test while its own points lie
-        unexplained beside it (Boxing's upper arm, turned 65 degrees in one frame, fits the chest's
-        edge). Each aim link with strays (`_strays`) is turned about its joint to point at their
-        centroid and refitted from there, then its subtree from where that leaves it and from the
-        restarts, against the points the other links do not explain. The refit is kept if it
-        explains at least half of the strays and does not raise the global error of the links
-        global fitting may refit; else that link
-        waits 1, 2, 4, ... frames before it is tried again. Returns (T, labels, gerr, errors)."""
+        unexplained beside it (Boxing's upper arm, turned 65 degrees in one frame, stays 60-120
+        degrees off on other points). Each aim link with strays (`_strays`) is turned about its
+        joint to point at their centroid and refitted from there, then its subtree from where that
+        leaves it and from the restarts, against the points the other links do not explain. The
+        refit is kept if it explains at least half of the strays and does not raise the global
+        error of the links global fitting may refit; else that link waits 1, 2, 4, ... frames
+        before it is tried again. Returns (T, labels, gerr, errors)."""
         strays = self._strays(q, T, labels)
         if not strays:
             return T, labels, gerr, errors
