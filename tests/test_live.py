@@ -530,8 +530,9 @@ def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     """Frame 0 shows nobody (its depth blanked; no truth/): the estimate fails there, and the
     encoder builds the model from the next complete step instead of waiting for a whole loop of the
     capture (a live camera has none); loops then start over at that frame. (The next complete step
-    after a failure can be frame 0 of a later loop of this 12-frame capture, so it may fail there
-    more than once, and only there.)"""
+    after a failure can be frame 0 of a later loop of this short capture, so it may fail there more
+    than once; or its last frame, whose cloud is near the least a person needs: in one CI run frame
+    23 fused to 1470 points, under the 1500, and was refused too. Every failure is counted.)"""
     bare = tmp_path / "empty-start"
     shutil.copytree(live_capture, bare, ignore=shutil.ignore_patterns("truth"))
     for cluster in (bare / "clusters").iterdir():
@@ -550,7 +551,8 @@ def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     assert e is not None and e["skeleton"] == "estimated", e
     assert 1 <= e["model_frame"] < FRAMES, e
     failed = re.findall(r"no skeleton from frame (\d+)", enc.log.read_text(errors="replace"))
-    assert e["init_failures"] == len(failed) >= 1 and set(failed) == {"0"}, (failed, enc.tail())
+    assert e["init_failures"] == len(failed) >= 1 and failed[0] == "0", (failed, enc.tail())
+    assert set(failed) <= {"0", str(FRAMES - 1)}, (failed, enc.tail())
     assert len(e["epochs"]) == 1 and e["capture_loops"] >= 1, e
 
 
