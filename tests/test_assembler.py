@@ -138,28 +138,3 @@ def test_a_tracker_whose_next_steps_fell_out_takes_the_oldest_it_can_still_follo
     st = b.take(now=0.0, catch_up=(0, 4, 2))
     assert st is not None and st.step == 9
 
-
-def test_a_slow_model_build_leaves_the_steps_after_it_to_catch_up_on() -> None:
-    """A model built in 2 s (seen on a loaded host) lets ~30 steps arrive before the tracker's next
-    one. With the encoder's STEPS_KEPT held (while a model is fresh) the steps right after the
-    model frame's are still there to follow; with STEPS_KEPT_LIVE (12, later) they are gone and
-    nothing is within reach: the newest is taken, and the tracker must start over at the next
-    loop. The inbox's box shrinks to STEPS_KEPT_LIVE steps keeping the newest messages."""
-    from services.live.encoder import STEPS_KEPT, STEPS_KEPT_LIVE, _Inbox
-
-    assert STEPS_KEPT >= 30 > STEPS_KEPT_LIVE
-    fresh = StepAssembler(CLUSTERS, timeout_s=0.06, keep=STEPS_KEPT)
-    live = StepAssembler(CLUSTERS, timeout_s=0.06, keep=STEPS_KEPT_LIVE)
-    for a in (fresh, live):
-        for k in range(1, 31):
-            _add(a, k, CLUSTERS, now=0.0)
-    st = fresh.take(now=0.0, catch_up=(0, 4, 2))
-    assert st is not None and st.step == 2
-    st = live.take(now=0.0, catch_up=(0, 4, 2))
-    assert st is not None and st.step == 30
-    box = _Inbox()
-    box.fit(len(CLUSTERS), 0)
-    box.captures.extend((c, None, bytes([k])) for k in range(30) for c in CLUSTERS)
-    assert len(box.captures) == 30 * len(CLUSTERS)
-    box.fit(len(CLUSTERS), 0, STEPS_KEPT_LIVE)
-    assert [m[2][0] for m in box.captures][:: len(CLUSTERS)] == list(range(30 - STEPS_KEPT_LIVE, 30))

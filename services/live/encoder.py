@@ -221,18 +221,9 @@ def _cmd(a: argparse.Namespace) -> int:
 #: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
 #: followed, every 4th loses the person).
 MAX_TRACK_GAP = 4
-#: Steps the assembler holds (~15 MB each for a 10-cluster VGA rig, so up to ~0.5 GB while they
-#: pile up): enough for the tracker to catch up, every CATCH_UP_STRIDE-th step, on the steps that
-#: arrived while it built its model. That takes 0.4-0.6 s on a quiet host, but 2.0 s was seen in
-#: the demo on a loaded one (four services starting on two cores, the host at half speed): with 12
-#: steps kept, the first 18 steps after the model frame were gone, and the tracker waited for the
-#: replay's next loop (10 s: 9.2-9.8 fps over the 30 s demo). 32 steps are 2.1 s.
-STEPS_KEPT = 32
-#: FRESH_S after a model is built the boxes shrink to this many steps (0.8 s): kept 32 deep for
-#: good, a tracker that fell behind would work through a backlog that deep, every frame it
-#: published up to 2 s late (seen: p95 latency 2.0-2.2 s in a demo); it starts over instead.
-STEPS_KEPT_LIVE = 12
-FRESH_S = 10.0
+#: Steps the assembler holds (~15 MB each for a 10-cluster VGA rig): enough for the tracker to
+#: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
+STEPS_KEPT = 12
 CATCH_UP_STRIDE = 2
 #: An estimate over several frames (--init-frames) waits at most this long for the bridge's next step.
 REFINE_WAIT_S = 2.0
@@ -345,7 +336,6 @@ class _Inbox:
         self.model_tag = struct.pack("<I", 0)  # the frame field of that frame's capture tags
         self.model_frame: collections.deque[Message] = collections.deque(maxlen=64)
         self.received = 0
-        self.steps = STEPS_KEPT
 
     def on_capture(self, sample: zenoh.Sample) -> None:
         att = sample.attachment
@@ -357,12 +347,11 @@ class _Inbox:
         self.received += 1
         self.wake.set()
 
-    def fit(self, clusters: int, model_frame: int, steps: int = STEPS_KEPT) -> None:
-        """Size the boxes for the rig. They hold the assembler's `steps` time steps of payloads
+    def fit(self, clusters: int, model_frame: int) -> None:
+        """Size the boxes for the rig. They hold the assembler's STEPS_KEPT time steps of payloads
         (copies: zenoh's shared-memory pool of the publisher is not pinned by them): the steps that
         arrive while the model is built are there to catch up on."""
-        self.captures = collections.deque(self.captures, maxlen=steps * clusters)
-        self.steps = steps
+        self.captures = collections.deque(self.captures, maxlen=STEPS_KEPT * clusters)
         self.model_frame = collections.deque(self.model_frame, maxlen=2 * clusters)
         self.model_tag = struct.pack("<I", model_frame)
 
@@ -577,7 +566,6 @@ class Encoder(Service):
         self.seq = 0
         self.last_frame = -1
         self.last_tracked_step = 0  # the publisher's step number of the last tracked time step
-        self.fresh_until = 0.0  # until then the boxes hold STEPS_KEPT steps (a model was just built)
         self.publisher_restarts = 0
         self.restart = False  # the capture looped: start over from the model frame's pose
         self.waiting_logged = False
@@ -756,9 +744,6 @@ class Encoder(Service):
             and self.last_frame > self._model_frame(rig)
             and rig.assembler.holds(self._model_frame(rig))
         )
-        if self.fresh_until and now >= self.fresh_until:
-            self._keep(rig, STEPS_KEPT_LIVE)  # caught up on the model's backlog long since
-            self.fresh_until = 0.0
         behind = (self.last_tracked_step, MAX_TRACK_GAP, CATCH_UP_STRIDE)
         return rig.assembler.take(
             now,
@@ -877,16 +862,10 @@ class Encoder(Service):
         self.estimate.start(rig, frames, step, t_init)
         self.last_tracked_step = step.step
 
-    def _keep(self, rig: _Rig, steps: int) -> None:
-        """Hold `steps` time steps in the inbox and the assembler (STEPS_KEPT, STEPS_KEPT_LIVE)."""
-        if steps != rig.assembler.keep:
-            rig.assembler.keep = steps
-            self.inbox.fit(len(rig.names), self._model_frame(rig), steps)
-
     def _model_built_at(self, rig: _Rig, frame: int) -> None:
         if frame != self._model_frame(rig):  # built at a later step than the rig's frame
             self.model_at = frame
-            self.inbox.fit(len(rig.names), frame, self.inbox.steps)
+            self.inbox.fit(len(rig.names), frame)
             self.log.info("the model frame is now frame %d (loops start over there)", frame)
         self.anywhere = False
 
@@ -1054,8 +1033,6 @@ class Encoder(Service):
             self.epoch = (self.epoch + 1) % U32
             new.set_epoch(self.epoch)
         self.enc = new
-        self._keep(rig, STEPS_KEPT)  # the steps that come while it is handed on and caught up on
-        self.fresh_until = time.monotonic() + FRESH_S
         if self.loss is not None:
             self.loss.new_model(new.tracker.unexplained0)
         t_built = time.perf_counter()
