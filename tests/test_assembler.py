@@ -137,4 +137,3 @@ def test_a_tracker_whose_next_steps_fell_out_takes_the_oldest_it_can_still_follo
         _add(b, k, CLUSTERS, now=0.0)
     st = b.take(now=0.0, catch_up=(0, 4, 2))
     assert st is not None and st.step == 9
-
