@@ -257,7 +257,7 @@ def test_demo_json_two_sites(tiny_data: Path, tmp_path: Path) -> None:
         _cli(
             "demo",
             "--duration",
-            "10",
+            "20",  # 10 s was too short once: on a slow host the sites took 10 s to start
             "--json",
             "--data",
             str(tiny_data),
