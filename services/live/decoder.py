@@ -41,13 +41,10 @@ import zenoh
 from protocol import (
     FrameFlags,
     FramePacket,
-    InvalidField,
-    MessageKind,
     ModelPacket,
     ProtocolError,
     StatsMessage,
     decode_as,
-    peek_kind,
 )
 from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float, parse_sink, positive_int
 from services.live import topics
@@ -56,7 +53,7 @@ from services.live.rerun_sink import PART_S, RerunSink, skeleton_strips
 from services.runtime import Service, percentile, rounded, setup_logging
 from services.stream import StreamDecoder
 
-M = TypeVar("M", ModelPacket, FramePacket, StatsMessage)  # the messages the decoder reads
+M = TypeVar("M", ModelPacket, StatsMessage)  # the messages the main thread decodes
 #: What the rebuild of a decoded frame raises for a valid packet its model cannot use (maps of the
 #: wrong size, corrupt map data, a mismatched epoch): a counted rejection, never fatal.
 REBUILD_REJECTS = (ValueError, KeyError, IndexError)
@@ -188,42 +185,42 @@ class DecoderCounts:
 class _Inbox:
     """What the zenoh callbacks hand the main thread; they only enqueue and wake it.
 
-    A frame's 8-byte header is checked here, before it is queued: a flood of garbage on the frame
-    topic would otherwise fill the bounded queue faster than the main thread can reject it, and push
-    the real frames off its end. What fails is only counted (`header_rejects`, the newest reason)
-    for the main thread to log and add to its rejections."""
+    A frame packet is decoded here, before it is queued, and only a valid one is: a flood of
+    garbage on the frame topic (even under a valid header) would otherwise fill the bounded queue
+    faster than the main thread, busy rebuilding and logging, can reject it, and push the real
+    frames off its end (a loaded CI run lost 2 of 21 that way with only the header checked here).
+    What fails is only counted (`take_rejects`: how many, the newest reason) for the main thread to
+    log and add to its rejections."""
 
     def __init__(self) -> None:
         self.wake = threading.Event()
-        self.frames: collections.deque[bytes] = collections.deque(maxlen=256)
+        self.frames: collections.deque[tuple[bytes, FramePacket]] = collections.deque(maxlen=256)
         self.models: collections.deque[bytes] = collections.deque(maxlen=4)
         self.stats: collections.deque[bytes] = collections.deque(maxlen=16)
-        self.overflow = 0  # frames that fell off a full queue
+        self.overflow = 0  # valid frames that fell off a full queue
         self._lock = threading.Lock()
-        self._header_rejects = 0
-        self._header_last = ""
+        self._rejects = 0
+        self._reject_last = ""
 
     def on_frame(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
         try:
-            kind = peek_kind(data)
-            if kind != MessageKind.FRAME:
-                raise InvalidField(f"packet: a {getattr(kind, 'name', kind)} message on the frame topic")
+            fp = decode_as(data, FramePacket)
         except ProtocolError as e:
             with self._lock:
-                self._header_rejects += 1
-                self._header_last = str(e)
+                self._rejects += 1
+                self._reject_last = str(e)
             return
         if len(self.frames) == self.frames.maxlen:
             self.overflow += 1
-        self.frames.append(data)
+        self.frames.append((data, fp))
         self.wake.set()
 
-    def take_header_rejects(self) -> tuple[int, str]:
-        """The frames refused by their header since the last call, and the newest reason."""
+    def take_rejects(self) -> tuple[int, str]:
+        """The frame packets refused since the last call, and the newest reason."""
         with self._lock:
-            n, last = self._header_rejects, self._header_last
-            self._header_rejects = 0
+            n, last = self._rejects, self._reject_last
+            self._rejects = 0
         return n, last
 
     def on_model(self, sample: zenoh.Sample) -> None:
@@ -251,7 +248,8 @@ class Decoder(Service):
         self.counts = DecoderCounts()
         self.dec = StreamDecoder()
         self.models: dict[int, ModelPacket] = {}
-        self.held: collections.deque[bytes] = collections.deque(maxlen=32)  # frames awaiting their model
+        # frames awaiting their model
+        self.held: collections.deque[tuple[bytes, FramePacket]] = collections.deque(maxlen=32)
         self.last_query = -1e9
         self.last_seq: dict[int, int] = {}
         self.epochs: list[int] = []
@@ -333,14 +331,14 @@ class Decoder(Service):
         self.inbox.wake.clear()
         for data, m in self._drain(self.inbox.models, ModelPacket, "model"):
             self._add_model(data, m)
-        for data, fp in self._drain(self.inbox.frames, FramePacket, "frame"):
-            self._frame(data, fp)
+        while self.inbox.frames:
+            self._frame(*self.inbox.frames.popleft())
             if self.cfg.max_frames and self.counts.frames_decoded >= self.cfg.max_frames:
                 self.runner.stop.set()
                 break
         for _, st in self._drain(self.inbox.stats, StatsMessage, "stats"):
             self._add_quality(st)
-        n, last = self.inbox.take_header_rejects()
+        n, last = self.inbox.take_rejects()
         if n:
             self.counts.rejected += n
             self.rejects_unlogged["frame"] += n
@@ -446,7 +444,7 @@ class Decoder(Service):
         if model is None:  # hold it: the model may be a moment behind on another topic
             if len(self.held) == self.held.maxlen:
                 self.counts.no_model += 1
-            self.held.append(data)
+            self.held.append((data, fp))
             self._query_model()
             return False
         self.dec.set_model(model)
