@@ -524,6 +524,45 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     assert enc.stop() == 0, enc.tail()
 
 
+def test_a_model_built_slowly_is_caught_up_on_not_waited_a_loop_for(live_capture: Path, site: Site) -> None:
+    """A given skeleton's model is built in the background too. Not done at once (here: at once is
+    never, --build-wait-ms 0; on a loaded host the build took 2 s, and the steps after the model
+    frame left the inbox meanwhile), the steps that come in are kept small and the tracker catches
+    up along them: the one pass of the capture is followed from frame 0, with no loop to wait for."""
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start(
+        "encoder", "encoder", "--site", "W", "--connect", ep(p), "--build-wait-ms", "0", *ENCODER_ARGS
+    )
+    dec = site.start("decoder", "decoder", "--watch", "W", "--connect", ep(p), "--rerun", "none")
+    rep = site.start(
+        "replay",
+        "replay",
+        str(live_capture),
+        *given_skeleton(live_capture),
+        "--site",
+        "W",
+        "--connect",
+        ep(p),
+    )
+    assert rep.proc.wait(60) == 0, rep.tail()
+    r = rep.state()
+    assert r is not None
+    site.wait(
+        "the encoder to take the last step", lambda: field(enc, "steps_received") == r["frames_published"]
+    )
+    assert enc.stop() == 0, enc.tail()
+    e = enc.state()
+    assert e is not None and e["skeleton"] == "rig" and len(e["epochs"]) == 1, e
+    assert e["steps_bridged"] >= 1 and e["gap_restarts"] == 0 and e["capture_loops"] == 0, e
+    n = e["frames_encoded"]
+    assert n >= 2 and e["frames_failed"] == 0, e
+    site.wait(f"the decoder to rebuild all {n} frames", lambda: field(dec, "frames_decoded") == n)
+    assert dec.stop() == 0
+    d = dec.state()
+    assert d is not None and d["frames_lost"] == 0 and d["rejected"] == 0 and d["epochs"] == 1
+
+
 def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     live_capture: Path, site: Site, tmp_path: Path
 ) -> None:

@@ -42,12 +42,14 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import logging
 import math
 import struct
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,6 +84,13 @@ from skelcomp_core.track.refine import EVERY, FRAMES, refined
 U32 = 2**32
 
 
+#: A model of a given skeleton is built in the background too; if it is done within this long (0.1
+#: s on a quiet host), its own step is encoded as the first frame, the inbox holding the steps
+#: since; else the bridge keeps them (a loaded host took 2 s, and the steps right after the model
+#: frame left the inbox: the tracker waited for the replay's next loop, up to 10 s).
+BUILD_WAIT_S = 0.4
+
+
 @dataclass(frozen=True)
 class EncoderConfig:
     site: str
@@ -102,6 +111,7 @@ class EncoderConfig:
     init_frames: int = FRAMES  # the median of this many frames' estimates, init_every apart (1: one)
     init_every: int = EVERY
     reinit_after_s: float = 1.0  # the person lost this long: estimate the skeleton again (0: never)
+    build_wait_s: float = BUILD_WAIT_S
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -174,6 +184,15 @@ def add_parser(sub: Subcommands) -> None:
         "skeleton the stream started from; 0: never (default 1)",
     )
     p.add_argument(
+        "--build-wait-ms",
+        type=args.nonneg_float,
+        default=1e3 * BUILD_WAIT_S,
+        metavar="MS",
+        help="a given skeleton's model is built in the background; done within MS, its own step is "
+        "the stream's first frame, else the steps that arrive meanwhile are kept small and tracked "
+        f"after it (default {1e3 * BUILD_WAIT_S:g})",
+    )
+    p.add_argument(
         "--no-adapt",
         action="store_true",
         help="keep the residual level whatever the receivers report (see services/live/adapt.py)",
@@ -213,6 +232,7 @@ def _cmd(a: argparse.Namespace) -> int:
         init_frames=a.init_frames,
         init_every=a.init_every,
         reinit_after_s=a.reinit_after,
+        build_wait_s=a.build_wait_ms / 1e3,
     )
     return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
 
@@ -406,8 +426,10 @@ Kept = tuple[int, int, FusedCloud, tuple[str, ...]]  # a bridge's step: (step, f
 
 class _Estimate:
     """A skeleton estimated from a model step in a background thread (`pose2d.estimate`: about a
-    second by keypoints, a few by geometry), and the bridge the encoder keeps meanwhile: each later
-    step, fused small for the tracker, as (step, frame, cloud, missing clusters).
+    second by keypoints, a few by geometry), the stream encoder built from it there too (`make`),
+    and the bridge the encoder keeps meanwhile: each later step, fused small for the tracker, as
+    (step, frame, cloud, missing clusters). With a `given` skeleton the thread only builds the
+    stream encoder (`result` stays None).
 
     With `frames` > 1 the thread goes on as `skelcomp init` does (track/refine.py): it tracks the
     model step's estimate along the bridge as the steps arrive, estimates the steps `every` frames
@@ -415,9 +437,20 @@ class _Estimate:
     back to the model frame. It stops at the last of them, when the bridge breaks (a loop or a gap
     clears it) or after REFINE_WAIT_S without a new step, with what it has."""
 
-    def __init__(self, method: str, stride: int, frames: int = 1, every: int = EVERY) -> None:
+    def __init__(
+        self,
+        method: str,
+        stride: int,
+        make: Callable[[Skeleton, FusedCloud], StreamEncoder],
+        given: Skeleton | None = None,
+        frames: int = 1,
+        every: int = EVERY,
+    ) -> None:
         self.method, self.stride = method, stride
+        self.make, self.given = make, given
         self.frames, self.every = frames, every
+        self.built: StreamEncoder | None = None  # the stream encoder of the skeleton, once made
+        self.t_built = 0.0  # perf_counter() when it was
         self.dense0: FusedCloud | None = None  # the model step's cloud
         self.frame = self.step = -1  # the model step's capture frame and publisher step number
         self.t_init = 0.0
@@ -433,9 +466,10 @@ class _Estimate:
     def start(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
         self.frame, self.step, self.t_init = step.frame, step.step, t_init
         self.dense0 = _model_cloud(rig, frames, self.stride)
-        # Copies: the step's buffers are reused while the thread reads them.
-        colors = [np.array(frames[n].color_rgb) for n in rig.names]
-        depths = [np.array(frames[n].depth_mm) for n in rig.names]
+        # Copies: the step's buffers are reused while the thread reads them (a build alone needs none).
+        want = self.given is None
+        colors = [np.array(frames[n].color_rgb) for n in rig.names] if want else []
+        depths = [np.array(frames[n].depth_mm) for n in rig.names] if want else []
         self._thread = threading.Thread(
             target=self._run,
             args=(rig.cameras, colors, depths, self.dense0),
@@ -457,8 +491,13 @@ class _Estimate:
 
     def _run(self, cameras: list[Camera], colors: list[Any], depths: list[Any], cloud: FusedCloud) -> None:
         try:
-            res = pose2d.estimate(cameras, colors, depths, cloud, self.method)
-            self.result = self._refined(cameras, res, cloud) if self.frames > 1 else res
+            skeleton = self.given
+            if skeleton is None:
+                res = pose2d.estimate(cameras, colors, depths, cloud, self.method)
+                self.result = self._refined(cameras, res, cloud) if self.frames > 1 else res
+                skeleton = self.result.skeleton
+            self.built = self.make(skeleton, cloud)
+            self.t_built = time.perf_counter()
         except Exception as e:  # handed to the main thread, which logs or raises it
             self.result = e
 
@@ -502,6 +541,12 @@ class _Estimate:
         self.looped |= looped
         self.bridge = []
         self._grown.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to `timeout_s` for the thread; True if it is done."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        return self.done
 
     @property
     def done(self) -> bool:
@@ -833,9 +878,15 @@ class Encoder(Service):
                     )
                     self.waiting_logged = True
                 return False
-            if not self._build_model(rig, frames, t_init):  # no skeleton yet: estimate one
-                self._start_estimate(rig, frames, step, t_init)
+            # The model is built in the background (the skeleton estimated first, if there is none);
+            # built soon, this step is the stream's first frame, else the bridge runs on from it.
+            est = self._start_estimate(rig, frames, step, t_init)
+            if est.given is None or not est.wait(self.cfg.build_wait_s):
                 return False
+            self.estimate = None
+            if not self._estimated(rig, est):
+                return False
+            self._build_model(est)
             self._model_built_at(rig, step.frame)
         elif self.restart:
             # After a loop the tracker starts over at the model frame, the one frame whose pose
@@ -851,16 +902,30 @@ class Encoder(Service):
                 self.loss.restart()
         return True
 
-    def _start_estimate(self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float) -> None:
-        """Estimate the skeleton from this (complete) step in the background; the bridge runs on
-        from it (`_take`). Over --init-frames frames at the start; from this step alone after a loss
-        (`_lost`), where the person must be found again at once: over several frames, a short
-        replayed loop would wrap before the estimate ends, and its bridge with it."""
+    def _start_estimate(
+        self, rig: _Rig, frames: dict[str, CaptureFrame], step: Step, t_init: float
+    ) -> _Estimate:
+        """Build the model from this (complete) step in the background, the skeleton estimated
+        first where none is given; the bridge runs on from it (`_take`). The estimate is over
+        --init-frames frames at the start; from this step alone after a loss (`_lost`), where the
+        person must be found again at once: over several frames, a short replayed loop would wrap
+        before the estimate ends, and its bridge with it."""
         cfg = self.cfg
-        count = 1 if self.reestimate else cfg.init_frames
-        self.estimate = _Estimate(cfg.init_method, cfg.model_stride, count, cfg.init_every)
-        self.estimate.start(rig, frames, step, t_init)
+        given = self._initial_skeleton(rig)
+        count = 1 if self.reestimate or given is not None else cfg.init_frames
+        make = functools.partial(
+            StreamEncoder,
+            raw_bytes_per_frame=rig.raw_bytes,
+            fps=rig.info.fps,
+            cfg=CompressConfig(
+                level=self.level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
+            ),
+            epoch=self.epoch,
+        )
+        est = self.estimate = _Estimate(cfg.init_method, cfg.model_stride, make, given, count, cfg.init_every)
+        est.start(rig, frames, step, t_init)
         self.last_tracked_step = step.step
+        return est
 
     def _model_built_at(self, rig: _Rig, frame: int) -> None:
         if frame != self._model_frame(rig):  # built at a later step than the rig's frame
@@ -870,13 +935,14 @@ class Encoder(Service):
         self.anywhere = False
 
     def _bridge(self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]) -> bool:
-        """A step taken while the skeleton is estimated in the background. Until it is done, each
-        later step is fused at the tracker's stride and kept (the bridge: a few seconds of small
-        clouds, not of camera frames). Once it is, the model is built from the estimate's step and
-        the tracker catches up along the bridge (every CATCH_UP_STRIDE-th cloud), this step and the
+        """A step taken while the model is built in the background (the skeleton estimated first
+        where none is given; a given one's build alone took 2 s on a loaded host). Until it is
+        done, each later step is fused at the tracker's stride and kept (the bridge: a few seconds
+        of small clouds, not of camera frames). Once it is, the model is taken into use and the
+        tracker catches up along the bridge (every CATCH_UP_STRIDE-th cloud), this step and the
         ones that arrive meanwhile included (`_extend`): a live camera, which never loops back to
-        the model frame, is followed from there. True when this step is to be encoded (never: it is
-        the bridge's)."""
+        the model frame, is followed from there. True when this step is to be encoded (never: it
+        is the bridge's)."""
         est = self.estimate
         assert est is not None
         if not est.done:
@@ -885,7 +951,7 @@ class Encoder(Service):
                 # The capture looped, or steps were lost: a bridge must run on from the model frame.
                 if est.bridge or not est.dropped:
                     self.log.info(
-                        "frame %d (step %d) after frame %d while the skeleton is estimated: no path on "
+                        "frame %d (step %d) after frame %d while the model is built: no path on "
                         "from the model frame; %d steps kept so far dropped",
                         step.frame, step.step, prev, len(est.bridge),
                     )  # fmt: skip
@@ -909,8 +975,7 @@ class Encoder(Service):
         if step.step - (bridge[-1][0] if bridge else est.step) > MAX_TRACK_GAP:
             self._no_path(rig, est, step)
             return False
-        if not self._build_model(rig, {}, est.t_init, est.dense0):
-            return False
+        self._build_model(est)
         self._model_built_at(rig, est.frame)
         bridge.append((step.step, step.frame, self._small_cloud(rig, frames), miss))
         self._catch_up(rig, est, bridge)
@@ -922,13 +987,13 @@ class Encoder(Service):
             # The replay looped while the skeleton was estimated (a capture shorter than the
             # estimate): build the model at the estimate's frame anyway, and the tracker starts
             # there when the next loop comes to it, as after any loop.
-            if self._build_model(rig, {}, est.t_init, est.dense0):
-                self._model_built_at(rig, est.frame)
-                self.restart = True
-                self.log.info(
-                    "the capture looped while the skeleton was estimated: tracking starts at frame %d "
-                    "of the next loop", est.frame,
-                )  # fmt: skip
+            self._build_model(est)
+            self._model_built_at(rig, est.frame)
+            self.restart = True
+            self.log.info(
+                "the capture looped while the model was built: tracking starts at frame %d of the "
+                "next loop", est.frame,
+            )  # fmt: skip
             return
         # The steps right after the model frame's were lost (while it was awaited, they were not
         # kept). Estimate again at the next complete step, and build the model there.
@@ -955,7 +1020,7 @@ class Encoder(Service):
             k += 1
         self.last_frame = last_frame
         self.log.info(
-            "the tracker caught up on %d steps kept while the skeleton was estimated",
+            "the tracker caught up on %d steps kept while the model was built",
             self.counts.steps_bridged,
         )
 
@@ -985,8 +1050,9 @@ class Encoder(Service):
             bridge.append((s.step, s.frame, self._small_cloud(rig, frames), miss))
 
     def _estimated(self, rig: _Rig, est: _Estimate) -> bool:
-        """Take a finished estimate's result: True with self.estimated set; False, counted and
-        logged, when its frame showed no person (the next complete step tries again)."""
+        """Take a finished background build: True with its stream encoder made (and, where the
+        skeleton was estimated, self.estimated set); False, counted and logged, when its frame
+        showed no person (the next complete step tries again)."""
         res = est.result
         if isinstance(res, InitError):
             self.counts.init_failures += 1
@@ -995,9 +1061,13 @@ class Encoder(Service):
                 "no skeleton from frame %d (%s); trying again at the next complete step", est.frame, res
             )
             return False
+        if isinstance(res, BaseException):
+            raise RuntimeError(f"building the model failed: {res}") from res
+        assert est.built is not None  # the thread sets one of the two
         if not isinstance(res, InitResult):
-            raise RuntimeError(f"the skeleton estimate failed: {res}") from res
+            return True  # a given skeleton's
         self.estimated, self.init_confidence = res.skeleton, res.confidence
+        self.skeleton_source = "estimated"
         self.counts.init_frames_used = res.frames_used
         self.log.info(
             "skeleton estimated from frame %d in %.1f s by %s (a %.2f m person, confidence %.2f; the "
@@ -1006,28 +1076,12 @@ class Encoder(Service):
         )  # fmt: skip
         return True
 
-    def _build_model(
-        self, rig: _Rig, frames: dict[str, CaptureFrame], t_init: float, dense0: FusedCloud | None = None
-    ) -> bool:
-        """A new stream encoder from the model frame's complete step; a new epoch if its model
-        differs from the last one sent. False if there is no skeleton for it yet."""
-        cfg = self.cfg
-        skeleton = self._initial_skeleton(rig)
-        if skeleton is None:
-            return False
-        dense0 = dense0 if dense0 is not None else _model_cloud(rig, frames, cfg.model_stride)
+    def _build_model(self, est: _Estimate) -> None:
+        """Take the stream encoder built in the background from the model frame's step; a new
+        epoch if its model differs from the last one sent."""
+        new = est.built
+        assert new is not None
         self.restart = False
-        ccfg = CompressConfig(
-            level=self.level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
-        )
-        new = StreamEncoder(
-            skeleton,
-            dense0,
-            raw_bytes_per_frame=rig.raw_bytes,
-            fps=rig.info.fps,
-            cfg=ccfg,
-            epoch=self.epoch,
-        )
         same = self.model_bytes is not None and encode(new.model) == self.model_bytes
         if self.model_bytes is not None and not same:
             self.epoch = (self.epoch + 1) % U32
@@ -1037,18 +1091,17 @@ class Encoder(Service):
             self.loss.new_model(new.tracker.unexplained0)
         t_built = time.perf_counter()
         if self.worker is not None:
-            self.worker.set_model(new.model, ccfg)
-        self.init_s.append(time.perf_counter() - t_init)
+            self.worker.set_model(new.model, new.cfg)
+        self.init_s.append(time.perf_counter() - est.t_init)
         self.log.info(
-            "model built in %.2f s (%.2f s of it the encoder, %.2f s handing it to the worker)",
-            self.init_s[-1], t_built - t_init, time.perf_counter() - t_built,
+            "model built in %.2f s (%.2f s of it the background build, %.2f s handing it to the worker)",
+            self.init_s[-1], est.t_built - est.t_init, time.perf_counter() - t_built,
         )  # fmt: skip
         if not same:
             self.seq = 0
             self.epochs.append(self.epoch)
             self._publish_model("new" if len(self.epochs) == 1 else "changed")
         self.waiting_logged = False
-        return True
 
     def _initial_skeleton(self, rig: _Rig) -> Skeleton | None:
         """--skeleton, else the rig's, else the one estimated from the model frame (kept for the
