@@ -563,6 +563,39 @@ def test_a_model_built_slowly_is_caught_up_on_not_waited_a_loop_for(live_capture
     assert d is not None and d["frames_lost"] == 0 and d["rejected"] == 0 and d["epochs"] == 1
 
 
+def test_a_given_skeleton_is_built_at_its_own_frame_when_the_steps_after_it_are_lost(
+    live_capture: Path, site: Site
+) -> None:
+    """A given skeleton's pose is its frame's alone: wherever the steps after that frame go while its
+    model is built (here: replayed at 20x speed, the build not waited for, so most are dropped and
+    the bridge breaks and starts over at each loop), the model is built at that frame and the
+    tracker starts from it, never from that pose at a later frame. A clean clone's first demo once
+    did build it at a later frame (after the steps 1-12 were lost): the model segmented no point and
+    the packer refused every frame. Whether this run takes that exact path depends on timing (the
+    bridge across a loop is the usual one); the model and the frames are checked either way."""
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start(
+        "encoder", "encoder", "--site", "G", "--connect", ep(p), "--build-wait-ms", "0", *ENCODER_ARGS
+    )
+    dec = site.start("decoder", "decoder", "--watch", "G", "--connect", ep(p), "--rerun", "none")
+    site.start(
+        "replay", "replay", str(live_capture), *given_skeleton(live_capture),
+        "--site", "G", "--connect", ep(p), "--loop", "--fps", "300",
+    )  # fmt: skip
+    site.wait("frames decoded", lambda: field(dec, "frames_decoded") >= 10, 90)
+    probe = zenoh_client(p)
+    try:
+        model = site.wait("an answer to a model query", lambda: query_model(probe, "G"))
+    finally:
+        probe.close()
+    assert len(model.colors) > 1000  # the whole person segmented at frame 0
+    assert enc.stop() == 0, enc.tail()
+    e = enc.state()
+    assert e is not None and e["frames_failed"] == 0 and len(e["epochs"]) == 1, e
+    assert e["skeleton"] == "rig" and e["init_retries"] == 0, e
+
+
 def test_nobody_in_the_first_frame_builds_the_model_at_the_next_complete_step(
     live_capture: Path, site: Site, tmp_path: Path
 ) -> None:

@@ -983,16 +983,18 @@ class Encoder(Service):
 
     def _no_path(self, rig: _Rig, est: _Estimate, step: Step) -> None:
         """A finished estimate with no tracked path from its frame to this step."""
-        if est.looped:
-            # The replay looped while the skeleton was estimated (a capture shorter than the
-            # estimate): build the model at the estimate's frame anyway, and the tracker starts
-            # there when the next loop comes to it, as after any loop.
+        if est.looped or est.given is not None:
+            # The replay looped while the model was built (a capture shorter than the estimate),
+            # or the steps right after a given skeleton's frame were lost (its pose is that
+            # frame's alone: it cannot be built at a later one): build the model at the model
+            # frame anyway, and the tracker starts there when the next loop comes to it, as after
+            # any loop.
             self._build_model(est)
             self._model_built_at(rig, est.frame)
             self.restart = True
             self.log.info(
-                "the capture looped while the model was built: tracking starts at frame %d of the "
-                "next loop", est.frame,
+                "%s while the model was built: tracking starts at frame %d of the next loop",
+                "the capture looped" if est.looped else "the steps after its frame were lost", est.frame,
             )  # fmt: skip
             return
         # The steps right after the model frame's were lost (while it was awaited, they were not

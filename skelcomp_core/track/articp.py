@@ -921,7 +921,8 @@ class Tracker:
         least = self.cfg.global_fit.aim_share * len(q)
         for k, i in enumerate(self._aim):
             mine = (nearest == k) & (d[:, k] < self._reach[i])
-            if self._aim_wait[i] <= 0 and np.count_nonzero(mine) >= least * self.model.share[i]:
+            # At least one point: a link with no model points (share 0) has no strays to aim at.
+            if self._aim_wait[i] <= 0 and np.count_nonzero(mine) >= max(1.0, least * self.model.share[i]):
                 out[i] = free[mine]
         return out
 
