@@ -258,8 +258,9 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     e = enc.state()
     assert e is not None and not e["running"]
     n = e["frames_encoded"]
-    # Every step was either encoded or dropped for being stale; the model step is encoded first.
-    assert n >= 2 and n + e["steps_dropped"] == published, e
+    # Every step was either encoded, dropped for being stale, or (the model not built within
+    # --build-wait-ms on a loaded host) kept small for the bridge.
+    assert n >= 2 and n + e["steps_dropped"] + e["steps_kept"] == published, e
     # The replay publishes with congestion control DROP: a loaded machine may lose a capture
     # message on the way (seen once in CI: the last step, which no newer complete step closes,
     # then times out incomplete). A step may be encoded incomplete only for a message lost so.

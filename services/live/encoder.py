@@ -330,7 +330,8 @@ class EncoderCounts:
     gap_restarts: int = 0  # restarts because too many steps passed since the last tracked one
     rejected: int = 0  # capture packets that did not decode or fit the rig
     init_failures: int = 0  # model frames on which no skeleton could be estimated (no person)
-    steps_bridged: int = 0  # fused while the skeleton was being estimated, then tracked to catch up
+    steps_bridged: int = 0  # of those kept, the ones tracked to catch up (every CATCH_UP_STRIDE-th)
+    steps_kept: int = 0  # taken while the model was built or caught up on: the bridge's, never encoded
     init_retries: int = 0  # estimates done again: no steps had been kept from their frame on
     reinits: int = 0  # skeletons estimated again because the tracker had lost the person
     init_frames_used: int = 0  # the last estimated skeleton is the median of this many frames' estimates
@@ -426,10 +427,9 @@ Kept = tuple[int, int, FusedCloud, tuple[str, ...]]  # a bridge's step: (step, f
 
 class _Estimate:
     """A skeleton estimated from a model step in a background thread (`pose2d.estimate`: about a
-    second by keypoints, a few by geometry), the stream encoder built from it there too (`make`),
-    and the bridge the encoder keeps meanwhile: each later step, fused small for the tracker, as
-    (step, frame, cloud, missing clusters). With a `given` skeleton the thread only builds the
-    stream encoder (`result` stays None).
+    second by keypoints, a few by geometry), and the bridge the encoder keeps meanwhile: each later
+    step, fused small for the tracker, as (step, frame, cloud, missing clusters). With a `given`
+    skeleton the thread builds its stream encoder instead (`build`, `make`; `result` stays None).
 
     With `frames` > 1 the thread goes on as `skelcomp init` does (track/refine.py): it tracks the
     model step's estimate along the bridge as the steps arrive, estimates the steps `every` frames
@@ -491,13 +491,11 @@ class _Estimate:
 
     def _run(self, cameras: list[Camera], colors: list[Any], depths: list[Any], cloud: FusedCloud) -> None:
         try:
-            skeleton = self.given
-            if skeleton is None:
+            if self.given is None:
                 res = pose2d.estimate(cameras, colors, depths, cloud, self.method)
                 self.result = self._refined(cameras, res, cloud) if self.frames > 1 else res
-                skeleton = self.result.skeleton
-            self.built = self.make(skeleton, cloud)
-            self.t_built = time.perf_counter()
+            else:
+                self.build(self.given)
         except Exception as e:  # handed to the main thread, which logs or raises it
             self.result = e
 
@@ -541,6 +539,15 @@ class _Estimate:
         self.looped |= looped
         self.bridge = []
         self._grown.set()
+
+    def build(self, skeleton: Skeleton) -> StreamEncoder:
+        """The stream encoder of `skeleton` on the model step's cloud: in the thread for a given
+        skeleton; after an estimate, in the main thread once it has taken it (a short replayed
+        loop leaves an estimate little time to spare before it wraps)."""
+        assert self.dense0 is not None
+        self.built = self.make(skeleton, self.dense0)
+        self.t_built = time.perf_counter()
+        return self.built
 
     def wait(self, timeout_s: float) -> bool:
         """Wait up to `timeout_s` for the thread; True if it is done."""
@@ -868,6 +875,7 @@ class Encoder(Service):
         when the tracker must start at the model frame; False while waiting for that frame."""
         t_init = time.perf_counter()
         if need_init and self.estimate is not None:
+            self.counts.steps_kept += 1
             return self._bridge(rig, step, frames, miss)
         if need_init:
             if miss or (step.frame != self._model_frame(rig) and not self.anywhere):
@@ -1045,15 +1053,16 @@ class Encoder(Service):
             s = rig.assembler.take(now, None, catch_up=(last_step, MAX_TRACK_GAP, 1))
             if s is None:
                 return
+            self.counts.steps_kept += 1
             frames = self._frames(rig, s)
             if not frames or not 0 < s.frame - last_frame <= MAX_TRACK_GAP:
-                return  # a loop or a gap ends the bridge; what comes next is `_follow`'s
+                return  # a loop or a gap ends the bridge (this step with it); the rest are `_follow`'s
             miss = tuple(n for n in rig.names if n not in frames)
             bridge.append((s.step, s.frame, self._small_cloud(rig, frames), miss))
 
     def _estimated(self, rig: _Rig, est: _Estimate) -> bool:
-        """Take a finished background build: True with its stream encoder made (and, where the
-        skeleton was estimated, self.estimated set); False, counted and logged, when its frame
+        """Take a finished background thread's result: True with a given skeleton's stream encoder
+        built, or with self.estimated set; False, counted and logged, when the estimate's frame
         showed no person (the next complete step tries again)."""
         res = est.result
         if isinstance(res, InitError):
@@ -1065,9 +1074,9 @@ class Encoder(Service):
             return False
         if isinstance(res, BaseException):
             raise RuntimeError(f"building the model failed: {res}") from res
-        assert est.built is not None  # the thread sets one of the two
         if not isinstance(res, InitResult):
-            return True  # a given skeleton's
+            assert est.built is not None  # a given skeleton's, built in the thread
+            return True
         self.estimated, self.init_confidence = res.skeleton, res.confidence
         self.skeleton_source = "estimated"
         self.counts.init_frames_used = res.frames_used
@@ -1081,6 +1090,9 @@ class Encoder(Service):
     def _build_model(self, est: _Estimate) -> None:
         """Take the stream encoder built in the background from the model frame's step; a new
         epoch if its model differs from the last one sent."""
+        if est.built is None:
+            assert isinstance(est.result, InitResult)
+            est.build(est.result.skeleton)
         new = est.built
         assert new is not None
         self.restart = False
@@ -1096,7 +1108,7 @@ class Encoder(Service):
             self.worker.set_model(new.model, new.cfg)
         self.init_s.append(time.perf_counter() - est.t_init)
         self.log.info(
-            "model built in %.2f s (%.2f s of it the background build, %.2f s handing it to the worker)",
+            "model built in %.2f s (%.2f s of it the encoder, %.2f s handing it to the worker)",
             self.init_s[-1], est.t_built - est.t_init, time.perf_counter() - t_built,
         )  # fmt: skip
         if not same:
@@ -1341,6 +1353,7 @@ class Encoder(Service):
             "init_confidence": rounded(self.init_confidence),
             "init_failures": c.init_failures,
             "steps_bridged": c.steps_bridged,
+            "steps_kept": c.steps_kept,
             "init_retries": c.init_retries,
             "reinits": c.reinits,
             "init_frames_used": c.init_frames_used,
