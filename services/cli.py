@@ -6,8 +6,12 @@ this module only puts them together and turns the errors a user can fix into one
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from services.args import Parser
 from services.errors import UserError
@@ -65,5 +69,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def exit_now(rc: int) -> NoReturn:
+    """End a process that has shut itself down (sessions closed, summaries and recordings written)
+    without the interpreter's teardown: logs and standard streams flushed, then `os._exit`. In the
+    teardown, a daemon thread of a native library (zenoh's, the packing worker's pipe reader) that
+    wakes up is ended by a forced unwind, and one caught in native code aborts the process ("FATAL:
+    exception not rethrown", exit -6: once in CI, an encoder given SIGTERM as it started)."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe: nothing to say there
+            stream.flush()
+    os._exit(rc)
+
+
+if __name__ == "__main__":  # how sites, the demo and the tests start the services
+    exit_now(main())
