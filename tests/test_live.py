@@ -258,8 +258,8 @@ def test_end_to_end_two_linked_sites(live_capture: Path, site: Site, tmp_path: P
     e = enc.state()
     assert e is not None and not e["running"]
     n = e["frames_encoded"]
-    # Every step was either encoded, dropped for being stale, or (the model not built within
-    # --build-wait-ms on a loaded host) kept small for the bridge.
+    # Every step was either encoded, dropped for being stale, or kept small for the bridge while
+    # the model was built.
     assert n >= 2 and n + e["steps_dropped"] + e["steps_kept"] == published, e
     # The replay publishes with congestion control DROP: a loaded machine may lose a capture
     # message on the way (seen once in CI: the last step, which no newer complete step closes,
@@ -425,9 +425,14 @@ def test_encoder_restart_starts_a_new_epoch_the_decoder_follows(live_capture: Pa
         ep(p),
         "--loop",
     )
-    e1 = site.start("encoder-1", "encoder", "--site", "R", "--connect", ep(p), *ENCODER_ARGS)
+    # The first encoder waits for its model (built in 0.03-0.1 s here): the model's own step is its
+    # first frame, and no step is kept for a bridge.
+    e1 = site.start(
+        "encoder-1", "encoder", "--site", "R", "--connect", ep(p), "--build-wait-ms", "5000", *ENCODER_ARGS
+    )
     dec = site.start("decoder", "decoder", "--watch", "R", "--connect", ep(p), "--rerun", "none")
     site.wait("frames of the first epoch", lambda: field(dec, "frames_decoded") >= 3, 90)
+    assert field(e1, "steps_kept") == 0
     first = field(dec, "epoch_ids")[0]
     e1.signal(signal.SIGKILL)
     e1.proc.wait(10)
@@ -526,15 +531,13 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
 
 
 def test_a_model_built_slowly_is_caught_up_on_not_waited_a_loop_for(live_capture: Path, site: Site) -> None:
-    """A given skeleton's model is built in the background too. Not done at once (here: at once is
-    never, --build-wait-ms 0; on a loaded host the build took 2 s, and the steps after the model
-    frame left the inbox meanwhile), the steps that come in are kept small and the tracker catches
-    up along them: the one pass of the capture is followed from frame 0, with no loop to wait for."""
+    """A given skeleton's model is built in the background too, not waited for (on a loaded host
+    the build took 2 s, and the steps after the model frame left the inbox meanwhile): the steps
+    that come in are kept small and the tracker catches up along them. The one pass of the capture
+    is followed from frame 0, with no loop to wait for."""
     p = free_port()
     site.start("router", "router", "--listen", ep(p))
-    enc = site.start(
-        "encoder", "encoder", "--site", "W", "--connect", ep(p), "--build-wait-ms", "0", *ENCODER_ARGS
-    )
+    enc = site.start("encoder", "encoder", "--site", "W", "--connect", ep(p), *ENCODER_ARGS)
     dec = site.start("decoder", "decoder", "--watch", "W", "--connect", ep(p), "--rerun", "none")
     rep = site.start(
         "replay",
@@ -568,7 +571,7 @@ def test_a_given_skeleton_is_built_at_its_own_frame_when_the_steps_after_it_are_
     live_capture: Path, site: Site
 ) -> None:
     """A given skeleton's pose is its frame's alone: wherever the steps after that frame go while its
-    model is built (here: replayed at 20x speed, the build not waited for, so most are dropped and
+    model is built (here: replayed at 20x speed, so most are dropped and
     the bridge breaks and starts over at each loop), the model is built at that frame and the
     tracker starts from it, never from that pose at a later frame. A clean clone's first demo once
     did build it at a later frame (after the steps 1-12 were lost): the model segmented no point and
@@ -576,9 +579,7 @@ def test_a_given_skeleton_is_built_at_its_own_frame_when_the_steps_after_it_are_
     bridge across a loop is the usual one); the model and the frames are checked either way."""
     p = free_port()
     site.start("router", "router", "--listen", ep(p))
-    enc = site.start(
-        "encoder", "encoder", "--site", "G", "--connect", ep(p), "--build-wait-ms", "0", *ENCODER_ARGS
-    )
+    enc = site.start("encoder", "encoder", "--site", "G", "--connect", ep(p), *ENCODER_ARGS)
     dec = site.start("decoder", "decoder", "--watch", "G", "--connect", ep(p), "--rerun", "none")
     site.start(
         "replay", "replay", str(live_capture), *given_skeleton(live_capture),

@@ -84,11 +84,13 @@ from skelcomp_core.track.refine import EVERY, FRAMES, refined
 U32 = 2**32
 
 
-#: A model of a given skeleton is built in the background too; if it is done within this long (0.1
-#: s on a quiet host), its own step is encoded as the first frame, the inbox holding the steps
-#: since; else the bridge keeps them (a loaded host took 2 s, and the steps right after the model
-#: frame left the inbox: the tracker waited for the replay's next loop, up to 10 s).
-BUILD_WAIT_S = 0.4
+#: A model of a given skeleton is built in the background too, and by default not waited for: the
+#: bridge keeps the steps that come meanwhile, and the stream's first frame is a step after the
+#: model's. Waited for (this long, if it is done by then), the model's own step is the first frame,
+#: but the main thread takes no step meanwhile: a 2 s build on a loaded host, or a 0.4 s wait, the
+#: worker's 0.15 s and the first frame on a quiet one, let the steps right after the model frame
+#: fall out of the 12-step inbox, and the tracker waited for the replay's next loop (10 s).
+BUILD_WAIT_S = 0.0
 
 
 @dataclass(frozen=True)
@@ -188,9 +190,9 @@ def add_parser(sub: Subcommands) -> None:
         type=args.nonneg_float,
         default=1e3 * BUILD_WAIT_S,
         metavar="MS",
-        help="a given skeleton's model is built in the background; done within MS, its own step is "
-        "the stream's first frame, else the steps that arrive meanwhile are kept small and tracked "
-        f"after it (default {1e3 * BUILD_WAIT_S:g})",
+        help="a given skeleton's model is built in the background while the steps that arrive are "
+        "kept small and tracked after it; waited for up to MS, and done by then, its own step is the "
+        "stream's first frame instead, but no step is taken meanwhile (default 0: not waited for)",
     )
     p.add_argument(
         "--no-adapt",
@@ -890,6 +892,7 @@ class Encoder(Service):
             # built soon, this step is the stream's first frame, else the bridge runs on from it.
             est = self._start_estimate(rig, frames, step, t_init)
             if est.given is None or not est.wait(self.cfg.build_wait_s):
+                self.counts.steps_kept += 1  # the model's own step, not encoded: the bridge's start
                 return False
             self.estimate = None
             if not self._estimated(rig, est):
