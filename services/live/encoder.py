@@ -247,6 +247,7 @@ MAX_TRACK_GAP = 4
 #: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
 STEPS_KEPT = 12
 CATCH_UP_STRIDE = 2
+PRE_RIG_CLUSTERS = 16
 #: An estimate over several frames (--init-frames) waits at most this long for the bridge's next step.
 REFINE_WAIT_S = 2.0
 #: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
@@ -352,7 +353,11 @@ class _Inbox:
 
     def __init__(self) -> None:
         self.wake = threading.Event()
-        self.captures: collections.deque[Message] = collections.deque(maxlen=64)
+        # A replay starts once the encoder subscribes, which is before its rig has come: until then
+        # the box holds STEPS_KEPT steps of up to PRE_RIG_CLUSTERS clusters (`fit` sizes it for the
+        # rig). At 64 messages (6 steps of the default rig) a first demo on a busy host lost the
+        # steps after frame 0 while the rig was fetched, and the tracker waited a loop.
+        self.captures: collections.deque[Message] = collections.deque(maxlen=STEPS_KEPT * PRE_RIG_CLUSTERS)
         # The frame the model is built from must survive a burst that overflows the box, or a start
         # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
         # which frame that is, it is taken to be frame 0 (what the replay's rigs say).
