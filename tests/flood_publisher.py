@@ -91,8 +91,12 @@ def main(argv: list[str] | None = None) -> int:
             now = time.monotonic()
             if a.duration and now - t0 >= a.duration:
                 break
-            due = int((now - t0) * a.rate) - sent
+            # At most 50 ms of packets a batch, and the stop flag seen between them: a starved
+            # process does not burst its whole backlog (once it kept putting 30 s past SIGTERM).
+            due = min(int((now - t0) * a.rate) - sent, max(1, int(0.05 * a.rate)))
             for _ in range(max(0, due)):
+                if stop.is_set():
+                    break
                 pub.put(pool[sent % len(pool)])
                 sent += 1
             stop.wait(0.01)

@@ -96,8 +96,14 @@ def test_a_flood_on_the_frame_topic_is_counted_and_the_real_frames_all_decoded(
         assert dec.alive() and flood.poll() is None
     finally:
         flood.terminate()
-        flood.wait(30)
-        flood_log.close()
+        try:
+            flood.wait(30)
+        except subprocess.TimeoutExpired:
+            flood.kill()
+            flood.wait(10)
+            raise
+        finally:
+            flood_log.close()
     flood_s = time.monotonic() - t_flood
     sent = json.loads(flood_json.read_text())["sent"]
     assert enc.stop() == 0 and dec.stop() == 0
