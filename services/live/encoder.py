@@ -355,8 +355,9 @@ class _Inbox:
         self.wake = threading.Event()
         # A replay starts once the encoder subscribes, which is before its rig has come: until then
         # the box holds STEPS_KEPT steps of up to PRE_RIG_CLUSTERS clusters (`fit` sizes it for the
-        # rig). At 64 messages (6 steps of the default rig) a first demo on a busy host lost the
-        # steps after frame 0 while the rig was fetched, and the tracker waited a loop.
+        # rig). At 64 messages, 6 steps of the default rig, the steps after frame 0 could not all
+        # wait for it. First demos still lose them with this box, for a reason not found yet
+        # (docs/live.md, "A slow start").
         self.captures: collections.deque[Message] = collections.deque(maxlen=STEPS_KEPT * PRE_RIG_CLUSTERS)
         # The frame the model is built from must survive a burst that overflows the box, or a start
         # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
