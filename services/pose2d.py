@@ -16,6 +16,7 @@ import sys
 import threading
 import warnings
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, nullcontext
 from typing import Any
 
@@ -114,57 +115,72 @@ class PoseDetector:
                 vis[k] = lm.visibility
         return uv, vis
 
-    def detect_views(self, images: list[npt.NDArray[np.uint8] | None]) -> tuple[F64, F64]:
-        """Every view's keypoints: (V, 33, 2) and (V, 33); a missing image (None) sees nothing."""
-        uv = np.zeros((len(images), N_LANDMARKS, 2))
-        vis = np.zeros((len(images), N_LANDMARKS))
-        for i, im in enumerate(images):
-            if im is not None:
-                uv[i], vis[i] = self.detect(im)
-        return uv, vis
-
     def close(self) -> None:
         self._pose.close()
 
 
-_detector: PoseDetector | None = None
+_detectors: list[PoseDetector] = []
 
 
-def warm_up() -> None:
-    """Load the model and run it once (the first run is when MediaPipe's C++ side prints, quieted in
-    the main thread only). Does nothing without the model, or when it is loaded already."""
-    global _detector
-    if _detector is None and available():
-        # MediaPipe starts its graph's threads here: they inherit this thread's signal mask, so with
-        # SIGTERM and SIGINT blocked they never take the process's signals, and one that comes
-        # meanwhile waits for the unblock below.
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
-        try:
-            _detector = PoseDetector()
-            atexit.register(close)  # the graph's threads stopped before the interpreter's teardown
-            _detector.detect(np.zeros((64, 64, 3), np.uint8))
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+def warm_up(workers: int = 1) -> None:
+    """Load the model `workers` times (one per thread that runs it) and run each once (the first run
+    is when MediaPipe's C++ side prints, quieted in the main thread only). Does nothing without the
+    model, or when that many are loaded already."""
+    if len(_detectors) >= workers or not available():
+        return
+    # MediaPipe starts its graph's threads here: they inherit this thread's signal mask, so with
+    # SIGTERM and SIGINT blocked they never take the process's signals, and one that comes
+    # meanwhile waits for the unblock below.
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    try:
+        while len(_detectors) < workers:
+            if not _detectors:
+                atexit.register(close)  # the graphs' threads stopped before the interpreter's teardown
+            _detectors.append(PoseDetector())
+            _detectors[-1].detect(np.zeros((64, 64, 3), np.uint8))
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def close() -> None:
-    """Close the model, if it was loaded (its graph's threads stop here, not at exit)."""
-    global _detector
-    if _detector is not None:
-        _detector.close()
-        _detector = None
+    """Close the models loaded (their graphs' threads stop here, not at exit)."""
+    while _detectors:
+        _detectors.pop().close()
+
+
+def detect_views(images: list[npt.NDArray[np.uint8] | None], workers: int = 1) -> tuple[F64, F64]:
+    """Every view's keypoints: (V, 33, 2) and (V, 33); a missing image (None) sees nothing. With
+    workers > 1, that many models share the views, each in its own thread (MediaPipe runs a graph on
+    one core: two take a frame's ten views from 0.32 to 0.17 s on this project's 2-core machine)."""
+    warm_up(workers)
+    detectors = _detectors[:workers]
+    uv = np.zeros((len(images), N_LANDMARKS, 2))
+    vis = np.zeros((len(images), N_LANDMARKS))
+
+    def run(j: int) -> None:
+        for i in range(j, len(images), len(detectors)):
+            im = images[i]
+            if im is not None:
+                uv[i], vis[i] = detectors[j].detect(im)
+
+    if len(detectors) == 1:
+        run(0)
+    else:
+        # _quiet in this thread: the workers see its filters (they are the process's).
+        with _quiet(), ThreadPoolExecutor(len(detectors)) as pool:
+            list(pool.map(run, range(len(detectors))))
+    return uv, vis
 
 
 def landmarks(
     cameras: list[Camera],
     images: list[npt.NDArray[np.uint8] | None],
     depths: list[npt.NDArray[np.uint16] | None] | None = None,
+    workers: int = 1,
 ) -> Landmarks:
-    """Every cluster's keypoints, triangulated (one detector per process, made on first use); with
-    the depth images, inside the person's silhouettes."""
-    warm_up()
-    assert _detector is not None
-    uv, vis = _detector.detect_views(images)
+    """Every cluster's keypoints (`detect_views`), triangulated; with the depth images, inside the
+    person's silhouettes."""
+    uv, vis = detect_views(images, workers)
     sil = Silhouettes.of(depths) if depths is not None else None
     return triangulate(projection_matrices(cameras), uv, vis, silhouettes=sil)
 
@@ -175,10 +191,12 @@ def estimate(
     depths: list[npt.NDArray[np.uint16] | None],
     cloud: FusedCloud,
     method: str = "auto",
+    workers: int = 1,
 ) -> InitResult:
     """The frame's skeleton by `method` (METHODS), from its colour and depth images and their fused
-    cloud. keypoints without the pose model installed is a RuntimeError naming the fix; InitError
-    (from the core) when the frame shows no person."""
+    cloud; the keypoints by `workers` models in as many threads (`detect_views`). keypoints without
+    the pose model installed is a RuntimeError naming the fix; InitError (from the core) when the
+    frame shows no person."""
     if method not in METHODS:
         raise ValueError(f"unknown init method {method!r}: use {', '.join(METHODS)}")
     if method == "geometry" or (method == "auto" and not available()):
@@ -187,4 +205,4 @@ def estimate(
         raise RuntimeError(
             "the keypoints method needs the pose model: run scripts/setup.sh (it installs mediapipe)"
         )
-    return initialize_from_landmarks(cloud, landmarks(cameras, images, depths))
+    return initialize_from_landmarks(cloud, landmarks(cameras, images, depths, workers))

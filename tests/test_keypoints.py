@@ -201,3 +201,39 @@ def test_a_hand_is_turned_halfway_towards_the_cloud_hand() -> None:
     np.testing.assert_allclose(turned.links[r].axis, sk.links[r].axis, atol=0.05)
     no_hands = pts[np.linalg.norm(pts - sk.links[i].joint_m, axis=1) > 0.25]
     assert np.allclose(hands_from_cloud(knocked, no_hands).links[i].axis, off)
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_all_landmarks_at_once_match_one_at_a_time(seed: int) -> None:
+    """`_triangulate_all` batches every landmark's pairs and DLTs; `_triangulate_one`, landmark by
+    landmark, is its reference: the same points, inlier counts and score, with views that see
+    nobody, landmarks below the visibility threshold or seen once, mislabels and silhouettes."""
+    rng = np.random.default_rng(seed)
+    cams = _ring(7)
+    P = projection_matrices(cams)
+    X = rng.uniform([-0.4, -0.4, 0.1], [0.4, 0.4, 1.8], (N_LANDMARKS, 3))
+    uv = _project(P, X) + rng.normal(0.0, 2.0, (7, N_LANDMARKS, 2))
+    uv[rng.random((7, N_LANDMARKS)) < 0.15] += rng.normal(0.0, 60.0, 2)  # mislabels
+    vis = rng.uniform(0.0, 1.0, (7, N_LANDMARKS))
+    vis[2] = 0.0
+    vis[:, 4] = 0.0
+    vis[1, 4] = 0.9  # seen by one view
+    vv, uu = np.mgrid[0:480, 0:640]
+    depths: list[np.ndarray | None] = []
+    for v in range(7):
+        near = np.zeros((480, 640), bool)
+        for p in _project(P[v : v + 1], X)[0]:
+            near |= (uu - p[0]) ** 2 + (vv - p[1]) ** 2 < 25**2
+        depths.append(np.where(near, 3000, 0).astype(np.uint16))
+    depths[5] = None
+    for sil in (None, Silhouettes.of(depths)):
+        pts, views, score = keypoints._triangulate_all(P, uv, vis, 0.5, 12.0, sil)
+        ref_score = 0.0
+        for k in range(N_LANDMARKS):
+            seen = np.flatnonzero(vis[:, k] > 0.5)
+            p, n, cost = keypoints._triangulate_one(P, uv[:, k], seen, 12.0, sil)
+            assert views[k] == n, k
+            assert np.allclose(pts[k], p, atol=1e-9), (k, pts[k], p)
+            ref_score += n - (cost / 12.0 if np.isfinite(cost) else 0.0) / max(len(seen), 1)
+        assert score == pytest.approx(ref_score, abs=1e-9)
+        assert views[4] == 0 and 0 < views.sum() < 6 * N_LANDMARKS

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,9 @@ from skelcomp_core.track.refine import EVERY, FRAMES, refined
 
 MODEL_STRIDE = 2  # the estimated frames are fused at the tracker's model stride
 TRACK_STRIDE = 4  # and the frames tracked between them at its input stride
+# The pose model's threads: a model per core, at most two (the views are few; the live encoder runs
+# one, beside its tracker).
+POSE_WORKERS = max(1, min(2, os.cpu_count() or 1))
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -132,7 +136,9 @@ def _estimate(capture: Capture, i: int, method: str, strict: bool) -> InitResult
     cloud = capture.fuse(i, stride=MODEL_STRIDE, normals=True)
     try:
         f = capture.frame(i)
-        return pose2d.estimate(capture.cameras, list(f.color_rgb), list(f.depth_mm), cloud, method)
+        return pose2d.estimate(
+            capture.cameras, list(f.color_rgb), list(f.depth_mm), cloud, method, POSE_WORKERS
+        )
     except InitError as e:
         if strict:
             raise UserError(f"frame {i}: {e}") from None

@@ -180,15 +180,47 @@ def _triangulate_all(
     P: F64, uv: F64, visibility: F64, min_visibility: float, max_px: float, sil: Silhouettes | None
 ) -> tuple[F64, I64, float]:
     """Every landmark: points (K, 3), inlier counts (K,) and a score (inliers less the capped errors
-    in units of max_px: higher is a more consistent labelling)."""
-    K = visibility.shape[1]
-    pts = np.zeros((K, 3))
-    views = np.zeros(K, np.int64)
+    in units of max_px: higher is a more consistent labelling). `_triangulate_one` for all K landmarks
+    at once (its test's reference): every pair of views for every landmark in one batch of 4x4 SVDs,
+    a pair not seen by both left out of the vote, and each landmark's inliers re-solved in one batch
+    of DLTs, an outlier's rows zero. One landmark at a time, numpy's per-call cost was 0.1-0.2 s of
+    a frame's triangulation (11 passes of 33 landmarks)."""
+    V, K = visibility.shape
+    seen = (visibility > min_visibility).T  # (K, V)
+    ia, ib = np.triu_indices(V, 1)
+    pair_seen = seen[:, ia] & seen[:, ib]  # (K, Q)
+    ru = uv[..., :1] * P[:, None, 2] - P[:, None, 0]  # (V, K, 4): each view's two DLT rows
+    rv = uv[..., 1:] * P[:, None, 2] - P[:, None, 1]
+    rows = np.stack([ru[ia], rv[ia], ru[ib], rv[ib]], axis=2).transpose(1, 0, 2, 3)  # (K, Q, 4, 4)
+    H = np.linalg.svd(rows)[2][..., -1, :]  # (K, Q, 4), homogeneous, of either sign
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = np.concatenate([H[..., :3] / H[..., 3:], np.ones((K, len(ia), 1))], axis=-1)
+        x = np.einsum("vij,kqj->kqvi", P, X)  # every pair's point in every view
+        err = np.hypot(*np.moveaxis(x[..., :2] / x[..., 2:] - uv.transpose(1, 0, 2)[:, None], -1, 0))
+        u, v = x[..., 0] / x[..., 2], x[..., 1] / x[..., 2]
+    err = np.where((x[..., 2] > 0) & ~np.isnan(err), err, np.inf)
+    inliers = (err < max_px) & seen[:, None]  # (K, Q, V)
+    if sil is not None:  # a pair's point that some view sees against the background
+        inliers &= ~(sil.outside(u, v) & (x[..., 2] > 0)).any(axis=-1, keepdims=True)
+    cost = np.where(seen[:, None], np.minimum(err, max_px), 0.0).sum(axis=-1)  # (K, Q)
+    votes = np.where(pair_seen, inliers.sum(axis=-1), -1)
+    best = np.lexsort((cost, -votes), axis=-1)[:, 0]
+    k = np.arange(K)
+    inl = inliers[k, best] & pair_seen[k, best][:, None]  # (K, V)
+    n_inl = inl.sum(axis=1)
+    w = inl.T[..., None].astype(float)  # (V, K, 1)
+    A = np.concatenate([ru * w, rv * w]).transpose(1, 0, 2)  # (K, 2V, 4)
+    Xh = np.linalg.svd(A)[2][:, -1]
+    solved = n_inl >= 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts = np.where(solved[:, None], Xh[:, :3] / Xh[:, 3:], 0.0)
+    views = np.where(solved, n_inl, 0).astype(np.int64)
+    n_seen = seen.sum(axis=1)
+    best_cost = np.where(n_seen >= 2, cost[k, best], np.inf)
+    capped = np.where(np.isfinite(best_cost), best_cost / max_px, 0.0) / np.maximum(n_seen, 1)
     score = 0.0
-    for k in range(K):
-        seen = np.flatnonzero(visibility[:, k] > min_visibility)
-        pts[k], views[k], cost = _triangulate_one(P, uv[:, k], seen, max_px, sil)
-        score += views[k] - (cost / max_px if np.isfinite(cost) else 0.0) / max(len(seen), 1)
+    for t in (views - capped).tolist():  # in order, as the reference sums it
+        score += t
     return pts, views, score
 
 
