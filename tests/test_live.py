@@ -671,6 +671,31 @@ def test_a_lost_person_is_estimated_again_in_a_new_epoch_the_decoder_follows(
     assert d["rejected"] == 0
 
 
+def test_the_steps_after_a_slow_frame_0_are_delayed_not_skipped(live_capture: Path) -> None:
+    """Frame 0's puts block (encoders build their model from it): when they take 0.3 s, 4 periods
+    at 15 fps, the replay moves its schedule on (`held_s`) instead of skipping the steps due
+    meanwhile, which an encoder following on from frame 0 needs. A later slow step still skips."""
+    import logging
+
+    from services.live.replay import Replay, ReplayConfig
+
+    rep = Replay(ReplayConfig(live_capture, "A", frames=FRAMES, fps=15.0, wait_s=0), logging.getLogger("t"))
+    sent: list[int] = []
+
+    def publish(frame: int, step: int) -> None:
+        time.sleep(0.3 if frame in (0, 7) else 0.0)
+        sent.append(frame)
+        rep.counts.frames_published += 1
+        rep.counts.t_last = time.monotonic()
+
+    rep._publish_step = publish  # type: ignore[method-assign]
+    rep._stream()
+    assert sent[:7] == list(range(7))  # frames 1-6 all sent after the slow frame 0
+    assert 0.2 < rep.counts.held_s < 0.5
+    skipped = [f for f in range(FRAMES) if f not in sent]
+    assert 3 <= len(skipped) == rep.counts.late_frames and min(skipped) == 8  # after the slow frame 7
+
+
 @pytest.mark.parametrize(
     ("args", "text"),
     [

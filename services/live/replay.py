@@ -6,7 +6,9 @@ cameras never stall), except capture frame 0, which encoders build their model f
 with BLOCK, so a burst of load cannot leave an encoder waiting a whole loop for it.  Time steps
 are paced against the monotonic clock: step n is due at
 ``t0 + n / fps``; when the replay is a whole period or more late it skips the missed steps (counted
-as ``late_frames``) instead of falling behind, so the capture's motion stays in real time.
+as ``late_frames``) instead of falling behind, so the capture's motion stays in real time. Only
+frame 0's blocking puts move the schedule on instead (``held_s``): the steps right after the model
+frame are the ones an encoder must follow on from it.
 
 ``capture_time_s`` of every message of a step is the wall clock (``time.time()``) when that step's
 publication began: the other site's decoder, on the same machine (or an NTP-synced one), measures its
@@ -229,6 +231,7 @@ class ReplayCounts:
 
     frames_published: int = 0  # time steps
     late_frames: int = 0  # time steps skipped because the replay was a period or more late
+    held_s: float = 0.0  # how far the schedule was moved on after frame 0's steps took too long
     bytes_out: int = 0
     rig_queries: int = 0
     t_first: float = 0.0  # monotonic seconds of the first and the last published step
@@ -353,8 +356,17 @@ class Replay(Service):
                 tick += behind
             if not self.cfg.loop and tick >= self.n_frames:
                 break
-            self._publish_step(tick % self.n_frames, step_base + self.counts.frames_published)
+            frame = tick % self.n_frames
+            self._publish_step(frame, step_base + self.counts.frames_published)
             tick += 1
+            late = time.monotonic() - (t0 + tick / self.fps)
+            if frame == 0 and late > 0:
+                # Frame 0's puts block (it is the encoders' model frame), and at the start they took
+                # 250-350 ms: the steps due meanwhile were skipped, and an encoder, which follows on
+                # from the model frame only within a few steps, waited for the next loop (docs/live.md,
+                # "A slow start"). The steps after frame 0 are delayed instead.
+                t0 += late
+                self.counts.held_s += late
             self.summary.maybe_write(self.state)
             if self.counts.t_last >= next_report:
                 st = self.state()
@@ -429,6 +441,7 @@ class Replay(Service):
             "achieved_fps": round((published - 1) / span, 3) if published > 1 and span > 0 else None,
             "mb_s": round(c.bytes_out / span / 1e6, 2) if published > 1 and span > 0 else None,
             "late_frames": c.late_frames,
+            "held_s": round(c.held_s, 3),
             "put_ms_median": round(sorted(c.put_ms)[len(c.put_ms) // 2], 3) if c.put_ms else None,
             "raw_bytes_per_frame": self.raw,
             "rig_queries": c.rig_queries,
