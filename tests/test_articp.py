@@ -287,6 +287,39 @@ def test_carried_links_ride_rigidly_and_bends_stay_within_limits(walk) -> None: 
     assert rest > limit
 
 
+def test_a_hands_bend_is_limited_from_its_start_not_from_the_forearms_axis(walk) -> None:  # type: ignore[no-untyped-def]
+    """The rig's hands are bent off their forearms at rest (59 degrees in the CMU rig), past their
+    bend limit (20 degrees): the limit is measured from the start direction relative to the forearm
+    (joints.bend_from_start), so the first frame keeps the start pose's hands, and no later frame
+    takes a hand further than the limit from there."""
+    rng = np.random.default_rng(8)
+    skel = initial_skeleton(walk.body, walk.motion, 0)
+    names = [lk.name for lk in skel.links]
+    tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng))
+    T0 = tracker.poses
+
+    def off_start(T: np.ndarray, i: int) -> float:
+        p = skel.links[i].parent
+        start = T[p, :3, :3] @ (T0[p, :3, :3].T @ T0[i, :3, 2])
+        return float(np.degrees(np.arccos(np.clip(T[i, :3, 2] @ start, -1, 1))))
+
+    hands = [names.index(n) for n in ("l_hand", "r_hand")]
+    limit = dict(TrackerConfig().joints.bend_limits_deg)["l_hand"]
+    for i in hands:
+        p = skel.links[i].parent
+        assert np.degrees(np.arccos(np.clip(T0[i, :3, 2] @ T0[p, :3, 2], -1, 1))) > 50.0
+    T1 = tracker.track(_cloud(walk, 0, 0.25, rng)).T_world_link
+    for i in hands:
+        assert off_start(T1, i) < 10.0  # against 30+ degrees turned back onto the forearm's cone
+    for f in range(1, walk.motion.frame_count):
+        T = tracker.track(_cloud(walk, f, 0.25, rng)).T_world_link
+        for i in hands:
+            assert off_start(T, i) <= limit + 1e-6, (f, names[i])
+    with pytest.raises(ValueError, match="bend_from_start names links the skeleton lacks: l_paw"):
+        cfg = TrackerConfig(joints=JointConfig(bend_from_start=("l_paw",)))
+        Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
+
+
 def _turned_cloud(
     scene, joint: str, axis, deg: float, rng: np.random.Generator
 ) -> tuple[FusedCloud, np.ndarray]:  # type: ignore[no-untyped-def]

@@ -80,6 +80,7 @@ from skelcomp_core.track.articp import Tracker, TrackResult
 from skelcomp_core.track.init import InitError, InitResult
 from skelcomp_core.track.loss import LossConfig, LossMonitor
 from skelcomp_core.track.refine import EVERY, FRAMES, refined
+from skelcomp_core.track.refine import TRACKER as REFINE_TRACKER
 
 U32 = 2**32
 
@@ -356,8 +357,8 @@ class _Inbox:
         # A replay starts once the encoder subscribes, which is before its rig has come: until then
         # the box holds STEPS_KEPT steps of up to PRE_RIG_CLUSTERS clusters (`fit` sizes it for the
         # rig). At 64 messages, 6 steps of the default rig, the steps after frame 0 could not all
-        # wait for it. First demos still lose them with this box, for a reason not found yet
-        # (docs/live.md, "A slow start").
+        # wait for it. (The first demos' lost steps were the replay's own: it skipped the steps due
+        # while frame 0's blocking puts went out; docs/live.md, "A slow start".)
         self.captures: collections.deque[Message] = collections.deque(maxlen=STEPS_KEPT * PRE_RIG_CLUSTERS)
         # The frame the model is built from must survive a burst that overflows the box, or a start
         # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
@@ -509,7 +510,7 @@ class _Estimate:
 
     def _refined(self, cameras: list[Camera], first: InitResult, cloud: FusedCloud) -> InitResult:
         """`first` refined by the bridge's steps (see the class docstring)."""
-        tracker = Tracker(first.skeleton, cloud)
+        tracker = Tracker(first.skeleton, cloud, REFINE_TRACKER)
         estimates, poses = [first], [np.stack([lk.frame() for lk in first.skeleton.links])]
         last = self.frame + (self.frames - 1) * self.every
         k, seen = 0, self.bridge

@@ -19,6 +19,7 @@ from skelcomp_core.skeleton import Skeleton
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.init import InitError, InitResult
 from skelcomp_core.track.refine import EVERY, FRAMES, refined
+from skelcomp_core.track.refine import TRACKER as REFINE_TRACKER
 
 MODEL_STRIDE = 2  # the estimated frames are fused at the tracker's model stride
 TRACK_STRIDE = 4  # and the frames tracked between them at its input stride
@@ -117,7 +118,7 @@ def init_capture(
     assert first is not None
     last = min(frames - 1, (capture.frame_count - 1) // every) * every
     if frames > 1 and last > 0:
-        tracker = Tracker(first.skeleton, capture.fuse(0, stride=MODEL_STRIDE, normals=True))
+        tracker = Tracker(first.skeleton, capture.fuse(0, stride=MODEL_STRIDE, normals=True), REFINE_TRACKER)
         estimates, poses = [], []
         for i in range(last + 1):
             res = tracker.track(capture.fuse(i, stride=TRACK_STRIDE, normals=True))

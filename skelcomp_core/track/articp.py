@@ -291,6 +291,7 @@ class Tracker:
             "carried": c.carried, "global_fit.no_refit": c.global_fit.no_refit,
             "global_fit.aim_links": c.global_fit.aim_links,
             "hypotheses.links": c.hypotheses.links, "joints.bend_limits_deg": tuple(limits),
+            "joints.bend_from_start": c.joints.bend_from_start,
             "link_max_iterations": tuple(caps), "joints.slack_m": tuple(dict(c.joints.slack_m)),
             "model.link_min_points": tuple(dict(c.model.link_min_points)),
             "model.link_max_points": tuple(dict(c.model.link_max_points)),
@@ -302,6 +303,12 @@ class Tracker:
         self._bend_limit = np.array(
             [np.radians(limits.get(lk.name, 180.0)) if lk.parent >= 0 else np.pi for lk in links]
         )
+        # What a link's bend is measured from, in its parent's frame: the parent's axis, or the
+        # link's own start direction (joints.bend_from_start).
+        self._bend_ref = np.tile([0.0, 0.0, 1.0], (len(links), 1))
+        for i, lk in enumerate(links):
+            if lk.name in c.joints.bend_from_start:
+                self._bend_ref[i] = self.rel_rest[i][:, 2]
         # Links too small to fit reliably ride on their parent at their start relative pose.
         self._carried = {i for i, lk in enumerate(links) if lk.name in c.carried}
         self._hyp = {i for i, lk in enumerate(links) if lk.name in c.hypotheses.links}
@@ -553,8 +560,8 @@ class Tracker:
         c = self.cfg
         if c.compiled:
             apply_level(
-                T, lv, steps, self.twist_gain, self._bend_limit, c.joints.canonical_twist, self.parents,
-                self.rel_rest, self._sub_ptr, self._sub_idx,
+                T, lv, steps, self.twist_gain, self._bend_limit, self._bend_ref, c.joints.canonical_twist,
+                self.parents, self.rel_rest, self._sub_ptr, self._sub_idx,
             )  # fmt: skip
             return
         for i, step in zip(lv, steps, strict=True):
@@ -712,8 +719,9 @@ class Tracker:
 
     def _limit_bend(self, T: F64, i: int) -> None:
         """Keep link i's axis within its bend limit of its parent's axis (an elbow or a knee cannot
-        fold flat): past it, turn the subtree about the joint back onto the limit."""
-        a, b = T[i, :3, 2], T[self.parents[i], :3, 2]
+        fold flat), or of its start direction relative to its parent (joints.bend_from_start: a
+        hand): past it, turn the subtree about the joint back onto the limit."""
+        a, b = T[i, :3, 2], T[self.parents[i], :3, :3] @ self._bend_ref[i]
         bend = float(np.arccos(np.clip(a @ b, -1.0, 1.0)))
         if bend <= self._bend_limit[i]:
             return

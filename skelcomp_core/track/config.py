@@ -7,7 +7,7 @@ measured against, is in docs/tracking-notes.md.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from skelcomp_core.track.icp import ICPConfig
 from skelcomp_core.track.nckdtree import ClusterConfig
@@ -136,8 +136,14 @@ class JointConfig:
     # a hand fitted to ~60 noisy points would otherwise flip.
     bend_limits_deg: tuple[tuple[str, float], ...] = (
         ("l_forearm", 150.0), ("r_forearm", 150.0), ("l_shin", 150.0), ("r_shin", 150.0),
-        ("l_hand", 45.0), ("r_hand", 45.0),
+        ("l_hand", 20.0), ("r_hand", 20.0),
     )  # fmt: skip
+    # Links whose bend is measured from their start direction relative to their parent, not from
+    # the parent's axis: a hand at rest is bent off its forearm already (59 degrees in the CMU
+    # rig, 74-77 in the Boxing clip's), and 45 degrees off the forearm's axis held every hand off
+    # its start pose; 20 degrees from the start follows Boxing's wrists best without letting a
+    # hand's few points turn it (docs/init.md, "The hands' bend limit").
+    bend_from_start: tuple[str, ...] = ("l_hand", "r_hand")
     canonical_twist: bool = True  # limbs get the spin of the smallest turn from their start (_untwist)
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
     # (link, metres): links fitted as free bodies whose joint may then slide up to this far from where
@@ -148,6 +154,15 @@ class JointConfig:
     def __post_init__(self) -> None:
         if any(not 0.0 <= s < 1.0 for _, s in self.slack_m):
             raise ValueError(f"joints.slack_m must be in [0, 1) m, got {self.slack_m}")
+
+    def hands_from_forearms(self) -> JointConfig:
+        """These limits with the hands' bend measured from the forearms' axes, up to 45 degrees: for
+        a start whose hands are not measured but guessed (a template's straight ones, or an
+        estimate being refined), which a cone about the start direction would hold them near."""
+        hands = (("l_hand", 45.0), ("r_hand", 45.0))
+        limits = tuple(kv for kv in self.bend_limits_deg if kv[0] not in dict(hands)) + hands
+        rest = tuple(n for n in self.bend_from_start if n not in dict(hands))
+        return replace(self, bend_limits_deg=limits, bend_from_start=rest)
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,10 @@ class InitError(ValueError):
 
 def _init_tracker() -> TrackerConfig:
     """ARTICP for fitting a template: plain k-d tree (the template has no colours), no motion
-    prediction (the same cloud is fitted repeatedly), wide matching (the start may be far off)."""
+    prediction (the same cloud is fitted repeatedly), wide matching (the start may be far off), and
+    the hands' bend limited from the forearms' axes (a template's straight hands are no start pose
+    to keep them near: within 20 degrees of it, frame 0 of CMU 01_01 @1000 fitted with a joint 60 cm
+    off)."""
     base = TrackerConfig()
     return replace(
         base,
@@ -84,6 +87,7 @@ def _init_tracker() -> TrackerConfig:
         matching=replace(MatchingConfig(), clustered_kdtree=False),
         icp=replace(base.icp, max_corr_dist_m=0.15, max_iterations=25),
         model=replace(base.model, fraction=1.0, shell_m=np.inf),
+        joints=base.joints.hands_from_forearms(),
     )
 
 

@@ -108,10 +108,11 @@ def _turn_subtree(T: F64, i: int, R: F64, sub_ptr: I64, sub_idx: I64) -> None:
 
 
 @kernel
-def _limit_bend(T: F64, i: int, parent: int, limit: float, sub_ptr: I64, sub_idx: I64) -> None:
-    """`Tracker._limit_bend`: turn link i back within `limit` (radians) of its parent's axis."""
+def _limit_bend(T: F64, i: int, parent: int, limit: float, ref: F64, sub_ptr: I64, sub_idx: I64) -> None:
+    """`Tracker._limit_bend`: turn link i back within `limit` (radians) of the direction `ref` in its
+    parent's frame (the parent's axis, or the link's start direction)."""
     a = T[i, :3, 2].copy()
-    b = T[parent, :3, 2].copy()
+    b = _mv(T[parent, :3, :3].copy(), ref.copy())
     bend = math.acos(min(max(a[0] * b[0] + a[1] * b[1] + a[2] * b[2], -1.0), 1.0))
     if bend <= limit:
         return
@@ -141,6 +142,7 @@ def apply_level(
     steps: F64,
     twist_gain: F64,
     bend_limit: F64,
+    bend_ref: F64,
     untwist: bool,
     parents: I64,
     rel_rest: F64,
@@ -148,19 +150,20 @@ def apply_level(
     sub_idx: I64,
 ) -> None:
     """Apply each of `links`' world updates steps (n, 4, 4) to T_world_link (L, 4, 4), in place and
-    in order: the twist limit about the link's axis, its whole subtree moved, its bend limit, and
+    in order: the twist limit about the link's axis, its whole subtree moved, its bend limit (from
+    bend_ref (L, 3), each link's reference direction in its parent's frame), and
     (with `untwist`) the canonical spin of links with twist gain 0. Subtrees as CSR: link i's are
     sub_idx[sub_ptr[i]:sub_ptr[i + 1]], itself first."""
     _apply_level(
         T_world_link, np.ascontiguousarray(links, np.int64), np.ascontiguousarray(steps, np.float64),
-        twist_gain, bend_limit, untwist, parents, rel_rest, sub_ptr, sub_idx,
+        twist_gain, bend_limit, bend_ref, untwist, parents, rel_rest, sub_ptr, sub_idx,
     )  # fmt: skip
 
 
 @kernel
 def _apply_level(
-    T: F64, links: I64, steps: F64, twist_gain: F64, bend_limit: F64, untwist: bool, parents: I64,
-    rel_rest: F64, sub_ptr: I64, sub_idx: I64,
+    T: F64, links: I64, steps: F64, twist_gain: F64, bend_limit: F64, bend_ref: F64, untwist: bool,
+    parents: I64, rel_rest: F64, sub_ptr: I64, sub_idx: I64,
 ) -> None:  # fmt: skip
     for n in range(links.shape[0]):
         i = links[n]
@@ -174,7 +177,7 @@ def _apply_level(
         for s in sub_idx[sub_ptr[i] : sub_ptr[i + 1]]:
             T[s] = _mm(step, T[s].copy())
         if bend_limit[i] < np.pi:
-            _limit_bend(T, i, parents[i], bend_limit[i], sub_ptr, sub_idx)
+            _limit_bend(T, i, parents[i], bend_limit[i], bend_ref[i], sub_ptr, sub_idx)
         if twist_gain[i] == 0.0 and untwist:
             _untwist(T, i, parents[i], rel_rest[i], sub_ptr, sub_idx)
 
@@ -184,6 +187,7 @@ def warm_up() -> None:
     T = np.tile(np.eye(4), (2, 1, 1))
     steps = np.tile(np.eye(4), (2, 1, 1))
     apply_level(
-        T, np.array([0, 1]), steps, np.array([1.0, 0.0]), np.array([np.pi, 1.0]), True, np.array([-1, 0]),
+        T, np.array([0, 1]), steps, np.array([1.0, 0.0]), np.array([np.pi, 1.0]),
+        np.tile([0.0, 0.0, 1.0], (2, 1)), True, np.array([-1, 0]),
         np.tile(np.eye(3), (2, 1, 1)), np.array([0, 2, 3]), np.array([0, 1, 1]),
     )  # fmt: skip

@@ -28,6 +28,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.skeleton import Skeleton
+from skelcomp_core.track.config import JointConfig, TrackerConfig
 from skelcomp_core.track.init import InitResult
 
 F64 = npt.NDArray[np.float64]
@@ -52,6 +53,10 @@ MAX_LINK_DISAGREEMENT_M = 0.10
 # ..., 15 (docs/init.md, "Several frames").
 FRAMES = 6
 EVERY = 3
+# The tracker that carries the estimates back: the first frame's hands are an estimate too, so their
+# bend is limited from the forearms' axes, not about that estimate's direction (with the tracker's
+# default cone about it, boxing-400's frame-0 hand tip came out 12.7 cm off, 5.7 without).
+TRACKER = replace(TrackerConfig(), joints=JointConfig().hands_from_forearms())
 
 
 def refine(
