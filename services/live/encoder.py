@@ -248,7 +248,6 @@ MAX_TRACK_GAP = 4
 #: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
 STEPS_KEPT = 12
 CATCH_UP_STRIDE = 2
-PRE_RIG_CLUSTERS = 16
 #: An estimate over several frames (--init-frames) waits at most this long for the bridge's next step.
 REFINE_WAIT_S = 2.0
 #: How often the packing worker measures a rebuilt frame against its input (D1 / Y PSNR, ~50 ms).
@@ -354,12 +353,11 @@ class _Inbox:
 
     def __init__(self) -> None:
         self.wake = threading.Event()
-        # A replay starts once the encoder subscribes, which is before its rig has come: until then
-        # the box holds STEPS_KEPT steps of up to PRE_RIG_CLUSTERS clusters (`fit` sizes it for the
-        # rig). At 64 messages, 6 steps of the default rig, the steps after frame 0 could not all
-        # wait for it. (The first demos' lost steps were the replay's own: it skipped the steps due
-        # while frame 0's blocking puts went out; docs/live.md, "A slow start".)
-        self.captures: collections.deque[Message] = collections.deque(maxlen=STEPS_KEPT * PRE_RIG_CLUSTERS)
+        # Sized for the rig by `fit`, before the encoder subscribes to the cameras: a replay starts
+        # once someone subscribes, and its first steps came while the rig was still being fetched
+        # (when it subscribed first, a box of 6 steps lost the steps after frame 0; docs/live.md,
+        # "A slow start").
+        self.captures: collections.deque[Message] = collections.deque(maxlen=0)
         # The frame the model is built from must survive a burst that overflows the box, or a start
         # waits a whole loop of the capture: its messages get a box of their own. Until the rig says
         # which frame that is, it is taken to be frame 0 (what the replay's rigs say).
@@ -572,14 +570,13 @@ class _Estimate:
 class Encoder(Service):
     """A site's live encoder (see the module docstring): ``Encoder(cfg, log).run()`` -> exit code."""
 
-    # The session's declarations, made by _declare_outputs and _go_live.
+    # The session's declarations, made by _declare_outputs and _go_live (the cameras' in run).
     ctl_subs: list[zenoh.Subscriber[None]]
     fb_sub: zenoh.Subscriber[None]
     model_q: zenoh.Queryable[None]
     model_pub: zenoh.Publisher
     frame_pub: zenoh.Publisher
     stats_pub: zenoh.Publisher
-    capture_sub: zenoh.Subscriber[None]
 
     def __init__(self, cfg: EncoderConfig, log: logging.Logger) -> None:
         super().__init__(cfg.duration_s, cfg.summary, log)
@@ -591,6 +588,7 @@ class Encoder(Service):
         self.share = ClusterShare()
         self.worker: PackWorker | None = None
         self.rig: _Rig | None = None
+        self.capture_sub: zenoh.Subscriber[None] | None = None  # once the rig is known
         # Frames packed (and published) by the worker's reader thread, for the main thread's books.
         self.done: collections.deque[tuple[Packed, float, float, float, float]] = collections.deque()
         self.failed: collections.deque[tuple[int, str]] = collections.deque()
@@ -656,6 +654,11 @@ class Encoder(Service):
             info = _fetch_rig(session, cfg.site, self.runner, self.log)
             if info is not None:
                 rig = self._learn_rig(info)
+                # The cameras only now, the boxes sized for the rig (a replay starts with frame 0
+                # once someone subscribes).
+                self.capture_sub = session.declare_subscriber(
+                    topics.capture_all(cfg.site), self.inbox.on_capture
+                )
                 while not self.runner.should_stop():
                     self._tick(rig)
         finally:
@@ -704,10 +707,9 @@ class Encoder(Service):
         worker.close(timeout_s=1.0)
 
     def _go_live(self) -> None:
-        # Live only now, kernels loaded here and in the worker: the cameras' frames (a replay starts
-        # with frame 0 once someone subscribes), then the token.
+        # Live only now, kernels loaded here and in the worker: the token (the cameras are
+        # subscribed to once the rig has come, in `run`).
         site = self.cfg.site
-        self.capture_sub = self.session.declare_subscriber(topics.capture_all(site), self.inbox.on_capture)
         self.token = self.session.liveliness().declare_token(topics.alive(site, "encoder"))
         self.epoch = int(time.time() * 1000) % U32
         self.next_stats = time.monotonic() + self.cfg.stats_period_s
@@ -734,7 +736,8 @@ class Encoder(Service):
         if self.worker is not None:
             self.worker.close()  # publishes the frames it still holds
         self._book_packed()
-        self.capture_sub.undeclare()
+        if self.capture_sub is not None:
+            self.capture_sub.undeclare()
         for sub in self.ctl_subs:
             sub.undeclare()
         self.fb_sub.undeclare()
