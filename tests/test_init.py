@@ -160,6 +160,22 @@ def test_keypoints_meet_the_targets_on_a_mid_motion_frame(one_frame: Path, tmp_p
     assert res.scores["l_hip"] >= 4 and res.scores["r_shoulder"] >= 4
 
 
+def test_two_pose_models_in_two_threads_see_what_one_sees(one_frame: Path) -> None:
+    """`skelcomp init` shares a frame's views between two models in two threads (POSE_WORKERS): each
+    view's keypoints are those one model finds, view for view, and a missing view sees nothing."""
+    require_pose_model()
+    from services import pose2d
+
+    images: list[np.ndarray | None] = list(Capture(one_frame).frame(0).color_rgb)
+    images[3] = None
+    uv1, vis1 = pose2d.detect_views(images, workers=1)
+    uv2, vis2 = pose2d.detect_views(images, workers=2)
+    assert len(pose2d._detectors) >= 2
+    np.testing.assert_allclose(uv2, uv1, atol=1e-6)
+    np.testing.assert_allclose(vis2, vis1, atol=1e-6)
+    assert not vis2[3].any() and (vis2.max(axis=1)[[0, 1, 2, 4]] > 0.5).all()
+
+
 def test_landmarks_that_show_no_body_fall_back_to_geometry(one_frame: Path) -> None:
     cloud = Capture(one_frame).fuse(0, stride=2, normals=True)
     nothing = Landmarks(np.zeros((N_LANDMARKS, 3)), np.zeros(N_LANDMARKS, np.int64))
