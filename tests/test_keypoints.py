@@ -237,3 +237,52 @@ def test_all_landmarks_at_once_match_one_at_a_time(seed: int) -> None:
             ref_score += n - (cost / 12.0 if np.isfinite(cost) else 0.0) / max(len(seen), 1)
         assert score == pytest.approx(ref_score, abs=1e-9)
         assert views[4] == 0 and 0 < views.sum() < 6 * N_LANDMARKS
+
+
+def test_a_swap_reuses_the_pairs_without_its_view_and_finds_the_same_landmarks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """`triangulate` tries each view's labels swapped, re-solving only the pairs with that view
+    (`_pair_points`); every pass solved whole (`_triangulate_all` from scratch, as before) gives
+    bit for bit the same landmarks, a swap kept included."""
+    rng = np.random.default_rng(9)
+    P = projection_matrices(_ring(7))
+    X = rng.uniform([-0.4, -0.4, 0.1], [0.4, 0.4, 1.8], (N_LANDMARKS, 3))
+    uv = _project(P, X) + rng.normal(0.0, 1.0, (7, N_LANDMARKS, 2))
+    uv[2] = uv[2, SWAPPED]  # a view that took the back for the front
+    uv[rng.random((7, N_LANDMARKS)) < 0.1] += 70.0
+    vis = rng.uniform(0.3, 1.0, (7, N_LANDMARKS))
+    vis[5] = 0.0
+
+    def whole(uv: np.ndarray, vis: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        uv, vis = uv.copy(), vis.copy()
+        pts, views, score = keypoints._triangulate_all(P, uv, vis, 0.5, 12.0, None)
+        kept = 0
+        for v in range(len(P)):
+            if not np.any(vis[v] > 0.5):
+                continue
+            uv_s, vis_s = uv.copy(), vis.copy()
+            uv_s[v], vis_s[v] = uv[v, SWAPPED], vis[v, SWAPPED]
+            p_s, views_s, score_s = keypoints._triangulate_all(P, uv_s, vis_s, 0.5, 12.0, None)
+            if score_s > score + 0.5:
+                uv, vis, pts, views, score, kept = uv_s, vis_s, p_s, views_s, score_s, kept + 1
+        return pts, views, kept
+
+    ref_pts, ref_views, kept = whole(uv, vis)
+    passes: list[tuple[np.ndarray, np.ndarray]] = []
+    solve = keypoints._triangulate_all
+
+    def spy(P: np.ndarray, uv: np.ndarray, *args: object) -> tuple[np.ndarray, np.ndarray, float]:
+        passes.append((uv.copy(), np.array(args[-1])))  # each pass's labels and the pairs' points
+        return solve(P, uv, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(keypoints, "_triangulate_all", spy)
+    lm = triangulate(P, uv, vis)
+    ia, ib = np.triu_indices(len(P), 1)
+    assert len(passes) == 7  # the first, and a swap of each view that sees someone
+    for uv_pass, X_pass in passes:  # the reused points are those the labels give, bit for bit
+        np.testing.assert_array_equal(X_pass, keypoints._pair_points(P, uv_pass, ia, ib))
+    assert kept >= 1  # the swapped view was turned back
+    np.testing.assert_array_equal(lm.points_m, ref_pts)
+    np.testing.assert_array_equal(lm.views, ref_views)
+    assert np.median(np.linalg.norm(lm.points_m - X, axis=1)) < 0.01

@@ -176,25 +176,43 @@ def _triangulate_one(
     return _dlt(P[inl], uv[inl]), len(inl), float(cost[best])
 
 
+def _pair_points(P: F64, uv: F64, ia: npt.NDArray[np.intp], ib: npt.NDArray[np.intp]) -> F64:
+    """(K, Q, 4): each landmark's point by DLT from each pair of views (ia[q], ib[q]), one batch of
+    4x4 SVDs; homogeneous with w = 1, NaN where the solution is at infinity."""
+    ru = uv[..., :1] * P[:, None, 2] - P[:, None, 0]  # (V, K, 4): each view's two DLT rows
+    rv = uv[..., 1:] * P[:, None, 2] - P[:, None, 1]
+    rows = np.stack([ru[ia], rv[ia], ru[ib], rv[ib]], axis=2).transpose(1, 0, 2, 3)  # (K, Q, 4, 4)
+    H = np.linalg.svd(rows)[2][..., -1, :]  # (K, Q, 4), of either sign
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X: F64 = np.concatenate([H[..., :3] / H[..., 3:], np.ones((*H.shape[:2], 1))], axis=-1)
+    return X
+
+
 def _triangulate_all(
-    P: F64, uv: F64, visibility: F64, min_visibility: float, max_px: float, sil: Silhouettes | None
+    P: F64,
+    uv: F64,
+    visibility: F64,
+    min_visibility: float,
+    max_px: float,
+    sil: Silhouettes | None,
+    X: F64 | None = None,
 ) -> tuple[F64, I64, float]:
     """Every landmark: points (K, 3), inlier counts (K,) and a score (inliers less the capped errors
     in units of max_px: higher is a more consistent labelling). `_triangulate_one` for all K landmarks
-    at once (its test's reference): every pair of views for every landmark in one batch of 4x4 SVDs,
-    a pair not seen by both left out of the vote, and each landmark's inliers re-solved in one batch
-    of DLTs, an outlier's rows zero. One landmark at a time, numpy's per-call cost was 0.1-0.2 s of
-    a frame's triangulation (11 passes of 33 landmarks)."""
+    at once (its test's reference): every pair of views for every landmark in one batch of 4x4 SVDs
+    (`_pair_points`, or X if given: the same for these uv), a pair not seen by both left out of the
+    vote, and each landmark's inliers re-solved in one batch of DLTs, an outlier's rows zero. One
+    landmark at a time, numpy's per-call cost was 0.1-0.2 s of a frame's triangulation (11 passes
+    of 33 landmarks)."""
     V, K = visibility.shape
     seen = (visibility > min_visibility).T  # (K, V)
     ia, ib = np.triu_indices(V, 1)
     pair_seen = seen[:, ia] & seen[:, ib]  # (K, Q)
+    if X is None:
+        X = _pair_points(P, uv, ia, ib)
     ru = uv[..., :1] * P[:, None, 2] - P[:, None, 0]  # (V, K, 4): each view's two DLT rows
     rv = uv[..., 1:] * P[:, None, 2] - P[:, None, 1]
-    rows = np.stack([ru[ia], rv[ia], ru[ib], rv[ib]], axis=2).transpose(1, 0, 2, 3)  # (K, Q, 4, 4)
-    H = np.linalg.svd(rows)[2][..., -1, :]  # (K, Q, 4), homogeneous, of either sign
     with np.errstate(divide="ignore", invalid="ignore"):
-        X = np.concatenate([H[..., :3] / H[..., 3:], np.ones((K, len(ia), 1))], axis=-1)
         x = np.einsum("vij,kqj->kqvi", P, X)  # every pair's point in every view
         err = np.hypot(*np.moveaxis(x[..., :2] / x[..., 2:] - uv.transpose(1, 0, 2)[:, None], -1, 0))
         u, v = x[..., 0] / x[..., 2], x[..., 1] / x[..., 2]
@@ -243,15 +261,23 @@ def triangulate(
     consistent (more views agree on them). With `silhouettes`, no landmark is put where some view
     sees background (`_triangulate_one`)."""
     uv, visibility = uv.copy(), visibility.copy()
-    pts, views, score = _triangulate_all(P, uv, visibility, min_visibility, max_reproj_px, silhouettes)
+    ia, ib = np.triu_indices(len(P), 1)
+    X = _pair_points(P, uv, ia, ib)
+    pts, views, score = _triangulate_all(P, uv, visibility, min_visibility, max_reproj_px, silhouettes, X)
     for v in range(len(P)):
         if not np.any(visibility[v] > min_visibility):
             continue
         uv_s, vis_s = uv.copy(), visibility.copy()
         uv_s[v], vis_s[v] = uv[v, SWAPPED], visibility[v, SWAPPED]
-        p_s, views_s, score_s = _triangulate_all(P, uv_s, vis_s, min_visibility, max_reproj_px, silhouettes)
+        # Only the pairs with view v see other labels: the rest keep their points (no SVD for them).
+        touched = (ia == v) | (ib == v)
+        X_s = X.copy()
+        X_s[:, touched] = _pair_points(P, uv_s, ia[touched], ib[touched])
+        p_s, views_s, score_s = _triangulate_all(
+            P, uv_s, vis_s, min_visibility, max_reproj_px, silhouettes, X_s
+        )
         if score_s > score + 0.5:
-            uv, visibility, pts, views, score = uv_s, vis_s, p_s, views_s, score_s
+            uv, visibility, pts, views, score, X = uv_s, vis_s, p_s, views_s, score_s, X_s
     return Landmarks(pts, views)
 
 
