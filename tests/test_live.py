@@ -671,29 +671,43 @@ def test_a_lost_person_is_estimated_again_in_a_new_epoch_the_decoder_follows(
     assert d["rejected"] == 0
 
 
-def test_the_steps_after_a_slow_frame_0_are_delayed_not_skipped(live_capture: Path) -> None:
-    """Frame 0's puts block (encoders build their model from it): when they take 0.3 s, 4 periods
+def test_the_steps_after_a_slow_frame_0_are_delayed_not_skipped(
+    live_capture: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Frame 0's puts block (encoders build their model from it): when they take 0.3 s, 4.5 periods
     at 15 fps, the replay moves its schedule on (`held_s`) instead of skipping the steps due
-    meanwhile, which an encoder following on from frame 0 needs. A later slow step still skips."""
+    meanwhile, which an encoder following on from frame 0 needs. A later slow step still skips the
+    steps due meanwhile. On a clock of the test's own: only the puts and the replay's waits move it."""
     import logging
+    import types
 
+    from services.live import replay
     from services.live.replay import Replay, ReplayConfig
 
+    now = [100.0]
+    clock = types.SimpleNamespace(
+        monotonic=lambda: now[0], time=time.time, time_ns=time.time_ns, perf_counter=time.perf_counter
+    )
+    monkeypatch.setattr(replay, "time", clock)
     rep = Replay(ReplayConfig(live_capture, "A", frames=FRAMES, fps=15.0, wait_s=0), logging.getLogger("t"))
     sent: list[int] = []
 
+    def wait(seconds: float) -> bool:
+        now[0] += seconds
+        return False
+
     def publish(frame: int, step: int) -> None:
-        time.sleep(0.3 if frame in (0, 7) else 0.0)
+        now[0] += 0.3 if frame in (0, 7) else 0.001
         sent.append(frame)
         rep.counts.frames_published += 1
-        rep.counts.t_last = time.monotonic()
+        rep.counts.t_last = now[0]
 
+    rep.runner.wait = wait  # type: ignore[method-assign]
     rep._publish_step = publish  # type: ignore[method-assign]
     rep._stream()
-    assert sent[:7] == list(range(7))  # frames 1-6 all sent after the slow frame 0
-    assert 0.2 < rep.counts.held_s < 0.5
-    skipped = [f for f in range(FRAMES) if f not in sent]
-    assert 3 <= len(skipped) == rep.counts.late_frames and min(skipped) == 8  # after the slow frame 7
+    assert sent == [f for f in range(FRAMES) if f not in (8, 9, 10)]  # 1-7 all sent after frame 0
+    assert rep.counts.held_s == pytest.approx(0.3 - 1 / 15)
+    assert rep.counts.late_frames == 3  # 0.3 s after frame 7 was due: frames 8-10 skipped
 
 
 @pytest.mark.parametrize(
