@@ -671,6 +671,50 @@ def test_a_lost_person_is_estimated_again_in_a_new_epoch_the_decoder_follows(
     assert d["rejected"] == 0
 
 
+def test_after_a_gap_the_model_frame_does_not_come_back_for_the_person_is_found_again(
+    live_capture: Path, site: Site
+) -> None:
+    """A pause of 3 s (6 steps at 2 fps) is a gap the tracker cannot follow across: it starts over
+    at the model frame, the one frame whose pose it knows. A live camera never shows that frame
+    again; once it has not come round for --gap-wait, the encoder estimates the skeleton on the
+    current step and starts a new epoch there, which the decoder follows (before, the stream
+    stopped until the replay looped, and on a camera for good). The replay loops every 12 s here:
+    the pause ends long before frame 0 comes back."""
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start(
+        "encoder", "encoder", "--site", "G", "--connect", ep(p), "--gap-wait", "0.3",
+        *given_skeleton(live_capture), *ENCODER_ARGS,
+    )  # fmt: skip
+    dec = site.start("decoder", "decoder", "--watch", "G", "--connect", ep(p), "--rerun", "none")
+    replay_args = ("--site", "G", "--connect", ep(p), "--loop", "--fps", "2")
+    site.start("replay", "replay", str(live_capture), *replay_args)
+    site.wait("the encoder to encode", lambda: field(enc, "frames_encoded") >= 2, 90)
+    # Pause early in a loop (the summary is up to 1 s, 2 frames, old): the gap and the estimate after
+    # it must end before the loop does (frame 23, 12 s after frame 0).
+    site.wait("an early frame of a loop", lambda: 0 < field(enc, "last_frame", -1) <= 6, 60)
+    probe = zenoh_client(p)
+    try:
+
+        def live(on: bool) -> Callable[[], None]:
+            return lambda: probe.put("ti/G/skc/control", encode(ControlMessage("set_live", on, "G")))
+
+        site.wait("the encoder to pause", lambda: live(False)() or not field(enc, "live", True))
+        time.sleep(3.0)
+        site.wait("the encoder to resume", lambda: live(True)() or field(enc, "live", False))
+    finally:
+        probe.close()
+    site.wait("the decoder on a second epoch", lambda: field(dec, "epochs") >= 2, 60)
+    n = field(dec, "frames_decoded")
+    site.wait("frames of the new epoch", lambda: field(dec, "frames_decoded") >= n + 2, 60)
+    e, d = enc.state(), dec.state()
+    assert e is not None and d is not None
+    assert e["gap_restarts"] == 1 and e["gap_reinits"] == 1 and e["reinits"] == 0, e
+    assert e["capture_loops"] == 0 and e["skeleton"] == "estimated" and e["model_frame"] > 6, e
+    assert len(e["epochs"]) == 2 and d["epoch_ids"] == e["epochs"] and d["frames_lost"] == 0, (e, d)
+    assert d["rejected"] == 0
+
+
 def test_the_steps_after_a_slow_frame_0_are_delayed_not_skipped(
     live_capture: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -93,6 +93,16 @@ U32 = 2**32
 #: fall out of the 12-step inbox, and the tracker waited for the replay's next loop (10 s).
 BUILD_WAIT_S = 0.0
 
+#: More time steps than this since the last tracked one, and the tracker starts over at the model
+#: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
+#: followed, every 4th loses the person).
+MAX_TRACK_GAP = 4
+
+#: After such a gap, how long the model frame is waited for before the skeleton is estimated again
+#: on the current step (a new epoch): longer than a short replayed loop, whose model is kept; a
+#: live camera, which never shows the model frame again, is found again a few seconds on.
+GAP_WAIT_S = 3.0
+
 
 @dataclass(frozen=True)
 class EncoderConfig:
@@ -114,6 +124,7 @@ class EncoderConfig:
     init_frames: int = FRAMES  # the median of this many frames' estimates, init_every apart (1: one)
     init_every: int = EVERY
     reinit_after_s: float = 1.0  # the person lost this long: estimate the skeleton again (0: never)
+    gap_wait_s: float = GAP_WAIT_S  # after a gap, the model frame not back this long: estimate again
     build_wait_s: float = BUILD_WAIT_S
 
 
@@ -187,6 +198,18 @@ def add_parser(sub: Subcommands) -> None:
         "skeleton the stream started from; 0: never (default 1)",
     )
     p.add_argument(
+        "--gap-wait",
+        type=args.nonneg_float,
+        default=GAP_WAIT_S,
+        metavar="SECONDS",
+        help=f"after a gap in the stream (more than {MAX_TRACK_GAP} steps not tracked: a pause, a stalled "
+        "machine) the tracker starts over at the model frame, the one frame whose pose it knows; when "
+        "that frame has not come round again within SECONDS (a replay's loop brings it back, a live "
+        "camera never does), estimate the skeleton on the current step instead and start a new epoch "
+        "from it, as --reinit-after does (with --reinit-after 0, wait for the model frame) "
+        f"(default {GAP_WAIT_S:g})",
+    )
+    p.add_argument(
         "--build-wait-ms",
         type=args.nonneg_float,
         default=1e3 * BUILD_WAIT_S,
@@ -235,15 +258,12 @@ def _cmd(a: argparse.Namespace) -> int:
         init_frames=a.init_frames,
         init_every=a.init_every,
         reinit_after_s=a.reinit_after,
+        gap_wait_s=a.gap_wait,
         build_wait_s=a.build_wait_ms / 1e3,
     )
     return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
 
 
-#: More time steps than this since the last tracked one, and the tracker starts over at the model
-#: frame rather than track on from a pose that far back (measured offline: every 3rd frame is still
-#: followed, every 4th loses the person).
-MAX_TRACK_GAP = 4
 #: Steps the assembler holds (~15 MB each for a 10-cluster VGA rig): enough for the tracker to
 #: catch up, every CATCH_UP_STRIDE-th step, on the steps that arrived while it built its model.
 STEPS_KEPT = 12
@@ -331,6 +351,7 @@ class EncoderCounts:
     steps_sparse: int = 0  # skipped: most of their clusters had not arrived
     capture_loops: int = 0
     gap_restarts: int = 0  # restarts because too many steps passed since the last tracked one
+    gap_reinits: int = 0  # of those, the ones whose model frame did not come back: estimated again
     rejected: int = 0  # capture packets that did not decode or fit the rig
     init_failures: int = 0  # model frames on which no skeleton could be estimated (no person)
     steps_bridged: int = 0  # of those kept, the ones tracked to catch up (every CATCH_UP_STRIDE-th)
@@ -627,6 +648,10 @@ class Encoder(Service):
         self.last_tracked_step = 0  # the publisher's step number of the last tracked time step
         self.publisher_restarts = 0
         self.restart = False  # the capture looped: start over from the model frame's pose
+        # The restart is after a gap, not a loop: since when (monotonic s) the model frame has been
+        # waited for while live (None: not yet; `--gap-wait`).
+        self.gap_restart = False
+        self.gap_waiting_since: float | None = None
         self.waiting_logged = False
         self.next_stats = 0.0
         self.stats_seq = 0
@@ -867,6 +892,7 @@ class Encoder(Service):
                 self._model_frame(rig),
             )
             self.restart = True  # kept until done (a paused encoder restarts once it is live again)
+            self.gap_restart = False
         elif not self.restart and step.step - self.last_tracked_step > MAX_TRACK_GAP:
             # Too long since the last tracked step (a pause, a stalled machine, a slow start):
             # its pose no longer belongs near this frame, so start over at the model frame.
@@ -877,7 +903,7 @@ class Encoder(Service):
                 MAX_TRACK_GAP,
                 self._model_frame(rig),
             )
-            self.restart = True
+            self.restart, self.gap_restart, self.gap_waiting_since = True, True, None
         return False
 
     def _ready(
@@ -915,12 +941,32 @@ class Encoder(Service):
             # that frame's step first; its clusters wait in a box of their own).
             if step.frame != self._model_frame(rig):
                 self.counts.steps_waiting += 1
+                if self.gap_restart and self._waited_out_the_gap(rig, step):
+                    self._estimate_again(rig, step, frames, miss)
                 return False
             assert self.enc is not None
             self.enc.tracker.restart()
-            self.restart = False
+            self.restart = self.gap_restart = False
             if self.loss is not None:
                 self.loss.restart()
+        return True
+
+    def _waited_out_the_gap(self, rig: _Rig, step: Step) -> bool:
+        """After a gap, has the model frame been waited for (live) longer than --gap-wait, with
+        re-initialization on?"""
+        if self.loss is None:  # --reinit-after 0: never estimate again, wait for the model frame
+            return False
+        now = time.monotonic()
+        if self.gap_waiting_since is None:
+            self.gap_waiting_since = now
+        if now - self.gap_waiting_since < self.cfg.gap_wait_s:
+            return False
+        self.counts.gap_reinits += 1
+        self.log.warning(
+            "frame %d has not come round again %.1f s after the gap (a live camera never shows it "
+            "again): estimating the skeleton again at frame %d (re-initialization after a gap %d)",
+            self._model_frame(rig), now - self.gap_waiting_since, step.frame, self.counts.gap_reinits,
+        )  # fmt: skip
         return True
 
     def _start_estimate(
@@ -1202,7 +1248,16 @@ class Encoder(Service):
             step.frame, 100 * self.loss.last, 100 * self.loss.baseline, self.loss.cfg.frames,
             self.counts.reinits,
         )  # fmt: skip
+        self._estimate_again(rig, step, frames, miss)
+
+    def _estimate_again(
+        self, rig: _Rig, step: Step, frames: dict[str, CaptureFrame], miss: tuple[str, ...]
+    ) -> None:
+        """Estimate the skeleton again from this step if it is complete (else from the next complete
+        one), build a new model from it (a new epoch, which the decoders follow) and track on from
+        there: after a loss of the person, or a gap the model frame did not come back after."""
         self.enc = None
+        self.restart = self.gap_restart = False
         self.estimated, self.reestimate, self.anywhere = None, True, True
         if not miss:
             self._start_estimate(rig, frames, step, time.perf_counter())
@@ -1347,6 +1402,7 @@ class Encoder(Service):
             "steps_paused": c.steps_paused,
             "capture_loops": c.capture_loops,
             "gap_restarts": c.gap_restarts,
+            "gap_reinits": c.gap_reinits,
             "steps_sparse": c.steps_sparse,
             "missing_cluster_counts": dict(c.missing_cluster_counts),
             "messages_received": self.inbox.received,
@@ -1372,6 +1428,7 @@ class Encoder(Service):
             "init_frames_used": c.init_frames_used,
             "unexplained": rounded(self._unexplained(), 3),
             "model_frame": None if self.rig is None else self._model_frame(self.rig),
+            "last_frame": self.last_frame,
             "quality_frames": len(self.quality),
             "d1_psnr_db_median": rounded(median([q[2] for q in self.quality])),
             "y_psnr_db_median": rounded(median([q[3] for q in self.quality])),
