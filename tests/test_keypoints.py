@@ -185,6 +185,37 @@ def test_the_wrist_moves_towards_the_little_finger_square_to_the_forearm(
     )
 
 
+def test_a_bent_elbow_moves_into_its_bend_and_a_straight_one_stays(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A flexed joint's landmark is off the bones' centre of rotation by more the more it bends: the
+    elbow goes 0.005 of the height times (1 - cos bend) towards the forearm's side, square to the
+    upper arm, in the plane of the bend. The template's nearly straight right arm and legs move
+    under a millimetre."""
+    monkeypatch.setattr(keypoints, "_lengths", lambda links, height: links)
+    lm = _landmarks_of(1.7)
+    pts = lm.points_m.copy()
+    elbow, wrist = pts[LANDMARKS["l_elbow"]], pts[LANDMARKS["l_wrist"]]
+    forward = np.array([0.0, -1.0, 0.0])  # the left forearm bent 90 degrees, forwards
+    pts[LANDMARKS["l_wrist"]] = elbow + np.linalg.norm(wrist - elbow) * forward
+    pts[[LANDMARKS["l_index"], LANDMARKS["l_pinky"]]] = pts[LANDMARKS["l_wrist"]] + 0.15 * forward
+    bent = Landmarks(pts, lm.views)
+    moved, height = skeleton_from_landmarks(bent)
+    monkeypatch.setattr(keypoints, "_BEND_SHIFT", {"elbow": 0.0, "knee": 0.0})
+    plain, _ = skeleton_from_landmarks(bent)
+    up, fore = plain.links[plain.index("l_upperarm")], plain.links[plain.index("l_forearm")]
+    assert np.degrees(np.arccos(up.axis @ fore.axis)) > 60.0
+    across = fore.axis - up.axis * (up.axis @ fore.axis)
+    expected = 0.005 * height * (1.0 - up.axis @ fore.axis) * across / np.linalg.norm(across)
+    shift = moved.links[moved.index("l_forearm")].joint_m - fore.joint_m
+    np.testing.assert_allclose(shift, expected, atol=1e-9)
+    assert 0.004 < np.linalg.norm(shift) < 0.02
+    for name in ("r_forearm", "r_shin", "l_shin"):
+        d = moved.links[moved.index(name)].joint_m - plain.links[plain.index(name)].joint_m
+        assert np.linalg.norm(d) < 1e-3, name
+    for name in ("l_upperarm", "l_hand", "pelvis"):
+        a, b = moved.links[moved.index(name)], plain.links[plain.index(name)]
+        np.testing.assert_allclose(a.joint_m, b.joint_m)
+
+
 def test_a_hand_is_turned_halfway_towards_the_cloud_hand() -> None:
     """The template's own surface, its left hand's axis knocked 60 degrees off: the cloud turns it
     halfway back (the mean of the two directions), and a hand whose cloud is not there stays."""

@@ -303,6 +303,13 @@ _ALONG = {"elbow": 0.0215, "wrist": 0.0285, "knee": -0.0035, "ankle": 0.006, "fo
 # - the wrists also towards the little finger, square to the forearm (BlazePose's wrist sits on the
 #   thumb's side of the rig's);
 WRIST_TO_PINKY = 0.0214
+# - the elbows and knees also across their limb, in the plane of its bend (towards the lower
+#   segment's side), by this times (1 - cos bend): the landmark of a flexed joint moves off the
+#   bones' centre of rotation, BlazePose's elbow outwards and its knee inwards. Fitted on the CMU
+#   captures' frames alone (100 a joint, bends up to 150 degrees) and checked on Boxing's, whose
+#   guard bends the elbows 100-150 degrees: there it takes the error across the arm from 2.9 / 3.3
+#   to 2.3 / 2.3 cm rms, and across the leg from 1.0 / 1.5 to 0.7 / 1.0 (docs/init.md).
+_BEND_SHIFT = {"elbow": 0.0050, "knee": -0.0140}
 # - the head's top in the head's frame (x from the right ear to the left, y backwards from the nose,
 #   z up), from the ears' midpoint.
 HEAD_TOP: V3 = (0.0, 0.023, 0.073)
@@ -328,6 +335,18 @@ def _height(lm: Landmarks, min_views: int) -> float:
     if not ratios:
         raise KeypointError("the 2-D keypoints show neither leg (no height to scale by)")
     return float(np.median(ratios))
+
+
+def _bend_shift(joints: dict[str, F64], top: str, mid: str, low: str, shift_m: float) -> None:
+    """Move joint `mid` shift_m (1 - cos bend) across the limb top -> mid -> low, in the plane of
+    its bend, towards the lower segment's side (away from it for shift_m < 0), where all three are there."""
+    if not all(k in joints for k in (top, mid, low)):
+        return
+    u = _unit(joints[mid] - joints[top])
+    d = _unit(joints[low] - joints[mid])
+    across = d - u * (d @ u)
+    if np.linalg.norm(across) > 1e-6:
+        joints[mid] = joints[mid] + _unit(across) * shift_m * (1.0 - float(u @ d))
 
 
 def _wrist_to_pinky(joints: dict[str, F64], lm: Landmarks, side: str, min_views: int, height: float) -> None:
@@ -377,6 +396,8 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
                 u = _unit(lm[key] - prev_lm)
                 prev, prev_lm = lm[key] + u * _ALONG[name] * height, lm[key]
                 joints[key] = prev
+        for top, mid, low in (("upperarm", "elbow", "wrist"), ("thigh", "knee", "ankle")):
+            _bend_shift(joints, f"{side}_{top}", f"{side}_{mid}", f"{side}_{low}", _BEND_SHIFT[mid] * height)
         _wrist_to_pinky(joints, lm, side, min_views, height)
         if f"{side}_wrist" in joints and lm.seen(f"{side}_index", min_views):
             # The hand's template length, towards the index finger.
