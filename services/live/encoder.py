@@ -205,8 +205,9 @@ def add_parser(sub: Subcommands) -> None:
         help=f"after a gap in the stream (more than {MAX_TRACK_GAP} steps not tracked: a pause, a stalled "
         "machine) the tracker starts over at the model frame, the one frame whose pose it knows; when "
         "that frame has not come round again within SECONDS (a replay's loop brings it back, a live "
-        "camera never does), estimate the skeleton on the current step instead and start a new epoch "
-        "from it, as --reinit-after does (with --reinit-after 0, wait for the model frame) "
+        "camera never does) and is not due within SECONDS more, estimate the skeleton on the current "
+        "step instead and start a new epoch from it, as --reinit-after does (with --reinit-after 0, "
+        "wait for the model frame) "
         f"(default {GAP_WAIT_S:g})",
     )
     p.add_argument(
@@ -920,7 +921,8 @@ class Encoder(Service):
                 self.counts.steps_waiting += 1
                 if not self.waiting_logged:
                     self.log.info(
-                        "waiting for a complete step of frame %d to build the model", self._model_frame(rig)
+                        "waiting for a complete step%s to build the model",
+                        "" if self.anywhere else f" of frame {self._model_frame(rig)}",
                     )
                     self.waiting_logged = True
                 return False
@@ -953,13 +955,18 @@ class Encoder(Service):
 
     def _waited_out_the_gap(self, rig: _Rig, step: Step) -> bool:
         """After a gap, has the model frame been waited for (live) longer than --gap-wait, with
-        re-initialization on?"""
+        re-initialization on, and is it not due within --gap-wait more (were the capture looping)?"""
         if self.loss is None:  # --reinit-after 0: never estimate again, wait for the model frame
             return False
         now = time.monotonic()
         if self.gap_waiting_since is None:
             self.gap_waiting_since = now
         if now - self.gap_waiting_since < self.cfg.gap_wait_s:
+            return False
+        # A replay's loop brings the model frame back this soon, if it loops: sooner than an estimate
+        # would be done, keep the model and wait.
+        due_s = ((self._model_frame(rig) - step.frame) % rig.info.frame_count) / rig.info.fps
+        if due_s <= self.cfg.gap_wait_s:
             return False
         self.counts.gap_reinits += 1
         self.log.warning(
