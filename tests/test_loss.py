@@ -97,6 +97,48 @@ def test_an_encoder_that_could_not_estimate_again_says_so_at_start(
             signal.signal(sig, h)
 
 
+def test_after_a_gap_the_model_frame_is_waited_for_only_while_it_may_soon_come(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """After a gap the encoder waits for the model frame (frame 0 of a 150-frame rig at 15 fps) for
+    --gap-wait (3 s), then estimates the skeleton again on the current step, unless a loop would
+    bring frame 0 back within another 3 s; with re-initialization off it always waits. On a clock of
+    the test's own."""
+    import logging
+    import signal
+    import types
+
+    from services.live import encoder as encoder_mod
+    from services.live.encoder import Encoder, EncoderConfig
+
+    rig = types.SimpleNamespace(model_frame=0, info=types.SimpleNamespace(frame_count=150, fps=15.0))
+    log = logging.getLogger("test")
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        enc = Encoder(EncoderConfig(site="A"), log)
+        off = Encoder(EncoderConfig(site="A", reinit_after_s=0.0), log)
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+    enc.loss = LossMonitor(LossConfig(frames=15))  # as the rig's arrival sets it
+    now = [50.0]
+    monkeypatch.setattr(encoder_mod, "time", types.SimpleNamespace(monotonic=lambda: now[0]))
+
+    def waited_out(e: Encoder, frame: int) -> bool:
+        return e._waited_out_the_gap(rig, types.SimpleNamespace(frame=frame))  # type: ignore[arg-type]
+
+    assert not waited_out(enc, 40)  # the wait starts
+    now[0] += 2.9
+    assert not waited_out(enc, 83)
+    now[0] += 0.2  # 3.1 s waited
+    assert waited_out(enc, 86)  # frame 0 is 64 frames (4.3 s) away: estimate again
+    assert not waited_out(enc, 110)  # 40 frames (2.7 s) away: it is due, wait on
+    assert enc.counts.gap_reinits == 1
+    assert not waited_out(off, 40)
+    now[0] += 10.0
+    assert not waited_out(off, 86) and off.counts.gap_reinits == 0
+
+
 def test_skelcomp_track_reports_where_the_person_would_be_lost(capture_30) -> None:  # type: ignore[no-untyped-def]
     """`skelcomp track`'s summary says which share of the points no link explained and where the
     live encoder would have re-initialized: nowhere, on a capture it tracks."""
