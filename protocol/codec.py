@@ -75,6 +75,7 @@ from .messages import (
     U16,
     CaptureFrame,
     ControlMessage,
+    FrameFlags,
     FramePacket,
     LinkSpec,
     Message,
@@ -640,11 +641,19 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
         return _dec_capture_packet(memoryview(data))
     body = _unpack_body(memoryview(data)[HEADER_SIZE:])
     try:
-        return _DECODERS[mkind](body)
+        msg = _DECODERS[mkind](body)
     except ProtocolError:
         raise
     except (TypeError, ValueError, OverflowError) as exc:  # defence in depth: never leak a raw error
         raise InvalidField(f"{mkind.name.title()}: invalid body ({type(exc).__name__}: {exc})") from None
+    version = _HEADER.unpack_from(data)[1]
+    if version < 6 and isinstance(msg, FramePacket) and msg.flags & FrameFlags.DELTA:
+        raise InvalidField(
+            f"FramePacket.flags: DELTA in a version-{version} packet (delta frames are version 6)"
+        )
+    if version < 6 and isinstance(msg, ControlMessage) and msg.command == "request_keyframe":
+        raise InvalidField(f"ControlMessage.command: request_keyframe in a version-{version} packet")
+    return msg
 
 
 # --------------------------------------------------------------------------------------------------

@@ -44,11 +44,13 @@ MAGIC: Final = b"SKC\0"
 #: Wire protocol version written in every header (u16 little-endian).
 #: 3: the residual map channel "offset"; 4: a CaptureFrame's images travel after its msgpack body,
 #: and a residual map may hold every link's grid (ATLAS_LINK); 5: a RigInfo may come without an
-#: initial skeleton (the encoder estimates one).
-PROTOCOL_VERSION: Final = 5
-#: Versions a reader decodes. Version 4's bytes are version 5's (only a RigInfo's skeleton may now be
-#: empty), so this reader still reads version 4 packets and .skc streams; older ones are refused.
-READABLE_VERSIONS: Final = (4, 5)
+#: initial skeleton (the encoder estimates one); 6: inter-frame residuals (a FramePacket flagged
+#: DELTA holds its maps as changes to the frame before it) and the control "request_keyframe".
+PROTOCOL_VERSION: Final = 6
+#: Versions a reader decodes. Versions 4 and 5 are version 6's bytes without its delta frames (only a
+#: RigInfo's skeleton may be empty since 5), so this reader still reads their packets and .skc
+#: streams; older ones are refused.
+READABLE_VERSIONS: Final = (4, 5, 6)
 #: magic (4) + version u16 (2) + kind u8 (1) + reserved u8 (1).
 HEADER_SIZE: Final = 8
 #: File magic of a ``.skc`` stream file.
@@ -89,7 +91,7 @@ ALLOWED_ARRAY_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4
 RESIDUAL_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f2", "<f4"})
 #: "offset" (new in version 3): where in each cell its points lie, 1 channel of uint8.
 RESIDUAL_CHANNELS: Final = frozenset({"depth", "color", "offset"})
-CONTROL_COMMANDS: Final = frozenset({"set_residual_level", "set_live", "request_model"})
+CONTROL_COMMANDS: Final = frozenset({"set_residual_level", "set_live", "request_model", "request_keyframe"})
 
 # Live capture messages (CaptureFrame, RigInfo; issue 5).
 #: Largest image side of a captured depth/colour frame, in pixels.

@@ -102,6 +102,11 @@ class FrameFlags(IntFlag):
     NONE = 0
     #: The sender fell back to a cheaper encoding (e.g. tracking lost, bandwidth cap hit).
     DEGRADED = 1
+    #: (Version 6.) The residual maps are changes to what the frame ``seq - 1`` of the same epoch and
+    #: level left the decoder holding (``skelcomp_core.codec.temporal``): a depth map with KEEP
+    #: cells and a uint32 colour+offset map of the updated cells. A decoder without that frame cannot
+    #: use them until the next frame without this flag (a keyframe).
+    DELTA = 2
 
 
 # --------------------------------------------------------------------------------------------------
@@ -615,7 +620,8 @@ class ControlMessage(_NumpyEq):
     Attributes:
         command: one of :data:`CONTROL_COMMANDS`.  The value type depends on it:
             ``"set_residual_level"`` -> float in [0, 100]; ``"set_live"`` -> bool;
-            ``"request_model"`` -> None.
+            ``"request_model"`` and ``"request_keyframe"`` (version 6: make the next frame a
+            keyframe) -> None.
         value: the command argument (see above).  An int for ``set_residual_level`` becomes a float.
         site: target site, 0..MAX_SITE_LEN characters.
     """

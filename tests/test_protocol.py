@@ -124,6 +124,30 @@ def examples() -> dict[str, p.Message]:
     }
 
 
+def version_6_examples() -> dict[str, p.Message]:
+    """Messages new in version 6: a delta frame (its depth map with KEEP cells, the new depths'
+    offsets, the new colours as uint32) and the control request_keyframe."""
+    depth = np.array([[-32767, 40, -32768], [-32767, -32767, -7]], dtype="<i2")
+    offset = np.array([[255, 0x12, 255], [255, 255, 0xEE]], dtype="|u1")
+    color = np.array([[0x00A0B0C0, 0x00223344, 0xFFFFFFFF], [0xFFFFFFFF, 0x00010203, 0xFFFFFFFF]], "<u4")
+    return {
+        "delta_frame": FramePacket(
+            epoch=7,
+            seq=1235,
+            capture_time_s=1_700_000_000.1875,
+            poses=np.stack([_pose(0.0), _pose(0.25), _pose(-0.5)]),
+            residual_level=100.0,
+            flags=int(p.FrameFlags.DELTA),
+            residuals=(
+                ResidualMap(p.ATLAS_LINK, "depth", "raw", 2, 3, "<i2", 1, 0.001, depth.tobytes()),
+                ResidualMap(p.ATLAS_LINK, "offset", "raw", 2, 3, "|u1", 1, 1.0, offset.tobytes()),
+                ResidualMap(p.ATLAS_LINK, "color", "raw", 2, 3, "<u4", 1, 1.0, color.tobytes()),
+            ),
+        ),
+        "request_keyframe": ControlMessage(command="request_keyframe", value=None, site="lab-b"),
+    }
+
+
 def assert_messages_equal(a: p.Message, b: p.Message) -> None:
     """Messages have a numpy-aware ``__eq__``; this adds a readable failure."""
     assert type(a) is type(b)
@@ -151,9 +175,12 @@ def arr_map(a: np.ndarray, codec: str = "raw") -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["model", "frame", "control", "stats"])
+ALL_EXAMPLES = ["model", "frame", "control", "stats", "delta_frame", "request_keyframe"]
+
+
+@pytest.mark.parametrize("name", ALL_EXAMPLES)
 def test_round_trip(name: str) -> None:
-    msg = examples()[name]
+    msg = {**examples(), **version_6_examples()}[name]
     data = encode(msg)
     assert data[:4] == b"SKC\0"
     assert peek_kind(data) == msg.kind
@@ -162,9 +189,9 @@ def test_round_trip(name: str) -> None:
     assert encode(out) == data
 
 
-@pytest.mark.parametrize("name", ["model", "frame", "control", "stats"])
+@pytest.mark.parametrize("name", ALL_EXAMPLES)
 def test_golden(name: str) -> None:
-    msg = examples()[name]
+    msg = {**examples(), **version_6_examples()}[name]
     path = GOLDEN_DIR / f"{name}.bin"
     if os.environ.get("SKC_UPDATE_GOLDEN") == "1":
         GOLDEN_DIR.mkdir(exist_ok=True)
@@ -172,7 +199,7 @@ def test_golden(name: str) -> None:
     golden = path.read_bytes()
     assert encode(msg) == golden
     assert_messages_equal(decode(golden), msg)
-    assert MessageKind[name.upper()] == msg.kind
+    assert msg.kind in MessageKind and (name not in examples() or MessageKind[name.upper()] == msg.kind)
 
 
 def test_round_trip_other_control_values() -> None:
@@ -365,7 +392,7 @@ def test_wrong_magic() -> None:
         peek_kind(bytes(data))
 
 
-@pytest.mark.parametrize("version", [0, 1, 2, 3, 6, 65535])
+@pytest.mark.parametrize("version", [0, 1, 2, 3, 7, 65535])
 def test_wrong_version(version: int) -> None:
     data = raw_packet(MessageKind.CONTROL, body_of(example_control()), version=version)
     with pytest.raises(UnsupportedVersion) as info:
@@ -373,14 +400,28 @@ def test_wrong_version(version: int) -> None:
     assert info.value.version == version
 
 
-def test_version_4_packets_still_decode() -> None:
-    """Version 5 only lets a RigInfo come without a skeleton: a version-4 packet is the same bytes."""
-    assert p.PROTOCOL_VERSION == 5 and p.READABLE_VERSIONS == (4, 5)
+def test_version_4_and_5_packets_still_decode() -> None:
+    """Version 5 only lets a RigInfo come without a skeleton, and version 6 adds delta frames and the
+    control request_keyframe: any other version-4 or -5 packet is the same bytes as version 6's."""
+    assert p.PROTOCOL_VERSION == 6 and p.READABLE_VERSIONS == (4, 5, 6)
     for msg in examples().values():
         data = bytearray(encode(msg))
-        assert struct.unpack_from("<H", data, 4) == (5,)
-        data[4:6] = struct.pack("<H", 4)
+        assert struct.unpack_from("<H", data, 4) == (6,)
+        for old in (4, 5):
+            data[4:6] = struct.pack("<H", old)
+            assert_messages_equal(decode(bytes(data)), msg)
+
+
+def test_version_6_only_messages_in_an_older_packet_are_refused() -> None:
+    """A delta frame or request_keyframe labelled version 4 or 5 is refused with a clear error (an
+    older encoder never sends one; an older decoder would show the delta maps as garbage)."""
+    v6 = version_6_examples()
+    for msg, what in ((v6["delta_frame"], "DELTA"), (v6["request_keyframe"], "request_keyframe")):
+        data = bytearray(encode(msg))
         assert_messages_equal(decode(bytes(data)), msg)
+        data[4:6] = struct.pack("<H", 5)
+        with pytest.raises(InvalidField, match=f"{what} in a version-5 packet"):
+            decode(bytes(data))
 
 
 def test_unknown_kind() -> None:

@@ -1,0 +1,125 @@
+"""Inter-frame residuals: a frame's residual atlas predicted from what the decoder already holds.
+
+In link coordinates a person's surface barely moves from one frame to the next, so a decoder keeps,
+per grid cell, the newest depth code, sub-cell offset and colour it was sent since the last keyframe
+(`Held`). A delta frame then says, per cell seen now, whether the held depth (with its offset) still
+stands and, separately, whether the held colour does, or gives the new values. A keyframe is an
+ordinary frame: every seen cell's values.
+
+A delta frame's maps, over the same atlas layout as a keyframe's:
+
+- depth (int16): `NO_DATA` where nothing is seen now, `KEEP` where the held depth and offset stand,
+  else the cell's new depth code (clipped to stay off `KEEP`);
+- offset (uint8): the new offset where the depth is new, `OFFSET_NONE` elsewhere;
+- colour (uint32): ``R | G << 8 | B << 16`` where the colour is new, `NONE32` elsewhere.
+
+A depth is kept when the decoder holds the cell and its code moved by at most `depth_tol` steps; a
+colour when no channel moved by more than `color_tol`. The two are decided apart: on a noisy
+capture, colours stand far more often than depths. Updated values are absolute, never differences,
+so a decoder's picture cannot drift: the encoder's `Held` (with the colours before the keyframe's
+lossy colour codec) and the decoder's (after it) differ only by that codec's error in kept cells.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from .residuals import NO_DATA, OFFSET_NONE
+
+I16 = npt.NDArray[np.int16]
+U8 = npt.NDArray[np.uint8]
+U32 = npt.NDArray[np.uint32]
+Bool = npt.NDArray[np.bool_]
+
+KEEP = np.int16(-32767)  # depth code of a cell whose held depth and offset stand
+NONE32 = np.uint32(0xFFFFFFFF)  # colour of a cell whose held colour stands (or that is not seen)
+
+
+@dataclass(frozen=True)
+class Held:
+    """Per atlas cell, the newest values a decoder was sent since its keyframe (`known` where any)."""
+
+    depth: I16  # (rows, cols)
+    color: U8  # (rows, cols, 3)
+    offset: U8  # (rows, cols)
+    known: Bool  # (rows, cols)
+
+    @staticmethod
+    def of_keyframe(depth: I16, color: U8, offset: U8) -> Held:
+        """What a keyframe's maps leave held: its seen cells."""
+        if color.shape != (*depth.shape, 3) or offset.shape != depth.shape:
+            raise ValueError(f"keyframe maps of {depth.shape}, {color.shape[:2]} and {offset.shape} cells")
+        return Held(depth.copy(), color.copy(), offset.copy(), depth != NO_DATA)
+
+
+def pack_colors(color: U8) -> U32:
+    """(rows, cols) uint32 ``R | G << 8 | B << 16`` of (rows, cols, 3) colours (never NONE32)."""
+    c = color.astype(np.uint32)
+    out: U32 = (c[..., 0] | (c[..., 1] << 8) | (c[..., 2] << 16)).astype(np.uint32)
+    return out
+
+
+def unpack_colors(packed: U32) -> U8:
+    """The colours of `pack_colors` (meaningless where `packed` is NONE32)."""
+    return np.stack([(packed >> s) & 0xFF for s in (0, 8, 16)], axis=-1).astype(np.uint8)
+
+
+def predict(
+    depth: I16, color: U8, offset: U8, held: Held, depth_tol: int, color_tol: int
+) -> tuple[I16, U8, U32, Held]:
+    """A delta frame of this frame's maps against `held`: (depth map, offset map, colour map, the
+    held values after it, as the decoder will hold them)."""
+    if depth.shape != held.depth.shape:
+        raise ValueError(f"maps of {depth.shape} cells against held maps of {held.depth.shape}")
+    seen = depth != NO_DATA
+    was = seen & held.known
+    dd = np.abs(depth.astype(np.int32) - held.depth.astype(np.int32))
+    dc = np.abs(color.astype(np.int16) - held.color.astype(np.int16)).max(axis=-1)
+    new_d = seen & ~(was & (dd <= depth_tol))
+    new_c = seen & ~(was & (dc <= color_tol))
+    code = np.where(depth == KEEP, KEEP + 1, depth).astype(np.int16)  # a real code never reads as KEEP
+    d_out = np.where(new_d, code, np.where(seen, KEEP, NO_DATA)).astype(np.int16)
+    o_out = np.where(new_d, offset, OFFSET_NONE).astype(np.uint8)
+    c_out = np.where(new_c, pack_colors(color), NONE32).astype(np.uint32)
+    after = Held(
+        np.where(new_d, code, held.depth).astype(np.int16),
+        np.where(new_c[..., None], color, held.color).astype(np.uint8),
+        np.where(new_d, offset, held.offset).astype(np.uint8),
+        held.known | seen,
+    )
+    return d_out, o_out, c_out, after
+
+
+def apply(depth: I16, offset: U8, color: U32, held: Held) -> tuple[I16, U8, U8, Held]:
+    """A delta frame's maps on `held`: the frame's (depth, colour, offset) atlas as a keyframe would
+    carry it, and the held values after it. ValueError for a stream that keeps a cell never sent or
+    updates one without its values (corrupt, or not the frame `held` came from)."""
+    if depth.shape != held.depth.shape or offset.shape != depth.shape or color.shape != depth.shape:
+        raise ValueError(
+            f"delta maps of {depth.shape} / {offset.shape} / {color.shape} cells, "
+            f"held maps of {held.depth.shape}"
+        )
+    seen = depth != NO_DATA
+    new_d = seen & (depth != KEEP)
+    new_c = color != NONE32
+    kept = (seen & ~new_d) | (seen & ~new_c)
+    if (kept & ~held.known).any():
+        raise ValueError(f"a delta frame keeps {int((kept & ~held.known).sum())} cells never sent")
+    has_o = offset != OFFSET_NONE
+    if (new_d != has_o).any():
+        n, m = int(new_d.sum()), int(has_o.sum())
+        raise ValueError(f"a delta frame updates {n} depths with offsets for {m}")
+    if (new_c & ~seen).any() or (color[new_c] > 0xFFFFFF).any():
+        raise ValueError("a delta frame updates colours of cells it does not see, or with no colour")
+    after = Held(
+        np.where(new_d, depth, held.depth).astype(np.int16),
+        np.where(new_c[..., None], unpack_colors(color), held.color).astype(np.uint8),
+        np.where(new_d, offset, held.offset).astype(np.uint8),
+        held.known | seen,
+    )
+    out_depth = np.where(seen, after.depth, NO_DATA).astype(np.int16)
+    out_offset = np.where(seen, after.offset, OFFSET_NONE).astype(np.uint8)
+    return out_depth, after.color, out_offset, after
