@@ -8,9 +8,9 @@ import math
 import re
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn, TypeAlias
+from typing import TYPE_CHECKING, Any, NoReturn, TypeAlias, TypeVar
 
 from services.errors import ServiceError
 
@@ -126,6 +126,12 @@ def positive_int(s: str) -> int:
     return v
 
 
+def nonneg_int(s: str) -> int:
+    v: int = _number(s, int, "a whole number")
+    _require(v >= 0, f"must be at least 0, got {v}")
+    return v
+
+
 def positive_float(s: str) -> float:
     v: float = _number(s, float, "a number")
     _require(v > 0, f"must be positive, got {v}")
@@ -237,6 +243,46 @@ def add_common(p: argparse.ArgumentParser, *, connect: bool = True) -> None:
         help="write a JSON summary here (rewritten about once a second while running, final at exit)",
     )
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default="info")
+
+
+def add_inter_flags(p: argparse.ArgumentParser, every: int, whose: str = "") -> None:
+    """--keyframe-every, --hold-depth and --hold-color (inter-frame residuals, CompressConfig)."""
+    g = p.add_argument_group(
+        "inter-frame residuals",
+        "Between keyframes a frame sends only the residual cells that changed since the decoder got "
+        "them; a decoder that missed a frame shows rigid motion alone until the next keyframe.",
+    )
+    g.add_argument(
+        "--keyframe-every",
+        type=positive_int,
+        default=every,
+        metavar="N",
+        help=f"a keyframe every N frames {whose}(1: every frame; default {every})".replace("  ", " "),
+    )
+    g.add_argument(
+        "--hold-depth",
+        type=nonneg_int,
+        default=8,
+        metavar="MM",
+        help="keep a cell's held depth while it moved by at most this many 1-mm steps (default 8)",
+    )
+    g.add_argument(
+        "--hold-color",
+        type=nonneg_int,
+        default=16,
+        metavar="LEVELS",
+        help="keep a cell's held colour while no channel moved by more than this (of 255; default 16)",
+    )
+
+
+_C = TypeVar("_C")
+
+
+def inter_config(cfg: _C, a: argparse.Namespace) -> _C:
+    """`cfg` (a CompressConfig) with the flags of `add_inter_flags`."""
+    return replace(  # type: ignore[type-var]
+        cfg, keyframe_every=a.keyframe_every, hold_depth=a.hold_depth, hold_color=a.hold_color
+    )
 
 
 def skeleton_file(path: Path | None, flag: str = "--skeleton") -> Skeleton | None:

@@ -25,6 +25,7 @@ from protocol.quant import snap_poses
 from skelcomp_core.camera import FusedCloud
 from skelcomp_core.codec.codec import Atlas, Codec, SkeletonModel
 from skelcomp_core.codec.residuals import NO_DATA, Residual, fill_unseen
+from skelcomp_core.codec.temporal import Held, apply, predict
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import Model, Tracker, TrackResult, build_model
 from skelcomp_core.track.config import TrackerConfig
@@ -41,6 +42,12 @@ class CompressConfig:
     residual_stride: int = 2  # residuals are sampled from the frame fused at this stride
     model_stride: int = 2
     display_fraction: float = 1.0  # share of the first frame (at model_stride) the decoder animates
+    # Inter-frame residuals (`skelcomp_core.codec.temporal`): a keyframe every this many frames, the
+    # frames between predicted from it (1: every frame a keyframe). A cell is kept when its depth code
+    # moved by at most `hold_depth` steps and no colour channel by more than `hold_color`.
+    keyframe_every: int = 1
+    hold_depth: int = 8
+    hold_color: int = 16
     site: str = "local"
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
@@ -131,10 +138,13 @@ def atlas_maps(
     return tuple(out)
 
 
-def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None] | Atlas | None:
-    """The packet's residual maps: an Atlas (version 4's one map per channel for all links), or
-    per link (None for links without maps); None for a packet without any."""
+def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None] | Atlas | Delta | None:
+    """The packet's residual maps: an Atlas (version 4's one map per channel for all links), a
+    Delta (version 6's delta frame), or per link (None for links without maps); None for a packet
+    without any."""
     atlas = [rm for rm in packet.residuals if rm.link == ATLAS_LINK]
+    if atlas and any(rm.dtype == "<u4" for rm in atlas):
+        return _decode_delta(atlas)
     if atlas:
         return _decode_atlas(atlas)
     if not packet.residuals:
@@ -160,6 +170,26 @@ def _decode_atlas(maps: list[ResidualMap]) -> Atlas:
         if g is not None and g.shape[:2] != depth.shape:
             raise ValueError(f"atlas: {name} map {g.shape[:2]} does not match its depth map {depth.shape}")
     return Atlas(depth, color, offset, by["depth"].scale)
+
+
+def _decode_delta(maps: list[ResidualMap]) -> Delta:
+    by = {rm.channel: rm for rm in maps}
+    if set(by) != {"depth", "offset", "color"} or len(maps) != 3:
+        raise ValueError(f"a delta frame's maps are one depth, offset and colour map, not {sorted(by)}")
+    d, o, c = by["depth"], by["offset"], by["color"]
+    if (d.dtype, o.dtype, c.dtype) != ("<i2", "|u1", "<u4") or not (
+        (d.height, d.width) == (o.height, o.width) == (c.height, c.width)
+    ):
+        raise ValueError(
+            f"a delta frame's maps: {d.dtype} {d.height}x{d.width}, {o.dtype} {o.height}x{o.width}, "
+            f"{c.dtype} {c.height}x{c.width}"
+        )
+    return Delta(
+        _decode_map(d).astype(np.int16, copy=False),
+        _decode_map(o).astype(np.uint8, copy=False),
+        _decode_map(c).astype(np.uint32, copy=False),
+        d.scale,
+    )
 
 
 def _decode_per_link(packet: FramePacket, n_links: int) -> list[Residual | None]:
@@ -192,17 +222,49 @@ def _decode_per_link(packet: FramePacket, n_links: int) -> list[Residual | None]
     return out
 
 
+def delta_maps(
+    depth: np.ndarray, offset: np.ndarray, color: np.ndarray, depth_step_m: float
+) -> tuple[ResidualMap, ...]:
+    """A delta frame's three maps (`skelcomp_core.codec.temporal.predict`): the depth codes with
+    KEEP cells, the new depths' offsets and the new colours, all zsparse (lossless)."""
+    zs = map_codec("zsparse")
+    h, w = depth.shape
+    return (
+        ResidualMap(ATLAS_LINK, "depth", zs.name, h, w, "<i2", 1, depth_step_m, zs.encode(depth)),
+        ResidualMap(ATLAS_LINK, "offset", zs.name, h, w, "|u1", 1, 1.0, zs.encode(offset)),
+        ResidualMap(ATLAS_LINK, "color", zs.name, h, w, "<u4", 1, 1.0, zs.encode(color)),
+    )
+
+
+@dataclass(frozen=True)
+class Delta:
+    """A delta frame's decoded maps (see `delta_maps`)."""
+
+    depth: np.ndarray  # (rows, cols) int16 with KEEP cells
+    offset: np.ndarray  # (rows, cols) uint8, OFFSET_NONE where the depth is kept or not seen
+    color: np.ndarray  # (rows, cols) uint32, NONE32 where the colour is kept or not seen
+    depth_step_m: float
+
+
 class FramePacker:
     """Frame packets from fitted poses: the residual half of the encoder.
 
     It needs only the model packet (the codec is rebuilt from exactly what the decoder gets), so the
-    live encoder can run it in a worker process beside the tracker.
+    live encoder can run it in a worker process beside the tracker. With `cfg.keyframe_every` > 1 it
+    sends a keyframe every that many frames, and between them delta frames against what the decoder
+    holds; `pack(keyframe=True)` forces one (a decoder asked), and so does any break in the chain: a
+    frame number that does not follow the last one packed, another level, a frame without residuals.
     """
 
     def __init__(self, model: ModelPacket, cfg: CompressConfig) -> None:
         self.cfg = cfg
         self.epoch = model.epoch
         self.codec = Codec(shared_model(model), offsets=bool(cfg.offset_codec))
+        self._held: Held | None = None  # what the decoder holds after the last frame packed
+        self._held_at = (-1, -1, -1.0)  # that frame's (epoch, seq, level)
+        self._since_key = 0  # frames packed since the last keyframe
+        self.keyframes = 0
+        self.deltas = 0
 
     def pack(
         self,
@@ -214,6 +276,7 @@ class FramePacker:
         residual_points: np.ndarray | None = None,
         residual_colors: np.ndarray | None = None,
         labels: np.ndarray | None = None,
+        keyframe: bool = False,
     ) -> tuple[FramePacket, float]:
         """The packet of one frame at `level`, with residual grids sampled from the (N, 3) world
         points and (N, 3) uint8 colours given (their link labels when already segmented under these
@@ -223,18 +286,42 @@ class FramePacker:
         # are taken against the same moved model the decoder rebuilds.
         poses = snap_poses("poses", T_world_link)
         maps: tuple[ResidualMap, ...] = ()
+        flags = int(FrameFlags.DEGRADED) if degraded else 0
+        held, self._held = self._held, None
         if level > 0 and residual_points is not None and residual_colors is not None:
             T = poses.astype(np.float64)
             atlas = self.codec.residual_atlas(T, residual_points, residual_colors, level, labels)
             if atlas is not None:
-                maps = atlas_maps(atlas, self.cfg.depth_codec, self.cfg.color_codec, self.cfg.offset_codec)
+                cfg = self.cfg
+                follows = self._held_at == (self.epoch, (seq - 1) % 2**32, level)
+                if (
+                    held is not None
+                    and atlas.offset is not None
+                    and follows
+                    and not keyframe
+                    and self._since_key + 1 < cfg.keyframe_every
+                ):
+                    depth, offset, color, self._held = predict(
+                        atlas.depth, atlas.color, atlas.offset, held, cfg.hold_depth, cfg.hold_color
+                    )
+                    maps = delta_maps(depth, offset, color, atlas.depth_step_m)
+                    flags |= int(FrameFlags.DELTA)
+                    self._since_key += 1
+                    self.deltas += 1
+                else:
+                    maps = atlas_maps(atlas, cfg.depth_codec, cfg.color_codec, cfg.offset_codec)
+                    if cfg.keyframe_every > 1 and atlas.offset is not None:
+                        self._held = Held.of_keyframe(atlas.depth, atlas.color, atlas.offset)
+                    self._since_key = 0
+                    self.keyframes += 1
+        self._held_at = (self.epoch, seq, level)
         fp = FramePacket(
             epoch=self.epoch,
             seq=seq,
             capture_time_s=capture_time_s,
             poses=poses,
             residual_level=level,
-            flags=int(FrameFlags.DEGRADED) if degraded else 0,
+            flags=flags,
             residuals=maps,
         )
         return fp, 1e3 * (time.perf_counter() - t0)
@@ -322,11 +409,21 @@ class StreamEncoder:
 
 
 class StreamDecoder:
-    """The remote side: holds the newest model packet and rebuilds frames of its epoch."""
+    """The remote side: holds the newest model packet and rebuilds frames of its epoch.
+
+    Delta frames (FrameFlags.DELTA) apply to what the frames since the last keyframe left held; a
+    delta frame that does not follow the last frame decoded (one was lost, or came out of order) is
+    shown as rigid motion alone, and so is every one after it until a keyframe: `stale` counts them,
+    and `wants_keyframe` is set until one arrives (the live decoder asks the sender for one).
+    """
 
     def __init__(self) -> None:
         self.model: ModelPacket | None = None
         self._codec: Codec | None = None
+        self._held: Held | None = None
+        self._held_at = (-1, -1, -1.0)  # (epoch, seq, level) of the frame that left `_held`
+        self.stale = 0
+        self.wants_keyframe = False
 
     @property
     def epoch(self) -> int | None:
@@ -335,17 +432,41 @@ class StreamDecoder:
     def set_model(self, packet: ModelPacket) -> None:
         self.model = packet
         self._codec = Codec(shared_model(packet))
+        self._held = None
 
     def decode(self, packet: FramePacket) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) float32 world points and (N, 3) uint8 colours; ValueError without a matching model."""
         if self.model is None or self._codec is None:
-            raise ValueError(f"frame {packet.seq} arrived before any model packet")
+            raise ValueError(f"frame {packet.seq} arrived before any model")
         if packet.epoch != self.model.epoch:
             raise ValueError(
                 f"frame {packet.seq} is of epoch {packet.epoch}, the model of {self.model.epoch}"
             )
-        return self._codec.reconstruct(
-            packet.poses.astype(np.float64),
-            decode_residuals(packet, len(self.model.links)),
-            packet.residual_level,
-        )
+        maps = self._residuals(packet)
+        return self._codec.reconstruct(packet.poses.astype(np.float64), maps, packet.residual_level)
+
+    def _residuals(self, packet: FramePacket) -> list[Residual | None] | Atlas | None:
+        """The frame's residuals as a keyframe's atlas would carry them; None (rigid motion alone)
+        for a delta frame the held maps do not lead to."""
+        maps = decode_residuals(packet, len(self.model.links) if self.model else 0)
+        held, self._held = self._held, None
+        at, self._held_at = self._held_at, (packet.epoch, packet.seq, packet.residual_level)
+        if not packet.flags & FrameFlags.DELTA:
+            if isinstance(maps, Delta):
+                raise ValueError(f"frame {packet.seq}: delta maps in a frame not flagged DELTA")
+            if isinstance(maps, Atlas) and maps.offset is not None:
+                self._held = Held.of_keyframe(maps.depth, maps.color, maps.offset)
+                self.wants_keyframe = False
+            return maps
+        if not isinstance(maps, Delta):
+            raise ValueError(f"frame {packet.seq} is flagged DELTA without a delta frame's maps")
+        if held is None or at != (packet.epoch, (packet.seq - 1) % 2**32, packet.residual_level):
+            self.stale += 1
+            self.wants_keyframe = True
+            return None
+        try:
+            depth, color, offset, self._held = apply(maps.depth, maps.offset, maps.color, held)
+        except ValueError:
+            self.wants_keyframe = True
+            raise
+        return Atlas(depth, color, offset, maps.depth_step_m)

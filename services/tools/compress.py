@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from protocol import FramePacket, ModelPacket, StreamReader, StreamWriter, encode
-from services.args import Subcommands, level, positive_int
+from protocol import FrameFlags, FramePacket, ModelPacket, StreamReader, StreamWriter, encode
+from services.args import Subcommands, add_inter_flags, inter_config, level, positive_int
 from services.stream import CompressConfig, StreamDecoder, StreamEncoder
 from services.tools.init import add_init_flag, choose_skeleton, default_init
 from skelcomp_core.capture import Capture, CaptureError
@@ -51,6 +51,7 @@ def compress(
     sizes: list[int] = []
     enc_ms: list[float] = []
     model_bytes = 0
+    deltas = 0
     with StreamWriter(out) as w:
         for item in compress_frames(capture, cfg, progress, init):
             if isinstance(item, ModelPacket):
@@ -59,6 +60,7 @@ def compress(
                 w.write_bytes(packet)
                 continue
             fp, ms = item
+            deltas += bool(fp.flags & FrameFlags.DELTA)
             packet = encode(fp)
             sizes.append(len(packet))
             w.write_bytes(packet)
@@ -72,6 +74,7 @@ def compress(
         "init": init or default_init(capture),
         "model_bytes": model_bytes,
         "frame_bytes_median": int(np.median(sizes)),
+        "delta_frames": deltas,  # inter-frame residuals (--keyframe-every > 1); the rest are keyframes
         "ratio": raw / total,
         "residual_ms_median": float(np.median(enc_ms)),
     }
@@ -141,6 +144,7 @@ def add_parser(sub: Subcommands) -> None:
         "--color-codec", choices=["jpeg444", "jpeg", "png", "raw"], default="jpeg444", help="colour map codec"
     )
     add_init_flag(p)
+    add_inter_flags(p, 1)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_compress)
 
@@ -157,7 +161,7 @@ def add_parser(sub: Subcommands) -> None:
 
 def _cmd_compress(a: argparse.Namespace) -> int:
     cap = Capture(a.capture)
-    cfg = CompressConfig(level=a.residuals, color_codec=a.color_codec, frames=a.frames)
+    cfg = inter_config(CompressConfig(level=a.residuals, color_codec=a.color_codec, frames=a.frames), a)
     s = compress(cap, a.out, cfg, progress=not a.json and sys.stderr.isatty(), init=a.init)
     print(json.dumps(s) if a.json else "\n".join(f"{k:<20} {v}" for k, v in s.items()))
     return 0

@@ -21,7 +21,7 @@ import argparse
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +29,8 @@ import numpy as np
 from tqdm import tqdm
 
 from protocol import FramePacket, ModelPacket, decode_as, encode
-from services.args import Subcommands, crf, positive_int, subset_of
-from services.stream import CompressConfig, StreamDecoder, StreamEncoder
+from services.args import Subcommands, add_inter_flags, crf, inter_config, positive_int, subset_of
+from services.stream import CompressConfig, FramePacker, StreamDecoder, StreamEncoder
 from services.tools.init import add_init_flag, choose_skeleton, default_init
 from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, curve_methods, make_peer
 from skelcomp_core.capture import Capture, CaptureError, Frame
@@ -40,8 +40,20 @@ LEVELS = (0.0, 25.0, 50.0, 100.0)
 METHODS = (*(f"skelcomp-{int(x)}" for x in LEVELS), *PEERS)
 #: --curves: skelcomp at these levels, and every peer at the settings of `peers.CURVES`.
 CURVE_LEVELS = (0.0, 10.0, 25.0, 50.0, 75.0, 100.0)
-CURVE_METHODS = (*(f"skelcomp-{int(x)}" for x in CURVE_LEVELS), *curve_methods())
+#: skelcomp with inter-frame residuals (a keyframe every --keyframe-every frames) at these levels.
+INTER_LEVELS = (25.0, 50.0, 75.0, 100.0)
+INTER_METHODS = tuple(f"skelcomp-inter-{int(x)}" for x in INTER_LEVELS)
+CURVE_METHODS = (*(f"skelcomp-{int(x)}" for x in CURVE_LEVELS), *INTER_METHODS, *curve_methods())
 KNOWN_METHODS = tuple(dict.fromkeys((*METHODS, *CURVE_METHODS)))
+#: --keyframe-every of the inter methods: a keyframe a second at 15 fps.
+KEYFRAME_EVERY = 15
+
+
+def _skelcomp_level(method: str) -> tuple[float, bool]:
+    """(residual level, inter-frame) of "skelcomp-100" or "skelcomp-inter-100"."""
+    tail = method.removeprefix("skelcomp-")
+    inter = tail.startswith("inter-")
+    return float(tail.removeprefix("inter-")), inter
 
 
 @dataclass
@@ -109,20 +121,25 @@ class Evaluation:
         methods: tuple[str, ...] = METHODS,
         h264_crf: int = H264_COLOR_CRF,
         init: str | None = None,
+        inter: CompressConfig | None = None,
     ) -> None:
+        """inter: the settings of the skelcomp-inter methods (keyframe_every, hold_depth, hold_color;
+        default: a keyframe every KEYFRAME_EVERY frames)."""
         unknown = [m for m in methods if m not in KNOWN_METHODS]
         if unknown:
             raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(KNOWN_METHODS)}")
         self.capture, self.stride, self.methods = capture, stride, methods
         self.init = init or default_init(capture)
         self.n = capture.frame_count if frames is None else min(frames, capture.frame_count)
-        self.levels = [float(m.split("-")[1]) for m in methods if m.startswith("skelcomp-")]
+        self.skelcomp = {m: _skelcomp_level(m) for m in methods if m.startswith("skelcomp-")}
         self.cfg = CompressConfig(level=0.0)
+        self.inter_cfg = inter or replace(self.cfg, keyframe_every=KEYFRAME_EVERY)
         self.raw = capture.raw_bytes_per_frame()
         self.series = {m: _Series(m) for m in methods}
         self.enc: StreamEncoder | None = None
-        self.decoders: dict[float, StreamDecoder] = {}
-        if self.levels:
+        self.decoders: dict[str, StreamDecoder] = {}
+        self.packers: dict[str, FramePacker] = {}  # the inter methods' own (each keeps its chain)
+        if self.skelcomp:
             self._start_skelcomp()
         peer_names = [m for m in methods if not m.startswith("skelcomp-")]
         self.peers = {name: make_peer(name, capture.fuser, stride, h264_crf) for name in peer_names}
@@ -130,16 +147,18 @@ class Evaluation:
         self.ref_points: list[int] = []
 
     def _start_skelcomp(self) -> None:
-        """The encoder (its model from frame 0) and one decoder per level, sharing that model."""
+        """The encoder (its model from frame 0) and one decoder per method, sharing that model."""
         cap = self.capture
         dense = cap.fuse(0, stride=self.cfg.model_stride, normals=True)
         skel, _ = choose_skeleton(cap, self.init)
         self.enc = StreamEncoder(skel, dense, raw_bytes_per_frame=self.raw, fps=cap.fps, cfg=self.cfg)
         model_bytes = encode(self.enc.model)
-        for lv in self.levels:
-            self.decoders[lv] = StreamDecoder()
-            self.decoders[lv].set_model(decode_as(model_bytes, ModelPacket))
-            self.series[f"skelcomp-{int(lv)}"].fixed_bytes = len(model_bytes)
+        for m, (_, inter) in self.skelcomp.items():
+            self.decoders[m] = StreamDecoder()
+            self.decoders[m].set_model(decode_as(model_bytes, ModelPacket))
+            self.series[m].fixed_bytes = len(model_bytes)
+            if inter:
+                self.packers[m] = FramePacker(self.enc.model, self.inter_cfg)
 
     def run(self, progress: bool = False) -> dict[str, Any]:
         for i in tqdm(range(self.n), desc="evaluating", unit="frame", disable=not progress, leave=False):
@@ -163,13 +182,25 @@ class Evaluation:
         t0 = time.perf_counter()
         dense_i = self.capture.fuse(frame, stride=cfg.residual_stride)
         fuse_ms = 1e3 * (time.perf_counter() - t0)
-        for lv in self.levels:
-            s = self.series[f"skelcomp-{int(lv)}"]
+        for m, (lv, _) in self.skelcomp.items():
+            s = self.series[m]
             t0 = time.perf_counter()
-            fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv, residual_cloud=dense_i)
+            packer = self.packers.get(m)
+            if packer is None:
+                fp, _ = enc.pack(cloud, res, i, frame.timestamp_s, level=lv, residual_cloud=dense_i)
+            else:
+                fp, _ = packer.pack(
+                    res.T_world_link,
+                    i,
+                    frame.timestamp_s,
+                    lv,
+                    res.degraded,
+                    dense_i.points_world,
+                    dense_i.colors,
+                )
             data = encode(fp)
             t1 = time.perf_counter()
-            pts, col = self.decoders[lv].decode(decode_as(data, FramePacket))
+            pts, col = self.decoders[m].decode(decode_as(data, FramePacket))
             t2 = time.perf_counter()
             s.bytes.append(len(data))
             s.encode_ms.append(1e3 * (t1 - t0) + (fuse_ms if lv > 0 else 0.0))
@@ -243,10 +274,11 @@ def evaluate(
     progress: bool = False,
     h264_crf: int = H264_COLOR_CRF,
     init: str | None = None,
+    inter: CompressConfig | None = None,
 ) -> dict[str, Any]:
     """Run every method over the first ``frames`` frames; returns the summary (see module doc).
     skelcomp's tracker starts from the skeleton `init` names (`choose_skeleton`)."""
-    return Evaluation(capture, frames, stride, methods, h264_crf, init).run(progress)
+    return Evaluation(capture, frames, stride, methods, h264_crf, init, inter).run(progress)
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -285,6 +317,7 @@ def add_parser(sub: Subcommands) -> None:
         default=13,
         help="CRF of the h264 peer's colour streams, 0 (best) .. 51 (default 13; depth stays lossless)",
     )
+    add_inter_flags(p, KEYFRAME_EVERY, "of the skelcomp-inter methods")
     add_init_flag(p)
     p.set_defaults(func=_cmd)
 
@@ -298,7 +331,10 @@ def _cmd(a: argparse.Namespace) -> int:
             raise CaptureError("--curves runs its own methods: leave out --methods")
         a.curves.mkdir(parents=True, exist_ok=True)
     methods = a.methods if a.methods is not None else CURVE_METHODS if a.curves is not None else METHODS
-    s = evaluate(cap, a.frames, a.stride, methods, progress=True, h264_crf=a.h264_crf, init=a.init)
+    inter = inter_config(CompressConfig(level=0.0), a)
+    s = evaluate(
+        cap, a.frames, a.stride, methods, progress=True, h264_crf=a.h264_crf, init=a.init, inter=inter
+    )
     if a.plot is not None:
         plot_rd(s, a.plot)
     if a.curves is not None:
