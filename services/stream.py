@@ -390,8 +390,10 @@ class StreamEncoder:
         capture_time_s: float,
         level: float | None = None,
         residual_cloud: FusedCloud | None = None,
+        keyframe: bool = False,
     ) -> tuple[FramePacket, float]:
         """Pack an already tracked frame at ``level`` (default: the encoder's); returns (packet, ms).
+        ``keyframe`` forces a keyframe (see FramePacker).
 
         The motion does not depend on the residual level, so one tracking result can be packed at
         several levels (``skelcomp evaluate`` does). ``residual_cloud`` as in :meth:`encode`; it is
@@ -404,8 +406,9 @@ class StreamEncoder:
         else:
             src, labels = residual_cloud, None
         return self.packer.pack(
-            res.T_world_link, seq, capture_time_s, level, res.degraded, src.points_world, src.colors, labels
-        )
+            res.T_world_link, seq, capture_time_s, level, res.degraded, src.points_world, src.colors, labels,
+            keyframe,
+        )  # fmt: skip
 
 
 class StreamDecoder:
@@ -445,6 +448,12 @@ class StreamDecoder:
         maps = self._residuals(packet)
         return self._codec.reconstruct(packet.poses.astype(np.float64), maps, packet.residual_level)
 
+    def follow(self, packet: FramePacket) -> None:
+        """Take in a frame without rebuilding it: only what it leaves held (a sender's mirror of
+        its receivers keeps the delta chain this way between the frames it rebuilds)."""
+        if self.model is not None and packet.epoch == self.model.epoch:
+            self._residuals(packet)
+
     def _residuals(self, packet: FramePacket) -> list[Residual | None] | Atlas | None:
         """The frame's residuals as a keyframe's atlas would carry them; None (rigid motion alone)
         for a delta frame the held maps do not lead to."""
@@ -456,7 +465,7 @@ class StreamDecoder:
                 raise ValueError(f"frame {packet.seq}: delta maps in a frame not flagged DELTA")
             if isinstance(maps, Atlas) and maps.offset is not None:
                 self._held = Held.of_keyframe(maps.depth, maps.color, maps.offset)
-                self.wants_keyframe = False
+            self.wants_keyframe = False  # any frame that is not a delta starts the chain over
             return maps
         if not isinstance(maps, Delta):
             raise ValueError(f"frame {packet.seq} is flagged DELTA without a delta frame's maps")

@@ -411,6 +411,38 @@ def test_late_join_corrupt_packets_and_decoder_kill(live_capture: Path, site: Si
     assert field(d2, "rejected") == 0 and len(field(enc, "epochs")) == 1
 
 
+def test_a_decoder_joining_a_delta_chain_asks_for_a_keyframe_and_gets_one(
+    live_capture: Path, site: Site
+) -> None:
+    """With inter-frame residuals and keyframes far apart, a decoder that joins late shows rigid
+    motion alone until the keyframe it asks for (request_keyframe) arrives: within 1 s."""
+    p = free_port()
+    site.start("router", "router", "--listen", ep(p))
+    enc = site.start(
+        "encoder", "encoder", "--site", "L", "--connect", ep(p), *ENCODER_ARGS, "--keyframe-every", "100000"
+    )
+    site.start(
+        "replay", "replay", str(live_capture), *given_skeleton(live_capture),
+        "--site", "L", "--connect", ep(p), "--loop",
+    )  # fmt: skip
+    site.wait("the encoder to send delta frames", lambda: field(enc, "delta_frames") >= 3, 90)
+    d = site.start("decoder", "decoder", "--watch", "L", "--connect", ep(p), "--rerun", "none")
+    site.wait("the late decoder to get its keyframe", lambda: field(d, "keyframe_waits") >= 1)
+    n = field(d, "frames_decoded")
+    site.wait("frames after it", lambda: field(d, "frames_decoded") >= n + 5)
+    dec, e = d.state(), enc.state()
+    assert dec is not None and e is not None
+    assert dec["frames_motion_only"] >= 1 and dec["keyframe_requests"] >= 1
+    assert dec["keyframe_wait_s_max"] <= 1.0
+    assert dec["keyframe_waits"] == 1  # once in its chain, it stays there: no frame was lost
+    assert dec["rejected"] == 0 and dec["frames_lost"] == 0
+    assert e["keyframe_requests"] >= 1
+    assert 0 < e["delta_frames"] < e["frames_encoded"]
+    assert {s.name: s.stop() for s in site.services if s.alive()} == {
+        "router": 0, "encoder": 0, "replay": 0, "decoder": 0,
+    }  # fmt: skip
+
+
 def test_encoder_restart_starts_a_new_epoch_the_decoder_follows(live_capture: Path, site: Site) -> None:
     p = free_port()
     site.start("router", "router", "--listen", ep(p))

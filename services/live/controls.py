@@ -6,8 +6,9 @@ A ControlMessage comes to site S's encoder on one of two keys:
   loopback links put there); every command is obeyed;
 - ``ti/S/skc/control/remote/P``: from site P's processes.  S's router lets only a link holding
   P's certificate (CN P) put on that key, so the last chunk names the sender and cannot be forged
-  by another site.  ``request_model`` and ``set_residual_level`` (a viewer asking for less
-  bandwidth) are obeyed; ``set_live`` (pausing S's encoder) is refused and counted.
+  by another site.  ``request_model``, ``request_keyframe`` (a viewer that missed a frame of a
+  delta chain) and ``set_residual_level`` (a viewer asking for less bandwidth) are obeyed;
+  ``set_live`` (pausing S's encoder) is refused and counted.
 
 Controls are rate-limited per sender (a token bucket: ``rate_per_s`` sustained, ``burst`` at once),
 in the zenoh callback, before anything is decoded; the ones over the limit are dropped and counted.

@@ -39,12 +39,14 @@ import numpy as np
 import zenoh
 
 from protocol import (
+    ControlMessage,
     FrameFlags,
     FramePacket,
     ModelPacket,
     ProtocolError,
     StatsMessage,
     decode_as,
+    encode,
 )
 from services.args import DEFAULT_ROUTER, Subcommands, add_common, nonneg_float, parse_sink, positive_int
 from services.live import topics
@@ -251,6 +253,12 @@ class Decoder(Service):
         # frames awaiting their model
         self.held: collections.deque[tuple[bytes, FramePacket]] = collections.deque(maxlen=32)
         self.last_query = -1e9
+        self.last_keyframe_ask = -1e9
+        self.keyframe_asks = 0
+        # Since when (monotonic s) frames have been shown as rigid motion alone, waiting for a
+        # keyframe (None: not waiting), and how long each such wait took.
+        self.motion_only_since: float | None = None
+        self.keyframe_waits: list[float] = []
         self.last_seq: dict[int, int] = {}
         self.epochs: list[int] = []
         self.raw_per_frame = 0
@@ -297,6 +305,11 @@ class Decoder(Service):
         self.feedback_pub = s.declare_publisher(
             feedback_key(self.feedback.watcher, watch), congestion_control=zenoh.CongestionControl.DROP
         )
+        # Where a missed delta frame's keyframe is asked for: the watched site's own control key
+        # from one of its own processes, else the key only this site's certificate may put on.
+        site = self.cfg.site
+        ask = topics.control(watch) if site in ("", watch) else topics.control_remote(watch, site)
+        self.control_pub = s.declare_publisher(ask)
         # Declared after the subscribers: whoever sees the token also sees (is routed to) them.
         self.token = s.liveliness().declare_token(topics.alive(self.cfg.site or watch, f"decoder-{watch}"))
 
@@ -304,6 +317,7 @@ class Decoder(Service):
         for sub in self.subs:
             sub.undeclare()
         self.feedback_pub.undeclare()
+        self.control_pub.undeclare()
         self.token.undeclare()
         self.session.close()
         self.sink.close()
@@ -417,6 +431,8 @@ class Decoder(Service):
         except REBUILD_REJECTS as e:  # a valid packet the model cannot use
             self._reject("frame", e)
             return
+        finally:
+            self._track_keyframe_wait()
         self.decode_ms.append(1e3 * (time.perf_counter() - t0))
         if self.cfg.poses_out is not None and len(self.received) < 1_000_000:
             self.received.append((fp.epoch, fp.seq, fp.capture_time_s, fp.poses))
@@ -437,6 +453,24 @@ class Decoder(Service):
         self.rebuilt[(fp.epoch, fp.seq)] = (c.frames_decoded - 1, fp.capture_time_s)
         if len(self.rebuilt) > 512:
             self.rebuilt.popitem(last=False)
+
+    def _track_keyframe_wait(self) -> None:
+        """A delta frame did not follow the last one rebuilt (a frame lost or rejected, or this
+        decoder joined mid-chain): until a keyframe comes, the links show rigid motion alone; ask
+        the sender for one, twice a second at most, and time the wait."""
+        now = time.monotonic()
+        if not self.dec.wants_keyframe:
+            if self.motion_only_since is not None:
+                self.keyframe_waits.append(now - self.motion_only_since)
+                self.motion_only_since = None
+            return
+        if self.motion_only_since is None:
+            self.motion_only_since = now
+        if now - self.last_keyframe_ask >= 0.5:
+            self.last_keyframe_ask = now
+            self.keyframe_asks += 1
+            self.control_pub.put(encode(ControlMessage("request_keyframe", None, self.cfg.watch)))
+            self.log.debug("asked %s for a keyframe (%d so far)", self.cfg.watch, self.keyframe_asks)
 
     def _switch_epoch(self, data: bytes, fp: FramePacket) -> bool:
         """Decode `fp`'s epoch from now on; False (the frame held, the model asked for) without its model."""
@@ -494,6 +528,10 @@ class Decoder(Service):
             "frames_lost": c.frames_lost,
             "frames_no_model": c.no_model + len(self.held),
             "frames_degraded": c.frames_degraded,
+            "frames_motion_only": self.dec.stale,
+            "keyframe_requests": self.keyframe_asks,
+            "keyframe_waits": len(self.keyframe_waits),
+            "keyframe_wait_s_max": rounded(max(self.keyframe_waits, default=None), 3),
             "frame_bytes": c.frame_bytes,
             "model_bytes": c.model_bytes,
             "points_last": c.points_last,

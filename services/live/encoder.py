@@ -34,7 +34,9 @@ model is the same bytes.  The model is put on ``ti/<site>/skc/model`` and answer
 
 ControlMessages on ``ti/<site>/skc/control`` (and from other sites, rate-limited and without
 ``set_live``, on ``.../control/remote/<site>``: controls.py): ``set_residual_level``, ``set_live``
-(off: steps are taken and discarded, ``steps_paused``), ``request_model`` (re-put the model).
+(off: steps are taken and discarded, ``steps_paused``), ``request_model`` (re-put the model, and
+make the next frame a keyframe), ``request_keyframe`` (a receiver missed a frame of a delta chain:
+the next frame is a keyframe; with ``--keyframe-every N`` > 1, see services/stream.py).
 A StatsMessage goes to ``ti/<site>/skc/stats`` about once a second.
 """
 
@@ -57,7 +59,16 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from protocol import CaptureFrame, ControlMessage, ProtocolError, RigInfo, StatsMessage, decode, encode
+from protocol import (
+    CaptureFrame,
+    ControlMessage,
+    FrameFlags,
+    ProtocolError,
+    RigInfo,
+    StatsMessage,
+    decode,
+    encode,
+)
 from services import args, pose2d
 from services.args import DEFAULT_ROUTER, Subcommands, add_common
 from services.errors import ServiceError
@@ -126,6 +137,9 @@ class EncoderConfig:
     reinit_after_s: float = 1.0  # the person lost this long: estimate the skeleton again (0: never)
     gap_wait_s: float = GAP_WAIT_S  # after a gap, the model frame not back this long: estimate again
     build_wait_s: float = BUILD_WAIT_S
+    keyframe_every: int = 1  # inter-frame residuals (CompressConfig): 1, every frame a keyframe
+    hold_depth: int = 8
+    hold_color: int = 16
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -234,6 +248,7 @@ def add_parser(sub: Subcommands) -> None:
         "frames wait less often; costs residual detail (on 40 ms + 1%% loss, 120 met the latency "
         "target at 10%% detail, and also trimmed a clean link to 80%%). Default: off",
     )
+    args.add_inter_flags(p, 1)
     add_common(p)
     p.set_defaults(func=_cmd)
 
@@ -261,6 +276,9 @@ def _cmd(a: argparse.Namespace) -> int:
         reinit_after_s=a.reinit_after,
         gap_wait_s=a.gap_wait,
         build_wait_s=a.build_wait_ms / 1e3,
+        keyframe_every=a.keyframe_every,
+        hold_depth=a.hold_depth,
+        hold_color=a.hold_color,
     )
     return Encoder(cfg, setup_logging("encoder", a.log_level)).run()
 
@@ -362,6 +380,8 @@ class EncoderCounts:
     init_frames_used: int = 0  # the last estimated skeleton is the median of this many frames' estimates
     frames_failed: int = 0  # frames the packing worker could not pack
     frames_packed_by_worker: int = 0
+    delta_frames: int = 0  # of the frames encoded, the delta frames (--keyframe-every > 1)
+    keyframe_requests: int = 0  # request_keyframe controls received (a receiver missed a frame)
     missing_cluster_counts: dict[str, int] = field(default_factory=dict)
     t_first: float = 0.0  # monotonic seconds of the first and the last encoded frame
     t_last: float = 0.0
@@ -644,6 +664,7 @@ class Encoder(Service):
         self.level = cfg.residuals  # the user's level: the adaptation's ceiling
         self.adapt = EncoderAdaptation(cfg.residuals, cfg.adapt, AdaptConfig(tail_rise_ms=cfg.adapt_tail_ms))
         self.live = True
+        self.want_keyframe = False  # a receiver asked: the next frame packed is a keyframe
         self.seq = 0
         self.last_frame = -1
         self.last_tracked_step = 0  # the publisher's step number of the last tracked time step
@@ -816,12 +837,16 @@ class Encoder(Service):
 
     def _apply_controls(self) -> None:
         for packet in self.gate.drain():
-            self.level, self.live, want_model = _apply_control(
+            self.level, self.live, request = _apply_control(
                 packet, self.cfg.site, self.level, self.live, self.log
             )
+            if request is not None:
+                # A receiver that asks for the model (it joined late) needs a keyframe after it too.
+                self.want_keyframe = True
+                self.counts.keyframe_requests += request == "request_keyframe"
             if self.enc is not None:
                 self.enc.level = self.level
-                if want_model:
+                if request == "request_model":
                     self._publish_model("requested")
 
     def _take(self, rig: _Rig, now: float) -> Step | None:
@@ -992,7 +1017,13 @@ class Encoder(Service):
             raw_bytes_per_frame=rig.raw_bytes,
             fps=rig.info.fps,
             cfg=CompressConfig(
-                level=self.level, input_stride=cfg.input_stride, model_stride=cfg.model_stride, site=cfg.site
+                level=self.level,
+                input_stride=cfg.input_stride,
+                model_stride=cfg.model_stride,
+                keyframe_every=cfg.keyframe_every,
+                hold_depth=cfg.hold_depth,
+                hold_color=cfg.hold_color,
+                site=cfg.site,
             ),
             epoch=self.epoch,
         )
@@ -1228,7 +1259,9 @@ class Encoder(Service):
         job = PackJob(
             self.seq, res.T_world_link, capture_time_s, enc.level, res.degraded, src.points_world,
             src.colors, labels, 1e3 * (t1 - t0), 1e3 * (t2 - t1), t0, want_quality, self.counts.capture_loops,
+            self.want_keyframe,
         )  # fmt: skip
+        self.want_keyframe = False
         if self.worker is None or not self.worker.alive or not self.worker.submit(job):
             self._pack_here(enc, cloud, res, job, dense_i)
         self.log.debug("frame %d (step %d, capture frame %d) tracked", self.seq, step.step, step.frame)
@@ -1278,7 +1311,10 @@ class Encoder(Service):
         dense_i: FusedCloud | None,
     ) -> None:
         """Pack and publish a tracked frame in this process (no packing worker)."""
-        fp, residual_ms = enc.pack(cloud, res, job.seq, job.capture_time_s, residual_cloud=dense_i)
+        fp, residual_ms = enc.pack(
+            cloud, res, job.seq, job.capture_time_s, residual_cloud=dense_i, keyframe=job.keyframe
+        )
+        self.counts.delta_frames += bool(fp.flags & FrameFlags.DELTA)
         t3 = time.perf_counter()
         data = encode(fp)
         t4 = time.perf_counter()
@@ -1340,6 +1376,7 @@ class Encoder(Service):
         while self.done:
             p, publish_ms, t_perf, t_done, wall = self.done.popleft()
             self.counts.frames_packed_by_worker += 1
+            self.counts.delta_frames += p.delta
             j = p.job
             if p.quality is not None and all(math.isfinite(v) for v in p.quality[1:]):
                 self.quality.append((p.quality[0], j.seq, p.quality[1], p.quality[2], j.loop))
@@ -1416,6 +1453,8 @@ class Encoder(Service):
             "rejected": c.rejected + (asm.rejected if asm else 0),
             "frames_failed": c.frames_failed,
             "frames_packed_by_worker": c.frames_packed_by_worker,
+            "delta_frames": c.delta_frames,
+            "keyframe_requests": c.keyframe_requests,
             "stale_messages": asm.stale if asm else 0,
             "fps": round((c.frames_encoded - 1) / span, 3) if c.frames_encoded > 1 and span > 0 else None,
             "bytes_per_frame_median": med_bytes,
@@ -1468,18 +1507,19 @@ def _by_loop(quality: collections.deque[tuple[int, int, float, float, int]]) -> 
 
 def _apply_control(
     data: bytes, site: str, level: float, live: bool, log: logging.Logger
-) -> tuple[float, bool, bool]:
-    """(residual level, live, model requested) after one control packet."""
+) -> tuple[float, bool, str | None]:
+    """(residual level, live, "request_model" / "request_keyframe" or None) after one control packet."""
     try:
         msg = decode(data)
     except ProtocolError as e:
         log.warning("rejected a control packet: %s", e)
-        return level, live, False
+        return level, live, None
     if not isinstance(msg, ControlMessage) or msg.site not in ("", site):
-        return level, live, False
-    log.info("control: %s %s", msg.command, msg.value)
+        return level, live, None
+    # A receiver asks for a keyframe at most twice a second: worth a debug line, not an info one.
+    (log.debug if msg.command == "request_keyframe" else log.info)("control: %s %s", msg.command, msg.value)
     if msg.command == "set_residual_level" and isinstance(msg.value, float):
-        return msg.value, live, False
+        return msg.value, live, None
     if msg.command == "set_live" and isinstance(msg.value, bool):
-        return level, msg.value, False
-    return level, live, msg.command == "request_model"
+        return level, msg.value, None
+    return level, live, msg.command if msg.command in ("request_model", "request_keyframe") else None

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol import ModelPacket, decode_as, encode
+from protocol import FrameFlags, ModelPacket, decode_as, encode
 from services.stream import CompressConfig, FramePacker, StreamDecoder
 from skelcomp_core import jit
 from skelcomp_core.metrics import d1_y_psnr
@@ -48,6 +48,7 @@ class PackJob:
     t_start: float  # perf_counter() when the encoder began this frame
     quality: bool = False  # also measure the rebuilt frame against `points` (see Packed.quality)
     loop: int = 0  # how many times the capture had looped back (for per-loop figures)
+    keyframe: bool = False  # a keyframe, whatever CompressConfig.keyframe_every says (one was asked for)
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class Packed:
     # When the job asked: (epoch, D1 PSNR dB, Y PSNR dB) of the frame as a decoder rebuilds it from
     # the packet, against the cloud it was packed from (peak: that cloud's bounding-box diagonal).
     quality: tuple[int, float, float] | None = None
+    delta: bool = False  # a delta frame (FrameFlags.DELTA), not a keyframe
 
 
 def _serve(conn: Connection) -> None:
@@ -101,6 +103,7 @@ def _serve(conn: Connection) -> None:
                 job.points,
                 job.colors,
                 job.labels,
+                keyframe=job.keyframe,
             )
             t = time.perf_counter()
             data = encode(fp)
@@ -111,7 +114,10 @@ def _serve(conn: Connection) -> None:
                 peak = float(np.linalg.norm(job.points.max(axis=0) - job.points.min(axis=0)))
                 if len(pts) and peak > 0:
                     quality = (fp.epoch, *d1_y_psnr(job.points, job.colors, pts, cols, peak))
-            conn.send(("packet", job.seq, data, residual_ms, pack_ms, quality))
+            else:
+                rebuild.follow(fp)  # the delta chain, as the remote site holds it
+            delta = bool(fp.flags & FrameFlags.DELTA)
+            conn.send(("packet", job.seq, data, residual_ms, pack_ms, quality, delta))
         except Exception as e:  # one bad job must not take the stage down; the encoder counts it
             conn.send(("error", msg[1].seq if kind == "frame" else -1, f"{type(e).__name__}: {e}"))
 
@@ -232,6 +238,6 @@ class PackWorker:
                 continue
             self._slots.release()
             if msg[0] == "packet":
-                self._on_packet(Packed(job, msg[2], msg[3], msg[4], msg[5]))
+                self._on_packet(Packed(job, msg[2], msg[3], msg[4], msg[5], msg[6]))
             else:
                 self._on_error(job.seq, msg[2])
