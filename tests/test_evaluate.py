@@ -105,6 +105,11 @@ def test_curves_run_every_setting_in_one_pass_and_plot_each_metric(tmp_path: Pat
     }
     v = verdicts(fake)["draco"]
     assert v.startswith("skelcomp dominates at 1 of 3 points; not at draco@9") and "draco@10" in v
+    # An inter-frame point is skelcomp's too, and plots as its own curve.
+    fake["methods"].append({"name": "skelcomp-inter-50", "bits_per_point": 3.9, "render_psnr_db": 31.0})
+    v = verdicts(fake)["draco"]
+    assert v.startswith("skelcomp dominates at 2 of 3 points; not at draco@10"), v
+    assert set(verdicts(fake)) == {"draco"}
 
 
 @pytest.mark.parametrize(

@@ -308,7 +308,7 @@ class Decoder(Service):
         # Where a missed delta frame's keyframe is asked for: the watched site's own control key
         # from one of its own processes, else the key only this site's certificate may put on.
         site = self.cfg.site
-        ask = topics.control(watch) if site in ("", watch) else topics.control_remote(watch, site)
+        ask = topics.control(watch) if not site or site == watch else topics.control_remote(watch, site)
         self.control_pub = s.declare_publisher(ask)
         # Declared after the subscribers: whoever sees the token also sees (is routed to) them.
         self.token = s.liveliness().declare_token(topics.alive(self.cfg.site or watch, f"decoder-{watch}"))

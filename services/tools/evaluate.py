@@ -372,18 +372,20 @@ def format_table(summary: dict[str, Any]) -> str:
 
 
 def _family(name: str) -> str:
-    """A method's curve: skelcomp, or the peer's name before its @setting."""
-    return "skelcomp" if name.startswith("skelcomp-") else name.partition("@")[0]
+    """A method's curve: skelcomp (intra), skelcomp-inter, or the peer's name before its @setting."""
+    if name.startswith("skelcomp-"):
+        return "skelcomp-inter" if name.startswith("skelcomp-inter-") else "skelcomp"
+    return name.partition("@")[0]
 
 
 def verdicts(summary: dict[str, Any], metric: str = "render_psnr_db") -> dict[str, str]:
     """Per peer, one line: at how many of its points skelcomp, at equal or fewer bits per point,
     scores an equal or better `metric`, and the points where it does not."""
     methods = summary["methods"]
-    sk = [(e["bits_per_point"], e[metric]) for e in methods if _family(e["name"]) == "skelcomp"]
+    sk = [(e["bits_per_point"], e[metric]) for e in methods if e["name"].startswith("skelcomp-")]
     out: dict[str, str] = {}
     for fam in dict.fromkeys(_family(e["name"]) for e in methods):
-        if fam == "skelcomp":
+        if fam.startswith("skelcomp"):
             continue
         pts = [e for e in methods if _family(e["name"]) == fam]
         lost = []
@@ -424,10 +426,11 @@ def plot_curves(summary: dict[str, Any], out_dir: Path) -> list[str]:
             es = sorted((e for e in es if e[key] is not None), key=lambda e: e["bits_per_point"])
             if not es:
                 continue
-            style = "o-" if fam == "skelcomp" else "s--"
+            style = {"skelcomp": "o-", "skelcomp-inter": "D-"}.get(fam, "s--")
             ax.plot([e["bits_per_point"] for e in es], [e[key] for e in es], style, label=fam, markersize=5)
             for e in es:
-                tag = e["name"].split("-")[1] + "%" if fam == "skelcomp" else e["name"].partition("@")[2]
+                name = e["name"]
+                tag = name.rpartition("-")[2] + "%" if fam.startswith("skelcomp") else name.partition("@")[2]
                 ax.annotate(tag, (e["bits_per_point"], e[key]), textcoords="offset points", xytext=(3, 4),
                             fontsize=7)  # fmt: skip
         ax.set_xscale("log")
