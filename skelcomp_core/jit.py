@@ -44,12 +44,13 @@ KERNEL_MODULES = (
     "skelcomp_core.track.levelpose",
     "skelcomp_core.codec.residuals",
     "skelcomp_core.codec.codec",
+    "skelcomp_core.codec.temporal",
 )
 
 
 #: KERNEL_MODULES in groups that share no kernel (levelicp compiles voxelgrid's and nckdtree's into
-#: its own; codec calls only its own and residuals'), so separate processes may compile one group
-#: each without writing the same cache files (`skelcomp kernels --jobs`).
+#: its own; codec calls only its own and residuals'; temporal, its own), so separate processes may
+#: compile one group each without writing the same cache files (`skelcomp kernels --jobs`).
 KERNEL_GROUPS = (
     ("skelcomp_core.track.voxelgrid", "skelcomp_core.track.nckdtree", "skelcomp_core.track.levelicp"),
     (
@@ -58,6 +59,7 @@ KERNEL_GROUPS = (
         "skelcomp_core.track.levelpose",
         "skelcomp_core.codec.residuals",
         "skelcomp_core.codec.codec",
+        "skelcomp_core.codec.temporal",
     ),
 )
 

@@ -61,7 +61,7 @@ def test_the_cache_is_named_after_the_kernel_sources(monkeypatch: pytest.MonkeyP
 def test_a_live_frame_compiles_nothing_after_the_warm_up(capture_30) -> None:  # type: ignore[no-untyped-def]
     """What a live encoder and decoder do with a frame (packets decoded into read-only images, the
     model from its packet) runs on the kernels warm_up() loaded: no compilation on the live path."""
-    from protocol import CaptureFrame, decode, encode
+    from protocol import CaptureFrame, FrameFlags, decode, encode
     from services.stream import CompressConfig, StreamDecoder, StreamEncoder
     from skelcomp_core.camera import Fuser
     from skelcomp_core.capture import load_initial_skeleton
@@ -82,15 +82,18 @@ def test_a_live_frame_compiles_nothing_after_the_warm_up(capture_30) -> None:  #
     fuser = Fuser(cap.cameras)
     d, c = images(0)
     enc = StreamEncoder(load_initial_skeleton(cap.path), fuser.fuse(d, c, 2, normals=True),  # type: ignore[arg-type]
-                        raw_bytes_per_frame=1, fps=cap.fps, cfg=CompressConfig())  # fmt: skip
+                        raw_bytes_per_frame=1, fps=cap.fps, cfg=CompressConfig(keyframe_every=3))  # fmt: skip
     dec = StreamDecoder()
     dec.set_model(decode(encode(enc.model)))  # type: ignore[arg-type]
-    for i in (1, 2):
+    flags = []
+    for i in (1, 2, 3):  # a keyframe, then delta frames
         d, c = images(i)
         cloud, dense = fuser.fuse_pair(d, c, 4, 2)  # type: ignore[arg-type]
         fp, _ = enc.pack(cloud, enc.tracker.track(cloud), i, 0.0, residual_cloud=dense)
+        flags.append(bool(fp.flags & FrameFlags.DELTA))
         pts, _ = dec.decode(decode(encode(fp)))  # type: ignore[arg-type]
         assert len(pts) > 1000
+    assert flags == [False, True, True]
     assert jit.new_specializations(before) == []
 
 

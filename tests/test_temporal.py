@@ -10,7 +10,17 @@ from services.stream import CompressConfig, Delta, StreamDecoder, decode_residua
 from services.tools.compress import compress_frames
 from skelcomp_core.codec.codec import Atlas
 from skelcomp_core.codec.residuals import NO_DATA, OFFSET_NONE
-from skelcomp_core.codec.temporal import KEEP, NONE32, Held, apply, pack_colors, predict, unpack_colors
+from skelcomp_core.codec.temporal import (
+    KEEP,
+    NONE32,
+    Held,
+    apply,
+    apply_reference,
+    pack_colors,
+    predict,
+    predict_reference,
+    unpack_colors,
+)
 
 
 def _maps(rng: np.random.Generator, shape: tuple[int, int], seen: float) -> tuple[np.ndarray, ...]:
@@ -89,6 +99,44 @@ def test_a_delta_frame_that_does_not_fit_the_held_maps_is_refused() -> None:
         apply(dd, do, bad_c, held)
     with pytest.raises(ValueError, match="cells"):
         apply(dd[:10], do[:10], dc[:10], held)
+
+
+def _same_held(a: Held, b: Held) -> None:
+    pairs = zip((a.depth, a.color, a.offset, a.known), (b.depth, b.color, b.offset, b.known), strict=True)
+    for x, y in pairs:
+        assert x.dtype == y.dtype
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("tols", [(0, 0), (8, 16), (40, 255)])
+def test_the_compiled_kernels_give_exactly_the_numpy_reference(tols: tuple[int, int]) -> None:
+    """`predict` and `apply` (one compiled pass) against the numpy versions, cell for cell: cells
+    that appear, vanish, stay, a depth code equal to KEEP, and read-only inputs (decoded packets)."""
+    rng = np.random.default_rng(5)
+    shape = (48, 70)
+    d0, c0, o0 = _maps(rng, shape, 0.6)
+    held = held_ref = Held.of_keyframe(d0, c0, o0)
+    for _ in range(4):
+        d1 = np.where(rng.random(shape) < 0.5, d0, d0 + rng.integers(-30, 31, shape)).astype(np.int16)
+        d1[rng.random(shape) > 0.7] = NO_DATA
+        d1[0, :3] = KEEP  # a real code that would read as KEEP
+        c1 = np.clip(c0.astype(int) + rng.integers(-30, 31, c0.shape) * (rng.random(c0.shape) < 0.5), 0, 255)
+        c1 = c1.astype(np.uint8)
+        o1 = np.where(d1 == NO_DATA, OFFSET_NONE, rng.integers(0, 0xEF, shape)).astype(np.uint8)
+        for a in (d1, c1, o1):
+            a.flags.writeable = False
+        got, want = predict(d1, c1, o1, held, *tols), predict_reference(d1, c1, o1, held_ref, *tols)
+        for x, y in zip(got[:3], want[:3], strict=True):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+        _same_held(got[3], want[3])
+        dec, dec_ref = apply(*got[:3], held), apply_reference(*want[:3], held_ref)
+        for x, y in zip(dec[:3], dec_ref[:3], strict=True):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+        _same_held(dec[3], dec_ref[3])
+        _same_held(dec[3], got[3])
+        held, held_ref, d0, c0 = got[3], want[3], d1, c1
 
 
 # -- the stream: FramePacker and StreamDecoder on a tracked capture ------------------------------------

@@ -18,14 +18,21 @@ colour when no channel moved by more than `color_tol`. The two are decided apart
 capture, colours stand far more often than depths. Updated values are absolute, never differences,
 so a decoder's picture cannot drift: the encoder's `Held` (with the colours before the keyframe's
 lossy colour codec) and the decoder's (after it) differ only by that codec's error in kept cells.
+
+`predict` and `apply` run one compiled pass over the cells (`_predict`, `_apply`: 45k cells, where
+numpy's dozen temporaries cost 1.5-2 ms); `predict_reference` and `apply_reference` are the numpy
+versions the tests hold them to.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
+from skelcomp_core.jit import kernel, readonly
 
 from .residuals import NO_DATA, OFFSET_NONE
 
@@ -67,13 +74,43 @@ def unpack_colors(packed: U32) -> U8:
     return np.stack([(packed >> s) & 0xFF for s in (0, 8, 16)], axis=-1).astype(np.uint8)
 
 
+def _ro(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """A kernel's input: contiguous and read-only (one specialization for decoded and made arrays)."""
+    out: npt.NDArray[Any] = readonly(np.ascontiguousarray(a))
+    return out
+
+
+def _check_frame(depth: I16, color: U8, offset: U8, held: Held) -> None:
+    if depth.shape != held.depth.shape:
+        raise ValueError(f"maps of {depth.shape} cells against held maps of {held.depth.shape}")
+    if color.shape != (*depth.shape, 3) or offset.shape != depth.shape:
+        raise ValueError(f"a frame's maps of {depth.shape}, {color.shape[:2]} and {offset.shape} cells")
+
+
 def predict(
     depth: I16, color: U8, offset: U8, held: Held, depth_tol: int, color_tol: int
 ) -> tuple[I16, U8, U32, Held]:
     """A delta frame of this frame's maps against `held`: (depth map, offset map, colour map, the
     held values after it, as the decoder will hold them)."""
-    if depth.shape != held.depth.shape:
-        raise ValueError(f"maps of {depth.shape} cells against held maps of {held.depth.shape}")
+    _check_frame(depth, color, offset, held)
+    shape = depth.shape
+    d_out, o_out, c_out = np.empty(shape, np.int16), np.empty(shape, np.uint8), np.empty(shape, np.uint32)
+    after = Held(np.empty(shape, np.int16), np.empty((*shape, 3), np.uint8), np.empty(shape, np.uint8),
+                 np.empty(shape, np.bool_))  # fmt: skip
+    _predict(
+        _ro(depth), _ro(color), _ro(offset),
+        _ro(held.depth), _ro(held.color), _ro(held.offset), _ro(held.known),
+        int(depth_tol), int(color_tol),
+        d_out, o_out, c_out, after.depth, after.color, after.offset, after.known,
+    )  # fmt: skip
+    return d_out, o_out, c_out, after
+
+
+def predict_reference(
+    depth: I16, color: U8, offset: U8, held: Held, depth_tol: int, color_tol: int
+) -> tuple[I16, U8, U32, Held]:
+    """`predict` in numpy (the kernel's test reference)."""
+    _check_frame(depth, color, offset, held)
     seen = depth != NO_DATA
     was = seen & held.known
     dd = np.abs(depth.astype(np.int32) - held.depth.astype(np.int32))
@@ -93,15 +130,37 @@ def predict(
     return d_out, o_out, c_out, after
 
 
-def apply(depth: I16, offset: U8, color: U32, held: Held) -> tuple[I16, U8, U8, Held]:
-    """A delta frame's maps on `held`: the frame's (depth, colour, offset) atlas as a keyframe would
-    carry it, and the held values after it. ValueError for a stream that keeps a cell never sent or
-    updates one without its values (corrupt, or not the frame `held` came from)."""
+def _check_delta(depth: I16, offset: U8, color: U32, held: Held) -> None:
     if depth.shape != held.depth.shape or offset.shape != depth.shape or color.shape != depth.shape:
         raise ValueError(
             f"delta maps of {depth.shape} / {offset.shape} / {color.shape} cells, "
             f"held maps of {held.depth.shape}"
         )
+
+
+def apply(depth: I16, offset: U8, color: U32, held: Held) -> tuple[I16, U8, U8, Held]:
+    """A delta frame's maps on `held`: the frame's (depth, colour, offset) atlas as a keyframe would
+    carry it, and the held values after it. ValueError for a stream that keeps a cell never sent or
+    updates one without its values (corrupt, or not the frame `held` came from)."""
+    _check_delta(depth, offset, color, held)
+    shape = depth.shape
+    out_depth, out_offset = np.empty(shape, np.int16), np.empty(shape, np.uint8)
+    after = Held(np.empty(shape, np.int16), np.empty((*shape, 3), np.uint8), np.empty(shape, np.uint8),
+                 np.empty(shape, np.bool_))  # fmt: skip
+    ok = _apply(
+        _ro(depth), _ro(offset), _ro(color),
+        _ro(held.depth), _ro(held.color), _ro(held.offset), _ro(held.known),
+        out_depth, out_offset, after.depth, after.color, after.offset, after.known,
+    )  # fmt: skip
+    if not ok:
+        apply_reference(depth, offset, color, held)  # raises, saying what was wrong
+        raise ValueError("a delta frame that does not fit the held maps")  # pragma: no cover
+    return out_depth, after.color, out_offset, after
+
+
+def apply_reference(depth: I16, offset: U8, color: U32, held: Held) -> tuple[I16, U8, U8, Held]:
+    """`apply` in numpy (the kernel's test reference)."""
+    _check_delta(depth, offset, color, held)
     seen = depth != NO_DATA
     new_d = seen & (depth != KEEP)
     new_c = color != NONE32
@@ -123,3 +182,109 @@ def apply(depth: I16, offset: U8, color: U32, held: Held) -> tuple[I16, U8, U8, 
     out_depth = np.where(seen, after.depth, NO_DATA).astype(np.int16)
     out_offset = np.where(seen, after.offset, OFFSET_NONE).astype(np.uint8)
     return out_depth, after.color, out_offset, after
+
+
+_KEEP = int(KEEP)
+_NO_DATA = int(NO_DATA)
+_OFFSET_NONE = int(OFFSET_NONE)
+_NONE32 = int(NONE32)
+
+
+@kernel
+def _predict(
+    depth: I16, color: U8, offset: U8, h_depth: I16, h_color: U8, h_offset: U8, h_known: Bool,
+    depth_tol: int, color_tol: int,
+    d_out: I16, o_out: U8, c_out: U32, a_depth: I16, a_color: U8, a_offset: U8, a_known: Bool,
+) -> None:  # fmt: skip
+    rows, cols = depth.shape
+    for i in range(rows):
+        for j in range(cols):
+            d = np.int32(depth[i, j])
+            hd = h_depth[i, j]
+            a_known[i, j] = h_known[i, j]
+            a_depth[i, j] = hd
+            a_offset[i, j] = h_offset[i, j]
+            for k in range(3):
+                a_color[i, j, k] = h_color[i, j, k]
+            if d == _NO_DATA:
+                d_out[i, j] = _NO_DATA
+                o_out[i, j] = _OFFSET_NONE
+                c_out[i, j] = _NONE32
+                continue
+            a_known[i, j] = True
+            was = h_known[i, j]
+            code = d + 1 if d == _KEEP else d  # a real code never reads as KEEP
+            if was and abs(d - np.int32(hd)) <= depth_tol:
+                d_out[i, j] = _KEEP
+                o_out[i, j] = _OFFSET_NONE
+            else:
+                d_out[i, j] = code
+                o_out[i, j] = offset[i, j]
+                a_depth[i, j] = code
+                a_offset[i, j] = offset[i, j]
+            dc = np.int32(0)
+            for k in range(3):
+                dk = np.int32(color[i, j, k]) - np.int32(h_color[i, j, k])
+                if dk < 0:
+                    dk = -dk
+                if dk > dc:
+                    dc = dk
+            if was and dc <= color_tol:
+                c_out[i, j] = _NONE32
+            else:
+                r, g, b = np.uint32(color[i, j, 0]), np.uint32(color[i, j, 1]), np.uint32(color[i, j, 2])
+                c_out[i, j] = r | (g << np.uint32(8)) | (b << np.uint32(16))
+                for k in range(3):
+                    a_color[i, j, k] = color[i, j, k]
+
+
+@kernel
+def _apply(
+    depth: I16, offset: U8, color: U32, h_depth: I16, h_color: U8, h_offset: U8, h_known: Bool,
+    out_depth: I16, out_offset: U8, a_depth: I16, a_color: U8, a_offset: U8, a_known: Bool,
+) -> bool:  # fmt: skip
+    """False (outputs incomplete) for maps that do not fit `held` (apply_reference says how)."""
+    rows, cols = depth.shape
+    for i in range(rows):
+        for j in range(cols):
+            d = np.int32(depth[i, j])
+            c = color[i, j]
+            known = h_known[i, j]
+            a_known[i, j] = known
+            a_depth[i, j] = h_depth[i, j]
+            a_offset[i, j] = h_offset[i, j]
+            for k in range(3):
+                a_color[i, j, k] = h_color[i, j, k]
+            if d == _NO_DATA:
+                if c != _NONE32 or offset[i, j] != _OFFSET_NONE:
+                    return False
+                out_depth[i, j] = _NO_DATA
+                out_offset[i, j] = _OFFSET_NONE
+                continue
+            new_d = d != _KEEP
+            new_c = c != _NONE32
+            if (new_d != (offset[i, j] != _OFFSET_NONE)) or (not known and not (new_d and new_c)):
+                return False
+            if new_c and c > np.uint32(0xFFFFFF):
+                return False
+            if new_d:
+                a_depth[i, j] = d
+                a_offset[i, j] = offset[i, j]
+            if new_c:
+                a_color[i, j, 0] = np.uint8(c & np.uint32(0xFF))
+                a_color[i, j, 1] = np.uint8((c >> np.uint32(8)) & np.uint32(0xFF))
+                a_color[i, j, 2] = np.uint8((c >> np.uint32(16)) & np.uint32(0xFF))
+            a_known[i, j] = True
+            out_depth[i, j] = a_depth[i, j]
+            out_offset[i, j] = a_offset[i, j]
+    return True
+
+
+def warm_up() -> None:
+    """Compile (or load) this module's kernels on a tiny grid."""
+    depth = np.array([[NO_DATA, 5], [7, NO_DATA]], np.int16)
+    color = np.full((2, 2, 3), 100, np.uint8)
+    offset = np.full((2, 2), 17, np.uint8)
+    held = Held.of_keyframe(depth, color, offset)
+    d, o, c, _ = predict(depth + 1, color, offset, held, 0, 0)
+    apply(d, o, c, held)
