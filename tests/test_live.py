@@ -433,6 +433,7 @@ def test_a_decoder_joining_a_delta_chain_asks_for_a_keyframe_and_gets_one(
     dec, e = d.state(), enc.state()
     assert dec is not None and e is not None
     assert dec["frames_motion_only"] >= 1 and dec["keyframe_requests"] >= 1
+    print(f"late decoder: motion only until its keyframe, {dec['keyframe_wait_s_max']} s")
     assert dec["keyframe_wait_s_max"] <= 1.0
     assert dec["keyframe_waits"] == 1  # once in its chain, it stays there: no frame was lost
     assert dec["rejected"] == 0 and dec["frames_lost"] == 0
