@@ -41,3 +41,12 @@ def given_skeleton(capture: Path) -> tuple[str, str]:
     not about the initialization give the site's skeleton, as a site with one does, rather than have
     the encoder estimate it (a few seconds at every start)."""
     return ("--skeleton", str(capture / "truth" / "initial_skeleton.json"))
+
+
+def encoder_of(cap, cfg):  # type: ignore[no-untyped-def]
+    """A StreamEncoder on a synthesized capture's frame 0 (fused at stride 2) from its truth skeleton."""
+    from services.stream import StreamEncoder
+    from skelcomp_core.capture import load_initial_skeleton
+
+    dense = cap.fuse(0, stride=2, normals=True)
+    return StreamEncoder(load_initial_skeleton(cap.path), dense, raw_bytes_per_frame=1, fps=cap.fps, cfg=cfg)

@@ -113,15 +113,11 @@ def test_fill_empty_keeps_seen_cells_and_smooths_the_rest() -> None:
 def test_compiled_residuals_and_rebuild_equal_the_numpy_codec(capture_30) -> None:  # type: ignore[no-untyped-def]
     """On real frames: the compiled frame residuals (segmenting the dense cloud, or with the
     tracker's labels) are the numpy codec's maps exactly, and so is the compiled rebuild."""
-    from services.stream import StreamEncoder
-    from skelcomp_core.capture import load_initial_skeleton
+    from tests.conftest import encoder_of
 
     _, cap = capture_30
     cfg = CompressConfig(level=100.0)
-    enc = StreamEncoder(
-        load_initial_skeleton(cap.path), cap.fuse(0, stride=2, normals=True), raw_bytes_per_frame=1,
-        fps=cap.fps, cfg=cfg,
-    )  # fmt: skip
+    enc = encoder_of(cap, cfg)
     model = shared_model(enc.model)
     fast, ref = Codec(model), Codec(model, compiled=False)
     seen = 0
@@ -169,14 +165,11 @@ def test_per_link_maps_and_the_atlas_rebuild_the_same_frame(capture_30) -> None:
     atlas per channel; with lossless codecs they rebuild the same points. An atlas whose shape is
     not the model's grids' is refused."""
     from protocol import FrameFlags, ResidualMap
-    from services.stream import StreamEncoder, atlas_maps, residual_maps
-    from skelcomp_core.capture import load_initial_skeleton
+    from services.stream import atlas_maps, residual_maps
+    from tests.conftest import encoder_of
 
     _, cap = capture_30
-    enc = StreamEncoder(
-        load_initial_skeleton(cap.path), cap.fuse(0, stride=2, normals=True), raw_bytes_per_frame=1,
-        fps=cap.fps, cfg=CompressConfig(),
-    )  # fmt: skip
+    enc = encoder_of(cap, CompressConfig())
     codec = Codec(shared_model(enc.model))
     cloud, dense = cap.fuser.fuse_pair(list(cap.frame(4).depth_mm), list(cap.frame(4).color_rgb), 4, 2)
     T = enc.tracker.track(cloud).T_world_link

@@ -10,7 +10,7 @@ import pytest
 
 from services.live.packer import Packed, PackJob, PackWorker
 from services.stream import CompressConfig, StreamEncoder
-from skelcomp_core.capture import load_initial_skeleton
+from tests.conftest import encoder_of
 
 
 def _jobs(cap: Any, enc: StreamEncoder, cfg: CompressConfig, n: int) -> list[tuple[PackJob, bytes]]:
@@ -35,13 +35,7 @@ def _jobs(cap: Any, enc: StreamEncoder, cfg: CompressConfig, n: int) -> list[tup
 def encoder_and_jobs(capture_30):  # type: ignore[no-untyped-def]
     _, cap = capture_30
     cfg = CompressConfig(level=100.0)
-    enc = StreamEncoder(
-        load_initial_skeleton(cap.path),
-        cap.fuse(0, stride=2, normals=True),
-        raw_bytes_per_frame=1,
-        fps=15.0,
-        cfg=cfg,
-    )
+    enc = encoder_of(cap, cfg)
     return enc, cfg, _jobs(cap, enc, cfg, 4)
 
 

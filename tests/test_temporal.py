@@ -21,6 +21,7 @@ from skelcomp_core.codec.temporal import (
     predict_reference,
     unpack_colors,
 )
+from tests.conftest import encoder_of
 
 
 def _maps(rng: np.random.Generator, shape: tuple[int, int], seen: float) -> tuple[np.ndarray, ...]:
@@ -233,18 +234,9 @@ def test_a_lost_frame_shows_rigid_motion_until_the_next_keyframe(streams) -> Non
 
 @pytest.mark.slow
 def test_the_packer_sends_a_keyframe_when_asked_and_after_a_gap(capture_30) -> None:  # type: ignore[no-untyped-def]
-    from services.stream import StreamEncoder
-    from skelcomp_core.capture import load_initial_skeleton
-
     _, cap = capture_30
     cfg = CompressConfig(level=100.0, keyframe_every=100)
-    enc = StreamEncoder(
-        load_initial_skeleton(cap.path),
-        cap.fuse(0, stride=2, normals=True),
-        raw_bytes_per_frame=1,
-        fps=15.0,
-        cfg=cfg,
-    )
+    enc = encoder_of(cap, cfg)
     cloud = cap.fuse(1, stride=cfg.input_stride, normals=True)
     res = enc.tracker.track(cloud)
     pk = enc.packer

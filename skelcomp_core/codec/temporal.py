@@ -80,6 +80,10 @@ def _ro(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
     return out
 
 
+def _copy(held: Held) -> Held:
+    return Held(held.depth.copy(), held.color.copy(), held.offset.copy(), held.known.copy())
+
+
 def _check_frame(depth: I16, color: U8, offset: U8, held: Held) -> None:
     if depth.shape != held.depth.shape:
         raise ValueError(f"maps of {depth.shape} cells against held maps of {held.depth.shape}")
@@ -95,11 +99,9 @@ def predict(
     _check_frame(depth, color, offset, held)
     shape = depth.shape
     d_out, o_out, c_out = np.empty(shape, np.int16), np.empty(shape, np.uint8), np.empty(shape, np.uint32)
-    after = Held(np.empty(shape, np.int16), np.empty((*shape, 3), np.uint8), np.empty(shape, np.uint8),
-                 np.empty(shape, np.bool_))  # fmt: skip
+    after = _copy(held)  # the kernel writes what the frame changes
     _predict(
-        _ro(depth), _ro(color), _ro(offset),
-        _ro(held.depth), _ro(held.color), _ro(held.offset), _ro(held.known),
+        _ro(depth), _ro(color), _ro(offset), _ro(held.depth), _ro(held.color), _ro(held.known),
         int(depth_tol), int(color_tol),
         d_out, o_out, c_out, after.depth, after.color, after.offset, after.known,
     )  # fmt: skip
@@ -145,11 +147,9 @@ def apply(depth: I16, offset: U8, color: U32, held: Held) -> tuple[I16, U8, U8, 
     _check_delta(depth, offset, color, held)
     shape = depth.shape
     out_depth, out_offset = np.empty(shape, np.int16), np.empty(shape, np.uint8)
-    after = Held(np.empty(shape, np.int16), np.empty((*shape, 3), np.uint8), np.empty(shape, np.uint8),
-                 np.empty(shape, np.bool_))  # fmt: skip
+    after = _copy(held)  # the kernel writes what the frame changes
     ok = _apply(
-        _ro(depth), _ro(offset), _ro(color),
-        _ro(held.depth), _ro(held.color), _ro(held.offset), _ro(held.known),
+        _ro(depth), _ro(offset), _ro(color), _ro(held.known),
         out_depth, out_offset, after.depth, after.color, after.offset, after.known,
     )  # fmt: skip
     if not ok:
@@ -192,20 +192,16 @@ _NONE32 = int(NONE32)
 
 @kernel
 def _predict(
-    depth: I16, color: U8, offset: U8, h_depth: I16, h_color: U8, h_offset: U8, h_known: Bool,
+    depth: I16, color: U8, offset: U8, h_depth: I16, h_color: U8, h_known: Bool,
     depth_tol: int, color_tol: int,
     d_out: I16, o_out: U8, c_out: U32, a_depth: I16, a_color: U8, a_offset: U8, a_known: Bool,
 ) -> None:  # fmt: skip
+    """The delta maps, and the held values after them (a_*: a copy of held, on entry)."""
     rows, cols = depth.shape
     for i in range(rows):
         for j in range(cols):
             d = np.int32(depth[i, j])
             hd = h_depth[i, j]
-            a_known[i, j] = h_known[i, j]
-            a_depth[i, j] = hd
-            a_offset[i, j] = h_offset[i, j]
-            for k in range(3):
-                a_color[i, j, k] = h_color[i, j, k]
             if d == _NO_DATA:
                 d_out[i, j] = _NO_DATA
                 o_out[i, j] = _OFFSET_NONE
@@ -240,21 +236,17 @@ def _predict(
 
 @kernel
 def _apply(
-    depth: I16, offset: U8, color: U32, h_depth: I16, h_color: U8, h_offset: U8, h_known: Bool,
+    depth: I16, offset: U8, color: U32, h_known: Bool,
     out_depth: I16, out_offset: U8, a_depth: I16, a_color: U8, a_offset: U8, a_known: Bool,
 ) -> bool:  # fmt: skip
-    """False (outputs incomplete) for maps that do not fit `held` (apply_reference says how)."""
+    """The frame's depth and offset maps and the held values after it (a_*: a copy of held, on
+    entry); False (outputs incomplete) for maps that do not fit `held` (apply_reference says how)."""
     rows, cols = depth.shape
     for i in range(rows):
         for j in range(cols):
             d = np.int32(depth[i, j])
             c = color[i, j]
             known = h_known[i, j]
-            a_known[i, j] = known
-            a_depth[i, j] = h_depth[i, j]
-            a_offset[i, j] = h_offset[i, j]
-            for k in range(3):
-                a_color[i, j, k] = h_color[i, j, k]
             if d == _NO_DATA:
                 if c != _NONE32 or offset[i, j] != _OFFSET_NONE:
                     return False
