@@ -151,6 +151,7 @@ def _assert_one_line_error(r: subprocess.CompletedProcess[str], needle: str) -> 
         ),
         (["demo", "--duration", "0"], "must be positive"),
         (["demo", "--rerun", "spawn"], "invalid choice"),
+        (["demo", "--keyframe-every", "0"], "--keyframe-every"),
         (["captures", "default-c", "--data", "/nonexistent"], "default-c"),
     ],
 )
@@ -367,7 +368,7 @@ def test_demo_names_a_site_that_decoded_nothing(tmp_path: Path) -> None:
     assert _site_entry("A", "B", summary, 0, tmp_path / "site-A.log")["error"] is None
 
 
-def test_the_sites_encoder_gets_the_tail_rule_only_when_asked(tmp_path: Path) -> None:
+def test_the_sites_encoder_gets_the_tail_rule_and_keyframes_only_when_asked(tmp_path: Path) -> None:
     from services.live import security
     from services.sites.site import Site, SiteConfig
 
@@ -386,3 +387,6 @@ def test_the_sites_encoder_gets_the_tail_rule_only_when_asked(tmp_path: Path) ->
     assert "--adapt-tail-ms" not in encoder_argv()
     argv = encoder_argv(adapt_tail_ms=180.0)
     assert argv[argv.index("--adapt-tail-ms") + 1] == "180"
+    assert "--keyframe-every" not in encoder_argv()  # intra, the encoder's default
+    argv = encoder_argv(keyframe_every=15)
+    assert argv[argv.index("--keyframe-every") + 1] == "15"

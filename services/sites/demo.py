@@ -25,7 +25,7 @@ from typing import Any, TextIO
 import zenoh
 
 from protocol import ProtocolError, StatsMessage, decode
-from services.args import Subcommands, level, positive_float
+from services.args import Subcommands, level, positive_float, positive_int
 from services.live import topics
 from services.live.rerun_sink import viewer_url
 from services.runtime import die_with_parent, on_stop_signals
@@ -54,6 +54,7 @@ class DemoConfig:
     duration_s: float = 30.0
     rerun: str = "save"  # save: one .rrd per site; serve: a live web viewer per site on 127.0.0.1
     residuals: float | None = None
+    keyframe_every: int | None = None  # the encoders' inter-frame residuals (None: intra)
     workdir: Path | None = None
     startup_timeout_s: float = 90.0  # routers up, models built, before the clock starts being generous
     progress: bool = True
@@ -100,6 +101,8 @@ def _site_argv(
         argv += ["--skeleton", str(capture / "truth" / "initial_skeleton.json")]
     if cfg.residuals is not None:
         argv += ["--residuals", f"{cfg.residuals:g}"]
+    if cfg.keyframe_every is not None:
+        argv += ["--keyframe-every", str(cfg.keyframe_every)]
     return argv
 
 
@@ -190,6 +193,14 @@ def add_parser(sub: Subcommands) -> None:
         help="save: one .rrd per site (default); serve: live web viewers on 127.0.0.1",
     )
     p.add_argument("--residuals", type=level, default=None, help="encoder residual level, percent")
+    p.add_argument(
+        "--keyframe-every",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="inter-frame residuals: a keyframe every N frames, delta frames between (default: every "
+        "frame a keyframe; docs/compression.md)",
+    )
     p.add_argument("--workdir", type=Path, default=None, help="the sites' logs and summaries (a temp dir)")
     p.add_argument(
         "--insecure",
@@ -223,6 +234,7 @@ def _cmd(a: argparse.Namespace) -> int:
         duration_s=a.duration,
         rerun=a.rerun,
         residuals=a.residuals,
+        keyframe_every=a.keyframe_every,
         workdir=a.workdir,
         insecure=a.insecure,
         init=a.init,

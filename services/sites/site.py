@@ -60,6 +60,7 @@ class SiteConfig:
     local: str | None = None  # tcp/127.0.0.1:PORT for the site's own services (see local_of)
     sec: security.Security = field(default_factory=security.Security)  # .site is this site's name
     residuals: float | None = None  # encoder residual level, percent (None: the encoder's default)
+    keyframe_every: int | None = None  # the encoder's inter-frame residuals (None: its default, intra)
     adapt_tail_ms: float | None = None  # the encoder's opt-in tail rule (None: off; services/live/adapt.py)
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
     summary: Path | None = None
@@ -230,6 +231,8 @@ class Site:
         encoder = ["encoder", "--site", c.name, "--connect", local]
         if c.residuals is not None:
             encoder += ["--residuals", f"{c.residuals:g}"]
+        if c.keyframe_every is not None:
+            encoder += ["--keyframe-every", str(c.keyframe_every)]
         if c.adapt_tail_ms is not None:
             encoder += ["--adapt-tail-ms", f"{c.adapt_tail_ms:g}"]
         decoder = ["decoder", "--watch", c.watch, "--site", c.name, "--connect", local, "--rerun", c.rerun]
@@ -406,6 +409,14 @@ def add_parser(sub: Subcommands) -> None:
     )
     p.add_argument("--residuals", type=args.level, default=None, help="encoder residual level, percent")
     p.add_argument(
+        "--keyframe-every",
+        type=args.positive_int,
+        default=None,
+        metavar="N",
+        help="inter-frame residuals: a keyframe every N frames, delta frames between "
+        "(as `skelcomp encoder --keyframe-every`; default: every frame a keyframe)",
+    )
+    p.add_argument(
         "--adapt-tail-ms",
         type=args.positive_float,
         default=None,
@@ -450,6 +461,7 @@ def _cmd(a: argparse.Namespace) -> int:
         watch=a.watch,
         rerun=a.rerun,
         residuals=a.residuals,
+        keyframe_every=a.keyframe_every,
         adapt_tail_ms=a.adapt_tail_ms,
         duration_s=a.duration,
         summary=a.summary,
