@@ -2,6 +2,7 @@
 
     python benchmarks/bench_wan.py [--capture data/captures/default-a] [--duration 30]
                                    [--scenarios clean,delay40_hold1,...] [--residuals 100]
+                                   [--keyframe-every N]
 
 Per scenario a fresh rig: router A, the emulator (services/tools/wanproxy.py, in this process) on
 127.0.0.1 in front of it, router B dialling the emulator, A's encoder and replay on router A, a
@@ -144,6 +145,7 @@ def _children(
     res = ["--residuals", f"{a.residuals:g}"]
     res += [] if a.adapt else ["--no-adapt"]
     res += [] if a.adapt_tail_ms is None else ["--adapt-tail-ms", f"{a.adapt_tail_ms:g}"]
+    res += ["--keyframe-every", str(a.keyframe_every)]
 
     def child(name: str, argv: list[str]) -> Child:
         return Child(name, argv, wd)
@@ -295,8 +297,15 @@ def run_scenario(name: str, a: argparse.Namespace, wd: Path) -> dict[str, Any]:
         "latency_ms_p95",
         "frames_lost",
         "epochs",
+        "frames_motion_only",
+        "keyframe_requests",
+        "keyframe_waits",
+        "keyframe_wait_s_max",
     )
-    enc_keys = ("frames_encoded", "fps", "steps_dropped", "epochs", "residual_level", "publish_ms_median")
+    enc_keys = (
+        "frames_encoded", "fps", "steps_dropped", "epochs", "residual_level", "publish_ms_median",
+        "delta_frames", "keyframe_requests",
+    )  # fmt: skip
     out["decoder"] = {k: dec.get(k) for k in (*dec_keys, "queue_overflow")}
     out["encoder"] = {k: enc.get(k) for k in (*enc_keys, "adapt")}
     out["runs"] = {c.name: len(c.runs) for c in children}
@@ -358,6 +367,8 @@ def _args() -> argparse.Namespace:
         help="the site link over mTLS with access control, as sites run by default (throw-away "
         "certificates in the work dir); without it, plain TCP (--insecure)",
     )  # fmt: skip
+    ap.add_argument("--keyframe-every", type=int, default=1, metavar="N",
+                    help="inter-frame residuals: a keyframe every N frames (1: intra)")  # fmt: skip
     ap.add_argument("--warmup-timeout", type=float, default=120.0)
     ap.add_argument("--workdir", type=Path, default=None)
     return ap.parse_args()
@@ -382,6 +393,7 @@ def main() -> int:
         "residuals": a.residuals,
         "adapt": a.adapt,
         "adapt_tail_ms": a.adapt_tail_ms,
+        "keyframe_every": a.keyframe_every,
         "transport": "mtls" if a.tls else "tcp",
         "calibration_sum_range_1e6_ms": round(min(calib) / 10 * 1e3, 1),
         "load_avg_at_start": [round(v, 2) for v in os.getloadavg()],
