@@ -651,6 +651,8 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
         raise InvalidField(
             f"FramePacket.flags: DELTA in a version-{version} packet (delta frames are version 6)"
         )
+    if version < 6 and isinstance(msg, FramePacket) and any(r.channel == "delta" for r in msg.residuals):
+        raise InvalidField(f"ResidualMap.channel: a delta map in a version-{version} packet")
     if version < 6 and isinstance(msg, ControlMessage) and msg.command == "request_keyframe":
         raise InvalidField(f"ControlMessage.command: request_keyframe in a version-{version} packet")
     return msg

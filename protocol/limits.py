@@ -90,7 +90,8 @@ ALLOWED_ARRAY_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4
 #: dtypes a residual map may declare for its (decoded) grid.
 RESIDUAL_DTYPES: Final = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f2", "<f4"})
 #: "offset" (new in version 3): where in each cell its points lie, 1 channel of uint8.
-RESIDUAL_CHANNELS: Final = frozenset({"depth", "color", "offset"})
+#: "delta" (new in version 6): a delta frame's depth, offset and colour maps in one (`zdelta`).
+RESIDUAL_CHANNELS: Final = frozenset({"depth", "color", "offset", "delta"})
 CONTROL_COMMANDS: Final = frozenset({"set_residual_level", "set_live", "request_model", "request_keyframe"})
 
 # Live capture messages (CaptureFrame, RigInfo; issue 5).

@@ -206,6 +206,103 @@ class SparseCodec:
         return out.reshape(shape)
 
 
+#: A delta frame's cell codes (skelcomp_core.codec.temporal): no data, the held depth stands, the held
+#: colour stands; the offset of a cell whose depth is kept or not seen.
+DELTA_NO_DATA, DELTA_KEEP, DELTA_NONE32, DELTA_OFFSET_NONE = -32768, -32767, 0xFFFFFFFF, 255
+
+
+class DeltaCodec:
+    """`zdelta`, lossless: a delta frame's three maps as one block (version 6), so that what one map
+    says the others need not repeat. Decoded: depth (int16: `DELTA_NO_DATA` where nothing is seen,
+    `DELTA_KEEP` where the held depth stands, else the new code), offset (uint8, the new offset where
+    the depth is new, else `DELTA_OFFSET_NONE`), colour (uint32 ``R | G << 8 | B << 16`` where the
+    colour is new, else `DELTA_NONE32`; only seen cells may have one).
+
+    Layout, deflated as one block: the seen cells' mask (numpy packbits, row-major); one bit per
+    seen cell, set where its depth is kept; the new depths (little-endian int16) as two byte planes;
+    their offsets; one bit per seen cell, set where its colour is new; the new colours' R, G and B
+    planes. Each part's length follows from the ones before it, and the whole must end exactly
+    there. (Against three `zsparse` maps, 62.9 -> 51.3 KB a delta frame on the default capture:
+    the offsets' and the colours' masks were the depth map's over again.)"""
+
+    name = "zdelta"
+    level = 1
+
+    def encode(self, depth: npt.NDArray[np.int16], offset: npt.NDArray[np.uint8],
+               color: npt.NDArray[np.uint32]) -> bytes:  # fmt: skip
+        if depth.ndim != 2 or offset.shape != depth.shape or color.shape != depth.shape:
+            raise InvalidField(f"zdelta: maps of {depth.shape}, {offset.shape} and {color.shape} cells")
+        seen = depth != DELTA_NO_DATA
+        new_d = seen & (depth != DELTA_KEEP)
+        new_c = color != DELTA_NONE32
+        if ((offset != DELTA_OFFSET_NONE) != new_d).any() or (new_c & ~seen).any():
+            raise InvalidField("zdelta: offsets only with new depths, colours only in seen cells")
+        if (color[new_c] > 0xFFFFFF).any():
+            raise InvalidField("zdelta: a colour above 0xFFFFFF")
+        vals = np.ascontiguousarray(depth[new_d], dtype="<i2").view(np.uint8).reshape(-1, 2).T
+        c = color[new_c]
+        parts = (
+            np.packbits(seen),
+            np.packbits(depth[seen] == DELTA_KEEP),
+            vals,
+            offset[new_d],
+            np.packbits(new_c[seen]),
+            np.stack([(c >> s) & 0xFF for s in (0, 8, 16)]).astype(np.uint8),
+        )
+        return zlib.compress(b"".join(np.ascontiguousarray(x).tobytes() for x in parts), self.level)
+
+    def decode(
+        self, data: bytes, shape: tuple[int, int]
+    ) -> tuple[npt.NDArray[np.int16], npt.NDArray[np.uint8], npt.NDArray[np.uint32]]:
+        cells = int(np.prod(shape))
+        mask_bytes = (cells + 7) // 8
+        limit = 2 * mask_bytes + cells * 6 + 1  # every cell seen, new and coloured
+        inflater = zlib.decompressobj()
+        try:
+            raw = inflater.decompress(data, limit + 1)
+        except zlib.error as exc:
+            raise InvalidField(f"zdelta map: corrupt zlib data ({exc})") from None
+        if len(raw) > limit or inflater.unconsumed_tail or not inflater.eof:
+            raise InvalidField("zdelta map: the data does not end where the grid's shape says")
+        buf = np.frombuffer(raw, np.uint8)
+        at = 0
+
+        def take(n: int, what: str) -> npt.NDArray[np.uint8]:
+            nonlocal at
+            if at + n > len(buf):
+                raise InvalidField(f"zdelta map: {len(buf)} bytes end inside its {what}")
+            out = buf[at : at + n]
+            at += n
+            return out
+
+        seen = np.unpackbits(take(mask_bytes, "mask"))[:cells].astype(bool)
+        n_seen = int(seen.sum())
+        keep = np.unpackbits(take((n_seen + 7) // 8, "keep bits"))[:n_seen].astype(bool)
+        n_new = n_seen - int(keep.sum())
+        planes = take(2 * n_new, "depths").reshape(2, n_new)
+        vals = (planes[0].astype(np.uint16) | (planes[1].astype(np.uint16) << 8)).view(np.int16)
+        offs = take(n_new, "offsets")
+        new_c_seen = np.unpackbits(take((n_seen + 7) // 8, "colour bits"))[:n_seen].astype(bool)
+        n_c = int(new_c_seen.sum())
+        rgb = take(3 * n_c, "colours").reshape(3, n_c).astype(np.uint32)
+        if at != len(buf):
+            raise InvalidField(f"zdelta map: {len(buf) - at} bytes after its colours")
+        if (vals == DELTA_NO_DATA).any() or (vals == DELTA_KEEP).any() or (offs == DELTA_OFFSET_NONE).any():
+            raise InvalidField("zdelta map: a new depth or offset with a reserved code")
+        seen_d = np.where(keep, DELTA_KEEP, 0).astype(np.int16)
+        seen_d[~keep] = vals
+        depth = np.full(cells, DELTA_NO_DATA, np.int16)
+        depth[seen] = seen_d
+        offset = np.full(cells, DELTA_OFFSET_NONE, np.uint8)
+        offset[np.flatnonzero(seen)[~keep]] = offs
+        color = np.full(cells, DELTA_NONE32, np.uint32)
+        color[np.flatnonzero(seen)[new_c_seen]] = rgb[0] | (rgb[1] << 8) | (rgb[2] << 16)
+        return depth.reshape(shape), offset.reshape(shape), color.reshape(shape)
+
+
+DELTA = DeltaCodec()
+
+
 CODECS: dict[str, MapCodec] = {
     "raw": RawCodec(),
     "png": PngCodec(),

@@ -103,9 +103,10 @@ class FrameFlags(IntFlag):
     #: The sender fell back to a cheaper encoding (e.g. tracking lost, bandwidth cap hit).
     DEGRADED = 1
     #: (Version 6.) The residual maps are changes to what the frame ``seq - 1`` of the same epoch and
-    #: level left the decoder holding (``skelcomp_core.codec.temporal``): a depth map with KEEP
-    #: cells and a uint32 colour+offset map of the updated cells. A decoder without that frame cannot
-    #: use them until the next frame without this flag (a keyframe).
+    #: level left the decoder holding (``skelcomp_core.codec.temporal``): one ``"delta"`` map
+    #: (``zdelta``: the seen cells, which keep their depth, the new depths with their offsets, the
+    #: new colours). A decoder without that frame cannot use them until the next frame without
+    #: this flag (a keyframe).
     DELTA = 2
 
 
@@ -438,7 +439,9 @@ class ResidualMap(_NumpyEq):
             ATLAS_LINK: the grids of every link that has one in one map, laid out as both ends derive
             it from the shared model (``skelcomp_core.codec.residuals.GridTable``).
         channel: ``"depth"`` (exactly 1 channel), ``"color"`` or ``"offset"`` (1 channel of
-            ``|u1``: where in its cell each cell's points lie, see ``skelcomp_core.codec.residuals``).
+            ``|u1``: where in its cell each cell's points lie, see ``skelcomp_core.codec.residuals``),
+            or, in a delta frame (version 6), ``"delta"``: its depth, offset and colour maps in one
+            (codec ``zdelta``, dtype ``<i2`` of the depth codes, scale the depth step).
         codec: codec name; ``"raw"``, ``"png"``, ``"jpeg"`` or any other printable-ASCII name of
             1..MAX_CODEC_LEN characters (unknown codecs are carried, not interpreted).
         height, width: grid shape in cells, each 1..MAX_MAP_DIM, ``height * width <= MAX_MAP_CELLS``.
@@ -498,6 +501,11 @@ class ResidualMap(_NumpyEq):
             raise InvalidField(f"ResidualMap.scale: depth scale must be > 0, got {self.scale}")
         if self.channel == "color" and self.scale != 1.0:
             raise InvalidField(f"ResidualMap.scale: colour scale must be 1.0, got {self.scale}")
+        if self.channel == "delta" and (self.channels != 1 or self.dtype != "<i2" or self.scale <= 0.0):
+            raise InvalidField(
+                f"ResidualMap: delta maps are 1 channel of <i2 at the depth step (> 0), got "
+                f"{self.channels} of {self.dtype} at {self.scale}"
+            )
         if self.channel == "offset" and (self.channels != 1 or self.dtype != "|u1" or self.scale != 1.0):
             raise InvalidField(
                 f"ResidualMap: offset maps are 1 channel of |u1 at scale 1.0, got {self.channels} of "

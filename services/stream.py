@@ -20,6 +20,7 @@ from protocol import (
     ModelPacket,
     ResidualMap,
 )
+from protocol.mapcodec import DELTA as DELTA_CODEC
 from protocol.mapcodec import codec as map_codec
 from protocol.quant import snap_poses
 from skelcomp_core.camera import FusedCloud
@@ -143,7 +144,7 @@ def decode_residuals(packet: FramePacket, n_links: int) -> list[Residual | None]
     Delta (version 6's delta frame), or per link (None for links without maps); None for a packet
     without any."""
     atlas = [rm for rm in packet.residuals if rm.link == ATLAS_LINK]
-    if atlas and any(rm.dtype == "<u4" for rm in atlas):
+    if atlas and any(rm.channel == "delta" for rm in atlas):
         return _decode_delta(atlas)
     if atlas:
         return _decode_atlas(atlas)
@@ -173,23 +174,12 @@ def _decode_atlas(maps: list[ResidualMap]) -> Atlas:
 
 
 def _decode_delta(maps: list[ResidualMap]) -> Delta:
-    by = {rm.channel: rm for rm in maps}
-    if set(by) != {"depth", "offset", "color"} or len(maps) != 3:
-        raise ValueError(f"a delta frame's maps are one depth, offset and colour map, not {sorted(by)}")
-    d, o, c = by["depth"], by["offset"], by["color"]
-    if (d.dtype, o.dtype, c.dtype) != ("<i2", "|u1", "<u4") or not (
-        (d.height, d.width) == (o.height, o.width) == (c.height, c.width)
-    ):
-        raise ValueError(
-            f"a delta frame's maps: {d.dtype} {d.height}x{d.width}, {o.dtype} {o.height}x{o.width}, "
-            f"{c.dtype} {c.height}x{c.width}"
-        )
-    return Delta(
-        _decode_map(d).astype(np.int16, copy=False),
-        _decode_map(o).astype(np.uint8, copy=False),
-        _decode_map(c).astype(np.uint32, copy=False),
-        d.scale,
-    )
+    if len(maps) != 1 or maps[0].codec != DELTA_CODEC.name:
+        got = ", ".join(f"{rm.channel} ({rm.codec})" for rm in maps)
+        raise ValueError(f"a delta frame's maps are one {DELTA_CODEC.name} delta map, not {got}")
+    rm = maps[0]
+    depth, offset, color = DELTA_CODEC.decode(rm.data, (rm.height, rm.width))
+    return Delta(depth, offset, color, rm.scale)
 
 
 def _decode_per_link(packet: FramePacket, n_links: int) -> list[Residual | None]:
@@ -225,15 +215,11 @@ def _decode_per_link(packet: FramePacket, n_links: int) -> list[Residual | None]
 def delta_maps(
     depth: np.ndarray, offset: np.ndarray, color: np.ndarray, depth_step_m: float
 ) -> tuple[ResidualMap, ...]:
-    """A delta frame's three maps (`skelcomp_core.codec.temporal.predict`): the depth codes with
-    KEEP cells, the new depths' offsets and the new colours, all zsparse (lossless)."""
-    zs = map_codec("zsparse")
+    """A delta frame's one map (`skelcomp_core.codec.temporal.predict`'s depth codes with KEEP
+    cells, the new depths' offsets and the new colours, as `protocol.mapcodec.DeltaCodec`)."""
     h, w = depth.shape
-    return (
-        ResidualMap(ATLAS_LINK, "depth", zs.name, h, w, "<i2", 1, depth_step_m, zs.encode(depth)),
-        ResidualMap(ATLAS_LINK, "offset", zs.name, h, w, "|u1", 1, 1.0, zs.encode(offset)),
-        ResidualMap(ATLAS_LINK, "color", zs.name, h, w, "<u4", 1, 1.0, zs.encode(color)),
-    )
+    data = DELTA_CODEC.encode(depth, offset, color)
+    return (ResidualMap(ATLAS_LINK, "delta", DELTA_CODEC.name, h, w, "<i2", 1, depth_step_m, data),)
 
 
 @dataclass(frozen=True)

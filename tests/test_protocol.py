@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 import protocol as p
+import protocol.mapcodec as mapcodec
 import protocol.quant as q
 from protocol import (
     BadMagic,
@@ -125,11 +126,12 @@ def examples() -> dict[str, p.Message]:
 
 
 def version_6_examples() -> dict[str, p.Message]:
-    """Messages new in version 6: a delta frame (its depth map with KEEP cells, the new depths'
-    offsets, the new colours as uint32) and the control request_keyframe."""
+    """Messages new in version 6: a delta frame (one zdelta map of its depth codes with KEEP cells,
+    the new depths' offsets and the new colours) and the control request_keyframe."""
     depth = np.array([[-32767, 40, -32768], [-32767, -32767, -7]], dtype="<i2")
     offset = np.array([[255, 0x12, 255], [255, 255, 0xEE]], dtype="|u1")
     color = np.array([[0x00A0B0C0, 0x00223344, 0xFFFFFFFF], [0xFFFFFFFF, 0x00010203, 0xFFFFFFFF]], "<u4")
+    delta = mapcodec.DELTA.encode(depth, offset, color)
     return {
         "delta_frame": FramePacket(
             epoch=7,
@@ -138,11 +140,7 @@ def version_6_examples() -> dict[str, p.Message]:
             poses=np.stack([_pose(0.0), _pose(0.25), _pose(-0.5)]),
             residual_level=100.0,
             flags=int(p.FrameFlags.DELTA),
-            residuals=(
-                ResidualMap(p.ATLAS_LINK, "depth", "raw", 2, 3, "<i2", 1, 0.001, depth.tobytes()),
-                ResidualMap(p.ATLAS_LINK, "offset", "raw", 2, 3, "|u1", 1, 1.0, offset.tobytes()),
-                ResidualMap(p.ATLAS_LINK, "color", "raw", 2, 3, "<u4", 1, 1.0, color.tobytes()),
-            ),
+            residuals=(ResidualMap(p.ATLAS_LINK, "delta", "zdelta", 2, 3, "<i2", 1, 0.001, delta),),
         ),
         "request_keyframe": ControlMessage(command="request_keyframe", value=None, site="lab-b"),
     }

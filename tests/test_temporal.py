@@ -140,6 +140,52 @@ def test_the_compiled_kernels_give_exactly_the_numpy_reference(tols: tuple[int, 
         held, held_ref, d0, c0 = got[3], want[3], d1, c1
 
 
+def test_the_zdelta_codec_round_trips_a_delta_frame_and_refuses_a_corrupt_one() -> None:
+    """`zdelta` carries predict's three maps exactly, in fewer bytes than three zsparse maps, and a
+    corrupt or misshapen block is one InvalidField."""
+    import zlib
+
+    from protocol.errors import InvalidField
+    from protocol.mapcodec import DELTA, DELTA_KEEP, DELTA_NO_DATA, DELTA_NONE32, DELTA_OFFSET_NONE, codec
+
+    assert (DELTA_KEEP, DELTA_NO_DATA, DELTA_NONE32, DELTA_OFFSET_NONE) == (
+        KEEP,
+        NO_DATA,
+        NONE32,
+        OFFSET_NONE,
+    )
+    rng = np.random.default_rng(6)
+    shape = (70, 90)
+    d0, c0, o0 = _maps(rng, shape, 0.5)
+    held = Held.of_keyframe(d0, c0, o0)
+    d1 = np.where(rng.random(shape) < 0.5, d0, d0 + rng.integers(-30, 31, shape)).astype(np.int16)
+    d1[rng.random(shape) > 0.6] = NO_DATA
+    c1 = np.clip(c0.astype(int) + rng.integers(-30, 31, c0.shape), 0, 255).astype(np.uint8)
+    o1 = np.where(d1 == NO_DATA, OFFSET_NONE, rng.integers(0, 0xEF, shape)).astype(np.uint8)
+    maps = predict(d1, c1, o1, held, 8, 16)[:3]
+    data = DELTA.encode(*maps)
+    for got, want in zip(DELTA.decode(data, shape), maps, strict=True):
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+    zs = codec("zsparse")
+    assert len(data) < sum(len(zs.encode(m)) for m in maps)
+    raw = zlib.decompress(data)
+    for bad, needle in (
+        (data[:-3], "zlib|end"),
+        (b"not zlib", "zlib"),
+        (zlib.compress(raw[:-1]), "end inside"),
+        (zlib.compress(raw + b"\0"), "after its colours"),
+    ):
+        with pytest.raises(InvalidField, match=needle):
+            DELTA.decode(bad, shape)
+    with pytest.raises(InvalidField):
+        DELTA.decode(data, (70, 89))  # another grid's block
+    bad_o = maps[1].copy()
+    bad_o[maps[0] == KEEP] = 3  # an offset for a kept depth
+    with pytest.raises(InvalidField, match="offsets only"):
+        DELTA.encode(maps[0], bad_o, maps[2])
+
+
 # -- the stream: FramePacker and StreamDecoder on a tracked capture ------------------------------------
 
 
