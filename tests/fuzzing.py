@@ -31,6 +31,7 @@ from protocol import (
     HEADER_SIZE,
     CaptureFrame,
     ControlMessage,
+    FrameFlags,
     FramePacket,
     ModelPacket,
     ProtocolError,
@@ -66,6 +67,7 @@ def build_corpus(capture_dir: Path, frames: int = 3) -> Corpus:
         cfg=cfg,
     )
     other = FramePacker(enc.model, dataclasses.replace(cfg, depth_codec="png", color_codec="jpeg"))
+    inter = FramePacker(enc.model, dataclasses.replace(cfg, keyframe_every=100))  # a keyframe, then deltas
     seeds: list[tuple[str, bytes]] = [("model", encode(enc.model))]
     real: list[FramePacket] = []
     for i in range(1, min(frames + 1, cap.frame_count)):
@@ -80,6 +82,8 @@ def build_corpus(capture_dir: Path, frames: int = 3) -> Corpus:
         fp, _ = other.pack(res.T_world_link, i, float(i), 100.0, False, dense.points_world, dense.colors)
         seeds.append((f"frame{i}@100-png-jpeg", encode(fp)))
         real.append(fp)
+        fp, _ = inter.pack(res.T_world_link, i, float(i), 100.0, False, dense.points_world, dense.colors)
+        seeds.append((f"frame{i}@100-{'delta' if fp.flags & FrameFlags.DELTA else 'key'}", encode(fp)))
         if i == 1:
             for k, name in enumerate(cap.cluster_names[:2]):
                 cf = CaptureFrame(name, i, i, float(i), f.depth_mm[k], f.color_rgb[k])
@@ -88,6 +92,7 @@ def build_corpus(capture_dir: Path, frames: int = 3) -> Corpus:
         ("control-level", encode(ControlMessage("set_residual_level", 50.0, "fuzz"))),
         ("control-live", encode(ControlMessage("set_live", False, "fuzz"))),
         ("control-model", encode(ControlMessage("request_model", None, "fuzz"))),
+        ("control-keyframe", encode(ControlMessage("request_keyframe", None, "fuzz"))),
         ("stats", encode(StatsMessage("fuzz", 3, {"fps": 14.9, "d1_psnr_db": 31.5, "quality_seq": 2.0}))),
     ]
     seeds += [(f"golden/{p.name}", p.read_bytes()) for p in sorted(GOLDEN.glob("*.bin"))]
@@ -199,8 +204,9 @@ def _mutate_value(v: Any, r: random.Random, depth: int = 0) -> Any:
             return r.choice(_INTERESTING_FLOATS)
         return r.uniform(0.0, 100.0) if roll < 0.7 else v * r.choice((0.5, 2.0, -1.0)) + 0.01
     if isinstance(v, str):
-        return r.choice(("", "png", "jpeg", "jpeg444", "zsparse", "raw", "zlib", "<i2", "|u1", "<f4", "depth",
-                         "color", "offset", "set_live", "A" * 65, v + "\x00", v[:-1]))  # fmt: skip
+        return r.choice(("", "png", "jpeg", "jpeg444", "zsparse", "zdelta", "raw", "zlib", "<i2", "|u1",
+                         "<f4", "depth", "color", "offset", "delta", "set_live", "request_keyframe", "A" * 65,
+                         v + "\x00", v[:-1]))  # fmt: skip
     if isinstance(v, bytes):
         b = bytearray(v)
         if b and r.random() < 0.7:
