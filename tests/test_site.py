@@ -387,6 +387,6 @@ def test_the_sites_encoder_gets_the_tail_rule_and_keyframes_only_when_asked(tmp_
     assert "--adapt-tail-ms" not in encoder_argv()
     argv = encoder_argv(adapt_tail_ms=180.0)
     assert argv[argv.index("--adapt-tail-ms") + 1] == "180"
-    assert "--keyframe-every" not in encoder_argv()  # intra, the encoder's default
+    assert "--keyframe-every" not in encoder_argv()  # the encoder's default
     argv = encoder_argv(keyframe_every=15)
     assert argv[argv.index("--keyframe-every") + 1] == "15"

@@ -36,7 +36,9 @@ ControlMessages on ``ti/<site>/skc/control`` (and from other sites, rate-limited
 ``set_live``, on ``.../control/remote/<site>``: controls.py): ``set_residual_level``, ``set_live``
 (off: steps are taken and discarded, ``steps_paused``), ``request_model`` (re-put the model, and
 make the next frame a keyframe), ``request_keyframe`` (a receiver missed a frame of a delta chain:
-the next frame is a keyframe; with ``--keyframe-every N`` > 1, see services/stream.py).
+the next frame is a keyframe). By default a keyframe goes out every ``KEYFRAME_EVERY`` frames (a
+second) and delta frames between them (services/stream.py; ``--keyframe-every 1``: every frame a
+keyframe, as before 2026-12-25).
 A StatsMessage goes to ``ti/<site>/skc/stats`` about once a second.
 """
 
@@ -114,6 +116,11 @@ MAX_TRACK_GAP = 4
 #: live camera, which never shows the model frame again, is found again a few seconds on.
 GAP_WAIT_S = 3.0
 
+#: A keyframe every this many frames, delta frames between (a second at 15 fps). Against every
+#: frame a keyframe, on three captures: 32% fewer bits at level 100 for 0.55-0.70 dB of
+#: render-PSNR, 0.5-1.1 dB above the intra levels at equal bits (docs/compression.md).
+KEYFRAME_EVERY = 15
+
 
 @dataclass(frozen=True)
 class EncoderConfig:
@@ -137,7 +144,7 @@ class EncoderConfig:
     reinit_after_s: float = 1.0  # the person lost this long: estimate the skeleton again (0: never)
     gap_wait_s: float = GAP_WAIT_S  # after a gap, the model frame not back this long: estimate again
     build_wait_s: float = BUILD_WAIT_S
-    keyframe_every: int = 1  # inter-frame residuals (CompressConfig): 1, every frame a keyframe
+    keyframe_every: int = KEYFRAME_EVERY  # inter-frame residuals (CompressConfig); 1: every frame a keyframe
     hold_depth: int = 8
     hold_color: int = 16
 
@@ -248,7 +255,7 @@ def add_parser(sub: Subcommands) -> None:
         "frames wait less often; costs residual detail (on 40 ms + 1%% loss, 120 met the latency "
         "target at 10%% detail, and also trimmed a clean link to 80%%). Default: off",
     )
-    args.add_inter_flags(p, 1)
+    args.add_inter_flags(p, KEYFRAME_EVERY)
     add_common(p)
     p.set_defaults(func=_cmd)
 

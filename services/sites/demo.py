@@ -54,7 +54,7 @@ class DemoConfig:
     duration_s: float = 30.0
     rerun: str = "save"  # save: one .rrd per site; serve: a live web viewer per site on 127.0.0.1
     residuals: float | None = None
-    keyframe_every: int | None = None  # the encoders' inter-frame residuals (None: intra)
+    keyframe_every: int | None = None  # the encoders' keyframe interval (None: their default, 15)
     workdir: Path | None = None
     startup_timeout_s: float = 90.0  # routers up, models built, before the clock starts being generous
     progress: bool = True
@@ -198,8 +198,8 @@ def add_parser(sub: Subcommands) -> None:
         type=positive_int,
         default=None,
         metavar="N",
-        help="inter-frame residuals: a keyframe every N frames, delta frames between (default: every "
-        "frame a keyframe; docs/compression.md)",
+        help="inter-frame residuals: a keyframe every N frames, delta frames between (default: the "
+        "encoders', 15; 1: every frame a keyframe; docs/compression.md)",
     )
     p.add_argument("--workdir", type=Path, default=None, help="the sites' logs and summaries (a temp dir)")
     p.add_argument(

@@ -60,7 +60,7 @@ class SiteConfig:
     local: str | None = None  # tcp/127.0.0.1:PORT for the site's own services (see local_of)
     sec: security.Security = field(default_factory=security.Security)  # .site is this site's name
     residuals: float | None = None  # encoder residual level, percent (None: the encoder's default)
-    keyframe_every: int | None = None  # the encoder's inter-frame residuals (None: its default, intra)
+    keyframe_every: int | None = None  # the encoder's keyframe interval (None: its default, 15)
     adapt_tail_ms: float | None = None  # the encoder's opt-in tail rule (None: off; services/live/adapt.py)
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
     summary: Path | None = None
@@ -414,7 +414,7 @@ def add_parser(sub: Subcommands) -> None:
         default=None,
         metavar="N",
         help="inter-frame residuals: a keyframe every N frames, delta frames between "
-        "(as `skelcomp encoder --keyframe-every`; default: every frame a keyframe)",
+        "(as `skelcomp encoder --keyframe-every`; default: the encoder's, 15; 1: every frame a keyframe)",
     )
     p.add_argument(
         "--adapt-tail-ms",
