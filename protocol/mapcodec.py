@@ -151,6 +151,18 @@ class JpegCodec:
         return np.ascontiguousarray(out)
 
 
+def _inflate(data: bytes, limit: int, name: str) -> bytes:
+    """A deflated map's bytes, never more than `limit` of them (InvalidField otherwise)."""
+    inflater = zlib.decompressobj()
+    try:
+        raw = inflater.decompress(data, limit + 1)
+    except zlib.error as exc:
+        raise InvalidField(f"{name} map: corrupt zlib data ({exc})") from None
+    if len(raw) > limit or inflater.unconsumed_tail or not inflater.eof:
+        raise InvalidField(f"{name} map: the data does not end where the grid's shape says")
+    return raw
+
+
 def _sentinel(dt: np.dtype[np.generic]) -> int:
     """The "no data" value of a sparse grid: the smallest signed value, the largest unsigned one."""
     info = np.iinfo(dt)  # type: ignore[type-var]
@@ -186,13 +198,7 @@ class SparseCodec:
         cells = int(np.prod(shape))
         mask_bytes = (cells + 7) // 8
         limit = mask_bytes + cells * dt.itemsize
-        inflater = zlib.decompressobj()
-        try:
-            raw = inflater.decompress(data, limit + 1)
-        except zlib.error as exc:
-            raise InvalidField(f"zsparse map: corrupt zlib data ({exc})") from None
-        if len(raw) > limit or inflater.unconsumed_tail or not inflater.eof:
-            raise InvalidField("zsparse map: the data does not end where the grid's shape says")
+        raw = _inflate(data, limit, "zsparse")
         if len(raw) < mask_bytes:
             raise InvalidField(f"zsparse map: {len(raw)} bytes hold no {cells}-cell mask")
         has = np.unpackbits(np.frombuffer(raw, np.uint8, mask_bytes))[:cells].astype(bool)
@@ -257,13 +263,7 @@ class DeltaCodec:
         cells = int(np.prod(shape))
         mask_bytes = (cells + 7) // 8
         limit = 2 * mask_bytes + cells * 6 + 1  # every cell seen, new and coloured
-        inflater = zlib.decompressobj()
-        try:
-            raw = inflater.decompress(data, limit + 1)
-        except zlib.error as exc:
-            raise InvalidField(f"zdelta map: corrupt zlib data ({exc})") from None
-        if len(raw) > limit or inflater.unconsumed_tail or not inflater.eof:
-            raise InvalidField("zdelta map: the data does not end where the grid's shape says")
+        raw = _inflate(data, limit, "zdelta")
         buf = np.frombuffer(raw, np.uint8)
         at = 0
 
