@@ -366,6 +366,27 @@ class Site:
         }
 
 
+def _add_encoder_flags(p: argparse.ArgumentParser) -> None:
+    """The flags `skelcomp site` passes on to its encoder."""
+    p.add_argument("--residuals", type=args.level, default=None, help="encoder residual level, percent")
+    p.add_argument(
+        "--keyframe-every",
+        type=args.positive_int,
+        default=None,
+        metavar="N",
+        help="inter-frame residuals: a keyframe every N frames, delta frames between "
+        "(as `skelcomp encoder --keyframe-every`; default: the encoder's, 15; 1: every frame a keyframe)",
+    )
+    p.add_argument(
+        "--adapt-tail-ms",
+        type=args.positive_float,
+        default=None,
+        metavar="MS",
+        help="for a lossy link: the encoder also lowers its level when a second's tail latency rises "
+        "MS above the usual (as `skelcomp encoder --adapt-tail-ms`; default: off)",
+    )
+
+
 def add_parser(sub: Subcommands) -> None:
     p = sub.add_parser(
         "site",
@@ -407,23 +428,7 @@ def add_parser(sub: Subcommands) -> None:
         help="save:PATH.rrd | connect:URL | serve[:PATH.rrd] (a web viewer on 127.0.0.1; with PATH a "
         "recording too) | none",
     )
-    p.add_argument("--residuals", type=args.level, default=None, help="encoder residual level, percent")
-    p.add_argument(
-        "--keyframe-every",
-        type=args.positive_int,
-        default=None,
-        metavar="N",
-        help="inter-frame residuals: a keyframe every N frames, delta frames between "
-        "(as `skelcomp encoder --keyframe-every`; default: the encoder's, 15; 1: every frame a keyframe)",
-    )
-    p.add_argument(
-        "--adapt-tail-ms",
-        type=args.positive_float,
-        default=None,
-        metavar="MS",
-        help="for a lossy link: the encoder also lowers its level when a second's tail latency rises "
-        "MS above the usual (as `skelcomp encoder --adapt-tail-ms`; default: off)",
-    )
+    _add_encoder_flags(p)
     p.add_argument("--duration", type=args.positive_float, default=None, help="stop after this many seconds")
     p.add_argument("--summary", type=Path, default=None, help="write the site's JSON summary here")
     p.add_argument("--workdir", type=Path, default=None, help="children's logs and summaries (a temp dir)")
