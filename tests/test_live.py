@@ -457,6 +457,10 @@ def test_encoder_restart_starts_a_new_epoch_the_decoder_follows(live_capture: Pa
         "--connect",
         ep(p),
         "--loop",
+        # Half the capture's rate: this test asserts that no frame is lost across the restart, and
+        # frames go with congestion control DROP, which a loaded 2-core host can trigger at full rate.
+        "--fps",
+        "8",
     )
     # The first encoder waits for its model (built in 0.03-0.1 s here): the model's own step is its
     # first frame, and no step is kept for a bridge.
