@@ -91,7 +91,8 @@ def test_curves_run_every_setting_in_one_pass_and_plot_each_metric(tmp_path: Pat
     plots = s["curves"]["plots"]
     assert sorted(Path(p).name for p in plots) == ["rd_d1.png", "rd_render.png", "rd_y.png"]
     assert all(Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in plots)
-    assert set(s["curves"]["verdicts"]) == {"draco", "h264", "h264-lossy-depth"}
+    for key in ("verdicts", "verdicts_d1", "verdicts_y"):
+        assert set(s["curves"][key]) == {"draco", "h264", "h264-lossy-depth"}
     # The verdict rule on a made-up summary: a peer point is dominated when skelcomp at equal or
     # fewer bits per point scores at least as well.
     fake = {

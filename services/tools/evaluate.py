@@ -33,6 +33,7 @@ from services.args import Subcommands, add_inter_flags, crf, inter_config, posit
 from services.stream import CompressConfig, FramePacker, StreamDecoder, StreamEncoder
 from services.tools.init import add_init_flag, choose_skeleton, default_init
 from services.tools.peers import H264_COLOR_CRF, PEERS, Decoded, curve_methods, make_peer
+from services.tools.synth import SurfaceReference
 from skelcomp_core.capture import Capture, CaptureError, Frame
 from skelcomp_core.metrics import d1_y_psnr, psnr, ring_views, splat
 
@@ -47,6 +48,8 @@ CURVE_METHODS = (*(f"skelcomp-{int(x)}" for x in CURVE_LEVELS), *INTER_METHODS, 
 KNOWN_METHODS = tuple(dict.fromkeys((*METHODS, *CURVE_METHODS)))
 #: --keyframe-every of the inter methods: a keyframe a second at 15 fps.
 KEYFRAME_EVERY = 15
+#: --reference: what the methods are scored against.
+REFERENCES = ("capture", "surface")
 
 
 def _skelcomp_level(method: str) -> tuple[float, bool]:
@@ -122,9 +125,14 @@ class Evaluation:
         h264_crf: int = H264_COLOR_CRF,
         init: str | None = None,
         inter: CompressConfig | None = None,
+        reference: str = "capture",
     ) -> None:
         """inter: the settings of the skelcomp-inter methods (keyframe_every, hold_depth, hold_color;
-        default: a keyframe every KEYFRAME_EVERY frames)."""
+        default: a keyframe every KEYFRAME_EVERY frames). reference: what every method is scored
+        against, ``capture`` (the frame's clusters fused) or ``surface`` (a synthesized capture's
+        noise-free surface, `SurfaceReference`; the capture's own cloud is then scored too)."""
+        if reference not in REFERENCES:
+            raise ValueError(f"reference must be one of {', '.join(REFERENCES)}, got {reference!r}")
         unknown = [m for m in methods if m not in KNOWN_METHODS]
         if unknown:
             raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(KNOWN_METHODS)}")
@@ -145,6 +153,9 @@ class Evaluation:
         self.peers = {name: make_peer(name, capture.fuser, stride, h264_crf) for name in peer_names}
         self.track_ms: list[float] = []
         self.ref_points: list[int] = []
+        self.surface = SurfaceReference(capture) if reference == "surface" else None
+        self.own = _Series("the capture's own cloud")  # scored against the surface only
+        self.scored_points: list[int] = []
 
     def _start_skelcomp(self) -> None:
         """The encoder (its model from frame 0) and one decoder per method, sharing that model."""
@@ -164,8 +175,14 @@ class Evaluation:
         for i in tqdm(range(self.n), desc="evaluating", unit="frame", disable=not progress, leave=False):
             frame = self.capture.frame(i)
             ref_cloud = self.capture.fuse(frame, stride=self.stride)
-            ref = _Reference(ref_cloud.points_world, ref_cloud.colors)
-            self.ref_points.append(len(ref_cloud))
+            self.ref_points.append(len(ref_cloud))  # the rate's denominator, whatever is scored against
+            if self.surface is None:
+                ref = _Reference(ref_cloud.points_world, ref_cloud.colors)
+            else:
+                truth = self.surface.cloud(i, self.stride)
+                ref = _Reference(truth.points_world, truth.colors)
+                ref.score(self.own, Decoded(ref_cloud.points_world, ref_cloud.colors))
+            self.scored_points.append(len(ref.points))
             if self.enc is not None:
                 self._skelcomp_frame(self.enc, i, frame, ref)
             self._peer_frame(frame, ref)
@@ -222,7 +239,7 @@ class Evaluation:
 
     def summary(self) -> dict[str, Any]:
         cap = self.capture
-        return {
+        out: dict[str, Any] = {
             "frames": self.n,
             "capture": str(cap.path),
             "fps": cap.fps,
@@ -235,6 +252,19 @@ class Evaluation:
             "track_ms_median": float(np.median(self.track_ms)) if self.track_ms else None,
             "methods": [self._entry(self.series[m]) for m in self.methods],
         }
+        if self.surface is not None:
+            out["reference"] = (
+                f"the noise-free surface, the true cameras' views fused at pixel stride {self.stride} "
+                "(bits per point still per point of the capture's own fused cloud)"
+            )
+            out["scored_points_median"] = int(np.median(self.scored_points))
+            own = self.own
+            out["capture_own_cloud"] = {
+                "render_psnr_db": _db(_mean_db(own.render)),
+                "d1_psnr_db": _db(_mean_db(own.d1)),
+                "y_psnr_db": _db(_mean_db(own.y)),
+            }
+        return out
 
     def _entry(self, s: _Series) -> dict[str, Any]:
         """One method's figures: totals and medians, means in dB, and per frame."""
@@ -275,10 +305,11 @@ def evaluate(
     h264_crf: int = H264_COLOR_CRF,
     init: str | None = None,
     inter: CompressConfig | None = None,
+    reference: str = "capture",
 ) -> dict[str, Any]:
     """Run every method over the first ``frames`` frames; returns the summary (see module doc).
     skelcomp's tracker starts from the skeleton `init` names (`choose_skeleton`)."""
-    return Evaluation(capture, frames, stride, methods, h264_crf, init, inter).run(progress)
+    return Evaluation(capture, frames, stride, methods, h264_crf, init, inter, reference).run(progress)
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -317,6 +348,14 @@ def add_parser(sub: Subcommands) -> None:
         default=13,
         help="CRF of the h264 peer's colour streams, 0 (best) .. 51 (default 13; depth stays lossless)",
     )
+    p.add_argument(
+        "--reference",
+        choices=REFERENCES,
+        default="capture",
+        help="score against the capture's own fused cloud (default), or, for a capture skelcomp synth "
+        "made, against the noise-free surface it was rendered from (the person as they were, seen "
+        "through the true camera poses; the capture's own cloud is scored too)",
+    )
     add_inter_flags(p, KEYFRAME_EVERY, "of the skelcomp-inter methods")
     add_init_flag(p)
     p.set_defaults(func=_cmd)
@@ -333,12 +372,18 @@ def _cmd(a: argparse.Namespace) -> int:
     methods = a.methods if a.methods is not None else CURVE_METHODS if a.curves is not None else METHODS
     inter = inter_config(CompressConfig(level=0.0), a)
     s = evaluate(
-        cap, a.frames, a.stride, methods, progress=True, h264_crf=a.h264_crf, init=a.init, inter=inter
-    )
+        cap, a.frames, a.stride, methods, progress=True, h264_crf=a.h264_crf, init=a.init, inter=inter,
+        reference=a.reference,
+    )  # fmt: skip
     if a.plot is not None:
         plot_rd(s, a.plot)
     if a.curves is not None:
-        s["curves"] = {"plots": plot_curves(s, a.curves), "verdicts": verdicts(s)}
+        s["curves"] = {
+            "plots": plot_curves(s, a.curves),
+            "verdicts": verdicts(s),  # render-PSNR, the paper's measure
+            "verdicts_d1": verdicts(s, "d1_psnr_db"),
+            "verdicts_y": verdicts(s, "y_psnr_db"),
+        }
     print(json.dumps(s) if a.json else format_table(s))
     return 0
 
@@ -365,9 +410,17 @@ def format_table(summary: dict[str, Any]) -> str:
         f"{db(e['d1_psnr_db']):>7} {db(e['y_psnr_db']):>7}"
         for e in summary["methods"]
     )
+    own = summary.get("capture_own_cloud")
+    if own is not None:
+        lines.append(
+            f"the capture's own cloud against the surface: render {db(own['render_psnr_db'])} dB, "
+            f"D1 {db(own['d1_psnr_db'])} dB, Y {db(own['y_psnr_db'])} dB"
+        )
     if "curves" in summary:
         lines.append("rate-distortion curves: " + ", ".join(summary["curves"]["plots"]))
-        lines += [f"  {peer}: {v}" for peer, v in summary["curves"]["verdicts"].items()]
+        lines += [f"  {peer} (render-PSNR): {v}" for peer, v in summary["curves"]["verdicts"].items()]
+        for key, what in (("verdicts_d1", "D1"), ("verdicts_y", "Y")):
+            lines += [f"  {peer} ({what}): {v}" for peer, v in summary["curves"].get(key, {}).items()]
     return "\n".join(lines)
 
 
@@ -433,10 +486,14 @@ def plot_curves(summary: dict[str, Any], out_dir: Path) -> list[str]:
                 tag = name.rpartition("-")[2] + "%" if fam.startswith("skelcomp") else name.partition("@")[2]
                 ax.annotate(tag, (e["bits_per_point"], e[key]), textcoords="offset points", xytext=(3, 4),
                             fontsize=7)  # fmt: skip
+        own = summary.get("capture_own_cloud", {}).get(key)
+        if own is not None:
+            ax.axhline(own, color="grey", linestyle=":", linewidth=1.2, label="the capture's own cloud")
         ax.set_xscale("log")
         ax.set_xlabel("bits per reference point (log)")
         ax.set_ylabel(label)
-        ax.set_title(f"{summary['capture']}: {summary['frames']} frames", fontsize=9)
+        against = "; scored against the noise-free surface" if own is not None else ""
+        ax.set_title(f"{summary['capture']}: {summary['frames']} frames{against}", fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()

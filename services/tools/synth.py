@@ -19,6 +19,7 @@ from tqdm import tqdm
 from services.args import Subcommands, positive_float, positive_int
 from services.errors import UserError
 from services.tools.assets import load_body
+from skelcomp_core.camera import FusedCloud, Fuser
 from skelcomp_core.capture import Capture, CaptureWriter, summarize
 from skelcomp_core.synth.body import (
     TRACKED_POINT_NAMES,
@@ -32,7 +33,7 @@ from skelcomp_core.synth.humanoid import map_joints
 from skelcomp_core.synth.motion import Motion, MotionFormatError, parse_bvh, parse_deepmimic
 from skelcomp_core.synth.noise import NOISE_LEVELS
 from skelcomp_core.synth.rig import RigConfig, make_ring_rig
-from skelcomp_core.synth.scene import Scene, render_frame
+from skelcomp_core.synth.scene import Scene, render_frame, render_surface
 
 # Bump when the rendering of a capture changes, so cached default captures are remade.
 SYNTH_VERSION = 2
@@ -149,6 +150,59 @@ def build_scene(cfg: SynthConfig) -> tuple[Scene, dict[str, Any]]:
         "seed": cfg.seed,
     }
     return scene, source
+
+
+class SurfaceReference:
+    """The noise-free surface of a capture this tool made: its scene rebuilt from the capture's
+    recorded source (clip, start frame, garment, noise model and seed; the rig from its clusters),
+    each frame rendered without noise through the true camera poses and fused with them.
+
+    What the person looked like, where a capture's own cloud carries the sensors' depth and colour
+    noise and the calibration's error. Checked on construction: the rebuilt scene must reproduce the
+    capture's recorded calibration and, exactly, its frame 0; anything else is a UserError.
+    """
+
+    def __init__(self, cap: Capture) -> None:
+        src = cap.meta.get("source")
+        where = f"{cap.path}: no surface to score against"
+        if not isinstance(src, dict) or "motion" not in src:
+            raise UserError(f"{where}: capture.json has no synthesis source (not made by skelcomp synth)")
+        if src.get("synth_version") != SYNTH_VERSION:
+            raise UserError(
+                f"{where}: made by synth version {src.get('synth_version')}, this is {SYNTH_VERSION}"
+            )
+        intr = cap.cameras[0].intrinsics
+        try:
+            cfg = SynthConfig(
+                motion=str(src["motion"]), out=cap.path, frames=cap.frame_count,
+                start=int(src["start_frame"]), clusters=len(cap.cameras), width=intr.width,
+                height=intr.height, fps=cap.fps,
+                noise=str(src["noise"]), garment=str(src["garment"]), seed=int(src["seed"]),
+            )  # fmt: skip
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{where}: bad synthesis source ({e})") from None
+        cfg.validate()
+        self.scene, _ = build_scene(cfg)
+        claimed = self.scene.calibrated_cameras()
+        same_rig = len(claimed) == len(cap.cameras) and all(
+            a.intrinsics == b.intrinsics and np.allclose(a.T_world_camera, b.T_world_camera, atol=1e-9)
+            for a, b in zip(claimed, cap.cameras, strict=False)
+        )
+        if not same_rig:
+            raise UserError(f"{where}: its source does not rebuild the capture's rig (a non-default rig?)")
+        depths, colors = render_frame(self.scene, 0)
+        f0 = cap.frame(0)
+        same = all(np.array_equal(a, b) for a, b in zip(depths, f0.depth_mm, strict=True)) and all(
+            np.array_equal(a, b) for a, b in zip(colors, f0.color_rgb, strict=True)
+        )
+        if not same:
+            raise UserError(f"{where}: its source ({cfg.motion}) does not render the capture's frame 0")
+        self.fuser = Fuser(list(self.scene.cameras))
+
+    def cloud(self, frame: int, stride: int) -> FusedCloud:
+        """Frame `frame`'s noise-free surface, all clusters fused at pixel `stride`."""
+        depths, colors = render_surface(self.scene, frame)
+        return self.fuser.fuse([*depths], [*colors], stride)
 
 
 _WORKER_SCENE: Scene | None = None

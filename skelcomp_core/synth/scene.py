@@ -86,6 +86,21 @@ def render_clean(body: BodyMesh, vertices_world: F64, normals_world: F64, cam: C
     return r.depth_m, color
 
 
+def render_surface(scene: Scene, frame: int) -> tuple[list[U16], list[U8]]:
+    """The same views without any noise: per-cluster depth (uint16 mm) and colour (uint8 RGB) of the
+    body as it was, seen from the true camera poses (`scene.cameras`, not the calibration a capture
+    records). Fused with those poses, this is the surface a perfect capture would have measured."""
+    v = posed_vertices(scene, frame)
+    n = vertex_normals(v, scene.body.faces)
+    depths: list[U16] = []
+    colors: list[U8] = []
+    for cam in scene.cameras:
+        depth_m, color = render_clean(scene.body, v, n, cam)
+        depths.append(np.rint(np.clip(depth_m, 0.0, 65.535) * 1000.0).astype(np.uint16))
+        colors.append(color)
+    return depths, colors
+
+
 def render_frame(scene: Scene, frame: int) -> tuple[list[U16], list[U8]]:
     """Noisy per-cluster depth (uint16 mm) and colour (uint8 RGB) images of one frame."""
     v = posed_vertices(scene, frame)
