@@ -1,10 +1,11 @@
 """Where skelcomp's colour (Y PSNR) is lost, stage by stage; prints one JSON object.
 
-    python benchmarks/bench_colour.py --capture data/captures/default-a [--frames 30] [--every 3]
+    python benchmarks/bench_colour.py --capture data/captures/default-a [--frames 30] [--every 3] [--level L]
 
 Tracks the capture once (the truth skeleton where it has one, as `skelcomp evaluate`), and packs
-each scored frame at residual level 100 several ways, each decoded and scored against the same
-reference as `skelcomp evaluate` (the frame fused at pixel stride 2), with `metrics.d1_y_psnr`:
+each scored frame at residual level --level (100) several ways, each decoded and scored against the
+same reference as `skelcomp evaluate` (the frame fused at pixel stride 2), with `metrics.d1_y_psnr`
+and, beside it, render-PSNR and the frame's bytes on the wire:
 
 - ``jpeg444`` the live setting; ``raw`` lossless colour maps (the JPEG's share);
 - ``raw, cell centres`` no sub-cell offsets (the offsets' share);
@@ -36,13 +37,11 @@ from services.tools.init import choose_skeleton
 from skelcomp_core.capture import Capture
 from skelcomp_core.codec.codec import segment_cylinders
 from skelcomp_core.codec.residuals import cell_of
-from skelcomp_core.metrics import luma, psnr
-
-LEVEL = 100.0
+from skelcomp_core.metrics import luma, psnr, render_psnr
 
 
 def _y_both(ref_p: np.ndarray, ref_c: np.ndarray, p: np.ndarray, c: np.ndarray) -> dict[str, float]:
-    """Y PSNR each way and the metric's (the worse way)."""
+    """Y PSNR each way, the metric's (the worse way), and render-PSNR."""
     _, ib = cKDTree(p).query(ref_p)
     _, ia = cKDTree(ref_p).query(p)
     yr, yd = luma(ref_c), luma(c)
@@ -52,18 +51,21 @@ def _y_both(ref_p: np.ndarray, ref_c: np.ndarray, p: np.ndarray, c: np.ndarray) 
         "y_db": psnr(max(m_rd, m_dr), 255.0),
         "ref_to_decoded_db": psnr(m_rd, 255.0),
         "decoded_to_ref_db": psnr(m_dr, 255.0),
+        "render_db": render_psnr(ref_p, ref_c, p, c),
         "points": len(p),
     }
 
 
-def _cell_means(enc: StreamEncoder, T: np.ndarray, pts: np.ndarray, col: np.ndarray) -> np.ndarray:
+def _cell_means(
+    enc: StreamEncoder, T: np.ndarray, pts: np.ndarray, col: np.ndarray, level: float
+) -> np.ndarray:
     """Each reference point's colour replaced by the mean colour of its (link, grid cell), the
     points segmented onto the skeleton as the codec segments a frame."""
     codec = enc.packer.codec
     shapes = codec.model.shapes
     labels = segment_cylinders(pts, T, shapes, 0.12)
     out = col.astype(np.float64).copy()
-    gs = codec.grids(LEVEL)
+    gs = codec.grids(level)
     for link in range(len(codec.model.skeleton)):
         grid = gs.grid(link)
         rows = np.flatnonzero(labels == link)
@@ -93,15 +95,16 @@ def main() -> None:
     ap.add_argument("--capture", type=Path, required=True)
     ap.add_argument("--frames", type=int, default=30, help="track the first N frames (30)")
     ap.add_argument("--every", type=int, default=3, help="score every K-th of them (3)")
+    ap.add_argument("--level", type=float, default=100.0, help="residual level (100)")
     a = ap.parse_args()
     cap = Capture(a.capture)
     n = min(a.frames, cap.frame_count)
-    cfg = CompressConfig(level=LEVEL)
+    cfg = CompressConfig(level=a.level)
     enc, source = capture_encoder(cap, cfg)
     variants = {
         "jpeg444": cfg,
-        "raw": CompressConfig(level=LEVEL, color_codec="raw"),
-        "raw, cell centres": CompressConfig(level=LEVEL, color_codec="raw", offset_codec=""),
+        "raw": CompressConfig(level=a.level, color_codec="raw"),
+        "raw, cell centres": CompressConfig(level=a.level, color_codec="raw", offset_codec=""),
     }
     packers = {k: FramePacker(enc.model, c) for k, c in variants.items()}
     decoders = {}
@@ -118,16 +121,18 @@ def main() -> None:
         dense = cap.fuse(i, stride=cfg.residual_stride)
         for k, packer in packers.items():
             T0 = res.T_world_link
-            fp, _ = packer.pack(T0, i, i / cap.fps, LEVEL, False, dense.points_world, dense.colors)
-            pts, col = decoders[k].decode(decode_as(encode(fp), FramePacket))
-            rows[k].append(_y_both(ref.points_world, ref.colors, pts, col))
+            fp, _ = packer.pack(T0, i, i / cap.fps, a.level, False, dense.points_world, dense.colors)
+            wire = encode(fp)
+            pts, col = decoders[k].decode(decode_as(wire, FramePacket))
+            rows[k].append({**_y_both(ref.points_world, ref.colors, pts, col), "kb": len(wire) / 1000})
             if k == "raw":
                 _, nn = cKDTree(ref.points_world).query(pts)
                 rows["oracle colours"].append(_y_both(ref.points_world, ref.colors, pts, ref.colors[nn]))
         T = np.asarray(res.T_world_link, np.float64)
-        means = _cell_means(enc, T, ref.points_world, ref.colors)
+        means = _cell_means(enc, T, ref.points_world, ref.colors, a.level)
         rows["cell means"].append(_y_both(ref.points_world, ref.colors, ref.points_world, means))
-    out: dict[str, Any] = {"capture": str(cap.path), "frames_scored": len(rows["raw"]), "init": source}
+    out: dict[str, Any] = {"capture": str(cap.path), "frames_scored": len(rows["raw"]), "init": source,
+                           "level": a.level}  # fmt: skip
     for k, rs in rows.items():
         out[k] = {f: round(float(np.mean([r[f] for r in rs])), 2) for f in rs[0]}
     print(json.dumps(out, indent=1))
