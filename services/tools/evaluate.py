@@ -457,6 +457,17 @@ def verdicts(summary: dict[str, Any], metric: str = "render_psnr_db") -> dict[st
     return out
 
 
+def _log_bits_axis(ax: Any) -> None:
+    """A log x axis of bits per point labelled 1, 2, 5, 10, 20, 50 ... in plain numbers (matplotlib's
+    own minor labels, 2x10^0 and so on, run into each other)."""
+    from matplotlib.ticker import FuncFormatter
+
+    ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
+    ax.set_xlabel("bits per reference point (log)")
+
+
 def plot_curves(summary: dict[str, Any], out_dir: Path) -> list[str]:
     """One PNG per metric (render-PSNR, D1, Y) of bits per point (log) against it, a curve per method
     family (skelcomp's residual levels, each peer's settings)."""
@@ -489,8 +500,7 @@ def plot_curves(summary: dict[str, Any], out_dir: Path) -> list[str]:
         own = summary.get("capture_own_cloud", {}).get(key)
         if own is not None:
             ax.axhline(own, color="grey", linestyle=":", linewidth=1.2, label="the capture's own cloud")
-        ax.set_xscale("log")
-        ax.set_xlabel("bits per reference point (log)")
+        _log_bits_axis(ax)
         ax.set_ylabel(label)
         against = "; scored against the noise-free surface" if own is not None else ""
         ax.set_title(f"{summary['capture']}: {summary['frames']} frames{against}", fontsize=9)
@@ -532,8 +542,7 @@ def plot_rd(summary: dict[str, Any], path: Path) -> None:
             ax.plot(
                 e["bits_per_point"], e["render_psnr_db"], markers[e["name"]], label=e["name"], markersize=8
             )
-    ax.set_xscale("log")
-    ax.set_xlabel("bits per reference point (log)")
+    _log_bits_axis(ax)
     ax.set_ylabel("render-PSNR (dB, six views)")
     ax.set_title(f"rate-distortion, {summary['frames']} frames ({summary['reference']})", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
