@@ -43,6 +43,11 @@ class CompressConfig:
     residual_stride: int = 2  # residuals are sampled from the frame fused at this stride
     model_stride: int = 2
     display_fraction: float = 1.0  # share of the first frame (at model_stride) the decoder animates
+    # The display model and the residual grids take every point within this distance of a link's
+    # cylinder surface. The tracker's own segmentation stops at `tracker.segment_max_dist_m` (0.12 m),
+    # where a point is an outlier to fit; to the codec it is surface to send: a skirt hangs up to 25 cm
+    # off the thighs, and at 0.12 m 30% of a skirted frame's points were never sent (D1 33 -> 55 dB).
+    segment_reach_m: float = 0.30
     # Inter-frame residuals (`skelcomp_core.codec.temporal`): a keyframe every this many frames, the
     # frames between predicted from it (1: every frame a keyframe). A cell is kept when its depth code
     # moved by at most `hold_depth` steps and no colour channel by more than `hold_color`.
@@ -276,9 +281,13 @@ class FramePacker:
         held, self._held = self._held, None
         if level > 0 and residual_points is not None and residual_colors is not None:
             T = poses.astype(np.float64)
-            atlas = self.codec.residual_atlas(T, residual_points, residual_colors, level, labels)
+            cfg = self.cfg
+            if labels is not None and cfg.segment_reach_m != cfg.tracker.segment_max_dist_m:
+                labels = None  # the tracker's labels stop short of the codec's reach
+            atlas = self.codec.residual_atlas(
+                T, residual_points, residual_colors, level, labels, cfg.segment_reach_m
+            )
             if atlas is not None:
-                cfg = self.cfg
                 follows = self._held_at == (self.epoch, (seq - 1) % 2**32, level)
                 if (
                     held is not None
@@ -336,7 +345,10 @@ class StreamEncoder:
         self.tracker = Tracker(skeleton, dense, cfg.tracker)
         # The decoder re-animates a denser model than the tracker needs: the whole first frame at the
         # model stride (the tracker keeps only a share of it).
-        display = build_model(dense, self.tracker.poses, self.tracker.shapes, cfg.display_fraction)
+        display = build_model(
+            dense, self.tracker.poses, self.tracker.shapes, cfg.display_fraction,
+            segment_max_dist_m=cfg.segment_reach_m,
+        )  # fmt: skip
         self.model = model_packet(
             skeleton, display, epoch=epoch, site=cfg.site, fps=fps, raw_bytes=raw_bytes_per_frame
         )

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from protocol import ATLAS_LINK, FramePacket, ModelPacket
 from services.stream import CompressConfig, decode_residuals, shared_model
@@ -192,3 +193,40 @@ def test_per_link_maps_and_the_atlas_rebuild_the_same_frame(capture_30) -> None:
         codec.reconstruct(
             T, decode_residuals(FramePacket(1, 0, 0.0, T.astype(np.float32), 100.0, 0, (bad,)), 15), 100.0
         )
+
+
+@pytest.fixture(scope="module")
+def skirt_2(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """CMU 01_01 in the synthesizer's skirt (waist to below the knees), 2 frames, default rig, ti noise."""
+    from services.tools.synth import SynthConfig, synthesize
+    from tests.conftest import require_cmu
+
+    out = tmp_path_factory.mktemp("skirt") / "s2"
+    return synthesize(
+        SynthConfig(motion=str(require_cmu()), out=out, frames=2, garment="skirt"), progress=False
+    )
+
+
+@pytest.mark.parametrize("level", [0.0, 100.0])
+def test_a_skirt_is_surface_the_codec_sends(skirt_2, level: float) -> None:  # type: ignore[no-untyped-def]
+    """Loose clothing lies beyond the tracker's segmentation (0.12 m off a cylinder): the display
+    model and the residual grids reach farther, so the rebuilt frame has it."""
+    from protocol import decode_as, encode
+    from services.stream import StreamDecoder
+    from tests.conftest import encoder_of
+
+    cap = skirt_2
+    missing: dict[float, float] = {}
+    for reach in (0.12, 0.30):
+        enc = encoder_of(cap, CompressConfig(level=level, segment_reach_m=reach))
+        dec = StreamDecoder()
+        dec.set_model(decode_as(encode(enc.model), ModelPacket))
+        cloud = cap.fuse(1, stride=4, normals=True)
+        res = enc.tracker.track(cloud)
+        fp, _ = enc.pack(cloud, res, 1, 1 / cap.fps, level=level, residual_cloud=cap.fuse(1, stride=2))
+        pts, _ = dec.decode(decode_as(encode(fp), FramePacket))
+        ref = cap.fuse(1, stride=2).points_world
+        d, _ = cKDTree(pts).query(ref)
+        missing[reach] = float(np.mean(d > 0.03))
+    assert missing[0.30] < 0.01, missing  # every part of the frame within 3 cm of a rebuilt point
+    assert missing[0.12] > 0.2, missing  # the tracker's reach leaves the skirt out (a quarter of it)
