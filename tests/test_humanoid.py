@@ -273,6 +273,38 @@ def test_boxing_retargets_left_to_left_on_the_floor(boxing: Motion, body: BodyMe
     assert 0.0 <= bm.joints[:, feet, 2].min() < 0.05
 
 
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+
+
+@pytest.mark.parametrize(
+    ("clip_name", "wrist", "hand_end"),
+    [("cmu", ("ForeArm", "Hand"), "{s}Fingers"), ("boxing", ("Elbow", "Wrist"), "{side}Wrist")],
+)
+def test_the_body_bends_its_wrists_as_the_clip_does(
+    clip_name: str, wrist: tuple[str, str], hand_end: str, body: BodyMesh, request: pytest.FixtureRequest
+) -> None:
+    """The angle between forearm and hand, body against clip, within 4 degrees on every frame (CMU's
+    hand points at its LFingers End Site, which its LFingers joint turns by another 2-3 degrees).
+    Aligned by the clip's facing alone the body's hands kept its A-pose rest angle: 59 degrees off
+    on CMU, 75 on the Biovision clip."""
+    motion: Motion = request.getfixturevalue(clip_name)
+    clip = motion.resample(15.0, start_s=1 / 120, count=12)
+    bm = retarget(clip, body)
+    joints, ends = clip.joint_positions_m(), clip.end_site_positions_m()
+    for f in range(clip.frame_count):
+        tp = tracked_points(body, bm, f)
+        for side in ("Left", "Right"):
+            elbow, hand = (joints[f, clip.joint_index(side + n)] for n in wrist)
+            end = ends[hand_end.format(s=side[0], side=side)][f]
+            want = _angle_deg(hand - elbow, end - hand)
+            got = _angle_deg(
+                tp[f"{side}Hand"] - tp[f"{side}ForeArm"],
+                tp[f"{side[0].lower()}_hand_tip"] - tp[f"{side}Hand"],
+            )
+            assert abs(got - want) < 4.0, (side, f, got, want)
+
+
 # -------------------------------------------------------------------------------------- not a humanoid
 Node = tuple[str, tuple[float, float, float], list["Node"]]
 

@@ -36,7 +36,7 @@ from skelcomp_core.synth.rig import RigConfig, make_ring_rig
 from skelcomp_core.synth.scene import Scene, render_frame, render_surface
 
 # Bump when the rendering of a capture changes, so cached default captures are remade.
-SYNTH_VERSION = 2
+SYNTH_VERSION = 3
 
 
 @dataclass(frozen=True)

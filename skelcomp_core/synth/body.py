@@ -62,6 +62,9 @@ ALIGN_BONES: tuple[tuple[str, str], ...] = (
     ("Spine", "Spine1"),
 )
 
+# The body joints of the hand links' own bones (the finger joints on them are their children).
+HAND_JOINTS = frozenset({"LeftHand", "RightHand"})
+
 # The tracked skeleton: 15 cylinder links. (name, parent, proximal joint, distal end)
 LINK_TABLE: tuple[tuple[str, str, str, str], ...] = (
     ("pelvis", "", "Hips", "Spine"),
@@ -323,9 +326,10 @@ def retarget(
     Rs = np.einsum("ij,fkjl,ml->fkim", M, G[:, :, :3, :3], M)  # world (Z-up) rotations
     src_rest = motion.rest_positions() @ M.T
     align = dict(ALIGN_BONES)
-    # Bones without a direction to align (pelvis, head, hands) still need the clip's facing: clips
+    # Bones without a direction to align (pelvis, head) still need the clip's facing: clips
     # differ in which way the rest pose looks (CMU: -y here, DeepMimic: +x).
     face = _facing_alignment(body, src_rest, src)
+    hands = _hand_alignments(motion, body, src, src_rest)
     F = motion.frame_count
     J = len(body.joint_names)
     rot = np.zeros((F, J, 3, 3))
@@ -334,14 +338,15 @@ def retarget(
             p = int(body.parents[j])
             rot[:, j] = rot[:, p] if p >= 0 else np.eye(3)
             continue
-        A = face
+        A, driver = hands.get(_LINK_OF_JOINT.get(name, ""), (face, src[name]))
+        if name not in HAND_JOINTS:
+            driver = src[name]  # the finger joints on a hand turn with their own clip joints
         child = align.get(name)
         if child is not None and child in src:
-            d_src = src_rest[src[child]] - src_rest[src[name]]
-            d_body = body.rest_joints[body.joint(child)] - body.rest_joints[j]
-            if np.linalg.norm(d_src) > 1e-9 and np.linalg.norm(d_body) > 1e-9:
-                A = _min_rotation(d_body, d_src)
-        rot[:, j] = Rs[:, src[name]] @ A
+            A = _bone_alignment(
+                body, j, body.rest_joints[body.joint(child)], src_rest, src[name], src_rest[src[child]], A
+            )
+        rot[:, j] = Rs[:, driver] @ A
     # Scale the root translation by leg length so stride and jump height fit the body.
     scale = _leg_length(body.rest_joints, body.joint) / max(_leg_length(src_rest, src.__getitem__), 1e-9)
     # The hips' world position: the root's for CMU and Biovision, but a Biped's pelvis hangs below Bip01.
@@ -362,6 +367,74 @@ def retarget(
         limited = stage_radius_m * np.tanh(r / stage_radius_m)
         pos[..., :2] += (xy * (limited / np.maximum(r, 1e-12)) - xy)[:, None, :]
     return BodyMotion(rotations=rot, joints=pos)
+
+
+def _bone_alignment(
+    body: BodyMesh, j: int, body_end: F64, src_rest: F64, s: int, src_end: F64, default: F64
+) -> F64:
+    """The rest alignment taking body joint j's bone (towards body_end) onto the clip joint s's bone
+    (towards src_end), both at rest; `default` where either bone has no length."""
+    d_src = src_end - src_rest[s]
+    d_body = body_end - body.rest_joints[j]
+    if np.linalg.norm(d_src) > 1e-9 and np.linalg.norm(d_body) > 1e-9:
+        return _min_rotation(d_body, d_src)
+    return default
+
+
+def _hand_alignments(
+    motion: Motion, body: BodyMesh, src: dict[str, int], src_rest: F64
+) -> dict[str, tuple[F64, int]]:
+    """Each hand link's rest alignment and the clip joint whose rotation turns it, by link name
+    ("l_hand", "r_hand"); the hand and the finger joints on it take the alignment.
+
+    A hand has no child joint in ALIGN_BONES, and aligned by the clip's facing alone it kept the
+    body's A-pose rest angle against a forearm aligned to the clip's T-pose: every wrist bent by 59
+    degrees (75 on the Biovision clip). The body's hand points from its wrist to its tip (along its
+    forearm at rest); the clip's from its wrist to the farthest point the clip hangs on the hand
+    (CMU: the LFingers End Site; Biovision: the wrist's End Site), and it turns with the joint that
+    moves that point first (CMU: LeftFingerBase, whose child is the first off the wrist; Biovision:
+    the wrist itself). A clip with nothing on its hand takes the forearm's alignment (its wrist is
+    straight at rest, as in the BVH conventions) and the hand joint's rotation."""
+    rest = motion.rest_positions()  # file frame; src_rest is the same turned Z-up
+    out: dict[str, tuple[F64, int]] = {}
+    for side in ("Left", "Right"):
+        hand, fore = f"{side}Hand", f"{side}ForeArm"
+        if hand not in src or fore not in src:
+            continue
+        h = src[hand]
+        # (point at rest, the joint it hangs on) for the hand's joints and their End Sites.
+        pts = [(rest[k], k) for k in range(motion.joint_count) if _is_below(motion.parents, k, h)]
+        pts += [
+            (rest[k] + off, k)
+            for name, off in motion.end_sites.items()
+            if (k := motion.joint_index(name)) == h or _is_below(motion.parents, k, h)
+        ]
+        jh, jf = body.joint(hand), body.joint(fore)
+        fore_a = _bone_alignment(body, jf, body.rest_joints[jh], src_rest, src[fore], src_rest[h], np.eye(3))
+        link = f"{side[0].lower()}_hand"
+        if not pts:
+            out[link] = (fore_a, h)
+            continue
+        far, owner = max(pts, key=lambda q: float(np.linalg.norm(q[0] - rest[h])))
+        chain = [owner]
+        while chain[-1] != h:
+            chain.append(int(motion.parents[chain[-1]]))
+        chain.reverse()  # h ... owner
+        driver = next(
+            (int(motion.parents[k]) for k in chain[1:] if np.linalg.norm(motion.offsets[k]) > 1e-9), owner
+        )
+        tip = body.rest_tips[f"{side[0].lower()}_hand_tip"]
+        out[link] = (_bone_alignment(body, jh, tip, src_rest, h, Y_UP_TO_Z_UP @ far, fore_a), driver)
+    return out
+
+
+def _is_below(parents: npt.NDArray[np.int64], k: int, top: int) -> bool:
+    """Whether joint k is a descendant of joint top (not top itself)."""
+    while k >= 0:
+        k = int(parents[k])
+        if k == top:
+            return True
+    return False
 
 
 def _facing_alignment(body: BodyMesh, src_rest: F64, src: dict[str, int]) -> F64:
