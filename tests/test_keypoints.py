@@ -3,15 +3,12 @@ the keypoints here are projections of known points."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
 from skelcomp_core.camera import Camera, Intrinsics, look_at
-from skelcomp_core.skeleton import Skeleton
 from skelcomp_core.track import keypoints
-from skelcomp_core.track.init import LINK_NAMES, surface_cloud, template_skeleton
+from skelcomp_core.track.init import LINK_NAMES, template_skeleton
 from skelcomp_core.track.keypoints import (
     LANDMARKS,
     N_LANDMARKS,
@@ -20,7 +17,6 @@ from skelcomp_core.track.keypoints import (
     KeypointError,
     Landmarks,
     Silhouettes,
-    hands_from_cloud,
     projection_matrices,
     reprojection_px,
     skeleton_from_landmarks,
@@ -214,24 +210,6 @@ def test_a_bent_elbow_moves_into_its_bend_and_a_straight_one_stays(monkeypatch: 
     for name in ("l_upperarm", "l_hand", "pelvis"):
         a, b = moved.links[moved.index(name)], plain.links[plain.index(name)]
         np.testing.assert_allclose(a.joint_m, b.joint_m)
-
-
-def test_a_hand_is_turned_halfway_towards_the_cloud_hand() -> None:
-    """The template's own surface, its left hand's axis knocked 60 degrees off: the cloud turns it
-    halfway back (the mean of the two directions), and a hand whose cloud is not there stays."""
-    sk = template_skeleton(1.7, np.zeros(3), arms="t")
-    pts = surface_cloud(sk, 0.01).points_world.astype(np.float64)
-    i = sk.index("l_hand")
-    true_axis = sk.links[i].axis
-    off = np.array([true_axis[0] * 0.5, 0.0, -np.sqrt(0.75)])  # 60 degrees down from a T-pose hand
-    knocked = Skeleton(tuple(replace(lk, axis=off) if k == i else lk for k, lk in enumerate(sk.links)))
-    turned = hands_from_cloud(knocked, pts)
-    angle = np.degrees(np.arccos(np.clip(turned.links[i].axis @ true_axis, -1.0, 1.0)))
-    assert 20.0 < angle < 35.0  # halfway: about 30 degrees off, from 60
-    r = sk.index("r_hand")
-    np.testing.assert_allclose(turned.links[r].axis, sk.links[r].axis, atol=0.05)
-    no_hands = pts[np.linalg.norm(pts - sk.links[i].joint_m, axis=1) > 0.25]
-    assert np.allclose(hands_from_cloud(knocked, no_hands).links[i].axis, off)
 
 
 @pytest.mark.parametrize("seed", [3, 4, 5])

@@ -38,7 +38,6 @@ from skelcomp_core.track.init import (
     prepare,
     skeleton_at,
 )
-from skelcomp_core.track.segment import LinkShapes, cylinder_distance
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -298,8 +297,10 @@ _BODY_OFFSETS: dict[str, tuple[str, V3]] = {
     "l_upperarm": ("l_shoulder", (0.008, 0.014, 0.001)),
     "l_thigh": ("l_hip", (0.011, 0.013, 0.004)),
 }
-# - the limbs' further joints, along the segment that ends at their landmark, beyond it;
-_ALONG = {"elbow": 0.0215, "wrist": 0.0285, "knee": -0.0035, "ankle": 0.006, "foot_index": 0.009}
+# - the limbs' further joints, along the segment that ends at their landmark, beyond it (the
+#   wrist's measured again on the six held-out captures of synthesis version 3, whose wrists bend
+#   as the clip's: 0.0285 on version 2, where every wrist was bent 59 degrees);
+_ALONG = {"elbow": 0.0215, "wrist": 0.0152, "knee": -0.0035, "ankle": 0.006, "foot_index": 0.009}
 # - the wrists also towards the little finger, square to the forearm (BlazePose's wrist sits on the
 #   thumb's side of the rig's);
 WRIST_TO_PINKY = 0.0214
@@ -504,35 +505,6 @@ def _knees(links: list[Link], height: float, back: F64) -> list[Link]:
     return out
 
 
-def hands_from_cloud(skel: Skeleton, points_m: F64, min_points: int = 10, clear_m: float = 0.03) -> Skeleton:
-    """Each hand turned halfway towards the cloud's hand. The index landmark points a hand badly
-    (6.3 cm median error at the tip, 13.5 cm in a fist); the mean direction from the wrist to the
-    cloud points beyond it (within 1.2 hand lengths, past a fifth of one along the forearm, and
-    more than clear_m from every other link but the forearm: a hand that hangs by the thigh must not
-    take its points) is better where the hand is free and worse where it touches the body, and
-    their mean was never worse than the landmark alone (4.5 cm median, docs/init.md)."""
-    links = list(skel.links)
-    for side in "lr":
-        hand, fore = skel.links[skel.index(f"{side}_hand")], skel.links[skel.index(f"{side}_forearm")]
-        d = points_m - hand.joint_m
-        near = (np.einsum("ij,ij->i", d, d) < (1.2 * hand.length_m) ** 2) & (
-            d @ fore.axis > 0.2 * hand.length_m
-        )
-        if near.sum() < min_points:
-            continue
-        others = [i for i, lk in enumerate(skel.links) if lk.name not in (hand.name, fore.name)]
-        shapes = LinkShapes(
-            np.array([skel.links[i].length_m for i in others]),
-            np.array([skel.links[i].radius_m for i in others]),
-        )
-        dist, _ = cylinder_distance(points_m[near], np.stack([skel.links[i].frame() for i in others]), shapes)
-        free = d[near][dist.min(axis=1) > clear_m]
-        if len(free) < min_points:
-            continue
-        links[skel.index(hand.name)] = replace(hand, axis=_unit(_unit(free.mean(axis=0)) + hand.axis))
-    return Skeleton(tuple(links))
-
-
 def initialize_from_landmarks(cloud: FusedCloud, lm: Landmarks, cfg: InitConfig | None = None) -> InitResult:
     """The skeleton from triangulated landmarks, radii measured on the cloud. The cloud is checked as
     `initialize` checks it (InitError: no person); where the landmarks do not make a skeleton
@@ -543,7 +515,6 @@ def initialize_from_landmarks(cloud: FusedCloud, lm: Landmarks, cfg: InitConfig 
         skel, height = skeleton_from_landmarks(lm)
     except KeypointError:
         return initialize(cloud, cfg)
-    skel = hands_from_cloud(skel, cloud.points_world.astype(np.float64))
     if cfg.refine_radii:
         # Halfway between the cloud's and the template's, as the lengths (`_lengths`): an arm that
         # hangs against the torso takes some of its points, and a radius measured alone 20% too
