@@ -139,10 +139,11 @@ class JointConfig:
         ("l_hand", 20.0), ("r_hand", 20.0),
     )  # fmt: skip
     # Links whose bend is measured from their start direction relative to their parent, not from
-    # the parent's axis: a hand at rest is bent off its forearm already (59 degrees in the CMU
-    # rig, 74-77 in the Boxing clip's), and 45 degrees off the forearm's axis held every hand off
-    # its start pose; 20 degrees from the start follows Boxing's wrists best without letting a
-    # hand's few points turn it (docs/init.md, "The hands' bend limit").
+    # the parent's axis: a hand may start bent off its forearm (59 degrees in every capture of
+    # synthesis version 2, whose wrists were all bent; 4-49 in the CMU clips, 1-68 in Boxing's), and
+    # 45 degrees off the forearm's axis held such hands off their start pose; 20 degrees from the
+    # start follows Boxing's wrists best without letting a hand's few points turn it (docs/init.md,
+    # "The hands' bend limit").
     bend_from_start: tuple[str, ...] = ("l_hand", "r_hand")
     canonical_twist: bool = True  # limbs get the spin of the smallest turn from their start (_untwist)
     twist_gain: float = 1.0  # spin kept for links with off-axis children; limbs never spin (0)
