@@ -401,8 +401,13 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
             _bend_shift(joints, f"{side}_{top}", f"{side}_{mid}", f"{side}_{low}", _BEND_SHIFT[mid] * height)
         _wrist_to_pinky(joints, lm, side, min_views, height)
         if f"{side}_wrist" in joints and lm.seen(f"{side}_index", min_views):
-            # The hand's template length, towards the index finger.
-            u = _unit(lm[f"{side}_index"] - lm[f"{side}_wrist"])
+            # The hand's template length, towards the middle of the index and little fingers'
+            # knuckles (the index alone where the little finger is not seen): on the held-out
+            # captures of synthesis version 3, frame 0's hand tips 4.1 -> 3.4 cm median (docs/init.md).
+            index = lm[f"{side}_index"]
+            if lm.seen(f"{side}_pinky", min_views):
+                index = (index + lm[f"{side}_pinky"]) / 2
+            u = _unit(index - lm[f"{side}_wrist"])
             joints[f"{side}_hand_tip"] = joints[f"{side}_wrist"] + u * _ROWS[f"{side}_hand"][6] * height
     if all(lm.seen(n, min_views) for n in ("l_ear", "r_ear", "nose")):
         ear_mid = (lm["l_ear"] + lm["r_ear"]) / 2
