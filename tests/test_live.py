@@ -543,12 +543,14 @@ def test_without_ground_truth_the_encoder_estimates_the_skeleton(
     shutil.copytree(live_capture, bare, ignore=shutil.ignore_patterns("truth"))
     p = free_port()
     site.start("router", "router", "--listen", ep(p))
-    # Three estimates (frames 0, 3, 6), not the default six (0-15): this capture loops every 24 frames
-    # (1.6 s), and six frames' estimate may end after the loop, when the tracker starts at the next
-    # loop's frame 0 instead of catching up (tests/test_site.py's 12-frame capture takes that path).
+    # Three estimates (frames 0, 3, 6), not the default six (0-15), at 8 fps: this capture loops every
+    # 24 frames, and an estimate that ends after the loop has no path back to frame 0 (the tracker
+    # then starts at the next loop's frame 0 on the first frame's estimate alone: tests/test_site.py's
+    # 12-frame capture takes that path). At 15 fps the loop is 1.6 s, and a clean clone's CI once
+    # took 1.6 s over frame 0's estimate (2026-12-25 13:54).
     enc = site.start("encoder", "encoder", "--site", "N", "--connect", ep(p), "--init-frames", "3")
     dec = site.start("decoder", "decoder", "--watch", "N", "--connect", ep(p), "--rerun", "none")
-    site.start("replay", "replay", str(bare), "--site", "N", "--connect", ep(p), "--loop")
+    site.start("replay", "replay", str(bare), "--site", "N", "--connect", ep(p), "--loop", "--fps", "8")
     site.wait("frames from the estimated skeleton", lambda: field(dec, "frames_decoded") >= 5, 120)
     probe = zenoh_client(p)
     try:
