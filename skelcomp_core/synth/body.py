@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skelcomp_core.skeleton import Link, Skeleton
-from skelcomp_core.synth.humanoid import JointMap, map_joints
+from skelcomp_core.synth.humanoid import JointMap, _is_ancestor, map_joints
 from skelcomp_core.synth.motion import Motion
 
 F64 = npt.NDArray[np.float64]
@@ -403,11 +403,11 @@ def _hand_alignments(
             continue
         h = src[hand]
         # (point at rest, the joint it hangs on) for the hand's joints and their End Sites.
-        pts = [(rest[k], k) for k in range(motion.joint_count) if _is_below(motion.parents, k, h)]
+        pts = [(rest[k], k) for k in range(motion.joint_count) if _is_ancestor(h, k, motion.parents)]
         pts += [
             (rest[k] + off, k)
             for name, off in motion.end_sites.items()
-            if (k := motion.joint_index(name)) == h or _is_below(motion.parents, k, h)
+            if (k := motion.joint_index(name)) == h or _is_ancestor(h, k, motion.parents)
         ]
         jh, jf = body.joint(hand), body.joint(fore)
         fore_a = _bone_alignment(body, jf, body.rest_joints[jh], src_rest, src[fore], src_rest[h], np.eye(3))
@@ -426,15 +426,6 @@ def _hand_alignments(
         tip = body.rest_tips[f"{side[0].lower()}_hand_tip"]
         out[link] = (_bone_alignment(body, jh, tip, src_rest, h, Y_UP_TO_Z_UP @ far, fore_a), driver)
     return out
-
-
-def _is_below(parents: npt.NDArray[np.int64], k: int, top: int) -> bool:
-    """Whether joint k is a descendant of joint top (not top itself)."""
-    while k >= 0:
-        k = int(parents[k])
-        if k == top:
-            return True
-    return False
 
 
 def _facing_alignment(body: BodyMesh, src_rest: F64, src: dict[str, int]) -> F64:

@@ -365,6 +365,20 @@ def _wrist_to_pinky(joints: dict[str, F64], lm: Landmarks, side: str, min_views:
         joints[f"{side}_wrist"] = wrist + _unit(square) * WRIST_TO_PINKY * height
 
 
+def _hand_tip(joints: dict[str, F64], lm: Landmarks, side: str, min_views: int, height: float) -> None:
+    """`side`'s hand tip: the hand's template length from the wrist joint, towards the middle of the
+    index and little fingers' landmarks (the index alone where the little finger is not seen): on
+    the held-out captures of synthesis version 3, frame 0's hand tips 4.1 -> 3.4 cm median
+    (docs/init.md). Nothing where the wrist or the index is missing."""
+    if f"{side}_wrist" not in joints or not lm.seen(f"{side}_index", min_views):
+        return
+    index = lm[f"{side}_index"]
+    if lm.seen(f"{side}_pinky", min_views):
+        index = (index + lm[f"{side}_pinky"]) / 2
+    u = _unit(index - lm[f"{side}_wrist"])
+    joints[f"{side}_hand_tip"] = joints[f"{side}_wrist"] + u * _ROWS[f"{side}_hand"][6] * height
+
+
 def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton, float]:
     """The 15-link skeleton the landmarks mark, and the standing height it implies (metres). Radii
     are the template's at that height (measure them on the cloud afterwards). KeypointError when the
@@ -400,15 +414,7 @@ def skeleton_from_landmarks(lm: Landmarks, min_views: int = 2) -> tuple[Skeleton
         for top, mid, low in (("upperarm", "elbow", "wrist"), ("thigh", "knee", "ankle")):
             _bend_shift(joints, f"{side}_{top}", f"{side}_{mid}", f"{side}_{low}", _BEND_SHIFT[mid] * height)
         _wrist_to_pinky(joints, lm, side, min_views, height)
-        if f"{side}_wrist" in joints and lm.seen(f"{side}_index", min_views):
-            # The hand's template length, towards the middle of the index and little fingers'
-            # knuckles (the index alone where the little finger is not seen): on the held-out
-            # captures of synthesis version 3, frame 0's hand tips 4.1 -> 3.4 cm median (docs/init.md).
-            index = lm[f"{side}_index"]
-            if lm.seen(f"{side}_pinky", min_views):
-                index = (index + lm[f"{side}_pinky"]) / 2
-            u = _unit(index - lm[f"{side}_wrist"])
-            joints[f"{side}_hand_tip"] = joints[f"{side}_wrist"] + u * _ROWS[f"{side}_hand"][6] * height
+        _hand_tip(joints, lm, side, min_views, height)
     if all(lm.seen(n, min_views) for n in ("l_ear", "r_ear", "nose")):
         ear_mid = (lm["l_ear"] + lm["r_ear"]) / 2
         hx = _unit(lm["l_ear"] - lm["r_ear"])
