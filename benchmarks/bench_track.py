@@ -27,7 +27,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--capture", type=Path, default=None)
-    ap.add_argument("--ablations", action="store_true", help="also run without global/articulation/clusters")
+    ap.add_argument(
+        "--ablations",
+        action="store_true",
+        help="also run each ablation (global, articulation, clusters, denoise)",
+    )
     a = ap.parse_args()
     path = a.capture or Path(f"data/captures/bench-01_01-{a.frames}")
     try:
@@ -45,6 +49,7 @@ def main() -> None:
             "no_global": replace(base, global_fit=replace(base.global_fit, enabled=False)),
             "no_articulation": replace(base, articulation=False),
             "plain_kdtree": replace(base, matching=replace(base.matching, clustered_kdtree=False)),
+            "no_denoise": replace(base, denoise=replace(base.denoise, enabled=False)),
         }
     out = {}
     for name, tc in runs.items():

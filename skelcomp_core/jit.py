@@ -38,6 +38,7 @@ class KernelError(RuntimeError):
 KERNEL_MODULES = (
     "skelcomp_core.camera",
     "skelcomp_core.track.voxelgrid",
+    "skelcomp_core.track.denoise",
     "skelcomp_core.track.nckdtree",
     "skelcomp_core.track.segment",
     "skelcomp_core.track.levelicp",
@@ -52,7 +53,12 @@ KERNEL_MODULES = (
 #: its own; codec calls only its own and residuals'; temporal, its own), so separate processes may
 #: compile one group each without writing the same cache files (`skelcomp kernels --jobs`).
 KERNEL_GROUPS = (
-    ("skelcomp_core.track.voxelgrid", "skelcomp_core.track.nckdtree", "skelcomp_core.track.levelicp"),
+    (
+        "skelcomp_core.track.voxelgrid",
+        "skelcomp_core.track.denoise",
+        "skelcomp_core.track.nckdtree",
+        "skelcomp_core.track.levelicp",
+    ),
     (
         "skelcomp_core.camera",
         "skelcomp_core.track.segment",

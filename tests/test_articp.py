@@ -20,6 +20,7 @@ from skelcomp_core.synth.body import (
 from skelcomp_core.synth.texture import albedo
 from skelcomp_core.track.articp import Tracker
 from skelcomp_core.track.config import (
+    DenoiseConfig,
     GlobalFitConfig,
     HypothesisConfig,
     JointConfig,
@@ -193,6 +194,10 @@ def test_config_rejects_nonsense() -> None:
         GlobalFitConfig(threshold=0.0)
     with pytest.raises(ValueError, match=r"joints\.slack_m"):
         JointConfig(slack_m=(("l_upperarm", -0.01),))
+    with pytest.raises(ValueError, match=r"denoise\.min_neighbours"):
+        DenoiseConfig(neighbours=4, min_neighbours=6)
+    with pytest.raises(ValueError, match=r"denoise\.radius_m"):
+        DenoiseConfig(radius_m=0.0)
 
 
 def test_the_prediction_follows_the_cloud_not_a_cluster_that_went_missing(walk) -> None:  # type: ignore[no-untyped-def]
@@ -363,11 +368,15 @@ def test_a_forearm_flung_open_is_caught_by_the_straightened_start(walk, hypothes
     """The elbow folds 90 degrees over six frames (ICP follows), then snaps straight in one frame:
     too far for ICP from the folded pose; the straightened hypothesis, fitted side by side, wins.
     (20 degrees a frame, as before synthesis version 3 bent the wrists as the clip does, ICP alone
-    lost the fold on one random subsample of two.)"""
+    lost the fold on one random subsample of two.) The vertices are noise-free, so they are not
+    denoised: on the planes of 3 cm patches of a surface this curved, ICP alone lost the fold at
+    30 degrees."""
     rng = np.random.default_rng(11)
     skel = initial_skeleton(walk.body, walk.motion, 0)
     cfg = TrackerConfig(
-        hypotheses=HypothesisConfig(links=hypotheses), global_fit=GlobalFitConfig(enabled=False)
+        hypotheses=HypothesisConfig(links=hypotheses),
+        global_fit=GlobalFitConfig(enabled=False),
+        denoise=DenoiseConfig(enabled=False),
     )
     tracker = Tracker(skel, _cloud(walk, 0, 1.0, rng), cfg)
     wrist = tracker.point_names.index("RightHand")

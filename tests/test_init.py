@@ -270,6 +270,16 @@ def test_a_capture_without_truth_tracks_compresses_and_evaluates(
     t2 = run("track", str(one_frame), "--init", str(skel))
     assert t2["init"] == str(skel) and "mean_e_t" in t2
     assert run("track", str(one_frame))["init"] == "truth"
+    assert "mean_e_t" in run("track", str(one_frame), "--no-denoise")  # the clouds as fused
+
+
+def test_the_track_ablation_flags_reach_the_tracker() -> None:
+    from services.tools.track import run_from_flags
+
+    cfg = run_from_flags(5, 0.2, True, True, True, True).tracker
+    assert not cfg.global_fit.enabled and not cfg.articulation and not cfg.matching.clustered_kdtree
+    assert not cfg.denoise.enabled and cfg.model.fraction == 0.2
+    assert run_from_flags(None, 0.15, False, False, False).tracker.denoise.enabled  # on by default
 
 
 def test_init_over_several_frames_takes_their_median_back_at_frame_0(

@@ -53,6 +53,9 @@ def add_parser(sub: Subcommands) -> None:
     p.add_argument("--no-global", action="store_true", help="ablation: no global fitting (Sec. 3.4)")
     p.add_argument("--no-articulation", action="store_true", help="ablation: links fitted as free bodies")
     p.add_argument("--plain-kdtree", action="store_true", help="ablation: one k-d tree, no (n,c) clusters")
+    p.add_argument(
+        "--no-denoise", action="store_true", help="ablation: fit the clouds as fused (no local planes)"
+    )
     add_init_flag(p)
     p.add_argument("--sweep", action="store_true", help="run the Figures 5-7 sweep (slow)")
     p.add_argument("--out", type=Path, default=None, help="sweep output folder (default CAPTURE-sweep)")
@@ -67,7 +70,7 @@ def _cmd(a: argparse.Namespace) -> int:
         r = sweep(cap, a.frames or 60, out, progress=progress, init=a.init)
         print(json.dumps(r) if a.json else format_sweep(r))
         return 0
-    run = run_from_flags(a.frames, a.downsample, a.no_global, a.no_articulation, a.plain_kdtree)
+    run = run_from_flags(a.frames, a.downsample, a.no_global, a.no_articulation, a.plain_kdtree, a.no_denoise)
     s = track_capture(cap, run, load_truth(a.capture), progress=progress, init=a.init)
     print(json.dumps(s) if a.json else format_table(s))
     return 0
@@ -160,7 +163,12 @@ def _e_t_summary(e_t: list[float]) -> dict[str, Any]:
 
 
 def run_from_flags(
-    frames: int | None, downsample: float, no_global: bool, no_articulation: bool, plain_kdtree: bool
+    frames: int | None,
+    downsample: float,
+    no_global: bool,
+    no_articulation: bool,
+    plain_kdtree: bool,
+    no_denoise: bool = False,
 ) -> TrackRun:
     base = TrackerConfig()
     cfg = replace(
@@ -169,6 +177,7 @@ def run_from_flags(
         global_fit=replace(base.global_fit, enabled=not no_global),
         articulation=not no_articulation,
         matching=replace(base.matching, clustered_kdtree=not plain_kdtree),
+        denoise=replace(base.denoise, enabled=not no_denoise),
     )
     return TrackRun(frames=frames, tracker=cfg)
 

@@ -41,6 +41,7 @@ from skelcomp_core.camera import FusedCloud
 from skelcomp_core.jit import require as require_kernels
 from skelcomp_core.skeleton import Skeleton
 from skelcomp_core.track.config import TrackerConfig
+from skelcomp_core.track.denoise import project_to_planes, project_to_planes_numpy
 from skelcomp_core.track.icp import ICPConfig, MultiICPResult, align, limit_twist, multi_icp
 from skelcomp_core.track.levelicp import Rivals, Targets, fit_level, make_targets, place
 from skelcomp_core.track.levelpose import apply_level
@@ -171,6 +172,14 @@ def _give_up(
     return out
 
 
+def _about(R: F64, c: F64) -> F64:
+    """(4, 4) the world transform turning by the rotation R about the point c."""
+    P = np.eye(4)
+    P[:3, :3] = R
+    P[:3, 3] = c - R @ c
+    return P
+
+
 def _invert(T: F64) -> F64:
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
@@ -203,7 +212,7 @@ class Tracker:
         T0 = np.stack([lk.frame() for lk in skeleton.links])
         self._init_rest_pose(T0)
         self._init_link_settings()
-        self.model = self._build_model(first_cloud, T0)
+        self.model = self._build_model(self._denoised(first_cloud), T0)
         # The share of the first cloud's points no link explains at T0 (track/loss.py's baseline).
         qn0 = None if first_cloud.normals_world is None else first_cloud.normals_world.astype(np.float64)
         self.unexplained0 = float(
@@ -215,6 +224,7 @@ class Tracker:
         self._T0 = T0
         self._poses = [T0, T0]  # the last two fitted poses, newest last
         self._swing: dict[int, F64] = {}  # this frame's swing starts (_swing_axis), by link
+        self._turn: F64 | None = None  # this frame's root turn (_root_turn), a (3, 3) rotation
         self._cluster_sums: tuple[F64, I64] | None = None  # per-cluster point sums of the last cloud
         self._frame_tree: NCKDTree | PlainKDTree | Targets | None = None
         self._qn: F64 | None = None  # this frame's normals
@@ -346,6 +356,16 @@ class Tracker:
                 names.append(lk.end_name)
                 src.append((i, lk.length_m))
         return tuple(names), src
+
+    def _denoised(self, cloud: FusedCloud) -> FusedCloud:
+        """The cloud the tracker fits: `cloud`, or with `denoise` its points on their local planes
+        (the same points in the same order, so labels of one are labels of the other)."""
+        d = self.cfg.denoise
+        if not d.enabled or cloud.normals_world is None:
+            return cloud
+        planes = project_to_planes if self.cfg.compiled else project_to_planes_numpy
+        pts, nrm = planes(cloud.points_world, cloud.normals_world, d.neighbours, d.radius_m, d.min_neighbours)
+        return replace(cloud, points_world=pts, normals_world=nrm)
 
     def _build_model(self, cloud: FusedCloud, T0: F64) -> Model:
         if len(cloud) < self.cfg.min_points:
@@ -627,12 +647,16 @@ class Tracker:
         """The ICP problems of one level: (link of each problem, (G, 4, 4) world transform taking the
         link from T to that problem's start). First one per link at T; then, for each link named in
         `hypotheses.links` bent more than `hypotheses.min_deg` off its parent's axis, one straightened;
-        then one per non-root link and start in `restarts`."""
+        then one per non-root link and start in `restarts`; a root that turned since the last frame
+        also starts turned on by as much (`_root_turn`)."""
         links = [int(i) for i in lv]
         pre = [np.eye(4) for _ in links]
         for i in lv:
             p = self.parents[i]
             if p < 0:
+                if self._turn is not None:
+                    links.append(int(i))
+                    pre.append(_about(self._turn, T[i, :3, 3]))
                 continue
             modes = list(restarts)
             a, b = T[i, :3, 2], T[p, :3, 2]
@@ -666,11 +690,7 @@ class Tracker:
             R = align(T[i, :3, 2], T[p, :3, :3] @ self._swing[i])
         else:
             raise ValueError(f"unknown restart {mode!r}")
-        c = T[i, :3, 3]
-        P = np.eye(4)
-        P[:3, :3] = R
-        P[:3, 3] = c - R @ c
-        return P
+        return _about(R, T[i, :3, 3])
 
     def _swing_axis(self, i: int) -> F64 | None:
         """Link i's axis in its parent's frame one frame ahead, if it kept swinging as between the
@@ -804,11 +824,13 @@ class Tracker:
         L = len(self.skeleton)
         T = self.predict(self.centroid_shift(cloud) if len(cloud) >= self.cfg.min_points else None)
         self._swing = self._swing_starts()
+        self._turn = self._root_turn()
         iterations = np.zeros(L, np.int64)
         errors = np.full(L, np.nan)
         if len(cloud) < self.cfg.min_points:
             reason = f"{len(cloud)} input points (< {self.cfg.min_points})"
             return self._hold(reason, iterations, errors, np.full(L, np.nan), len(cloud), timings)
+        cloud = self._denoised(cloud)
         q = cloud.points_world.astype(np.float64)
         qn = None if cloud.normals_world is None else cloud.normals_world.astype(np.float64)
         self._frame_tree = None  # Q's tree, built on first use
@@ -858,6 +880,27 @@ class Tracker:
                 if axis is not None:
                     swing[i] = axis
         return swing
+
+    def _root_turn(self) -> F64 | None:
+        """(3, 3) the world rotation the root made between the last two fits, as a start for this
+        frame (`hypotheses.root_turn`); None when it turned less than hypotheses.swing_min_deg.
+
+        The centroid prediction moves the skeleton but does not turn it, and a body that spins
+        (a pirouette, a spin kick: 10-20 degrees a frame at 15 fps) turns its torso more between
+        two frames than its nearly round cross-section pulls ICP back: under depth noise twice the
+        `ti` model's, the pelvis followed a third of a 12-degree turn and the body was lost within
+        six frames. Kept only where its fit is `_better` than the plain start's, it cannot overshoot
+        a turn that stops."""
+        h = self.cfg.hypotheses
+        roots = np.flatnonzero(self.parents < 0)
+        if not h.root_turn or roots.size != 1:
+            return None
+        r = int(roots[0])
+        prev2, prev = self._poses
+        R: F64 = prev[r, :3, :3] @ prev2[r, :3, :3].T
+        if (np.trace(R) - 1.0) / 2.0 > np.cos(np.radians(h.swing_min_deg)):
+            return None
+        return R
 
     def _hold(
         self, reason: str, iterations: I64, errors: F64, gerr: F64, n: int, timings: dict[str, float]

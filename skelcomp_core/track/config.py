@@ -93,6 +93,7 @@ class HypothesisConfig:
     max_error_ratio: float = 1.25  # (tau 0) ...unless their RMS error is larger by this factor
     swing: bool = True  # also start them where they would be had they kept swinging
     swing_min_deg: float = 4.0  # ...when they swung more than this since the last frame
+    root_turn: bool = True  # also start the root (and all below it) turned on as in the last frame
     patience: int = 4  # after this many updates, a start with fewer pairs than its rival's / gain stops
 
     def __post_init__(self) -> None:
@@ -100,6 +101,22 @@ class HypothesisConfig:
             raise ValueError(f"hypotheses.patience must be >= 1, got {self.patience}")
         if self.tau_m < 0:
             raise ValueError(f"hypotheses.tau_m must be >= 0, got {self.tau_m}")
+
+
+@dataclass(frozen=True)
+class DenoiseConfig:
+    """Clouds moved onto their local planes before they are fitted (track/denoise.py)."""
+
+    enabled: bool = True
+    neighbours: int = 24  # nearest points each plane is fitted to, at most ...
+    radius_m: float = 0.03  # ... within this
+    min_neighbours: int = 6  # a point with fewer stays where it is
+
+    def __post_init__(self) -> None:
+        if not 3 <= self.min_neighbours <= self.neighbours:
+            raise ValueError("need 3 <= denoise.min_neighbours <= denoise.neighbours")
+        if self.radius_m <= 0:
+            raise ValueError(f"denoise.radius_m must be > 0, got {self.radius_m}")
 
 
 @dataclass(frozen=True)
@@ -176,6 +193,7 @@ class TrackerConfig:
     hypotheses: HypothesisConfig = field(default_factory=HypothesisConfig)
     global_fit: GlobalFitConfig = field(default_factory=GlobalFitConfig)
     joints: JointConfig = field(default_factory=JointConfig)
+    denoise: DenoiseConfig = field(default_factory=DenoiseConfig)
     articulation: bool = True  # ablation: False fits every link as a free rigid body
     prediction: str = "centroid"  # "hold" | "centroid" | "velocity" (see Tracker.predict)
     carried: tuple[str, ...] = ()  # links not fitted: they ride rigidly on their parent

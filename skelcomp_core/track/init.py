@@ -79,10 +79,13 @@ def _init_tracker() -> TrackerConfig:
     prediction (the same cloud is fitted repeatedly), wide matching (the start may be far off), and
     the hands' bend limited from the forearms' axes (a template's straight hands are no start pose
     to keep them near: within 20 degrees of it, frame 0 of CMU 01_01 @1000 fitted with a joint 60 cm
-    off)."""
+    off). Nor denoising or the root's turn, which were measured on tracking, not on this fit: with
+    them the mid-motion frame of tests/test_init.py was fitted 7.0 cm off (median), 4.8 without."""
     base = TrackerConfig()
     return replace(
         base,
+        denoise=replace(base.denoise, enabled=False),
+        hypotheses=replace(base.hypotheses, root_turn=False),
         prediction="hold",
         matching=replace(MatchingConfig(), clustered_kdtree=False),
         icp=replace(base.icp, max_corr_dist_m=0.15, max_iterations=25),
