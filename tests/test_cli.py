@@ -84,3 +84,28 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
 
 def test_inspect_wrong_path(tmp_path: Path) -> None:
     _assert_clean_error(_run("inspect", str(tmp_path)), "capture.json")
+
+
+def test_the_live_encoder_tracks_without_denoising_unless_asked(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Denoising costs the live encoder 5-7 ms a frame (two sites on two cores fell below 15 fps),
+    so it is off there by default; `--denoise` turns it on. Offline tracking has it on."""
+    from services.cli import main
+    from services.live import encoder
+    from skelcomp_core.track.config import TrackerConfig
+
+    seen: list[encoder.EncoderConfig] = []
+
+    class Stop(Exception):
+        pass
+
+    def fake(cfg, log):  # type: ignore[no-untyped-def]
+        seen.append(cfg)
+        raise Stop
+
+    monkeypatch.setattr(encoder, "Encoder", fake)
+    for flags, want in (([], False), (["--denoise"], True)):
+        with pytest.raises(Stop):
+            main(["encoder", "--site", "S", *flags])
+        assert seen[-1].denoise is want
+        assert encoder.live_tracker(seen[-1].denoise).denoise.enabled is want
+    assert TrackerConfig().denoise.enabled

@@ -54,7 +54,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +90,7 @@ from services.stream import CompressConfig, StreamEncoder
 from skelcomp_core.camera import Camera, FusedCloud, Fuser, Intrinsics
 from skelcomp_core.skeleton import Link, Skeleton
 from skelcomp_core.track.articp import Tracker, TrackResult
+from skelcomp_core.track.config import TrackerConfig
 from skelcomp_core.track.init import InitError, InitResult
 from skelcomp_core.track.loss import LossConfig, LossMonitor
 from skelcomp_core.track.refine import EVERY, FRAMES, refined
@@ -147,6 +148,9 @@ class EncoderConfig:
     keyframe_every: int = KEYFRAME_EVERY  # inter-frame residuals (CompressConfig); 1: every frame a keyframe
     hold_depth: int = 8
     hold_color: int = 16
+    # Denoised clouds (TrackerConfig.denoise) track better but cost 5-7 ms a frame: two sites on
+    # this 2-core machine then encoded 12.3-13.5 fps instead of 14.5-14.7 (docs/tracking.md).
+    denoise: bool = False
 
 
 def add_parser(sub: Subcommands) -> None:
@@ -246,6 +250,12 @@ def add_parser(sub: Subcommands) -> None:
         help="keep the residual level whatever the receivers report (see services/live/adapt.py)",
     )
     p.add_argument(
+        "--denoise",
+        action="store_true",
+        help="track denoised clouds, each point on its neighbours' plane: better fits, 5-7 ms a frame "
+        "more (off by default: two sites on 2 cores then fall below 15 fps; docs/tracking.md)",
+    )
+    p.add_argument(
         "--adapt-tail-ms",
         type=args.positive_float,
         default=None,
@@ -284,6 +294,7 @@ def _cmd(a: argparse.Namespace) -> int:
         gap_wait_s=a.gap_wait,
         build_wait_s=a.build_wait_ms / 1e3,
         keyframe_every=a.keyframe_every,
+        denoise=a.denoise,
         hold_depth=a.hold_depth,
         hold_color=a.hold_color,
     )
@@ -1031,6 +1042,7 @@ class Encoder(Service):
                 hold_depth=cfg.hold_depth,
                 hold_color=cfg.hold_color,
                 site=cfg.site,
+                tracker=live_tracker(cfg.denoise),
             ),
             epoch=self.epoch,
         )
@@ -1510,6 +1522,12 @@ def _by_loop(quality: collections.deque[tuple[int, int, float, float, int]]) -> 
         }
         for k, v in sorted(loops.items())
     ]
+
+
+def live_tracker(denoise: bool) -> TrackerConfig:
+    """The live encoder's tracker: the default one, with denoising only if asked for (`--denoise`)."""
+    base = TrackerConfig()
+    return replace(base, denoise=replace(base.denoise, enabled=denoise))
 
 
 def _apply_control(
