@@ -56,5 +56,6 @@ def test_isolated_points_stay_and_small_clouds_pass_through() -> None:
         assert np.array_equal(out[:3], pts)  # more than radius_m from anything: unchanged
         assert not np.array_equal(out[3:], many[3:])
         assert out.dtype == np.float32 and n.shape == (13, 3)
-    with pytest.raises(ValueError, match="both be"):
-        project_to_planes(pts, nrm[:2])
+    for fn in (project_to_planes, project_to_planes_numpy):
+        with pytest.raises(ValueError, match="both be"):
+            fn(pts, nrm[:2])

@@ -135,13 +135,14 @@ def warm_up() -> None:
 
 
 def project_to_planes_numpy(
-    points: F32, normals: F32 | None, neighbours: int = 24, radius_m: float = 0.03, min_neighbours: int = 6
+    points: F32, normals: F32, neighbours: int = 24, radius_m: float = 0.03, min_neighbours: int = 6
 ) -> tuple[F32, F32]:
-    """`project_to_planes` in numpy (its reference); without `normals` the planes' normals face
-    either way."""
+    """`project_to_planes` in numpy: its reference."""
     p = np.asarray(points, np.float64)
+    out_n = np.asarray(normals, np.float64).copy()
+    if p.shape != out_n.shape or p.ndim != 2 or p.shape[1:] != (3,):
+        raise ValueError(f"points and normals must both be (N, 3), got {p.shape} and {out_n.shape}")
     n_pts = len(p)
-    out_n = np.zeros((n_pts, 3)) if normals is None else np.asarray(normals, np.float64).copy()
     if n_pts < min_neighbours:
         return p.astype(np.float32), out_n.astype(np.float32)
     k = min(neighbours, n_pts)
@@ -156,8 +157,7 @@ def project_to_planes_numpy(
     cov = np.einsum("nki,nkj->nij", d, d)
     _, vecs = np.linalg.eigh(cov)
     plane_n = vecs[:, :, 0]
-    if normals is not None:
-        plane_n *= np.where(np.einsum("ni,ni->n", plane_n, out_n) < 0, -1.0, 1.0)[:, None]
+    plane_n *= np.where(np.einsum("ni,ni->n", plane_n, out_n) < 0, -1.0, 1.0)[:, None]
     ok = count >= min_neighbours
     off = np.einsum("ni,ni->n", p - centre, plane_n)
     moved = np.where(ok[:, None], p - off[:, None] * plane_n, p)
